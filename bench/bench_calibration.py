@@ -3,7 +3,8 @@ images of a simulated 12-camera ring, with ablations that say where the gain com
 
 One capture (12 cameras at 1024 x 1024, 40 board poses of a ChArUco 9x7 board of 0.11 m
 squares, ``rig.sim.calibration_capture``, fixed seed; rendered once into ``OUT/cache``) is
-detected twice: with our point-symmetry corners and with OpenCV's ChArUco corners. Then
+detected with our point-symmetry corners and with OpenCV's ChArUco corners (OpenCV's default
+marker search; once more with our two-pass marker search, for a like-for-like time). Then
 
 - ours: symmetry corners, their weights, our bundle adjustment (``calibrate_detections``);
 - mrcal on OpenCV's corners, staged as mrcal-calibrate-cameras does (``calibrate.peers``);
@@ -93,11 +94,21 @@ class CpuTimer:
         self.cpu_s = time.process_time() - self.c0 + (ch.ru_utime + ch.ru_stime - self.ch0)
 
 
-def detect(root: Path, board: Board, refine: str, workers: int):
+#: the detections compared: ours; OpenCV's ChArUco corners as OpenCV's users get them (its
+#: default marker search), which the peers solve from; and OpenCV's corners from the same
+#: two-pass marker search ours uses (timing like for like)
+DETECTORS = {
+    "symmetry": DetectionConfig(),
+    "opencv": DetectionConfig(refine="opencv", aruco_threshold_windows_px=None),
+    "opencv_2pass": DetectionConfig(refine="opencv"),
+}
+
+
+def detect(root: Path, board: Board, name: str, workers: int):
     cap = find_capture(root)
     items = [(p, c, f) for (c, f), p in cap.images.items()]
     with CpuTimer() as t:
-        dets, warnings, sizes = detect_capture(items, board, DetectionConfig(refine=refine),
+        dets, warnings, sizes = detect_capture(items, board, DETECTORS[name],
                                                workers=workers, progress=False)
     return dets, sizes, cap.cameras, {"wall_s": t.wall_s, "cpu_s": t.cpu_s, "images": len(items),
                                       "views": len(dets), "warnings": warnings}
@@ -180,6 +191,8 @@ def run_methods(dets: dict, board: Board, cameras: list[str], sizes: dict, truth
         out[key] = row
         print(f"  {label}: tri {acc['triangulation_rms_mm']:.4f} mm, worst centre "
               f"{acc['center_error_max_mm']:.3f} mm, solve {t.wall_s:.1f} s")
+    if "opencv_2pass" in det_time:
+        out["ours"]["detect_2pass_cpu_s"] = det_time["opencv_2pass"]["cpu_s"]
     base = out["ours"].get("total_cpu_s")
     for row in out.values():
         if base and "total_cpu_s" in row:
@@ -205,13 +218,17 @@ def per_image_costs(root: Path, board: Board, cameras: list[str], truth_npz: dic
     t = time.process_time()
     images = {p: cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) for p in paths}
     out["decode_ms"] = (time.process_time() - t) / max(len(paths), 1) * 1e3
-    for refine in ("opencv", "symmetry"):
-        cfg = DetectionConfig(refine=refine)
-        for has_board, key in ((False, "empty"), (True, "board")):
-            t = time.process_time()
-            for p in picks[has_board]:
+    configs = DETECTORS
+    spent = {(refine, has): 0.0 for refine in configs for has in (False, True)}
+    for has_board in (False, True):
+        for p in picks[has_board]:  # both modes on each image in turn: the same load for both
+            for refine, cfg in configs.items():
+                t = time.process_time()
                 detect_board(images[p], board, config=cfg)
-            out[f"{refine}_{key}_ms"] = (time.process_time() - t) / max(len(picks[has_board]), 1) * 1e3
+                spent[(refine, has_board)] += time.process_time() - t
+    for (refine, has_board), sec in spent.items():
+        n = max(len(picks[has_board]), 1)
+        out[f"{refine}_{'board' if has_board else 'empty'}_ms"] = sec / n * 1e3
     return out
 
 
@@ -221,7 +238,8 @@ def synthetic_detections(rig: Rig, board: Board, poses: list, rng: np.random.Gen
                          sigma_px: float, tail_fraction: float, tail_rms_px: float,
                          max_obliquity_deg: float = 70.0) -> tuple[list[Detection], int]:
     """Detections of board ``poses`` (``rig.sim.boards.BoardPose``) from the true corners:
-    every visible corner of a view with at least 6, Gaussian noise ``sigma_px`` per axis, a
+    every visible corner of a view with at least 6 not all on one line, Gaussian noise
+    ``sigma_px`` per axis, a
     ``tail_fraction`` of corners with an error of ``tail_rms_px`` RMS instead (the measured
     tails). Returns the detections and the number of images (cameras x frames)."""
     from rig.sim.boards import corner_visibility
@@ -232,7 +250,7 @@ def synthetic_detections(rig: Rig, board: Board, poses: list, rng: np.random.Gen
             uv, vis = corner_visibility(cam, board, pose.R_world_board, pose.t_world_board,
                                         max_obliquity_deg=max_obliquity_deg)
             ids = np.flatnonzero(vis)
-            if len(ids) < 6:
+            if len(ids) < 6 or _collinear(board, ids):
                 continue
             noise = rng.normal(0.0, sigma_px, (len(ids), 2))
             tail = rng.random(len(ids)) < tail_fraction
@@ -242,8 +260,15 @@ def synthetic_detections(rig: Rig, board: Board, poses: list, rng: np.random.Gen
     return dets, len(poses) * len(rig)
 
 
+def _collinear(board: Board, ids: np.ndarray) -> bool:
+    """All corners on one line of the board (a single row or column at the image edge): such a
+    view fixes no board pose; mrcal's seed rejects the whole problem over one."""
+    P = board.corner_points()[ids]
+    return bool(np.linalg.svd(P - P.mean(axis=0), compute_uv=False)[1] < 1e-6)
+
+
 def scale_run(n_frames: int, board: Board, corner_acc: dict, costs: dict,
-              time_limit_s: float = 900.0) -> dict:
+              time_limit_s: float = 300.0) -> dict:
     from rig.sim.studio_rig import StudioRigConfig, make_studio_rig
 
     rig = make_studio_rig(StudioRigConfig(n_cameras=SCALE_CAMERAS), rng=np.random.default_rng(SEED))
@@ -265,10 +290,13 @@ def scale_run(n_frames: int, board: Board, corner_acc: dict, costs: dict,
         n_views = len(dets)
         cpu = (n_images * costs["decode_ms"] + (n_images - n_views) * costs[f"{corners}_empty_ms"]
                + n_views * costs[f"{corners}_board_ms"]) / 1e3
-        res[f"{corners}_detection"] = {"images": n_images, "views": n_views,
-                                       "corners": int(sum(len(d.ids) for d in dets)),
-                                       "projected_cpu_s": cpu,
-                                       "projected_wall_s_all_cores": cpu / (os.cpu_count() or 1)}
+        cores = os.cpu_count() or 1
+        res[f"{corners}_detection"] = {
+            "images": n_images, "views": n_views, "corners": int(sum(len(d.ids) for d in dets)),
+            "projected_cpu_s": cpu, "projected_wall_s_all_cores": cpu / cores,
+            # a studio recorder stores raw or zstd frames, not PNG: the same without decoding
+            "projected_wall_s_all_cores_without_decode":
+                (cpu - n_images * costs["decode_ms"] / 1e3) / cores}
     for key, label, corners, _solver in METHODS[:3]:
         out = _solve_in_child(key, synth[corners], board, rig.names, sizes, time_limit_s)
         if "error" in out:
@@ -335,6 +363,9 @@ def targets(methods: dict) -> dict:
            "center_ratio": ours["center_error_max_mm"] / best_centre,
            "time_ratio_to_fastest_peer": ours["total_cpu_s"] / fastest,
            "wall_time_ratio_to_fastest_peer": ours["total_s"] / fastest_wall}
+    if "detect_2pass_cpu_s" in ours:
+        out["time_ratio_same_marker_search"] = ours["total_cpu_s"] / min(
+            p["total_cpu_s"] - p["detect_cpu_s"] + ours["detect_2pass_cpu_s"] for p in peers)
     out["error_target_met"] = bool(out["triangulation_ratio"] <= TARGET_ERROR_RATIO
                                    and out["center_ratio"] <= TARGET_ERROR_RATIO)
     out["time_target_met"] = bool(out["time_ratio_to_fastest_peer"] <= 1.0)
@@ -376,17 +407,22 @@ def print_table(res: dict) -> None:
               f"({t['wall_time_ratio_to_fastest_peer']:.2f}x wall) -> error target "
               f"{'MET' if t['error_target_met'] else 'NOT met'}, time target "
               f"{'MET' if t['time_target_met'] else 'NOT met'}")
+    if "time_ratio_same_marker_search" in t:
+        print(f"with the peers' OpenCV corners from our two-pass marker search: "
+              f"{t['time_ratio_same_marker_search']:.2f}x the fastest peer's CPU time")
     c = res["per_image_cpu_ms"]
-    print(f"per image, CPU ms: PNG decode {c['decode_ms']:.1f}; OpenCV detection empty "
-          f"{c['opencv_empty_ms']:.1f} / board {c['opencv_board_ms']:.1f}; ours empty "
-          f"{c['symmetry_empty_ms']:.1f} / board {c['symmetry_board_ms']:.1f}")
+    print(f"per image, CPU ms: PNG decode {c['decode_ms']:.1f}; OpenCV detection (default) empty "
+          f"{c['opencv_empty_ms']:.1f} / board {c['opencv_board_ms']:.1f}; same, two-pass marker "
+          f"search {c['opencv_2pass_empty_ms']:.1f} / {c['opencv_2pass_board_ms']:.1f}; ours "
+          f"{c['symmetry_empty_ms']:.1f} / {c['symmetry_board_ms']:.1f}")
     sc = res["scale"]
     print(f"\nscale run: {sc['cameras']} cameras x {sc['frames']} frames ({sc['note']})")
     for corners in ("symmetry", "opencv"):
         d = sc[f"{corners}_detection"]
         print(f"  {corners} detection: {d['views']} views / {d['images']} images, {d['corners']} "
               f"corners, projected {d['projected_wall_s_all_cores']:.0f} s on "
-              f"{res['machine']['cpus']} cores ({d['projected_cpu_s']:.0f} CPU s)")
+              f"{res['machine']['cpus']} cores ({d['projected_cpu_s']:.0f} CPU s; "
+              f"{d['projected_wall_s_all_cores_without_decode']:.0f} s without PNG decoding)")
     for key in ("ours", "mrcal", "cv2_multiview"):
         row = sc.get(key, {})
         if "error" in row or not row:
@@ -409,11 +445,11 @@ def main(out_dir: Path | str = Path("bench/results"), quick: bool = False) -> di
         truth_npz = {k: z[k] for k in ("corners_px", "visible", "camera_names")}
     workers = os.cpu_count() or 1
     dets, det_time, corner_acc = {}, {}, {}
-    for refine in ("symmetry", "opencv"):
-        d, sizes, cameras, t = detect(root, board, refine, workers)
-        dets[refine], det_time[refine] = d, t
-        corner_acc[refine] = corner_accuracy(d, truth_npz, cameras)
-        print(f"detected ({refine}): {t['views']} views in {t['wall_s']:.1f} s")
+    for name in DETECTORS:
+        d, sizes, cameras, t = detect(root, board, name, workers)
+        dets[name], det_time[name] = d, t
+        corner_acc[name] = corner_accuracy(d, truth_npz, cameras)
+        print(f"detected ({name}): {t['views']} views in {t['cpu_s']:.1f} CPU s")
     methods = run_methods(dets, board, cameras, sizes, truth, det_time)
     costs = per_image_costs(root, board, cameras, truth_npz, 12 if quick else 40)
     scale = scale_run(spec["scale_frames"], board, corner_acc, costs)

@@ -22,6 +22,7 @@ from __future__ import annotations
 import os
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 
 import cv2
@@ -63,6 +64,16 @@ class DetectionConfig:
     sigma_floor_px: float = 0.01
     """Error floor added in quadrature to each corner's sigma (what the refinement's own
     estimate cannot see: residual model errors of the image formation)."""
+    aruco_threshold_windows_px: tuple[int, ...] | None = (3, 13)
+    """Adaptive-threshold window sizes of the ArUco marker search (ChArUco boards), an
+    arithmetic sequence; ``None``: OpenCV's default (3, 13, 23). Each window is one pass over
+    the image; on the simulated ring, the lead's 40-frame capture, two more renders, boards at
+    1.3-2.5 m (markers up to ~90 px) and the OpenCV tutorial photos, (3, 13) found every view
+    the default found at 65-70 % of its cost."""
+    max_sigma_px: float = 0.2
+    """Refined corners less certain than this are dropped: on the simulated ring the only one
+    above 0.1 px (of 8,678) was a corner OpenCV had placed 3.5 px off, which the refinement
+    could not bring back (the 99.9th percentile of sigma was 0.1 px)."""
     symmetry: SymmetryRefineConfig = field(default_factory=SymmetryRefineConfig)
 
 
@@ -162,10 +173,17 @@ def _homography_inliers(board: Board, ids: np.ndarray, uv: np.ndarray, square_px
     return keep
 
 
-def _detect_charuco(gray: np.ndarray, board: Board) -> tuple[np.ndarray, np.ndarray]:
+def _detect_charuco(gray: np.ndarray, board: Board,
+                    windows: tuple[int, ...] | None = None) -> tuple[np.ndarray, np.ndarray]:
     ids_all, uv_all = [], []
     for face in range(board.n_faces):
         det = cv2.aruco.CharucoDetector(board.cv2_board(face))
+        if windows is not None:
+            params = cv2.aruco.DetectorParameters()
+            params.adaptiveThreshWinSizeMin = int(windows[0])
+            params.adaptiveThreshWinSizeMax = int(windows[-1])
+            params.adaptiveThreshWinSizeStep = int(windows[1] - windows[0]) if len(windows) > 1 else 10
+            det.setDetectorParameters(params)
         corners, ids, _mc, _mi = det.detectBoard(gray)
         if ids is None or len(ids) == 0:
             continue
@@ -247,8 +265,8 @@ def detect_board(image: np.ndarray, board: Board, camera: str = "", frame: str =
     """Detect ``board`` in one image; ``None`` when fewer than ``min_corners`` corners survive."""
     cfg = config or DetectionConfig()
     gray = _gray(image)
-    finder = {"charuco": _detect_charuco, "aprilgrid": _detect_aprilgrid,
-              "chessboard": _detect_chessboard}[board.kind]
+    finder = {"charuco": partial(_detect_charuco, windows=cfg.aruco_threshold_windows_px),
+              "aprilgrid": _detect_aprilgrid, "chessboard": _detect_chessboard}[board.kind]
     if board.inverted:
         gray = 255 - gray  # a white-on-black print seen as the detectors expect it
     # (no second pass with the other polarity: it doubled the cost of every image without the
@@ -268,6 +286,7 @@ def detect_board(image: np.ndarray, board: Board, camera: str = "", frame: str =
         uv, s, ok = refine_corners_symmetry(gray, uv, square_px, sym,
                                             affine=local_affine(board, ids, uv, square_px))
         sigma = np.hypot(s, cfg.sigma_floor_px)
+        ok &= sigma <= cfg.max_sigma_px
         ids, uv, sigma, square_px = ids[ok], uv[ok], sigma[ok], square_px[ok]
     elif cfg.refine == "subpix":
         win = int(np.clip(0.2 * np.median(square_px), 2, 8))

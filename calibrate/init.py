@@ -92,17 +92,33 @@ def init_intrinsics(object_points: np.ndarray, observations: list[Observation], 
         objp = [object_points[o.point_ids].astype(np.float32) for o in views]
         imgp = [o.uv.astype(np.float32).reshape(-1, 1, 2) for o in views]
         w, h = image_sizes[c]
-        flags = cv2.CALIB_FIX_K3 | cv2.CALIB_ZERO_TANGENT_DIST
-        if n_dist >= 8:
-            flags |= cv2.CALIB_FIX_K4 | cv2.CALIB_FIX_K5 | cv2.CALIB_FIX_K6
+        # OpenCV's own solution of the 5-coefficient model (its closed-form initialisation):
+        # the joint solve refines it. A seed with k3 and tangential terms held at zero landed
+        # in another, worse basin on weak data (4 nearly fronto-parallel views: fx 358 against
+        # 456 at a higher cost); it is the fallback where the full model fails
+        # (OpenCV's closed form needs views of varied tilt; with near-parallel ones the last
+        # attempt starts from a guess: f = 0.9 x the image size, centred)
         f0 = 0.9 * max(w, h)
         K0 = np.array([[f0, 0, (w - 1) / 2], [0, f0, (h - 1) / 2], [0, 0, 1.0]])
-        try:
-            _rms, K, dist, _r, _t = cv2.calibrateCamera(objp, imgp, (w, h), K0, np.zeros(5),
-                                                        flags=flags | cv2.CALIB_USE_INTRINSIC_GUESS)
-        except cv2.error as err:
-            raise StudioError(f"camera {camera_names[c]!r}: the intrinsics seed failed ({err}); "
-                              f"check the board description and add varied board views") from None
+        attempts = [(cv2.CALIB_FIX_K3 if n_dist == 4 else 0, None),
+                    (cv2.CALIB_FIX_K3 | cv2.CALIB_ZERO_TANGENT_DIST, None),
+                    (cv2.CALIB_FIX_K3 | cv2.CALIB_ZERO_TANGENT_DIST
+                     | cv2.CALIB_USE_INTRINSIC_GUESS, K0)]
+        K = dist = None
+        for flags, guess in attempts:
+            try:
+                _rms, K, dist, _r, _t = cv2.calibrateCamera(
+                    objp, imgp, (w, h), None if guess is None else guess.copy(),
+                    None if guess is None else np.zeros(5), flags=flags)
+            except cv2.error:
+                K = None
+                continue
+            if np.all(np.isfinite(K)) and np.all(np.isfinite(dist)) and K[0, 0] > 0:
+                break
+            K = None
+        if K is None:
+            raise StudioError(f"camera {camera_names[c]!r}: the intrinsics seed failed; check "
+                              f"the board description and add varied board views")
         d = np.zeros(n_dist)
         dist = dist.reshape(-1)
         d[: min(n_dist, dist.size)] = dist[: min(n_dist, dist.size)]

@@ -115,8 +115,7 @@ def refine_corners_symmetry(
     reach = cfg.radius_fraction * sv[:, 0] * (1.0 if cfg.window == "disc" else np.sqrt(2.0))
     # window half-sizes rounded up to even pixels: fewer groups, little padding
     size = 2 * np.clip(np.ceil(np.minimum(reach, cfg.max_radius_px * 1.5) / 2.0), 1, None).astype(int)
-    img = _smoothed_crop(gray.astype(np.float32), c0,
-                         int(size.max()) + int(np.ceil(cfg.max_shift_px)) + 8, cfg)
+    img = _smoothed_crop(gray, c0, int(size.max()) + int(np.ceil(cfg.max_shift_px)) + 8, cfg)
     for group in np.unique(size):
         sel = np.flatnonzero(size == group)
         out[sel], sigma[sel], ok[sel] = _refine_group(img, c0[sel], A[sel], cfg)
@@ -130,10 +129,35 @@ def _smoothed_crop(img: np.ndarray, c0: np.ndarray, margin: int, cfg: SymmetryRe
     y_lo = int(max(0, np.floor(c0[:, 1].min()) - margin))
     x_hi = int(min(w_img, np.ceil(c0[:, 0].max()) + margin + 1))
     y_hi = int(min(h_img, np.ceil(c0[:, 1].max()) + margin + 1))
-    crop = img[y_lo:y_hi, x_lo:x_hi]
+    crop = img[y_lo:y_hi, x_lo:x_hi].astype(np.float32)
     if cfg.smoothing_sigma_px > 0:
         crop = cv2.GaussianBlur(crop, (0, 0), cfg.smoothing_sigma_px, borderType=cv2.BORDER_REFLECT)
     return crop, x_lo, y_lo
+
+
+def _gauss_newton_terms(patch: np.ndarray, q: np.ndarray, wh: np.ndarray, n: int, K: int):
+    """Residuals (P, K), Jacobian (P, K, 2), normal matrix (P, 2, 2) and gradient (P, 2) of the
+    symmetry cost of corners at patch positions q (P, 2); patches (P, L, L), weights (P, K)."""
+    P = len(q)
+    lin = np.arange(-(n + 1), n + 3)  # rows/cols of the (S + 3)^2 integer sub-patch
+    qi = np.clip(np.floor(q).astype(np.int64), n + 1, patch.shape[1] - n - 3)
+    f = (q - qi).astype(np.float32)
+    sub = patch[np.arange(P)[:, None, None], (qi[:, 1, None] + lin)[:, :, None],
+                (qi[:, 0, None] + lin)[:, None, :]]
+    gx_ = sub[:, :, :-1] + f[:, 0, None, None] * (sub[:, :, 1:] - sub[:, :, :-1])
+    G = gx_[:, :-1] + f[:, 1, None, None] * (gx_[:, 1:] - gx_[:, :-1])  # (P, S+2, S+2)
+    v = G[:, 1:-1, 1:-1].reshape(P, -1)  # I(c + d) over the S x S grid
+    dIx = (0.5 * (G[:, 1:-1, 2:] - G[:, 1:-1, :-2])).reshape(P, -1)
+    dIy = (0.5 * (G[:, 2:, 1:-1] - G[:, :-2, 1:-1])).reshape(P, -1)
+    # +d (the first half of the grid in raster order) against its mirror -d
+    res = v[:, :K] - v[:, :K:-1]
+    J = np.stack([dIx[:, :K] - dIx[:, :K:-1], dIy[:, :K] - dIy[:, :K:-1]], axis=-1)
+    JwT = (J * wh[..., None]).transpose(0, 2, 1)
+    H = (JwT @ J).astype(np.float64)
+    g = (JwT @ res[..., None])[..., 0].astype(np.float64)
+    eye = np.eye(2)
+    H += 1e-9 * np.trace(H, axis1=1, axis2=2)[:, None, None] * eye + 1e-12 * eye
+    return res, J, H, g
 
 
 def _refine_group(smoothed, c0: np.ndarray, A: np.ndarray, cfg: SymmetryRefineConfig):
@@ -168,43 +192,27 @@ def _refine_group(smoothed, c0: np.ndarray, A: np.ndarray, cfg: SymmetryRefineCo
     rows = np.clip(base[:, 1, None] - y_lo + k, 0, hc - 1)  # (P, L)
     cols = np.clip(base[:, 0, None] - x_lo + k, 0, wc - 1)
     patch = crop[rows[:, :, None], cols[:, None, :]]  # (P, L, L) float32
-    eye = np.eye(2)
-    pidx = np.arange(P)[:, None, None]
     q0 = c0 - base + m  # corner position in patch coordinates, (P, 2)
     q = q0.copy()
     alive = inside.copy()
-    wsum = np.maximum(wh.sum(axis=1, dtype=np.float64), 1e-12)
-    H = np.tile(eye, (P, 1, 1))
-    res = np.zeros_like(wh)
-    J = np.zeros((P, K, 2), dtype=np.float32)
-    lin = np.arange(-(n + 1), n + 3)  # rows/cols of the (S + 3)^2 integer sub-patch
+    active = alive.copy()  # still moving
     for _ in range(cfg.iterations):
-        qi = np.clip(np.floor(q).astype(np.int64), n + 1, patch.shape[1] - n - 3)
-        f = (q - qi).astype(np.float32)
-        sub = patch[pidx, (qi[:, 1, None] + lin)[:, :, None], (qi[:, 0, None] + lin)[:, None, :]]
-        gx_ = sub[:, :, :-1] + f[:, 0, None, None] * (sub[:, :, 1:] - sub[:, :, :-1])
-        G = gx_[:, :-1] + f[:, 1, None, None] * (gx_[:, 1:] - gx_[:, :-1])  # (P, S+2, S+2)
-        v = G[:, 1:-1, 1:-1].reshape(P, -1)  # I(c + d) over the S x S grid
-        dIx = (0.5 * (G[:, 1:-1, 2:] - G[:, 1:-1, :-2])).reshape(P, -1)
-        dIy = (0.5 * (G[:, 2:, 1:-1] - G[:, :-2, 1:-1])).reshape(P, -1)
-        # +d (the first half of the grid in raster order) against its mirror -d
-        res = v[:, :K] - v[:, :K:-1]
-        J[..., 0] = dIx[:, :K] - dIx[:, :K:-1]
-        J[..., 1] = dIy[:, :K] - dIy[:, :K:-1]
-        Jw = J * wh[..., None]
-        JwT = Jw.transpose(0, 2, 1)
-        H = (JwT @ J).astype(np.float64)
-        g = (JwT @ res[..., None])[..., 0].astype(np.float64)
-        H += 1e-9 * np.trace(H, axis1=1, axis2=2)[:, None, None] * eye + 1e-12 * eye
+        idx = np.flatnonzero(active)
+        if len(idx) == 0:
+            break
+        _r, _j, H_a, g_a = _gauss_newton_terms(patch[idx], q[idx], wh[idx], n, K)
         try:
-            step = -np.linalg.solve(H, g[..., None])[..., 0]
+            step = -np.linalg.solve(H_a, g_a[..., None])[..., 0]
         except np.linalg.LinAlgError:
             break
-        step[~alive] = 0.0
-        q += np.clip(step, -1.0, 1.0)
+        q[idx] += np.clip(step, -1.0, 1.0)
         alive &= np.hypot(*(q - q0).T) <= cfg.max_shift_px
-        if np.all(np.hypot(step[:, 0], step[:, 1])[alive] < cfg.tolerance_px):
-            break
+        moving = np.zeros(P, dtype=bool)
+        moving[idx] = np.hypot(step[:, 0], step[:, 1]) >= cfg.tolerance_px
+        active &= alive & moving
+    # the covariance at the final positions
+    res, J, H, _g = _gauss_newton_terms(patch, q, wh, n, K)
+    wsum = np.maximum(wh.sum(axis=1, dtype=np.float64), 1e-12)
     c = q + base - m
     # covariance of the weighted least-squares estimate (sandwich form)
     n_s = np.maximum(np.sum(wh > 0, axis=1), 3)

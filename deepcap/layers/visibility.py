@@ -41,6 +41,10 @@ RasterMethod = Literal["torch", "cv2"]
 MAX_CANDIDATES = 1 << 22
 """Most (triangle, pixel) pairs tested at once by the torch rasteriser (bounds memory to a few
 hundred MB)."""
+IMAGE_CHUNK_PIXELS = {"cpu": 1 << 22, "cuda": 1 << 27}
+"""Images rasterised together hold at most this many pixels (on the CPU 34 crops of 350 x 350):
+bounds the per-triangle arrays' memory; per image it is slightly faster than all at once
+(14.2 vs 15.7 ms for 280 crops of 12k triangles, one thread)."""
 CV2_SHIFT = 8
 """Sub-pixel bits of the cv2 rasteriser's fixed-point vertices."""
 
@@ -67,6 +71,17 @@ def _cross2(a: Tensor, b: Tensor) -> Tensor:
 @torch.no_grad()
 def _rasterize_torch(uv: Tensor, faces: Tensor, W: int, H: int,
                      depth: Tensor | None, front_only: bool = False) -> Tensor:
+    """:func:`_rasterize_images` over chunks of images (see ``IMAGE_CHUNK_PIXELS``)."""
+    per = max(1, IMAGE_CHUNK_PIXELS.get(uv.device.type, 1 << 27) // (W * H))
+    if uv.shape[0] <= per:
+        return _rasterize_images(uv, faces, W, H, depth, front_only)
+    return torch.cat([_rasterize_images(uv[i:i + per], faces, W, H,
+                                        None if depth is None else depth[i:i + per], front_only)
+                      for i in range(0, uv.shape[0], per)])
+
+
+def _rasterize_images(uv: Tensor, faces: Tensor, W: int, H: int,
+                      depth: Tensor | None, front_only: bool = False) -> Tensor:
     """Coverage (I, H, W) bool, or the z-buffer (I, H, W) (inf where empty) with ``depth``.
 
     Triangles are bucketed by the size of their pixel bounding box, rounded up to powers of two
