@@ -38,7 +38,7 @@ def _session(scratch: Path, quick: bool) -> tuple[Path, dict]:
 
 
 def _loader_rate(ds_dir: Path, workers: int, batches: int, batch_size: int) -> float:
-    from capture.dataset.loader import make_loader
+    from deepcap.data.loader import make_loader
 
     loader = make_loader(ds_dir, batch_size=batch_size, seed=0, workers=workers,
                          replacement=True)

@@ -447,7 +447,7 @@ def build_dataset(source: str | Path, rig: Rig, keypoints: Keypoints, masks: str
     reused = len(summaries)
     _run_jobs(todo, summaries, workers, progress, C)
     manifest = _finish(out_dir, rig, cameras, jobs, summaries, cfg, header, subject,
-                       {"path": str(source), **(provenance or {})}, frames)
+                       {"path": str(Path(source).resolve()), **(provenance or {})}, frames)
     return BuildResult(out_dir, manifest["counts"]["samples"], manifest["counts"]["skipped"],
                        len(jobs), reused, time.perf_counter() - t0, manifest)
 

@@ -104,25 +104,30 @@ class CharacterModel(torch.nn.Module):
                              aligned.near_singular)
 
     def pose_world(self, theta: Tensor, alpha: Tensor, t: Tensor, A: Tensor | None = None,
-                   T: Tensor | None = None) -> CharacterOutput:
-        """The world path: ``alpha`` (B, 3) world root rotation, ``t`` (B, 3) root position."""
+                   T: Tensor | None = None, vertex_index: Tensor | None = None
+                   ) -> CharacterOutput:
+        """The world path: ``alpha`` (B, 3) world root rotation, ``t`` (B, 3) root position;
+        ``vertex_index`` (P,): only these vertices (``vertices`` (B, P, 3))."""
         kin = self.kinematics(theta, alpha)
         check_tensor(t, (None, 3), "t", like=theta)
         check_batch("t", t, theta.shape[0])
         eye = torch.eye(3, dtype=theta.dtype, device=theta.device).expand(theta.shape[0], 3, 3)
         near = torch.zeros(theta.shape[0], dtype=torch.bool, device=theta.device)
-        return self.assemble(kin.joint_transforms, kin.landmarks, eye, t, A, T, near)
+        return self.assemble(kin.joint_transforms, kin.landmarks, eye, t, A, T, near,
+                             vertex_index)
 
     def assemble(self, joint_transforms: Tensor, landmarks_cam: Tensor, R_cam_world: Tensor,
                  t: Tensor, A: Tensor | None = None, T: Tensor | None = None,
-                 near_singular: Tensor | None = None) -> CharacterOutput:
+                 near_singular: Tensor | None = None, vertex_index: Tensor | None = None
+                 ) -> CharacterOutput:
         """Deform and pose the mesh from kinematics outputs and bring everything to the world.
 
         Args:
             joint_transforms: (B, J, 4, 4) and landmarks_cam: (B, M, 3) from the kinematics
                 layer; R_cam_world: (B, 3, 3) rotation of each sample's input camera (identity
                 for the world path); t: (B, 3) translation; A, T: (B, K, 3) or None;
-                near_singular: (B,) bool from the alignment, or None.
+                near_singular: (B,) bool from the alignment, or None; vertex_index: (P,)
+                long, compute only these vertices, or None for all.
         """
         joints, R = joint_transforms, R_cam_world
         B = joints.shape[0]
@@ -130,7 +135,8 @@ class CharacterModel(torch.nn.Module):
         check_tensor(t, (B, 3), "t", like=self.character.vertices)
         near = (torch.zeros(t.shape[0], dtype=torch.bool, device=t.device)
                 if near_singular is None else near_singular)
-        deformed = self.deformation(self.kinematics.skinning_transforms(joints), A, T)
+        deformed = self.deformation(self.kinematics.skinning_transforms(joints), A, T,
+                                    vertex_index)
         return CharacterOutput(
             landmarks=camera_to_world(landmarks_cam, R, t), translation=t,
             vertices=camera_to_world(deformed.vertices, R, t),

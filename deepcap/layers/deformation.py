@@ -227,14 +227,33 @@ class DeformationLayer:
         return dual_quaternion_blend(skinning_transforms, c.node_skin_weights,
                                      self._node_reference)
 
+    def _rows(self, vertex_index: Tensor | None) -> tuple[Tensor, Tensor]:
+        """The weight matrix and rest vertices of all vertices or of ``vertex_index`` (the
+        last subset is cached: trackers reuse one subset for many iterations)."""
+        c = self.character
+        if vertex_index is None:
+            return self._W, c.vertices
+        cached = getattr(self, "_subset", None)
+        if cached is not None and cached[0] is vertex_index:
+            return cached[1], cached[2]
+        check_tensor(vertex_index, (None,), "vertex_index", floating=False)
+        idx = vertex_index.to(c.vertices.device)
+        W = sparse_weight_matrix(c.vertex_node_indices[idx], c.vertex_node_weights[idx],
+                                 c.n_nodes)
+        self._subset = (vertex_index, W, c.vertices[idx])
+        return W, c.vertices[idx]
+
     def __call__(self, skinning_transforms: Tensor, A: Tensor | None = None,
-                 T: Tensor | None = None) -> DeformationOutput:
+                 T: Tensor | None = None, vertex_index: Tensor | None = None
+                 ) -> DeformationOutput:
         """Deform (Eq. 9) and pose (Eq. 10) the template and the landmarks.
 
         Args:
             skinning_transforms: (B, J, 4, 4) ``T_j @ inv(T_j,rest)``.
             A: (B, K, 3) node Euler angles, ``None`` for zero (no non-rigid deformation).
             T: (B, K, 3) node translations, ``None`` for zero; give both or neither.
+            vertex_index: (P,) long, compute only these vertices (``vertices`` and
+                ``deformed_rest`` are then (B, P, 3)); None for all N.
         """
         c = self.character
         R_sk, t_sk = self.node_transforms(skinning_transforms)
@@ -248,8 +267,9 @@ class DeformationLayer:
         R_A = euler_xyz_to_matrix(A)  # (B, K, 3, 3)
         offset = c.nodes + T - mat_vec(R_A, c.nodes)  # (B, K, 3): Y = R V^ + (G + T - R G)
         X = torch.cat([R_A.flatten(-2), offset, R_sk.flatten(-2), t_sk], dim=-1)  # (B, K, 24)
-        blend = blend_rows(self._W, X)  # (B, N, 24)
-        Y = mat_vec(blend[..., :9].unflatten(-1, (3, 3)), c.vertices) + blend[..., 9:12]
+        W, V_rest = self._rows(vertex_index)
+        blend = blend_rows(W, X)  # (B, N, 24)
+        Y = mat_vec(blend[..., :9].unflatten(-1, (3, 3)), V_rest) + blend[..., 9:12]
         V = mat_vec(blend[..., 12:21].unflatten(-1, (3, 3)), Y) + blend[..., 21:24]
         return DeformationOutput(V, self.landmarks(A, T, R_sk, t_sk), Y, R_sk, t_sk)
 

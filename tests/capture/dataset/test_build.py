@@ -168,7 +168,7 @@ def test_resume_after_interruption(built, sim_session, sim_keypoints, tmp_path, 
     monkeypatch.setattr(build_mod, "build_shard", real)
     assert (out / "shards" / "shard_00000" / "shard.json").is_file()
     assert not (out / "dataset.yaml").exists()
-    from capture.dataset.loader import DatasetReader
+    from deepcap.data.loader import DatasetReader
 
     with pytest.raises(FileFormatError, match="resume"):
         DatasetReader(out)

@@ -17,7 +17,7 @@ pytest.importorskip(
            "builder takes its distance-transform crops from there")
 
 from capture.dataset.build import DatasetConfig, build_dataset  # noqa: E402
-from capture.dataset.loader import (  # noqa: E402
+from deepcap.data.loader import (  # noqa: E402
     AugmentConfig,
     DatasetReader,
     RandomViewSampler,

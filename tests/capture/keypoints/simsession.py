@@ -4,6 +4,7 @@ run (pytest-xdist workers share it through the run's common temporary folder and
 from __future__ import annotations
 
 import fcntl
+import multiprocessing as mp
 import os
 from pathlib import Path
 
@@ -26,5 +27,16 @@ def small_session(tmp_path_factory) -> Path:
     with open(root / "small_sim_session.lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
         if not (out / "ground_truth" / "landmarks2d.npz").is_file():
-            simulate_session(out, SMALL, seed=SEED, workers=1, progress=False, overwrite=True)
+            # rendered in a child process: an EGL context in the test process crashes torch
+            # code that runs after it in the same process (seen as a segfault in deepcap tests)
+            ctx = mp.get_context("spawn")
+            proc = ctx.Process(target=_render, args=(out,))
+            proc.start()
+            proc.join()
+            if proc.exitcode != 0:
+                raise RuntimeError(f"rendering the small session failed (exit {proc.exitcode})")
     return out
+
+
+def _render(out: Path) -> None:
+    simulate_session(out, SMALL, seed=SEED, workers=1, progress=False, overwrite=True)

@@ -114,6 +114,36 @@ class DatasetReader:
         return state
 
 
+def frame_views(reader: DatasetReader, frame_row: int) -> dict[str, torch.Tensor]:
+    """The multi-view supervision of one frame (row ``frame_row`` of ``reader.frames``), float32:
+    ``keypoints`` (C, M, 2) full-image pixels (0 where missing), ``confidence`` (C, M) (0 where
+    missing or the camera has no sample), ``dt`` (C, D, D), ``dt_scale`` and ``dt_offset``
+    (C, 2) with ``u_dt = dt_scale * u + dt_offset``, ``dt_K`` (C, 3, 3), ``views`` (C,) bool."""
+    r = reader
+    C, M, D = len(r.camera_names), len(r.manifest.get("landmarks") or range(21)), r.dt_size
+    kp = np.zeros((C, M, 2), np.float32)
+    conf = np.zeros((C, M), np.float32)
+    dt = np.zeros((C, D, D), np.float32)
+    scale = np.zeros((C, 2), np.float32)
+    offset = np.zeros((C, 2), np.float32)
+    K = np.zeros((C, 3, 3), np.float32)
+    views = r.table[frame_row] >= 0
+    for c in np.flatnonzero(views):
+        a = r.read(int(r.table[frame_row, c]), ("keypoints", "confidence", "dt", "dt_crop",
+                                                 "dt_K"))
+        conf[c] = a["confidence"]
+        kp[c] = np.where(np.isfinite(a["keypoints"]), a["keypoints"], 0.0)
+        dt[c] = a["dt"]
+        x0, y0, sx, sy, _ = a["dt_crop"]
+        scale[c] = (sx, sy)
+        offset[c] = (sx * (0.5 - x0) - 0.5, sy * (0.5 - y0) - 0.5)
+        K[c] = a["dt_K"]
+    return {"keypoints": torch.from_numpy(kp), "confidence": torch.from_numpy(conf),
+            "dt": torch.from_numpy(dt), "dt_scale": torch.from_numpy(scale),
+            "dt_offset": torch.from_numpy(offset), "dt_K": torch.from_numpy(K),
+            "views": torch.from_numpy(views)}
+
+
 @dataclass
 class AugmentConfig:
     """Foreground colour augmentation (paper Sec. 3.1). Each factor is drawn uniformly; the
@@ -189,31 +219,6 @@ class StudioTrainingDataset(Dataset):
     def __len__(self) -> int:
         return len(self.reader)
 
-    def _view_arrays(self, frame_row: int) -> dict[str, torch.Tensor]:
-        r = self.reader
-        C, M, D = len(r.camera_names), 21, r.dt_size
-        kp = np.zeros((C, M, 2), np.float32)
-        conf = np.zeros((C, M), np.float32)
-        dt = np.zeros((C, D, D), np.float32)
-        scale = np.zeros((C, 2), np.float32)
-        offset = np.zeros((C, 2), np.float32)
-        K = np.zeros((C, 3, 3), np.float32)
-        views = r.table[frame_row] >= 0
-        for c in np.flatnonzero(views):
-            a = r.read(int(r.table[frame_row, c]), ("keypoints", "confidence", "dt", "dt_crop",
-                                                     "dt_K"))
-            conf[c] = a["confidence"]
-            kp[c] = np.where(np.isfinite(a["keypoints"]), a["keypoints"], 0.0)
-            dt[c] = a["dt"]
-            x0, y0, sx, sy, _ = a["dt_crop"]
-            scale[c] = (sx, sy)
-            offset[c] = (sx * (0.5 - x0) - 0.5, sy * (0.5 - y0) - 0.5)
-            K[c] = a["dt_K"]
-        return {"keypoints": torch.from_numpy(kp), "confidence": torch.from_numpy(conf),
-                "dt": torch.from_numpy(dt), "dt_scale": torch.from_numpy(scale),
-                "dt_offset": torch.from_numpy(offset), "dt_K": torch.from_numpy(K),
-                "views": torch.from_numpy(views)}
-
     def __getitem__(self, item: int | tuple[int, int]) -> dict[str, torch.Tensor]:
         i, draw = (item, item) if isinstance(item, (int, np.integer)) else item
         i, draw = int(i), int(draw)
@@ -242,7 +247,7 @@ class StudioTrainingDataset(Dataset):
                "input_confidence": torch.from_numpy(conf.astype(np.float32)),
                "augment": torch.from_numpy(factors.astype(np.float32))}
         if self.multiview:
-            out.update(self._view_arrays(int(np.searchsorted(r.frames, frame))))
+            out.update(frame_views(r, int(np.searchsorted(r.frames, frame))))
         return out
 
 

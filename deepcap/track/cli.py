@@ -1,0 +1,97 @@
+"""``studio track``: the multi-view baseline tracker on a training set (docs/tracking.md).
+
+Thin entry point: library errors (:class:`rig.errors.StudioError`) reach ``rig.cli.main``, which
+prints one line and exits with code 2.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from rig.errors import ConfigError
+
+
+def _frame_range(text: str | None) -> tuple[int | None, int | None]:
+    if not text:
+        return None, None
+    try:
+        a, _, b = text.partition(":")
+        return (int(a) if a else None), (int(b) if b else None)
+    except ValueError:
+        raise ConfigError(f"--frames must look like FIRST:STOP (trigger indices, STOP "
+                          f"excluded; either may be empty), got {text!r}") from None
+
+
+def track(
+    dataset: Annotated[Path, typer.Argument(help="A training set from `studio dataset` "
+                                            "(docs/dataset-format.md).", show_default=False)],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Result folder to write.",
+                                         show_default=False)],
+    subject: Annotated[Path | None, typer.Option("--subject", help="Subject folder (default: "
+                                                 "the dataset's copy).")] = None,
+    truth: Annotated[Path | None, typer.Option("--truth", help="motion.npz of true poses for "
+                                               "the metrics (default: the simulator's truth of "
+                                               "the dataset's session, if any).")] = None,
+    frames: Annotated[str | None, typer.Option("--frames", help="FIRST:STOP trigger indices "
+                                               "to track (STOP excluded).")] = None,
+    iterations: Annotated[int, typer.Option("--iterations", help="Adam iterations per frame.")]
+    = 60,
+    first_iterations: Annotated[int, typer.Option("--first-iterations", help="Adam iterations "
+                                                  "of the first frame.")] = 300,
+    deform: Annotated[bool, typer.Option("--deform", help="Also solve the embedded graph per "
+                                         "frame (silhouettes, keypoint graph, ARAP).")] = False,
+    no_silhouette: Annotated[bool, typer.Option("--no-silhouette", help="Pose from the "
+                                                "keypoints only.")] = False,
+    device: Annotated[str, typer.Option("--device", help="cpu, cuda or auto.")] = "auto",
+    float64: Annotated[bool, typer.Option("--float64", help="Compute in float64.")] = False,
+    threads: Annotated[int, typer.Option("--threads", help="CPU threads of torch (0 = torch's "
+                                         "default).")] = 0,
+    force: Annotated[bool, typer.Option("--force", help="Replace an existing result.")] = False,
+) -> None:
+    """Track the subject through a training set with the paper's multi-view baseline: per frame,
+    Adam on the pose (and with --deform the embedded graph) against the multi-view keypoints and
+    silhouettes, warm-started from the previous frame. Writes RESULT/track.npz (poses, joints,
+    landmarks, vertices), track.yaml and, with a truth, metrics.json (GLE, MPJPE, 3DPCK, AUC,
+    vertex error). An interrupted run resumes when run again with the same arguments."""
+    import torch
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from deepcap.track.mvbl import TrackConfig
+    from deepcap.track.run import TrackJob, run_tracking
+
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError("--device cuda: no CUDA device is available (use --device cpu)")
+    if threads:
+        torch.set_num_threads(threads)
+    cfg = TrackConfig(iterations=iterations, first_iterations=first_iterations, deform=deform,
+                      silhouette=not no_silhouette)
+    job = TrackJob(dataset, output, subject=subject, truth=truth, frames=_frame_range(frames),
+                   device=device, dtype=torch.float64 if float64 else torch.float32,
+                   overwrite=force)
+    console = Console()
+    with Progress(TextColumn("[progress.description]{task.description}"), BarColumn(),
+                  MofNCompleteColumn(), TimeElapsedColumn(), TextColumn("{task.fields[info]}"),
+                  console=console, transient=True) as bar:
+        task = bar.add_task("tracking", total=None, info="")
+
+        def progress(done: int, total: int, pose) -> None:
+            info = "" if pose is None else (
+                f"frame {pose.frame}: keypoints {pose.stats['keypoint_rms_px']:.2f} px rms")
+            bar.update(task, completed=done, total=total, info=info)
+
+        manifest = run_tracking(job, cfg, progress)
+    r, m = manifest["residuals"], manifest["metrics"]
+    console.print(f"{output}: {manifest['counts']['frames']} frames, keypoint residual median "
+                  f"{r['keypoint_rms_px_median']:.2f} px, {r['seconds_per_frame']:.1f} s/frame")
+    if m:
+        extra = (f", vertex error {m['vertex_error_mm']:.1f} mm" if "vertex_error_mm" in m
+                 else "")
+        console.print(f"against {manifest['truth']}: GLE {m['GLE_mm']:.1f} mm, MPJPE "
+                      f"{m['MPJPE_mm']:.1f} mm (Procrustes), 3DPCK {m['3DPCK']:.1f} %, AUC "
+                      f"{m['AUC']:.1f} %{extra}")

@@ -1,0 +1,277 @@
+"""Tracking a training set (``studio-dataset/1``) with the MVBL and writing the result
+(``studio-track/1``, docs/tracking.md), resumable.
+
+Result folder::
+
+    RESULT/track.yaml     manifest: format, inputs (dataset, subject, sha256), config, counts,
+                          per-frame residual summary, metrics summary when a truth was given
+    RESULT/track.npz      frames (F,), theta (F, D), root_rotation (F, 3), root_translation (F, 3),
+                          joints (F, J, 3), landmarks (F, M, 3), vertices (F, N, 3) float32,
+                          [node_rotations (F, K, 3), node_translations (F, K, 3) with deform],
+                          keypoint_rms_px (F,), silhouette_rms_dt_px (F,), seconds (F,)
+    RESULT/metrics.json   with a truth: GLE, MPJPE, 3DPCK, AUC, vertex error (paper Sec. 5)
+
+The names of the motion arrays are those of the simulator's ``ground_truth/motion.npz``.
+While tracking, ``RESULT/.partial.npz`` (rewritten atomically every ``checkpoint_every``
+frames) and ``RESULT/.partial.json`` (the settings) hold the frames done; running the same
+command again continues after the last of them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from deepcap.character.subject import load_character
+from deepcap.data.loader import DatasetReader, frame_views
+from deepcap.evaluate.metrics import pose_metrics, vertex_error_mm
+from deepcap.track.mvbl import FrameObservation, FramePose, MultiViewTracker, TrackConfig
+from rig.errors import ConfigError, FileFormatError
+from rig.fileio import atomic_path, atomic_write_text
+from rig.formats.yamlio import dump_yaml, load_yaml
+from rig.geometry.torch_ops import CameraTensors
+
+TRACK_FORMAT = "studio-track/1"
+
+
+@dataclass
+class TrackJob:
+    """What to track and where to write it."""
+
+    dataset: Path
+    output: Path
+    subject: Path | None = None
+    """Subject folder; default the dataset's copy (DATASET/subject)."""
+    truth: Path | None = None
+    """A ``motion.npz`` of true poses (the simulator's ground_truth/motion.npz) for metrics."""
+    frames: tuple[int | None, int | None] = (None, None)
+    """Trigger-index range [first, stop) to track; None: from the start / to the end."""
+    device: str = "cpu"
+    dtype: torch.dtype = torch.float32
+    checkpoint_every: int = 10
+    """Frames between checkpoints of the partial result."""
+    overwrite: bool = False
+
+
+def cameras_from_dataset(reader: DatasetReader, dtype: torch.dtype, device: str
+                         ) -> CameraTensors:
+    """The dataset's full cameras (rig order) as CameraTensors."""
+    c = reader.cameras()
+
+    def f(x):
+        return torch.as_tensor(np.asarray(x, np.float64), dtype=dtype, device=device)
+
+    return CameraTensors(f(c["K"]), f(c["dist"]), f(c["R_cam_world"]), f(c["t_cam_world"]),
+                         torch.as_tensor(np.asarray(c["image_size"], np.int64), device=device))
+
+
+def observation(reader: DatasetReader, row: int) -> FrameObservation:
+    """The tracker's evidence of frame row ``row`` of ``reader.frames``."""
+    v = frame_views(reader, row)
+    return FrameObservation(int(reader.frames[row]), v["keypoints"], v["confidence"], v["dt"],
+                            v["dt_scale"], v["dt_offset"])
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else ""
+
+
+def _settings(job: TrackJob, cfg: TrackConfig, subject: Path) -> dict:
+    return {"format": TRACK_FORMAT, "dataset": str(job.dataset.resolve()),
+            "dataset_sha256": _sha256(job.dataset / "index.npy"),
+            "subject": str(subject.resolve()), "subject_sha256": _sha256(subject / "subject.yaml"),
+            "frames": list(job.frames), "dtype": str(job.dtype).replace("torch.", ""),
+            "config": dataclasses.asdict(cfg)}
+
+
+def _pose_arrays(poses: list[FramePose]) -> dict[str, np.ndarray]:
+    out = {"frames": np.array([p.frame for p in poses], np.int64),
+           "theta": np.stack([p.theta.cpu().double().numpy() for p in poses]),
+           "root_rotation": np.stack([p.alpha.cpu().double().numpy() for p in poses]),
+           "root_translation": np.stack([p.t.cpu().double().numpy() for p in poses])}
+    if poses and poses[0].A is not None:
+        out["node_rotations"] = np.stack([p.A.cpu().double().numpy() for p in poses])
+        out["node_translations"] = np.stack([p.T.cpu().double().numpy() for p in poses])
+    for key in ("keypoint_rms_px", "silhouette_rms_dt_px", "seconds"):
+        out[key] = np.array([p.stats.get(key, np.nan) for p in poses], np.float64)
+    return out
+
+
+def _poses_from_arrays(a: dict, dtype: torch.dtype, device: str) -> list[FramePose]:
+    def t(x):
+        return torch.as_tensor(x, dtype=dtype, device=device)
+
+    poses = []
+    for i, f in enumerate(a["frames"]):
+        A = t(a["node_rotations"][i]) if "node_rotations" in a else None
+        T = t(a["node_translations"][i]) if "node_translations" in a else None
+        poses.append(FramePose(int(f), t(a["theta"][i]), t(a["root_rotation"][i]),
+                               t(a["root_translation"][i]), A, T,
+                               stats={k: float(a[k][i]) for k in
+                                      ("keypoint_rms_px", "silhouette_rms_dt_px", "seconds")}))
+    return poses
+
+
+@torch.no_grad()
+def _geometry(tracker: MultiViewTracker, poses: list[FramePose], batch: int = 16
+              ) -> dict[str, np.ndarray]:
+    """World joints (F, J, 3), landmarks (F, M, 3) and vertices (F, N, 3) of the poses."""
+    joints, landmarks, vertices = [], [], []
+    m = tracker.model
+    for s in range(0, len(poses), batch):
+        ps = poses[s:s + batch]
+        th = torch.stack([p.theta for p in ps])
+        al = torch.stack([p.alpha for p in ps])
+        t = torch.stack([p.t for p in ps])
+        A = torch.stack([p.A for p in ps]) if ps[0].A is not None else None
+        T = torch.stack([p.T for p in ps]) if ps[0].T is not None else None
+        out = m.pose_world(th, al, t, A, T)
+        joints.append((out.joint_transforms[..., :3, 3] + t[:, None]).cpu().double().numpy())
+        landmarks.append(out.landmarks.cpu().double().numpy())
+        vertices.append(out.vertices.cpu().float().numpy())
+    return {"joints": np.concatenate(joints), "landmarks": np.concatenate(landmarks),
+            "vertices": np.concatenate(vertices)}
+
+
+def default_truth(dataset: Path) -> Path | None:
+    """The simulator's truth of the session the dataset was built from, if it exists."""
+    try:
+        manifest = load_yaml(dataset / "dataset.yaml")
+        src = Path(manifest["source"]["path"])
+    except (KeyError, TypeError, FileFormatError):
+        return None
+    for base in (src, dataset.parent / src):  # absolute, or relative to the dataset's folder
+        p = base / "ground_truth" / "motion.npz"
+        if p.is_file():
+            return p
+    return None
+
+
+def evaluate_against_truth(arrays: dict, truth: Path, joint_names) -> dict:
+    """Metrics of tracked ``arrays`` against a ``motion.npz`` on the frames both have."""
+    with np.load(truth, allow_pickle=False) as z:
+        gt = {k: z[k] for k in ("frames", "joints") if k in z.files}
+        gt_vertices = z["vertices"] if "vertices" in z.files else None
+    if "frames" not in gt or "joints" not in gt:
+        raise FileFormatError(truth, "expected arrays 'frames' and 'joints' (a motion.npz)")
+    pos = {int(f): i for i, f in enumerate(gt["frames"])}
+    rows = [i for i, f in enumerate(arrays["frames"]) if int(f) in pos]
+    if not rows:
+        raise FileFormatError(truth, "shares no frame with the tracked result")
+    gi = [pos[int(arrays["frames"][i])] for i in rows]
+    if gt["joints"].shape[1:] != arrays["joints"].shape[1:]:
+        raise FileFormatError(truth, f"joints {gt['joints'].shape[1:]} per frame, the subject "
+                                     f"has {arrays['joints'].shape[1:]}", field="joints")
+    m = pose_metrics(arrays["joints"][rows], gt["joints"][gi], joint_names)
+    out = {k: v for k, v in m.items() if not isinstance(v, np.ndarray)}
+    out["per_frame"] = {"frames": [int(arrays["frames"][i]) for i in rows],
+                        "gle_mm": m["gle_mm"].round(3).tolist(),
+                        "mpjpe_mm": m["mpjpe_mm"].round(3).tolist()}
+    if gt_vertices is not None and gt_vertices.shape[1:] == arrays["vertices"].shape[1:]:
+        ve = vertex_error_mm(arrays["vertices"][rows].astype(np.float64),
+                             gt_vertices[gi].astype(np.float64))
+        out["vertex_error_mm"] = float(ve.mean())
+        out["per_frame"]["vertex_error_mm"] = ve.round(3).tolist()
+    out["truth"] = str(truth)
+    return out
+
+
+def run_tracking(job: TrackJob, cfg: TrackConfig | None = None,
+                 progress: Callable[[int, int, FramePose | None], None] | None = None) -> dict:
+    """Track ``job.dataset`` and write the result folder; returns the manifest.
+
+    ``progress(done, total, pose)`` is called once before the first frame (pose None) and after
+    every frame.
+    """
+    cfg = cfg or TrackConfig()
+    out = job.output
+    if (out / "track.yaml").is_file() and not job.overwrite:
+        raise ConfigError(f"{out} already holds a tracking result; pass --force to replace it")
+    if not job.dataset.is_dir():
+        raise ConfigError(f"{job.dataset} not found (expected a training set from "
+                          f"`studio dataset`)")
+    if not (job.dataset / "dataset.yaml").is_file() and (
+            (job.dataset / "session.yaml").is_file() or (job.dataset / "ground_truth").is_dir()):
+        raise ConfigError(f"{job.dataset} is a recording, not a training set: build one with "
+                          f"`studio dataset {job.dataset} -o DATASET ...` (docs/dataset-format.md)"
+                          f" and track that")
+    reader = DatasetReader(job.dataset)
+    subject = job.subject or job.dataset / "subject"
+    if not subject.is_dir():
+        raise ConfigError(f"subject folder {subject} not found; pass --subject SUBJECT")
+    character = load_character(subject, dtype=job.dtype, device=job.device)
+    cams = cameras_from_dataset(reader, job.dtype, job.device)
+    tracker = MultiViewTracker(character, cams, cfg)
+    lo, hi = job.frames
+    rows = [i for i, f in enumerate(reader.frames)
+            if (lo is None or f >= lo) and (hi is None or f < hi)]
+    if not rows:
+        raise ConfigError(f"{job.dataset}: no frame in the range {lo}:{hi} (the dataset has "
+                          f"frames {int(reader.frames[0])}..{int(reader.frames[-1])})")
+    settings = _settings(job, cfg, subject)
+    out.mkdir(parents=True, exist_ok=True)
+    partial, partial_json = out / ".partial.npz", out / ".partial.json"
+    done: list[FramePose] = []
+    if partial.is_file() and partial_json.is_file():
+        if json.loads(partial_json.read_text()) == settings:
+            with np.load(partial, allow_pickle=False) as z:
+                done = _poses_from_arrays({k: z[k] for k in z.files}, job.dtype, job.device)
+        # other settings: start again (the checkpoint is replaced below)
+    atomic_write_text(partial_json, json.dumps(settings, sort_keys=True))
+    todo = rows[len(done):]
+    if progress:
+        progress(len(done), len(rows), None)
+
+    def checkpoint() -> None:
+        with atomic_path(partial) as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez(fh, **_pose_arrays(done))
+
+    obs = (observation(reader, r) for r in todo)
+    for pose in tracker.track(obs, start=done[-2:]):
+        done.append(pose)
+        if len(done) % job.checkpoint_every == 0:
+            checkpoint()
+        if progress:
+            progress(len(done), len(rows), pose)
+    arrays = {**_pose_arrays(done), **_geometry(tracker, done)}
+    truth = job.truth or default_truth(job.dataset)
+    metrics = (evaluate_against_truth(arrays, truth, character.skeleton.joint_names)
+               if truth is not None else None)
+    with atomic_path(out / "track.npz") as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **arrays)
+    if metrics is not None:
+        atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=1) + "\n")
+    kp, sil = arrays["keypoint_rms_px"], arrays["silhouette_rms_dt_px"]
+    manifest = {
+        "format": TRACK_FORMAT, "method": "mvbl",
+        "dataset": settings["dataset"], "dataset_sha256": settings["dataset_sha256"],
+        "subject": settings["subject"], "subject_sha256": settings["subject_sha256"],
+        "cameras": list(reader.camera_names), "joints": list(character.skeleton.joint_names),
+        "landmarks": list(character.skeleton.landmark_names),
+        "counts": {"frames": len(done), "vertices": character.n_vertices,
+                   "nodes": character.n_nodes},
+        "frames": [int(done[0].frame), int(done[-1].frame)],
+        "config": settings["config"], "dtype": settings["dtype"], "device": job.device,
+        "residuals": {"keypoint_rms_px_median": float(np.nanmedian(kp)),
+                      "keypoint_rms_px_max": float(np.nanmax(kp)),
+                      "silhouette_rms_dt_px_median": float(np.nanmedian(sil)) if np.isfinite(
+                          sil).any() else None,
+                      "seconds_per_frame": float(np.nanmean(arrays["seconds"]))},
+        "metrics": None if metrics is None else {
+            k: metrics[k] for k in ("GLE_mm", "MPJPE_mm", "MPJPE_root_mm", "3DPCK", "AUC",
+                                    "vertex_error_mm") if k in metrics},
+        "truth": None if truth is None else str(truth),
+    }
+    atomic_write_text(out / "track.yaml", dump_yaml(manifest))
+    partial.unlink(missing_ok=True)
+    partial_json.unlink(missing_ok=True)
+    return manifest

@@ -1,0 +1,113 @@
+"""``studio track`` end to end on a small simulated session turned into a training set: the
+result files, the metrics against the simulator's truth, resuming, and bad input."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from capture.dataset.build import DatasetConfig, build_dataset
+from capture.keypoints.format import write_keypoints
+from capture.keypoints.truth import TruthNoise, truth_detector
+from deepcap.track.mvbl import TrackConfig
+from deepcap.track.run import TrackJob, run_tracking
+from rig.cli.main import main
+from rig.errors import ConfigError
+from rig.formats.studio import read_calibration
+from rig.formats.yamlio import load_yaml
+from tests.capture.keypoints.simsession import small_session
+
+FAST = TrackConfig(first_iterations=60, iterations=20, init_3d_iterations=300,
+                   refit_3d_iterations=60)
+"""Few iterations: the small session's 4 cameras x 6 frames run in seconds."""
+GLE_MM = 15.0
+"""Root error allowed with 1 px keypoint noise in 4 cameras of 256 px (1 px is about 1.5 cm at
+3.6 m with this focal length; the hips and torso average it down)."""
+MPJPE_MM = 25.0
+"""Procrustes joint error allowed in the same setting (limbs seen by 4 low-resolution views)."""
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory) -> Path:
+    session = small_session(tmp_path_factory)
+    kp = truth_detector(session, TruthNoise(noise_px=1.0, confidence_range=(0.8, 1.0)),
+                        rng=np.random.default_rng(0))
+    root = tmp_path_factory.mktemp("track")
+    write_keypoints(root / "kp.npz", kp)
+    out = root / "dataset"
+    build_dataset(session, read_calibration(session / "ground_truth" / "calibration.yaml"), kp,
+                  session / "ground_truth" / "masks", session / "ground_truth" / "subject", out,
+                  DatasetConfig(frames_per_shard=3), workers=1, progress=False)
+    return out
+
+
+def test_track_command_writes_the_result_and_metrics(dataset, tmp_path, capsys):
+    out = tmp_path / "result"
+    code = main(["track", str(dataset), "-o", str(out), "--frames", "0:3", "--iterations", "20",
+                 "--first-iterations", "60", "--device", "cpu"])
+    assert code == 0, capsys.readouterr().err
+    manifest = load_yaml(out / "track.yaml")
+    assert manifest["format"] == "studio-track/1" and manifest["counts"]["frames"] == 3
+    with np.load(out / "track.npz") as z:
+        assert z["frames"].tolist() == [0, 1, 2]
+        assert z["joints"].shape == (3, 23, 3) and z["vertices"].shape[0] == 3
+        assert np.isfinite(z["vertices"]).all()
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["GLE_mm"] < GLE_MM and metrics["MPJPE_mm"] < MPJPE_MM, metrics
+    assert "GLE" in capsys.readouterr().out
+    assert not (out / ".partial.npz").exists()
+    # a finished result is not overwritten without --force
+    assert main(["track", str(dataset), "-o", str(out)]) == 2
+    assert "--force" in capsys.readouterr().err
+
+
+def test_an_interrupted_run_resumes_where_it_stopped(dataset, tmp_path):
+    out = tmp_path / "resumed"
+    job = TrackJob(dataset, out, frames=(0, 4), checkpoint_every=1)
+    seen = []
+
+    def stop_after_two(done, total, pose):
+        seen.append(done)
+        if done == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_tracking(job, FAST, stop_after_two)
+    assert (out / ".partial.npz").is_file() and not (out / "track.yaml").exists()
+    starts = []
+    run_tracking(job, FAST, lambda d, n, p: starts.append(d) if p is None else None)
+    assert starts == [2]  # two frames came from the checkpoint
+    ref = run_tracking(TrackJob(dataset, tmp_path / "straight", frames=(0, 4)), FAST)
+    with np.load(out / "track.npz") as a, np.load(tmp_path / "straight" / "track.npz") as b:
+        assert np.array_equal(a["frames"], b["frames"])
+        # the resumed run warm-starts frame 2 from the checkpoint's float64 copy of frame 1
+        assert np.abs(a["joints"] - b["joints"]).max() < 1e-4
+    assert ref["counts"]["frames"] == 4
+
+
+def test_bad_inputs_are_clear_errors(dataset, tmp_path, tmp_path_factory):
+    session = small_session(tmp_path_factory)
+    with pytest.raises(ConfigError, match="studio dataset"):
+        run_tracking(TrackJob(session, tmp_path / "r"))
+    with pytest.raises(ConfigError, match="no frame in the range"):
+        run_tracking(TrackJob(dataset, tmp_path / "r", frames=(100, 200)))
+    broken = tmp_path / "ds"
+    shutil.copytree(dataset, broken)
+    shutil.rmtree(broken / "subject")
+    with pytest.raises(ConfigError, match="--subject"):
+        run_tracking(TrackJob(broken, tmp_path / "r"))
+    assert main(["track", str(dataset), "-o", str(tmp_path / "r"), "--frames", "x"]) == 2
+    assert not (tmp_path / "r" / "track.yaml").exists()
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+@pytest.mark.gpu
+def test_cuda_matches_the_cpu(dataset, tmp_path):
+    cpu = run_tracking(TrackJob(dataset, tmp_path / "cpu", frames=(0, 2)), FAST)
+    gpu = run_tracking(TrackJob(dataset, tmp_path / "gpu", frames=(0, 2), device="cuda"), FAST)
+    assert abs(cpu["metrics"]["GLE_mm"] - gpu["metrics"]["GLE_mm"]) < 1.0
