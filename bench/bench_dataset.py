@@ -37,11 +37,11 @@ def _session(scratch: Path, quick: bool) -> tuple[Path, dict]:
     return out, {"rendered_s": round(time.perf_counter() - t0, 1)}
 
 
-def _loader_rate(ds_dir: Path, workers: int, batches: int, batch_size: int) -> float:
+def _loader_rate(ds_dir: Path, workers: int, batches: int, batch_size: int, **kw) -> float:
     from deepcap.data.loader import make_loader
 
     loader = make_loader(ds_dir, batch_size=batch_size, seed=0, workers=workers,
-                         replacement=True)
+                         replacement=True, **kw)
     it = iter(loader)
     next(it)  # worker start-up and first memory maps are not throughput
     t0 = time.perf_counter()
@@ -96,11 +96,35 @@ def run(out_dir: Path, quick: bool, session: Path | None = None) -> dict:
                              "gb_for_14_cameras_x_30000_frames":
                                  round(per_sample * 14 * 30000 / 1e9, 1)}
         batches, batch = (3, 4) if quick else (10, 8)
+        import torch
+
         for workers in (0, 1, 2):
             rate = _loader_rate(ds_dir, workers, batches, batch)
             result["loader"][f"workers_{workers}"] = {
                 "samples_per_s": round(rate, 2),
                 "samples_per_s_per_worker": round(rate / max(workers, 1), 2)}
+        # what a GPU trainer asks for: DTs kept at their stored float16 and the colour
+        # augmentation left to the GPU (augment_batch); PoseNet's single-view samples
+        for name, kw in (("multiview_dt_float16_deferred_aug",
+                          {"dt_dtype": torch.float16, "defer_augmentation": True}),
+                         ("single_view", {"multiview": False}),
+                         ("single_view_deferred_aug", {"multiview": False,
+                                                       "defer_augmentation": True})):
+            for workers in (0, 2):
+                rate = _loader_rate(ds_dir, workers, batches, batch, **kw)
+                result["loader"][f"{name}_workers_{workers}"] = {
+                    "samples_per_s": round(rate, 2),
+                    "samples_per_s_per_worker": round(rate / max(workers, 1), 2)}
+        # the physical limit of one worker: copying a multi-view sample's DT bytes in memory
+        dt = np.load(shard / "dt.npy", mmap_mode="r")
+        block = np.asarray(dt[: len(kp.cameras)]).copy()
+        dst = np.empty_like(block)
+        t0 = time.perf_counter()
+        reps = 200
+        for _ in range(reps):
+            np.copyto(dst, block)
+        result["loader"]["memcpy_limit_dt_float16_samples_per_s"] = round(
+            reps / (time.perf_counter() - t0), 1)
         atomic_write_text(out_dir / "dataset.json", json.dumps(result, indent=2) + "\n")
         return result
     finally:
@@ -117,8 +141,13 @@ def print_table(r: dict) -> None:
         print(f"{'build, ' + str(n) + ' process(es)':34s} {v['samples_per_s']:10.2f} "
               f"{v['samples_per_s'] / n:11.2f}")
     for k, v in r["loader"].items():
-        n = int(k.split("_")[1])
-        label = "loader + augmentation, " + ("main process" if n == 0 else f"{n} worker(s)")
+        if not isinstance(v, dict):
+            print(f"{k:34s} {v:10.1f}")
+            continue
+        n = int(k.rsplit("_", 1)[1])
+        kind = k.rsplit("_workers", 1)[0]
+        kind = "" if kind == "workers" else f" ({kind})"
+        label = "loader" + kind + ", " + ("main process" if n == 0 else f"{n} worker(s)")
         print(f"{label:34s} {v['samples_per_s']:10.2f} {v['samples_per_s_per_worker']:11.2f}")
     print(f"keypoint filters: {r['keypoint_filters']['detections_per_s']} detections/s; storage "
           f"{r['storage']['bytes_per_sample'] / 1e6:.2f} MB per sample, "

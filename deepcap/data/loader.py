@@ -114,32 +114,48 @@ class DatasetReader:
         return state
 
 
-def frame_views(reader: DatasetReader, frame_row: int) -> dict[str, torch.Tensor]:
+def frame_views(reader: DatasetReader, frame_row: int, dt_dtype: torch.dtype = torch.float32
+                ) -> dict[str, torch.Tensor]:
     """The multi-view supervision of one frame (row ``frame_row`` of ``reader.frames``), float32:
     ``keypoints`` (C, M, 2) full-image pixels (0 where missing), ``confidence`` (C, M) (0 where
-    missing or the camera has no sample), ``dt`` (C, D, D), ``dt_scale`` and ``dt_offset``
-    (C, 2) with ``u_dt = dt_scale * u + dt_offset``, ``dt_K`` (C, 3, 3), ``views`` (C,) bool."""
+    missing or the camera has no sample), ``dt`` (C, D, D) (``dt_dtype``: float16 keeps the
+    stored values and halves the copy), ``dt_scale`` and ``dt_offset`` (C, 2) with
+    ``u_dt = dt_scale * u + dt_offset``, ``dt_K`` (C, 3, 3), ``views`` (C,) bool.
+
+    A frame's samples are consecutive rows of one shard (docs/dataset-format.md), so each field
+    is one slice of its memory map."""
     r = reader
     C, M, D = len(r.camera_names), len(r.manifest.get("landmarks") or range(21)), r.dt_size
+    views = r.table[frame_row] >= 0
+    cams = np.flatnonzero(views)
+    samples = r.table[frame_row, cams]
+    shard = int(r.index[samples[0], 2])
+    rows = r.index[samples, 3]
+    lo, hi = int(rows.min()), int(rows.max()) + 1
+    if np.any(r.index[samples, 2] != shard) or hi - lo != len(rows):
+        raise FileFormatError(r.path, f"frame {int(r.frames[frame_row])}: its samples are not "
+                                      f"consecutive rows of one shard")
+    pick = rows - lo
+
+    def field(name: str) -> np.ndarray:
+        return np.asarray(r._array(shard, name)[lo:hi])[pick]
+
     kp = np.zeros((C, M, 2), np.float32)
     conf = np.zeros((C, M), np.float32)
-    dt = np.zeros((C, D, D), np.float32)
+    dt = torch.zeros((C, D, D), dtype=dt_dtype)
     scale = np.zeros((C, 2), np.float32)
     offset = np.zeros((C, 2), np.float32)
     K = np.zeros((C, 3, 3), np.float32)
-    views = r.table[frame_row] >= 0
-    for c in np.flatnonzero(views):
-        a = r.read(int(r.table[frame_row, c]), ("keypoints", "confidence", "dt", "dt_crop",
-                                                 "dt_K"))
-        conf[c] = a["confidence"]
-        kp[c] = np.where(np.isfinite(a["keypoints"]), a["keypoints"], 0.0)
-        dt[c] = a["dt"]
-        x0, y0, sx, sy, _ = a["dt_crop"]
-        scale[c] = (sx, sy)
-        offset[c] = (sx * (0.5 - x0) - 0.5, sy * (0.5 - y0) - 0.5)
-        K[c] = a["dt_K"]
+    k = field("keypoints")
+    kp[cams] = np.where(np.isfinite(k), k, 0.0)
+    conf[cams] = field("confidence")
+    dt[torch.from_numpy(cams)] = torch.from_numpy(field("dt")).to(dt_dtype)
+    crop = field("dt_crop")  # (V, 5) [x0, y0, sx, sy, size]
+    scale[cams] = crop[:, 2:4]
+    offset[cams] = crop[:, 2:4] * (0.5 - crop[:, 0:2]) - 0.5
+    K[cams] = field("dt_K")
     return {"keypoints": torch.from_numpy(kp), "confidence": torch.from_numpy(conf),
-            "dt": torch.from_numpy(dt), "dt_scale": torch.from_numpy(scale),
+            "dt": dt, "dt_scale": torch.from_numpy(scale),
             "dt_offset": torch.from_numpy(offset), "dt_K": torch.from_numpy(K),
             "views": torch.from_numpy(views)}
 
@@ -201,6 +217,56 @@ def augment_foreground(image: np.ndarray, mask: np.ndarray, factors: np.ndarray)
     return np.where(mask[..., None], x, np.float32(0))
 
 
+def _rgb_to_hsv(x: torch.Tensor) -> torch.Tensor:
+    """(..., 3, H, W) RGB in [0, 1] -> H in degrees [0, 360), S, V (OpenCV's float formulas)."""
+    r, g, b = x.unbind(-3)
+    v, _ = x.max(-3)
+    mn, _ = x.min(-3)
+    d = v - mn
+    s = torch.where(v > 0, d / v.clamp_min(1e-12), torch.zeros_like(v))
+    dd = d.clamp_min(1e-12)
+    h = torch.where(v == r, 60 * (g - b) / dd,
+                    torch.where(v == g, 120 + 60 * (b - r) / dd, 240 + 60 * (r - g) / dd))
+    h = torch.where(d > 0, h, torch.zeros_like(h))
+    return torch.stack([torch.remainder(h, 360.0), s, v], dim=-3)
+
+
+def _hsv_to_rgb(hsv: torch.Tensor) -> torch.Tensor:
+    h, s, v = hsv.unbind(-3)
+    k = lambda n: torch.remainder(n + h / 60.0, 6.0)  # noqa: E731
+    f = lambda n: v - v * s * torch.clamp(torch.minimum(k(n), 4 - k(n)), 0, 1)  # noqa: E731
+    return torch.stack([f(5), f(3), f(1)], dim=-3)
+
+
+def augment_batch(image: torch.Tensor, mask: torch.Tensor, factors: torch.Tensor) -> torch.Tensor:
+    """:func:`augment_foreground` for a batch on any device (a GPU trainer's version, for
+    samples loaded with ``defer_augmentation``).
+
+    Args:
+        image: (B, 3, H, W) RGB in [0, 1]; mask: (B, 1, H, W) {0, 1}; factors: (B, 4)
+            [brightness, contrast, saturation, hue shift] (the samples' ``augment``).
+    Returns:
+        (B, 3, H, W), the foreground augmented and clamped, the background 0.
+    """
+    f = factors.to(image.dtype)
+    b, c, s, h = (f[:, i, None, None, None] for i in range(4))
+    fg = mask > 0.5
+    grey_w = torch.tensor(GREY, dtype=image.dtype, device=image.device)[None, :, None, None]
+    x = image
+    # each step is skipped where its factor is the identity, as in augment_foreground
+    x = torch.where(b != 1, torch.clamp(x * b, 0, 1), x)
+    grey = (x * grey_w).sum(1, keepdim=True)
+    n = fg.sum((1, 2, 3), keepdim=True).clamp_min(1)
+    mean = (grey * fg).sum((1, 2, 3), keepdim=True) / n
+    x = torch.where(c != 1, torch.clamp((x - mean) * c + mean, 0, 1), x)
+    g = (x * grey_w).sum(1, keepdim=True)
+    x = torch.where(s != 1, torch.clamp(g + (x - g) * s, 0, 1), x)
+    hsv = _rgb_to_hsv(x)
+    hsv = torch.cat([torch.remainder(hsv[:, :1] + 360 * h, 360.0), hsv[:, 1:]], dim=1)
+    x = torch.where(h != 0, torch.clamp(_hsv_to_rgb(hsv), 0, 1), x)
+    return torch.where(fg, x, torch.zeros_like(x))
+
+
 class StudioTrainingDataset(Dataset):
     """Samples of a dataset folder as tensors (module docstring for the keys and shapes).
 
@@ -210,11 +276,18 @@ class StudioTrainingDataset(Dataset):
     """
 
     def __init__(self, path: str | Path, augment: AugmentConfig | None = None, *, seed: int = 0,
-                 multiview: bool = True) -> None:
+                 multiview: bool = True, dt_dtype: torch.dtype = torch.float32,
+                 defer_augmentation: bool = False) -> None:
         self.reader = DatasetReader(path)
+        self.defer_augmentation = defer_augmentation
+        """Draw the factors (``augment``) but leave the image as stored: the trainer applies
+        them to the batch on its device with :func:`augment_batch`."""
         self.augment = augment
         self.seed = int(seed)
         self.multiview = multiview
+        self.dt_dtype = dt_dtype
+        """dtype of the ``dt`` entry: float16 is the stored precision at half the bytes (convert
+        on the GPU)."""
 
     def __len__(self) -> int:
         return len(self.reader)
@@ -230,7 +303,8 @@ class StudioTrainingDataset(Dataset):
         if self.augment is not None:
             rng = np.random.default_rng(np.random.SeedSequence([self.seed, draw]))
             factors = self.augment.draw(rng)
-            image = augment_foreground(image, mask, factors)
+            if not self.defer_augmentation:
+                image = augment_foreground(image, mask, factors)
         else:
             factors = np.array([1.0, 1.0, 1.0, 0.0])
         x0, y0, sx, sy, _ = a["input_crop"]
@@ -247,7 +321,7 @@ class StudioTrainingDataset(Dataset):
                "input_confidence": torch.from_numpy(conf.astype(np.float32)),
                "augment": torch.from_numpy(factors.astype(np.float32))}
         if self.multiview:
-            out.update(frame_views(r, int(np.searchsorted(r.frames, frame))))
+            out.update(frame_views(r, int(np.searchsorted(r.frames, frame)), self.dt_dtype))
         return out
 
 
@@ -284,13 +358,18 @@ class RandomViewSampler(Sampler):
 
 def make_loader(path: str | Path, batch_size: int = 8, *, seed: int = 0, workers: int = 0,
                 augment: AugmentConfig | None = None, multiview: bool = True,
-                replacement: bool = False, drop_last: bool = True) -> DataLoader:
+                replacement: bool = False, drop_last: bool = True,
+                dt_dtype: torch.dtype = torch.float32, pin_memory: bool = False,
+                defer_augmentation: bool = False) -> DataLoader:
     """A DataLoader of random cameras and frames of the dataset at ``path`` with the paper's
     augmentation (``AugmentConfig()`` when ``augment`` is None; pass ``AugmentConfig(0, 0, 0,
-    0)`` for none). Batches are dicts of the sample keys with a leading batch dim B."""
+    0)`` for none). Batches are dicts of the sample keys with a leading batch dim B.
+    For GPU training: ``dt_dtype=torch.float16``, ``pin_memory`` and ``defer_augmentation``
+    (then apply :func:`augment_batch` to each batch on the GPU)."""
     ds = StudioTrainingDataset(path, augment if augment is not None else AugmentConfig(),
-                               seed=seed, multiview=multiview)
+                               seed=seed, multiview=multiview, dt_dtype=dt_dtype,
+                               defer_augmentation=defer_augmentation)
     sampler = RandomViewSampler(len(ds), seed, replacement=replacement)
     return DataLoader(ds, batch_size=batch_size, sampler=sampler, num_workers=workers,
-                      drop_last=drop_last, persistent_workers=False,
+                      drop_last=drop_last, persistent_workers=False, pin_memory=pin_memory,
                       multiprocessing_context="spawn" if workers > 0 else None)

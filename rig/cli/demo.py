@@ -47,6 +47,7 @@ def demo(
     log: list[tuple[str, float, int]] = []
     frames_cal = "30" if quick else "40"
     frames_ses = "10" if quick else "50"
+    frames_track = "5" if quick else "20"
     size = "512" if quick else "1024"
     steps: list[list[str]] = [
         ["sim", "rig", str(out / "studio.yaml"), "--cameras", str(cameras), "--seed", str(seed),
@@ -64,6 +65,32 @@ def demo(
                       "--export", "opencv", "--export", "colmap", "--export", "mrcal", "--force"])
     steps.append(["sim", "session", str(out / "session"), "--cameras", str(cameras), "--frames",
                   frames_ses, "--motion", "dance", "--size", size, "--seed", str(seed), "--force"])
+    # training data and the character: the estimated calibration, keyed masks, detected
+    # keypoints and the template built from the T-pose photos, as a user's studio would have
+    calibration = (out / "calibration.yaml" if "calibrate" in have
+                   else out / "session" / "ground_truth" / "calibration.yaml")
+    session = out / "session"
+    subject = session / "ground_truth" / "subject"
+    if "key" in have:
+        steps.append(["key", str(session), "-o", str(out / "masks")])
+    if "keypoints" in have:
+        steps.append(["keypoints", str(session), "--calibration", str(calibration),
+                      "--detector", "mediapipe", "--workers", "0", "-o",
+                      str(out / "keypoints.npz"), "--force"])
+    if "template" in have:
+        steps.append(["sim", "tpose", str(out / "tpose"), "--cameras", str(cameras), "--size",
+                      size, "--seed", str(seed), "--force"])
+        steps.append(["template", str(out / "tpose"), "--calibration", str(calibration), "-o",
+                      str(out / "subject"), "--force"])
+        subject = out / "subject"
+    if {"key", "keypoints", "dataset"} <= have:
+        steps.append(["dataset", str(session), "--calibration", str(calibration), "--subject",
+                      str(subject), "--masks", str(out / "masks"), "--keypoints",
+                      str(out / "keypoints.npz"), "--workers", "0", "-o", str(out / "dataset"),
+                      "--overwrite"])
+        if "track" in have:
+            steps.append(["track", str(out / "dataset"), "-o", str(out / "track"), "--frames",
+                          "0:" + frames_track, "--force"])
     if "record" in have:
         steps.append(["record", str(out / "studio.yaml"), "--session", str(out / "recording"),
                       "--frames", "100"])

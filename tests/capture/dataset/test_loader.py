@@ -17,16 +17,17 @@ pytest.importorskip(
            "builder takes its distance-transform crops from there")
 
 from capture.dataset.build import DatasetConfig, build_dataset  # noqa: E402
+from capture.keying.distance import CropParams  # noqa: E402
+from capture.keypoints.format import read_keypoints  # noqa: E402
 from deepcap.data.loader import (  # noqa: E402
     AugmentConfig,
     DatasetReader,
     RandomViewSampler,
     StudioTrainingDataset,
+    augment_batch,
     augment_foreground,
     make_loader,
 )
-from capture.keying.distance import CropParams  # noqa: E402
-from capture.keypoints.format import read_keypoints  # noqa: E402
 from rig.errors import ConfigError  # noqa: E402
 from rig.formats.studio import read_calibration  # noqa: E402
 
@@ -162,3 +163,29 @@ def test_multiview_arrays(dataset_dir, sim_keypoints) -> None:
     crop = CropParams.from_array(s["input_crop"].numpy().astype(np.float64))
     want = crop.image_to_crop(kp.uv[row, 0][ok[0]])
     np.testing.assert_allclose(s["input_keypoints"].numpy()[ok[0]], want, atol=1e-3)
+
+
+def test_batched_torch_augmentation_matches_the_per_sample_one() -> None:
+    """augment_batch (torch, any device) against augment_foreground (numpy + OpenCV's HSV)."""
+    rng = np.random.default_rng(3)
+    B = 6
+    img = rng.uniform(0, 1, (B, 32, 32, 3)).astype(np.float32)
+    mask = rng.uniform(0, 1, (B, 32, 32)) < 0.7
+    factors = np.stack([AugmentConfig().draw(rng) for _ in range(B)])
+    factors[0] = [1.0, 1.0, 1.0, 0.0]  # identity
+    want = np.stack([augment_foreground(img[b], mask[b], factors[b]) for b in range(B)])
+    got = augment_batch(torch.from_numpy(img).permute(0, 3, 1, 2),
+                        torch.from_numpy(mask[:, None].astype(np.float32)),
+                        torch.from_numpy(factors)).permute(0, 2, 3, 1).numpy()
+    np.testing.assert_allclose(got, want, atol=2e-5)  # float32 HSV round trip
+    assert np.array_equal(got[0], np.where(mask[0][..., None], img[0], 0))
+
+
+def test_deferred_augmentation_and_float16_dts(dataset_dir) -> None:
+    a = StudioTrainingDataset(dataset_dir, AugmentConfig(), seed=4)[5]
+    b = StudioTrainingDataset(dataset_dir, AugmentConfig(), seed=4, defer_augmentation=True,
+                              dt_dtype=torch.float16)[5]
+    assert b["dt"].dtype == torch.float16 and torch.equal(b["dt"].float(), a["dt"])
+    assert torch.equal(a["augment"], b["augment"])
+    later = augment_batch(b["image"][None], b["mask"][None], b["augment"][None])[0]
+    torch.testing.assert_close(later, a["image"], atol=2e-5, rtol=0)
