@@ -328,3 +328,26 @@ def test_device_agreement(character64, device):
                                atol=DEVICE_TOL)
     np.testing.assert_allclose(got.landmarks.cpu().double().numpy(), ref.landmarks.numpy(),
                                atol=DEVICE_TOL)
+
+
+def test_vertex_subset_equals_the_full_rows(character64):
+    """``vertex_index`` (the trackers' boundary subsets) gives exactly those rows of the full
+    result, with the same gradient."""
+    c = character64
+    rng = np.random.default_rng(8)
+    S = _posed(c, rng, 2)
+    A, T = _random_deformation(rng, 2, c.n_nodes, 0.1)
+    layer = DeformationLayer(c)
+    idx = torch.tensor(np.sort(rng.choice(c.n_vertices, 37, replace=False)))
+    full = layer(S, A, T)
+    sub = layer(S, A, T, vertex_index=idx)
+    assert sub.vertices.shape == (2, 37, 3)
+    np.testing.assert_allclose(sub.vertices.numpy(), full.vertices[:, idx].numpy(), atol=1e-14)
+    np.testing.assert_allclose(sub.deformed_rest.numpy(), full.deformed_rest[:, idx].numpy(),
+                               atol=1e-14)
+    np.testing.assert_allclose(sub.landmarks.numpy(), full.landmarks.numpy(), atol=1e-14)
+    A1 = A.clone().requires_grad_(True)
+    layer(S, A1, T, vertex_index=idx).vertices.sum().backward()
+    A2 = A.clone().requires_grad_(True)
+    layer(S, A2, T).vertices[:, idx].sum().backward()
+    np.testing.assert_allclose(A1.grad.numpy(), A2.grad.numpy(), atol=1e-12)
