@@ -16,8 +16,10 @@ weights do not depend on the number of cameras or vertices. The deformation stag
 adds A and T and minimises
 
     E_def = w_sil L_sil / |B|  +  w_kpg L_kpg / sum(sigma)  +  w_arap L_arap / sum(u)
+            +  w_anchor mean_k |T_k|^2
 
-(Eqs. 11-13) with the pose held. The boundary set and the directional weights are computed
+(Eqs. 11-13, plus an anchor: ARAP leaves a rigid motion of the whole graph free, and with a
+weaker ARAP single nodes were dragged 10-25 cm by silhouette points) with the pose held. The boundary set and the directional weights are computed
 without gradient (as in the paper) and refreshed every ``boundary_every`` iterations.
 
 Initialisation: the first frame (and any frame after a failure) starts from a closed form - the
@@ -94,12 +96,15 @@ class TrackConfig:
     """Also solve the embedded graph (A, T) per frame, after the pose."""
     deform_iterations: int = 60
     """Adam iterations of the deformation stage."""
-    lr_deform: float = 0.002
+    lr_deform: float = 0.005
     """Adam step of A (radians) and T (metres)."""
     w_kpg: float = 0.05
     """Weight of L_kpg (mean squared image pixels) in the deformation stage."""
     w_arap: float = 1.0e4
     """Weight of L_arap (normalised by the total edge weight, metres) in the deformation stage."""
+    w_anchor: float = 1.0e4
+    """Weight of the mean squared node translation (m^2) in the deformation stage: ARAP leaves
+    a rigid motion of the whole graph free, which the pose stage has already fixed."""
     extrapolate: bool = True
     """Warm start from the previous frame plus its velocity (else the previous frame)."""
     min_confidence: float = MIN_CONFIDENCE
@@ -412,6 +417,8 @@ class MultiViewTracker:
                                                           kp, conf, cfg.min_confidence)[0] / norm
             loss = loss + cfg.w_arap * arap_loss(A[None], T[None], c.nodes, c.edges,
                                                  c.edge_weights)[0] / u_sum
+            if cfg.w_anchor:
+                loss = loss + cfg.w_anchor * (T * T).sum(-1).mean()
             loss.backward()
             opt.step()
             sched.step()

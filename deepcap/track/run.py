@@ -8,7 +8,8 @@ Result folder::
     RESULT/track.npz      frames (F,), theta (F, D), root_rotation (F, 3), root_translation (F, 3),
                           joints (F, J, 3), landmarks (F, M, 3), vertices (F, N, 3) float32,
                           [node_rotations (F, K, 3), node_translations (F, K, 3) with deform],
-                          keypoint_rms_px (F,), silhouette_rms_dt_px (F,), seconds (F,)
+                          keypoint_rms_px (F,), silhouette_rms_dt_px (F,), seconds (F,),
+                          silhouette_iou (F, C) against the stored masks (NaN: no sample)
     RESULT/metrics.json   with a truth: GLE, MPJPE, 3DPCK, AUC, vertex error (paper Sec. 5)
 
 The names of the motion arrays are those of the simulator's ``ground_truth/motion.npz``.
@@ -77,6 +78,42 @@ def observation(reader: DatasetReader, row: int) -> FrameObservation:
     v = frame_views(reader, row)
     return FrameObservation(int(reader.frames[row]), v["keypoints"], v["confidence"], v["dt"],
                             v["dt_scale"], v["dt_offset"])
+
+
+@torch.no_grad()
+def silhouette_iou(tracker: MultiViewTracker, pose: FramePose, reader: DatasetReader,
+                   row: int) -> np.ndarray:
+    """IoU (C,) of the tracked mesh's silhouette and the stored mask in every camera's input
+    crop of frame row ``row`` (NaN where the camera has no sample): the paper's AMVIoU is
+    their mean (Sec. 5; the tracker has no input view)."""
+    from deepcap.layers.visibility import coverage_mask
+    from deepcap.losses.silhouette import project_to_dt
+
+    C = len(reader.camera_names)
+    out = np.full(C, np.nan)
+    A = None if pose.A is None else pose.A[None]
+    T = None if pose.T is None else pose.T[None]
+    V = tracker.model.pose_world(pose.theta[None], pose.alpha[None], pose.t[None], A, T).vertices
+    cams = np.flatnonzero(reader.table[row] >= 0)
+    if len(cams) == 0:
+        return out
+    samples = [reader.read(int(reader.table[row, c]), ("mask", "input_crop")) for c in cams]
+    size = samples[0]["mask"].shape[0]
+    crop = torch.as_tensor(np.stack([s["input_crop"] for s in samples]), dtype=V.dtype,
+                           device=V.device)  # (V, 5)
+    scale = torch.zeros(1, C, 2, dtype=V.dtype, device=V.device)
+    offset = torch.zeros_like(scale)
+    idx = torch.as_tensor(cams, device=V.device)
+    scale[0, idx] = crop[:, 2:4]
+    offset[0, idx] = crop[:, 2:4] * (0.5 - crop[:, 0:2]) - 0.5
+    uv = project_to_dt(V, tracker.cams, scale, offset)[0, idx]  # (V, N, 2)
+    cover = coverage_mask(uv, tracker.character.faces, (size, size),
+                          method=tracker.cfg.raster).cpu().numpy()
+    for k, (c, s) in enumerate(zip(cams, samples)):
+        mask = s["mask"] > 127
+        union = np.logical_or(mask, cover[k]).sum()
+        out[c] = np.logical_and(mask, cover[k]).sum() / union if union else 1.0
+    return out
 
 
 def _sha256(path: Path) -> str:
@@ -242,6 +279,9 @@ def run_tracking(job: TrackJob, cfg: TrackConfig | None = None,
         if progress:
             progress(len(done), len(rows), pose)
     arrays = {**_pose_arrays(done), **_geometry(tracker, done)}
+    row_of = {int(f): i for i, f in enumerate(reader.frames)}
+    arrays["silhouette_iou"] = np.stack([silhouette_iou(tracker, p, reader, row_of[p.frame])
+                                         for p in done])  # (F, C)
     truth = job.truth or default_truth(job.dataset)
     metrics = (evaluate_against_truth(arrays, truth, character.skeleton.joint_names)
                if truth is not None else None)
@@ -265,7 +305,8 @@ def run_tracking(job: TrackJob, cfg: TrackConfig | None = None,
                       "keypoint_rms_px_max": float(np.nanmax(kp)),
                       "silhouette_rms_dt_px_median": float(np.nanmedian(sil)) if np.isfinite(
                           sil).any() else None,
-                      "seconds_per_frame": float(np.nanmean(arrays["seconds"]))},
+                      "seconds_per_frame": float(np.nanmean(arrays["seconds"])),
+                      "AMVIoU": float(np.nanmean(arrays["silhouette_iou"]))},
         "metrics": None if metrics is None else {
             k: metrics[k] for k in ("GLE_mm", "MPJPE_mm", "MPJPE_root_mm", "3DPCK", "AUC",
                                     "vertex_error_mm") if k in metrics},
