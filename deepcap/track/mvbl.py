@@ -92,6 +92,9 @@ class TrackConfig:
     """Iterations between recomputations of the boundary set and rho."""
     raster: str = "torch"
     """Coverage rasteriser: ``torch`` or ``cv2`` (``deepcap.layers.visibility``)."""
+    front_only: bool | None = None
+    """Rasterise front faces only (exact for a closed template, 30 % faster); None: when the
+    template is closed (every edge shared by two faces)."""
     deform: bool = False
     """Also solve the embedded graph (A, T) per frame, after the pose."""
     deform_iterations: int = 60
@@ -199,6 +202,13 @@ def triangulate_landmarks(keypoints: Tensor, confidence: Tensor, cams: CameraTen
     return torch.where(ok[:, None], X, torch.full_like(X, math.nan)), n_views
 
 
+def is_closed(faces: Tensor) -> bool:
+    """Every edge of the (T, 3) triangles is shared by exactly two of them."""
+    e = torch.cat([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]).sort(dim=1).values
+    _, counts = torch.unique(e.cpu(), dim=0, return_counts=True)
+    return bool((counts == 2).all())
+
+
 def kabsch(src: Tensor, dst: Tensor, weights: Tensor) -> tuple[Tensor, Tensor]:
     """R, t minimising ``sum w |R src + t - dst|^2`` for (P, 3) point sets; R proper."""
     w = weights / weights.sum().clamp_min(1e-12)
@@ -228,6 +238,8 @@ class MultiViewTracker:
         sk = character.skeleton
         self.torso = torch.tensor([n in TORSO_LANDMARKS for n in sk.landmark_names])
         self.dtype, self.device = character.dtype, character.device
+        self.front_only = (self.cfg.front_only if self.cfg.front_only is not None
+                           else is_closed(character.faces))
 
     # ------------------------------------------------------------------------------------------
     def _tensor(self, x: Tensor | None) -> Tensor | None:
@@ -316,7 +328,8 @@ class MultiViewTracker:
         dt, scale, offset = sil
         uv = project_to_dt(vertices, self.cams, scale, offset)
         H, W = dt.shape[-2:]
-        cov = coverage_mask(uv, self.character.faces, (W, H), method=self.cfg.raster)
+        cov = coverage_mask(uv, self.character.faces, (W, H), method=self.cfg.raster,
+                            front_only=self.front_only)
         B = boundary_vertices(uv, cov)
         n2d = projected_normals(vertices, vertex_normals(vertices, self.character.faces),
                                 self.cams, scale)

@@ -107,8 +107,8 @@ def silhouette_iou(tracker: MultiViewTracker, pose: FramePose, reader: DatasetRe
     scale[0, idx] = crop[:, 2:4]
     offset[0, idx] = crop[:, 2:4] * (0.5 - crop[:, 0:2]) - 0.5
     uv = project_to_dt(V, tracker.cams, scale, offset)[0, idx]  # (V, N, 2)
-    cover = coverage_mask(uv, tracker.character.faces, (size, size),
-                          method=tracker.cfg.raster).cpu().numpy()
+    cover = coverage_mask(uv, tracker.character.faces, (size, size), method=tracker.cfg.raster,
+                          front_only=tracker.front_only).cpu().numpy()
     for k, (c, s) in enumerate(zip(cams, samples)):
         mask = s["mask"] > 127
         union = np.logical_or(mask, cover[k]).sum()

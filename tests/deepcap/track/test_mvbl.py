@@ -124,3 +124,12 @@ def test_no_confident_view_is_a_clear_error(character64, cams64):
                            torch.zeros(C, M, dtype=torch.float64))
     with pytest.raises(ConfigError, match="frame 7"):
         MultiViewTracker(character64, cams64).track_frame(obs)
+
+
+def test_closed_templates_are_recognised():
+    from deepcap.track.mvbl import is_closed
+    from tests.deepcap.synthetic import cylinder_arrays
+
+    faces = torch.as_tensor(cylinder_arrays()["faces"])
+    assert is_closed(faces)
+    assert not is_closed(faces[1:])  # a hole
