@@ -10,6 +10,7 @@ Writes ``OUT/dataset.json`` and prints a table; asserts nothing.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import os
 import platform
@@ -48,7 +49,10 @@ def _loader_rate(ds_dir: Path, workers: int, batches: int, batch_size: int, **kw
     n = 0
     for _ in range(batches):
         n += len(next(it)["index"])
-    return n / (time.perf_counter() - t0)
+    rate = n / (time.perf_counter() - t0)
+    del it  # stop the workers before the next configuration starts its own
+    gc.collect()
+    return rate
 
 
 def run(out_dir: Path, quick: bool, session: Path | None = None) -> dict:
