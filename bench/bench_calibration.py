@@ -20,11 +20,17 @@ with the true corners. Times are CPU seconds (detection worker processes include
 measure a shared machine does not distort much; wall times are recorded beside them. A scale run (14 cameras x 2,000 board poses; 200 in quick mode) times
 the solvers on detections synthesised from the true corners with the noise measured above:
 rendering and detecting 28,000 images does not fit a benchmark run, so the detection time
-there is projected from the measured per-image costs (PNG decoding included).
+there is projected from the measured per-image costs, for image folders (PNG decoding) and for
+recorded sessions (reading zstd-compressed Bayer frames). The capture is also written once as a
+Bayer session (``OUT/cache/..._session``) and detected from there, to time and score that path.
+
+    .venv/bin/python -m bench.bench_calibration --markdown bench/results/calibration.json
+
+prints the tables of docs/calibration.md (sections 5 and 6) from a result file.
 
     .venv/bin/python -m bench.bench_calibration [--quick] [--out bench/results]
 
-Writes ``OUT/calibration.json`` and prints a table; asserts nothing about time.
+Per-image costs are measured on one OpenCV thread, as the detection workers run. Writes ``OUT/calibration.json`` and prints a table; asserts nothing about time.
 """
 
 from __future__ import annotations
@@ -41,8 +47,14 @@ import cv2
 import numpy as np
 
 from calibrate.bundle import BundleConfig
-from calibrate.capture_io import find_capture
-from calibrate.detect import Detection, DetectionConfig, detect_board, detect_capture
+from calibrate.capture_io import SessionFrame, find_capture, open_capture, read_session_frame
+from calibrate.detect import (
+    Detection,
+    DetectionConfig,
+    detect_board,
+    detect_capture,
+    read_gray_image,
+)
 from calibrate.evaluate import compare_to_truth
 from calibrate.peers import solve_cv2_multiview, solve_mrcal
 from calibrate.pipeline import CalibrationConfig, calibrate_detections
@@ -78,6 +90,42 @@ def capture_dir(out_dir: Path, spec: dict) -> Path:
     return path
 
 
+#: raw response of a colour sensor's red and blue sites to white light, relative to green: the
+#: benchmark's grey renders become BayerRG8 mosaics with these gains
+BAYER_RAW_GAINS = {(0, 0): 0.55, (1, 1): 0.75}
+
+
+def bayer_mosaic(gray: np.ndarray) -> np.ndarray:
+    raw = gray.astype(np.float64)
+    for (dy, dx), g in BAYER_RAW_GAINS.items():
+        raw[dy::2, dx::2] *= g
+    return np.clip(np.rint(raw), 0, 255).astype(np.uint8)
+
+
+def session_dir(root: Path, pixel_format: str = "BayerRG8") -> Path:
+    """The capture as a recorded session (zstd; frame f at trigger index f), written once."""
+    from rig.formats.session import CameraInfo, SessionWriter
+
+    path = root.with_name(f"{root.name}_session_{pixel_format}")
+    if (path / "parts").is_dir():
+        return path
+    cap = find_capture(root)
+    sizes = {c: cv2.imread(str(cap.images[(c, cap.frames[0])]), cv2.IMREAD_GRAYSCALE).shape[::-1]
+             for c in cap.cameras}
+    tmp = path.with_name(path.name + ".tmp")
+    import shutil
+
+    shutil.rmtree(tmp, ignore_errors=True)
+    infos = [CameraInfo(c, sizes[c], pixel_format) for c in cap.cameras]
+    with SessionWriter(tmp, infos, compress="zstd", rig_cameras=cap.cameras) as w:
+        for c in cap.cameras:
+            for f in cap.frames:
+                img = cv2.imread(str(cap.images[(c, f)]), cv2.IMREAD_GRAYSCALE)
+                w.write(c, int(f), bayer_mosaic(img) if pixel_format.startswith("Bayer") else img)
+    tmp.rename(path)
+    return path
+
+
 class CpuTimer:
     """Wall and CPU time of a block, worker processes included (they are reaped inside)."""
 
@@ -105,10 +153,10 @@ DETECTORS = {
 
 
 def detect(root: Path, board: Board, name: str, workers: int):
-    cap = find_capture(root)
+    cap = open_capture(root)
     items = [(p, c, f) for (c, f), p in cap.images.items()]
     with CpuTimer() as t:
-        dets, warnings, sizes = detect_capture(items, board, DETECTORS[name],
+        dets, warnings, sizes = detect_capture(items, board, DETECTORS[name.split("@")[0]],
                                                workers=workers, progress=False)
     return dets, sizes, cap.cameras, {"wall_s": t.wall_s, "cpu_s": t.cpu_s, "images": len(items),
                                       "views": len(dets), "warnings": warnings}
@@ -164,6 +212,7 @@ METHODS = [
      _ours(CalibrationConfig(weighting="uniform"))),
     ("ours_no_k3_prior", "ours, no k3 prior", "symmetry",
      _ours(CalibrationConfig(bundle=BundleConfig(prior_dist_sigma=None)))),
+    ("ours_session", "ours, Bayer session", "symmetry@session", _ours(CalibrationConfig())),
 ]
 PEERS = ("mrcal", "cv2_multiview")
 
@@ -172,6 +221,8 @@ def run_methods(dets: dict, board: Board, cameras: list[str], sizes: dict, truth
                 det_time: dict) -> dict:
     out = {}
     for key, label, corners, solver in METHODS:
+        if corners not in dets:
+            continue
         row = {"label": label, "corners": corners}
         try:
             with CpuTimer() as t:
@@ -203,32 +254,44 @@ def run_methods(dets: dict, board: Board, cameras: list[str], sizes: dict, truth
 # ----------------------------------------------------------------------------------------------
 # per-image detection costs (for the scale projection)
 def per_image_costs(root: Path, board: Board, cameras: list[str], truth_npz: dict,
-                    n_each: int) -> dict:
-    """CPU ms per image, one process: PNG decode, and detection on images without / with the
-    board, for both corner modes."""
+                    n_each: int, session: Path | None = None) -> dict:
+    """CPU ms per image, one process on one OpenCV thread (as the detection workers run): PNG
+    decode (as the workers decode: ``calibrate.detect.read_gray_image``), reading a session frame (zstd Bayer, white balanced), and detection on images
+    without / with the board, for each detector."""
     visible = truth_npz["visible"].sum(axis=-1) >= 6  # (C, F) a detectable view
     rng = np.random.default_rng(0)
     picks = {}
     for has_board in (False, True):
         cf = np.argwhere(visible == has_board)
         sel = cf[rng.choice(len(cf), size=min(n_each, len(cf)), replace=False)] if len(cf) else cf
-        picks[has_board] = [root / cameras[c] / f"{f:06d}.png" for c, f in sel]
-    out: dict = {}
-    paths = picks[False] + picks[True]
-    t = time.process_time()
-    images = {p: cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) for p in paths}
-    out["decode_ms"] = (time.process_time() - t) / max(len(paths), 1) * 1e3
-    configs = DETECTORS
-    spent = {(refine, has): 0.0 for refine in configs for has in (False, True)}
-    for has_board in (False, True):
-        for p in picks[has_board]:  # both modes on each image in turn: the same load for both
-            for refine, cfg in configs.items():
-                t = time.process_time()
-                detect_board(images[p], board, config=cfg)
-                spent[(refine, has_board)] += time.process_time() - t
-    for (refine, has_board), sec in spent.items():
+        picks[has_board] = [(cameras[c], int(f)) for c, f in sel]
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        out: dict = {}
+        keys = picks[False] + picks[True]
+        t = time.process_time()
+        images = {k: read_gray_image(root / k[0] / f"{k[1]:06d}.png") for k in keys}
+        out["decode_ms"] = (time.process_time() - t) / max(len(keys), 1) * 1e3
+        if session is not None:
+            frames = [SessionFrame(session, c, f) for c, f in keys]
+            read_session_frame(frames[0])  # opens the session (once per worker)
+            t = time.process_time()
+            for fr in frames:
+                read_session_frame(fr)
+            out["session_read_ms"] = (time.process_time() - t) / max(len(keys), 1) * 1e3
+        spent = {(name, has): 0.0 for name in DETECTORS for has in (False, True)}
+        for has_board in (False, True):
+            for k in picks[has_board]:  # every detector on each image in turn: the same load
+                for name, cfg in DETECTORS.items():
+                    t = time.process_time()
+                    detect_board(images[k], board, config=cfg)
+                    spent[(name, has_board)] += time.process_time() - t
+    finally:
+        cv2.setNumThreads(threads)
+    for (name, has_board), sec in spent.items():
         n = max(len(picks[has_board]), 1)
-        out[f"{refine}_{'board' if has_board else 'empty'}_ms"] = sec / n * 1e3
+        out[f"{name}_{'board' if has_board else 'empty'}_ms"] = sec / n * 1e3
     return out
 
 
@@ -288,15 +351,17 @@ def scale_run(n_frames: int, board: Board, corner_acc: dict, costs: dict,
                                               a["tail_rms_px"])
         synth[corners] = dets
         n_views = len(dets)
-        cpu = (n_images * costs["decode_ms"] + (n_images - n_views) * costs[f"{corners}_empty_ms"]
-               + n_views * costs[f"{corners}_board_ms"]) / 1e3
+        detect_cpu = ((n_images - n_views) * costs[f"{corners}_empty_ms"]
+                      + n_views * costs[f"{corners}_board_ms"]) / 1e3
+        cpu = detect_cpu + n_images * costs["decode_ms"] / 1e3
         cores = os.cpu_count() or 1
         res[f"{corners}_detection"] = {
             "images": n_images, "views": n_views, "corners": int(sum(len(d.ids) for d in dets)),
             "projected_cpu_s": cpu, "projected_wall_s_all_cores": cpu / cores,
-            # a studio recorder stores raw or zstd frames, not PNG: the same without decoding
-            "projected_wall_s_all_cores_without_decode":
-                (cpu - n_images * costs["decode_ms"] / 1e3) / cores}
+            "projected_wall_s_all_cores_without_decode": detect_cpu / cores}
+        if "session_read_ms" in costs:  # a recorded session: zstd Bayer frames, no PNG
+            res[f"{corners}_detection"]["projected_wall_s_all_cores_session"] = (
+                detect_cpu + n_images * costs["session_read_ms"] / 1e3) / cores
     for key, label, corners, _solver in METHODS[:3]:
         out = _solve_in_child(key, synth[corners], board, rig.names, sizes, time_limit_s)
         if "error" in out:
@@ -305,10 +370,14 @@ def scale_run(n_frames: int, board: Board, corner_acc: dict, costs: dict,
             continue
         est, outliers = out["rig"], out["outliers"]
         acc = compare_to_truth(est, rig).as_dict()
-        det = res[f"{corners}_detection"]["projected_wall_s_all_cores"]
+        d = res[f"{corners}_detection"]
+        det = d["projected_wall_s_all_cores"]
         res[key] = {"label": label, "corners": corners, "solve_s": out["wall_s"],
                     "solve_cpu_s": out["cpu_s"], "outlier_fraction": outliers,
                     "projected_detection_s": det, "projected_total_s": det + out["cpu_s"], **acc}
+        if "projected_wall_s_all_cores_session" in d:
+            res[key]["projected_total_s_session"] = (d["projected_wall_s_all_cores_session"]
+                                                     + out["cpu_s"])
         print(f"  scale {label}: solve {out['cpu_s']:.1f} CPU s, tri "
               f"{acc['triangulation_rms_mm']:.4f} mm")
     return res
@@ -411,6 +480,9 @@ def print_table(res: dict) -> None:
         print(f"with the peers' OpenCV corners from our two-pass marker search: "
               f"{t['time_ratio_same_marker_search']:.2f}x the fastest peer's CPU time")
     c = res["per_image_cpu_ms"]
+    if "session_read_ms" in c:
+        print(f"per session frame (zstd BayerRG8 read + white balance), CPU ms: "
+              f"{c['session_read_ms']:.1f}")
     print(f"per image, CPU ms: PNG decode {c['decode_ms']:.1f}; OpenCV detection (default) empty "
           f"{c['opencv_empty_ms']:.1f} / board {c['opencv_board_ms']:.1f}; same, two-pass marker "
           f"search {c['opencv_2pass_empty_ms']:.1f} / {c['opencv_2pass_board_ms']:.1f}; ours "
@@ -422,15 +494,89 @@ def print_table(res: dict) -> None:
         print(f"  {corners} detection: {d['views']} views / {d['images']} images, {d['corners']} "
               f"corners, projected {d['projected_wall_s_all_cores']:.0f} s on "
               f"{res['machine']['cpus']} cores ({d['projected_cpu_s']:.0f} CPU s; "
-              f"{d['projected_wall_s_all_cores_without_decode']:.0f} s without PNG decoding)")
+              f"{d['projected_wall_s_all_cores_without_decode']:.0f} s without PNG decoding"
+              + (f", {d['projected_wall_s_all_cores_session']:.0f} s from a Bayer session"
+                 if "projected_wall_s_all_cores_session" in d else "") + ")")
     for key in ("ours", "mrcal", "cv2_multiview"):
         row = sc.get(key, {})
         if "error" in row or not row:
             print(f"  {row.get('label', key)}: FAILED {row.get('error', '')}")
             continue
         print(f"  {row['label']:24s} solve {row['solve_cpu_s']:7.1f} CPU s, projected detection + solve "
-              f"{row['projected_total_s']:6.0f} s; tri {row['triangulation_rms_mm']:.4f} mm, "
+              f"{row['projected_total_s']:6.0f} s (images)"
+              + (f", {row['projected_total_s_session']:.0f} s (session)"
+                 if "projected_total_s_session" in row else "")
+              + f"; tri {row['triangulation_rms_mm']:.4f} mm, "
               f"worst centre {row['center_error_max_mm']:.3f} mm")
+
+
+def _f(v, fmt: str) -> str:
+    return "-" if v is None else format(v, fmt)
+
+
+def markdown_tables(res: dict) -> str:
+    """The tables of docs/calibration.md sections 5 and 6 from a result."""
+    lines = ["Corner accuracy on those images, against the true corners (px per axis):", "",
+             "| corners | views | found | RMS x / y | robust sigma | 99th percentile | max |",
+             "|---|---|---|---|---|---|---|"]
+    names = {"symmetry": "ours (point symmetry)", "opencv": "OpenCV `CharucoDetector`",
+             "opencv_2pass": "OpenCV corners, our marker search",
+             "symmetry@session": "ours, from the Bayer session"}
+    for key, a in res["corners"].items():
+        lines.append(f"| {names.get(key, key)} | {res['detection'][key]['views']} | "
+                     f"{a['found_fraction']:.1%} | {a['rms_x_px']:.3f} / {a['rms_y_px']:.3f} | "
+                     f"{a['robust_sigma_px']:.3f} | {a['p99_px']:.2f} | {a['max_px']:.2f} |")
+    lines += ["", "| method | corners | triangulation RMS mm | worst centre mm | worst rotation deg "
+              "| worst focal % | worst pp px | outliers | detection + solve CPU s | x ours (CPU) |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
+    for row in res["methods"].values():
+        if "error" in row:
+            lines.append(f"| {row['label']} | {row['corners']} | failed: {row['error']} |")
+            continue
+        lines.append(
+            f"| {row['label']} | {row['corners']} | {row['triangulation_rms_mm']:.3f} | "
+            f"{row['center_error_max_mm']:.2f} | {row['rotation_error_max_deg']:.3f} | "
+            f"{row['focal_error_max_pct']:.3f} | {row['principal_point_error_max_px']:.2f} | "
+            f"{row['outlier_fraction']:.1%} | {row['total_cpu_s']:.1f} | "
+            f"{row.get('time_ratio_to_ours', float('nan')):.2f} |")
+    t, c = res["targets"], res["per_image_cpu_ms"]
+    lines += ["", f"Target: triangulation {t['triangulation_ratio']:.2f} x and worst centre "
+              f"{t['center_ratio']:.2f} x the better peer's; detection + solve "
+              f"{t['time_ratio_to_fastest_peer']:.2f} x the fastest peer's CPU time "
+              f"({t.get('time_ratio_same_marker_search', float('nan')):.2f} x when the peers' "
+              f"corners come from our marker search).", "",
+              "| step (per 1024 px image, CPU ms, one OpenCV thread) | time |", "|---|---|",
+              f"| PNG decode | {c['decode_ms']:.1f} |"]
+    if "session_read_ms" in c:
+        lines.append(f"| session frame: read, zstd BayerRG8 decode, white balance | "
+                     f"{c['session_read_ms']:.1f} |")
+    lines += [f"| OpenCV ChArUco, default marker search: no board / board | "
+              f"{c['opencv_empty_ms']:.1f} / {c['opencv_board_ms']:.1f} |",
+              f"| same, our marker search (cascade of windows 3 and 13 px) | "
+              f"{c['opencv_2pass_empty_ms']:.1f} / {c['opencv_2pass_board_ms']:.1f} |",
+              f"| ours (our marker search + symmetry refinement) | "
+              f"{c['symmetry_empty_ms']:.1f} / {c['symmetry_board_ms']:.1f} |"]
+    sc = res["scale"]
+    lines += ["", f"Scale run, {sc['cameras']} cameras x {sc['frames']} frames (detection projected "
+              f"from the per-image costs above on {res['machine']['cpus']} cores, solve measured on "
+              "synthesised detections with the measured corner noise):", "",
+              "| method | views | corners | detection s: images / session | solve CPU s | "
+              "total s: images / session | triangulation RMS mm | worst centre mm |",
+              "|---|---|---|---|---|---|---|---|"]
+    for key in ("ours", "mrcal", "cv2_multiview"):
+        row = sc.get(key, {})
+        d = sc[f"{row.get('corners', 'opencv')}_detection"]
+        det = (f"{d['projected_wall_s_all_cores']:.0f} / "
+               f"{_f(d.get('projected_wall_s_all_cores_session'), '.0f')}")
+        if "error" in row or not row:
+            lines.append(f"| {row.get('label', key)} | {d['views']} | {d['corners']} | {det} | "
+                         f"{row.get('error', 'failed')} | - | - | - |")
+            continue
+        lines.append(f"| {row['label']} | {d['views']} | {d['corners']} | {det} | "
+                     f"{row['solve_cpu_s']:.0f} | {row['projected_total_s']:.0f} / "
+                     f"{_f(row.get('projected_total_s_session'), '.0f')} | "
+                     f"{row['triangulation_rms_mm']:.4f} | {row['center_error_max_mm']:.3f} |")
+    return "\n".join(lines) + "\n"
 
 
 def main(out_dir: Path | str = Path("bench/results"), quick: bool = False) -> dict:
@@ -445,18 +591,22 @@ def main(out_dir: Path | str = Path("bench/results"), quick: bool = False) -> di
         truth_npz = {k: z[k] for k in ("corners_px", "visible", "camera_names")}
     workers = os.cpu_count() or 1
     dets, det_time, corner_acc = {}, {}, {}
-    for name in DETECTORS:
-        d, sizes, cameras, t = detect(root, board, name, workers)
+    session = session_dir(root)
+    for name in [*DETECTORS, "symmetry@session"]:
+        d, sizes, cameras, t = detect(session if name.endswith("@session") else root, board,
+                                      name, workers)
         dets[name], det_time[name] = d, t
         corner_acc[name] = corner_accuracy(d, truth_npz, cameras)
         print(f"detected ({name}): {t['views']} views in {t['cpu_s']:.1f} CPU s")
     methods = run_methods(dets, board, cameras, sizes, truth, det_time)
-    costs = per_image_costs(root, board, cameras, truth_npz, 12 if quick else 40)
+    costs = per_image_costs(root, board, cameras, truth_npz, 12 if quick else 40, session)
     scale = scale_run(spec["scale_frames"], board, corner_acc, costs)
     res = {
         "setup": {"cameras": spec["n_cameras"], "frames": spec["n_frames"],
                   "image_size": list(spec["image_size"]), "board": board.describe(),
-                  "seed": SEED, "quick": quick, "capture": str(root)},
+                  "seed": SEED, "quick": quick, "capture": str(root),
+                  "session": f"{session} (BayerRG8, zstd; raw red/blue gains "
+                             f"{BAYER_RAW_GAINS[(0, 0)]}/{BAYER_RAW_GAINS[(1, 1)]})"},
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
                     "opencv": cv2.__version__, "load_average_start": load0,
                     "load_average_end": list(os.getloadavg())},
@@ -475,5 +625,10 @@ if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("bench/results"), help="output folder")
     ap.add_argument("--quick", action="store_true", help="small capture and scale run")
+    ap.add_argument("--markdown", type=Path, default=None, metavar="RESULT_JSON",
+                    help="print the docs tables of a result file and exit")
     args = ap.parse_args()
-    main(args.out, args.quick)
+    if args.markdown is not None:
+        print(markdown_tables(json.loads(args.markdown.read_text())), end="")
+    else:
+        main(args.out, args.quick)

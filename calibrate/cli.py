@@ -12,7 +12,7 @@ from rig.errors import ConfigError
 
 
 def calibrate(
-    capture: Annotated[Path, typer.Argument(help="Capture folder CAPTURE/<camera>/<frame>.png|jpg.")],
+    capture: Annotated[Path, typer.Argument(help="Capture folder CAPTURE/<camera>/<frame>.png|jpg, or a recorded session.")],
     board: Annotated[Path, typer.Option("--board", help="board.yaml describing the board.")],
     output: Annotated[Path, typer.Option("-o", "--output", help="calibration.yaml to write.")],
     report: Annotated[Path | None, typer.Option("--report", help="Write an HTML report here.")] = None,
@@ -21,12 +21,14 @@ def calibrate(
     floor_frame: Annotated[str | None, typer.Option("--floor-frame", help="Frame name in which the board lies on the floor: world = that board, z up.")] = None,
     refine: Annotated[str, typer.Option("--refine", help="Corner refinement: symmetry (default), opencv, subpix.")] = "symmetry",
     cameras: Annotated[Path | None, typer.Option("--cameras", help="A calibration or studio file whose camera order to use.")] = None,
+    bayer: Annotated[str, typer.Option("--bayer", help="Session Bayer frames: white-balance (default: each site scaled to neutral, no interpolation) or demosaic.")] = "white-balance",
     workers: Annotated[int, typer.Option("--workers", help="Detection processes (0 = all cores).")] = 0,
     truth: Annotated[Path | None, typer.Option("--truth", help="True calibration (simulated captures): print the accuracy against it.")] = None,
     force: Annotated[bool, typer.Option("--force", help="Overwrite existing outputs.")] = False,
 ) -> None:
-    """Calibrate 11-14 (or any number of) cameras from synchronized board images: intrinsics and
-    extrinsics, a quality verdict, and exports for OpenCV, COLMAP, mrcal and Skeletool."""
+    """Calibrate 11-14 (or any number of) cameras from synchronized board images or a recorded
+    session: intrinsics and extrinsics, a quality verdict, and exports for OpenCV, COLMAP,
+    mrcal and Skeletool."""
     from calibrate.detect import DetectionConfig
     from calibrate.pipeline import LENS_MODELS, CalibrationConfig, calibrate_capture
     from calibrate.quality import assess
@@ -38,6 +40,8 @@ def calibrate(
         raise ConfigError(f"--model must be one of {', '.join(LENS_MODELS)}, got {model!r}")
     if refine not in ("symmetry", "opencv", "subpix"):
         raise ConfigError(f"--refine must be symmetry, opencv or subpix, got {refine!r}")
+    if bayer not in ("white-balance", "demosaic"):
+        raise ConfigError(f"--bayer must be white-balance or demosaic, got {bayer!r}")
     exports = list(export or [])
     for fmt in exports:
         if fmt not in FORMATS or fmt == "studio":
@@ -49,7 +53,7 @@ def calibrate(
     b = read_board(board)
     order = read_rig(cameras).names if cameras else None
     cfg = CalibrationConfig(model=model, floor_frame=floor_frame,
-                            detection=DetectionConfig(refine=refine))
+                            detection=DetectionConfig(refine=refine, bayer=bayer))
     t0 = time.perf_counter()
     result = calibrate_capture(capture, b, cfg, camera_order=order, workers=workers or None)
     t_solve = time.perf_counter() - t0

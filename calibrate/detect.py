@@ -12,6 +12,9 @@
   colour of the first square, then the symmetry refinement.
 - White-on-black prints (``inverted: true`` in board.yaml) are inverted before detection.
 
+Sources are image files or the frames of a recorded session (:mod:`calibrate.capture_io`),
+read inside the worker processes.
+
 Partial boards are used. Gross errors are rejected by a RANSAC homography check over the board
 plane (loose: lens distortion bends a global homography by a pixel or two); the bundle
 adjustment's outlier rejection does the rest.
@@ -19,8 +22,10 @@ adjustment's outlier rejection does the rest.
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 from concurrent.futures import ProcessPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
@@ -70,6 +75,24 @@ class DetectionConfig:
     the image; on the simulated ring, the lead's 40-frame capture, two more renders, boards at
     1.3-2.5 m (markers up to ~90 px) and the OpenCV tutorial photos, (3, 13) found every view
     the default found at 65-70 % of its cost."""
+    aruco_cascade: bool = True
+    """Search with the first threshold window alone and run the others only when that pass
+    leaves the board incomplete: a marker that a homography of the markers found puts inside
+    the image at a readable size (8 px) is missing, or no marker but at least
+    ``min_marker_candidates`` marker-shaped outlines were found. On the simulated ring the
+    3 px window alone found 1,101 of the 1,106 markers of the two-window search; the cascade
+    found the same 196 views (4 corners more, the same corner errors) at 80 % of the cost,
+    and the tutorial photos and boards at 1.3-3.5 m (markers 30-85 px) gave the same markers.
+    Only used with ``aruco_threshold_windows_px``."""
+    min_marker_candidates: int = 2
+    """With the cascade: an image whose first pass finds no marker and fewer marker-shaped
+    outlines than this holds no board, and gets no second pass. On the simulated ring that
+    ended 261 of the 284 images without the board after one pass; every image the two-window
+    search found markers in had markers in the first pass already."""
+    bayer: str = "white-balance"
+    """How a recorded session's Bayer frames become grey: ``white-balance`` (each site scaled
+    to neutral, full resolution, no interpolation) or ``demosaic`` (OpenCV's bilinear
+    demosaicing to grey); :func:`calibrate.capture_io.to_gray` has the measurement."""
     max_sigma_px: float = 0.2
     """Refined corners less certain than this are dropped: on the simulated ring the only one
     above 0.1 px (of 8,678) was a corner OpenCV had placed 3.5 px off, which the refinement
@@ -173,18 +196,93 @@ def _homography_inliers(board: Board, ids: np.ndarray, uv: np.ndarray, square_px
     return keep
 
 
-def _detect_charuco(gray: np.ndarray, board: Board,
-                    windows: tuple[int, ...] | None = None) -> tuple[np.ndarray, np.ndarray]:
+_MARKER_DETECTORS: dict = {}
+
+
+def _marker_detector(board: Board, windows: tuple[int, ...]):
+    """A ``cv2.aruco.ArucoDetector`` for the board's dictionary and adaptive-threshold windows
+    (an arithmetic sequence), one per process."""
+    key = (board.dictionary_name, tuple(windows))
+    det = _MARKER_DETECTORS.get(key)
+    if det is None:
+        params = cv2.aruco.DetectorParameters()
+        params.adaptiveThreshWinSizeMin = int(windows[0])
+        params.adaptiveThreshWinSizeMax = int(windows[-1])
+        params.adaptiveThreshWinSizeStep = int(windows[1] - windows[0]) if len(windows) > 1 else 10
+        det = _MARKER_DETECTORS[key] = cv2.aruco.ArucoDetector(board.cv2_dictionary(), params)
+    return det
+
+
+def _missing_markers(board: Board, corners, ids: np.ndarray, image_size: tuple[int, int],
+                     min_side_px: float = 8.0, margin_px: float = 3.0) -> int:
+    """Markers of the faces seen that a homography of the found markers puts inside the image,
+    at least ``min_side_px`` on a side, and that were not found."""
+    w, h = image_size
+    missing = 0
+    for face in range(board.n_faces):
+        face_ids = board.marker_ids(face)
+        sel = np.flatnonzero(np.isin(ids, face_ids))
+        if len(sel) == 0:
+            continue
+        obj = np.asarray(board.cv2_board(face).getObjPoints(), np.float64)[:, :, :2]  # (M, 4, 2)
+        row = {int(i): k for k, i in enumerate(face_ids)}
+        src = np.concatenate([obj[row[int(ids[k])]] for k in sel])
+        dst = np.concatenate([np.asarray(corners[k], np.float64).reshape(4, 2) for k in sel])
+        H, _mask = cv2.findHomography(src, dst, 0)
+        if H is None:
+            continue
+        proj = cv2.perspectiveTransform(obj.reshape(1, -1, 2), H).reshape(-1, 4, 2)
+        side = np.linalg.norm(proj - np.roll(proj, 1, axis=1), axis=2).min(axis=1)
+        inside = np.all((proj >= margin_px) & (proj <= np.array([w, h]) - 1 - margin_px),
+                        axis=(1, 2))
+        missing += int(np.sum(inside & (side >= min_side_px) & ~np.isin(face_ids, ids)))
+    return missing
+
+
+def _find_markers(gray: np.ndarray, board: Board, windows: tuple[int, ...], cascade: bool,
+                  min_candidates: int) -> tuple[tuple, np.ndarray]:
+    """ArUco markers ((M,) corner arrays (1, 4, 2), (M,) ids) with the threshold windows,
+    as a cascade (``DetectionConfig.aruco_cascade``) or in one search."""
+    if not cascade or len(windows) == 1:
+        corners, ids, _rej = _marker_detector(board, windows).detectMarkers(gray)
+        return tuple(corners), np.zeros(0, np.int64) if ids is None else ids.reshape(-1)
+    corners, ids, rejected = _marker_detector(board, windows[:1]).detectMarkers(gray)
+    ids = np.zeros(0, np.int64) if ids is None else ids.reshape(-1)
+    corners = tuple(corners)
+    if len(ids) == 0 and len(rejected) < min_candidates:
+        return corners, ids
+    if len(ids) and not _missing_markers(board, corners, ids, (gray.shape[1], gray.shape[0])):
+        return corners, ids
+    more, more_ids, _rej = _marker_detector(board, windows[1:]).detectMarkers(gray)
+    if more_ids is None:
+        return corners, ids
+    have = set(ids.tolist())
+    new = [k for k, i in enumerate(more_ids.reshape(-1).tolist()) if i not in have]
+    return corners + tuple(more[k] for k in new), np.concatenate([ids, more_ids.reshape(-1)[new]])
+
+
+def _detect_charuco(gray: np.ndarray, board: Board, windows: tuple[int, ...] | None = None,
+                    cascade: bool = True, min_candidates: int = 2
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """(P,) corner ids and (P, 2) OpenCV ChArUco corners. ``windows=None``: OpenCV's own marker
+    search per face (its defaults, as OpenCV's users get them); else one marker search for all
+    faces (:func:`_find_markers`) and OpenCV's corner interpolation per face."""
     ids_all, uv_all = [], []
+    if windows is not None:
+        markers, marker_ids = _find_markers(gray, board, tuple(windows), cascade, min_candidates)
+        if len(marker_ids) == 0:
+            return np.zeros(0, dtype=np.int64), np.zeros((0, 2))
     for face in range(board.n_faces):
         det = cv2.aruco.CharucoDetector(board.cv2_board(face))
-        if windows is not None:
-            params = cv2.aruco.DetectorParameters()
-            params.adaptiveThreshWinSizeMin = int(windows[0])
-            params.adaptiveThreshWinSizeMax = int(windows[-1])
-            params.adaptiveThreshWinSizeStep = int(windows[1] - windows[0]) if len(windows) > 1 else 10
-            det.setDetectorParameters(params)
-        corners, ids, _mc, _mi = det.detectBoard(gray)
+        if windows is None:
+            corners, ids, _mc, _mi = det.detectBoard(gray)
+        else:
+            sel = np.flatnonzero(np.isin(marker_ids, board.marker_ids(face)))
+            if len(sel) == 0:
+                continue
+            corners, ids, _mc, _mi = det.detectBoard(
+                gray, markerCorners=tuple(markers[k] for k in sel),
+                markerIds=marker_ids[sel].astype(np.int32).reshape(-1, 1))
         if ids is None or len(ids) == 0:
             continue
         ids_all.append(ids.reshape(-1).astype(np.int64) + face * board.corners_per_face)
@@ -265,7 +363,9 @@ def detect_board(image: np.ndarray, board: Board, camera: str = "", frame: str =
     """Detect ``board`` in one image; ``None`` when fewer than ``min_corners`` corners survive."""
     cfg = config or DetectionConfig()
     gray = _gray(image)
-    finder = {"charuco": partial(_detect_charuco, windows=cfg.aruco_threshold_windows_px),
+    finder = {"charuco": partial(_detect_charuco, windows=cfg.aruco_threshold_windows_px,
+                                 cascade=cfg.aruco_cascade,
+                                 min_candidates=cfg.min_marker_candidates),
               "aprilgrid": _detect_aprilgrid, "chessboard": _detect_chessboard}[board.kind]
     if board.inverted:
         gray = 255 - gray  # a white-on-black print seen as the detectors expect it
@@ -305,28 +405,102 @@ def detect_board(image: np.ndarray, board: Board, camera: str = "", frame: str =
 
 # ----------------------------------------------------------------------------------------------
 # parallel detection over a capture
-def _detect_file(args: tuple) -> tuple[str, str, Detection | None, str | None, tuple[int, int] | None]:
-    path, camera, frame, board, cfg = args
-    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+def _read_item(source, bayer: str) -> tuple[np.ndarray | None, str | None]:
+    """(grey image, None) or (None, warning) for an image path or a session frame."""
+    from calibrate.capture_io import SessionFrame, read_session_frame
+    from rig.errors import StudioError
+
+    if isinstance(source, SessionFrame):
+        try:
+            return read_session_frame(source, bayer), None
+        except (StudioError, OSError, ValueError) as err:
+            return None, f"{source}: unreadable frame ({err})"
+    img = read_gray_image(source)
     if img is None:
-        return camera, frame, None, f"{path}: unreadable or corrupt image", None
+        return None, f"{source}: unreadable or corrupt image"
+    return img, None
+
+
+def read_gray_image(path) -> np.ndarray | None:
+    """(H, W) uint8 grey image of an image file, ``None`` when it does not decode.
+
+    PNG goes through imagecodecs (libpng with zlib-ng): 11.4 against OpenCV's 14.3 CPU ms for
+    a 1024 px benchmark image, the biggest single cost of calibrating from image folders;
+    other formats, and PNG where imagecodecs is missing, through ``cv2.imread``. 8-bit grey
+    PNGs decode to the same bytes either way (tested)."""
+    if str(path).lower().endswith(".png"):
+        try:
+            import imagecodecs
+        except ImportError:
+            imagecodecs = None
+        if imagecodecs is not None:
+            try:
+                img = imagecodecs.png_decode(Path(path).read_bytes())
+            except (imagecodecs.PngError, OSError, ValueError):
+                return None
+            if img.dtype == np.uint16:
+                img = (img >> 8).astype(np.uint8)  # as cv2.IMREAD_GRAYSCALE does
+            if img.ndim == 3:
+                code = {2: None, 3: cv2.COLOR_RGB2GRAY, 4: cv2.COLOR_RGBA2GRAY}[img.shape[2]]
+                img = np.ascontiguousarray(img[..., 0]) if code is None else cv2.cvtColor(img, code)
+            return img
+    return cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+
+
+def _detect_item(args: tuple) -> tuple[str, str, Detection | None, str | None, tuple[int, int] | None]:
+    source, camera, frame, board, cfg = args
+    img, warning = _read_item(source, cfg.bayer)
+    if img is None:
+        return camera, frame, None, warning, None
     try:
         det = detect_board(img, board, camera, frame, cfg)
     except cv2.error as err:
-        return camera, frame, None, f"{path}: detection failed ({err.msg.strip()})", None
+        return camera, frame, None, f"{source}: detection failed ({err.msg.strip()})", None
     return camera, frame, det, None, (img.shape[1], img.shape[0])
 
 
-def detect_capture(items: list[tuple[Path, str, str]], board: Board,
-                   config: DetectionConfig | None = None, workers: int | None = None,
-                   progress: bool = True):
-    """Detect the board in every (path, camera, frame) with a process pool and a progress bar.
+def _init_worker() -> None:
+    cv2.setNumThreads(1)
+
+
+@contextmanager
+def _worker_pool(workers: int):
+    """A process pool whose workers run OpenCV on one thread each: with its default (one
+    thread per core) the workers' threads compete for the same cores; on the simulated ring
+    the marker search of an image with the board took 8.3 CPU ms on one thread against 12.8
+    on two. A forked child must not call ``cv2.setNumThreads`` (it hangs on the parent's
+    thread pool), so the parent sets it before forking and restores it after."""
+    ctx = multiprocessing.get_context()
+    fork = ctx.get_start_method() == "fork"
+    threads = cv2.getNumThreads()
+    if fork:
+        cv2.setNumThreads(1)
+    try:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
+                                 initializer=None if fork else _init_worker) as pool:
+            yield pool
+    finally:
+        if fork:
+            cv2.setNumThreads(threads)
+
+
+def detect_capture(items: list[tuple], board: Board, config: DetectionConfig | None = None,
+                   workers: int | None = None, progress: bool = True):
+    """Detect the board in every (source, camera, frame) with a process pool and a progress
+    bar; a source is an image path or a :class:`calibrate.capture_io.SessionFrame`.
 
     Returns (detections, warnings, image_sizes) where image_sizes maps camera -> (w, h).
+    Unreadable images and frames are skipped with a warning each.
     """
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
 
+    from calibrate.capture_io import BAYER_MODES
+    from rig.errors import ConfigError
+
     cfg = config or DetectionConfig()
+    if cfg.bayer not in BAYER_MODES:
+        raise ConfigError(f"DetectionConfig.bayer must be one of {', '.join(BAYER_MODES)}, "
+                          f"got {cfg.bayer!r}")
     workers = workers or max(1, os.cpu_count() or 1)
     jobs = [(p, c, f, board, cfg) for p, c, f in items]
     detections: list[Detection] = []
@@ -338,11 +512,11 @@ def detect_capture(items: list[tuple[Path, str, str]], board: Board,
         task = bar.add_task("detecting board", total=len(jobs))
         if workers == 1:
             for j in jobs:
-                results.append(_detect_file(j))
+                results.append(_detect_item(j))
                 bar.advance(task)
         else:
-            with ProcessPoolExecutor(max_workers=workers) as pool:
-                for r in pool.map(_detect_file, jobs, chunksize=4):
+            with _worker_pool(workers) as pool:
+                for r in pool.map(_detect_item, jobs, chunksize=4):
                     results.append(r)
                     bar.advance(task)
     for camera, _frame, det, warn, size in results:

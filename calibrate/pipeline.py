@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from calibrate.bundle import BundleAdjuster, BundleConfig, BundleResult, BundleState, Observation
-from calibrate.capture_io import find_capture
+from calibrate.capture_io import open_capture
 from calibrate.detect import Detection, DetectionConfig, detect_capture
 from calibrate.init import init_extrinsics, init_intrinsics
 from rig.boards import Board
@@ -164,17 +164,21 @@ def calibrate_detections(detections: list[Detection], board: Board, cameras: lis
 def calibrate_capture(capture: str | Path, board: Board, config: CalibrationConfig | None = None,
                       camera_order: list[str] | None = None, workers: int | None = None,
                       progress: bool = True) -> CalibrationResult:
-    """Detect the board in every image of a capture folder and calibrate."""
+    """Detect the board in every image of a capture folder or every frame of a recorded
+    session (:func:`calibrate.capture_io.open_capture`) and calibrate."""
     cfg = config or CalibrationConfig()
-    cap = find_capture(capture, camera_order)
+    cap = open_capture(capture, camera_order)
     items = [(p, c, f) for (c, f), p in cap.images.items()]
     detections, warnings, sizes = detect_capture(items, board, cfg.detection, workers, progress)
     if not detections:
+        what = "frames" if cap.kind == "session" else "images"
         raise NoDetectionsError(
-            f"{capture}: the board was not detected in any of {len(items)} images. Expected "
+            f"{capture}: the board was not detected in any of {len(items)} {what}. Expected "
             f"{board.describe()}. Check the board description (type, dictionary, square and "
             f"marker sizes, squares across x down; a white-on-black print needs inverted: "
             f"true).")
+    for c, size in cap.image_sizes.items():
+        sizes.setdefault(c, size)
     missing_size = [c for c in cap.cameras if c not in sizes]
     if missing_size:
         raise StudioError(f"camera(s) {', '.join(missing_size)}: no readable image")

@@ -13,7 +13,7 @@ from calibrate.evaluate import compare_to_truth
 from rig.boards import Board, write_board
 from rig.cli.main import main
 from rig.formats.studio import read_calibration
-from rig.sim.calibration_capture import CalibrationCaptureConfig, simulate_calibration_capture
+from tests.calibrate.conftest import render_capture
 
 #: 512 px, 20 board poses seen whole by 2-4 cameras each, 6-7 views a camera, ~20 px squares
 #: (measured: 0.26 mm triangulation RMS, 9 mm worst centre, 0.3 % focal): a loose check that
@@ -24,16 +24,12 @@ CLI_TRI_MM, CLI_CENTRE_MM = 1.0, 30.0
 FLOOR_CENTRE_MM = 15.0
 
 
-def _render(root, size: int):
-    cfg = CalibrationCaptureConfig(n_cameras=6, n_frames=20, image_size=(size, size),
-                                   min_cameras_per_pose=2, max_cameras_per_pose=4)
-    simulate_calibration_capture(root, cfg, np.random.default_rng(3), workers=1, progress=False)
-    return root
+_render = render_capture
 
 
 @pytest.fixture(scope="module")
-def capture(tmp_path_factory):
-    return _render(tmp_path_factory.mktemp("cal") / "capture", 512)
+def capture(capture512):
+    return capture512
 
 
 def run(capsys, *args) -> tuple[int, str, str]:

@@ -8,7 +8,13 @@ import cv2
 import numpy as np
 import pytest
 
-from calibrate.detect import DetectionConfig, detect_board, detect_capture, local_affine
+from calibrate.detect import (
+    DetectionConfig,
+    detect_board,
+    detect_capture,
+    local_affine,
+    read_gray_image,
+)
 from calibrate.refine import refine_corners_symmetry
 from rig.boards import Board
 from rig.camera import Camera
@@ -187,3 +193,22 @@ def test_no_board_in_view_gives_none(cam):
     empty = np.full((cam.height, cam.width), 100, dtype=np.uint8)
     assert detect_board(empty, BOARDS["charuco"]) is None
     assert detect_board(empty, BOARDS["chessboard"]) is None
+
+
+def test_png_decoding_gives_opencvs_grey(tmp_path):
+    # PNGs decode through imagecodecs (faster than cv2.imread): the same bytes for 8-bit grey
+    # and 16-bit grey, OpenCV's conversion to grey (+-1 rounding) for colour and alpha
+    rng = np.random.default_rng(0)
+    images = {"grey": rng.integers(0, 256, (20, 30), np.uint8),
+              "grey16": rng.integers(0, 65536, (20, 30), np.uint16),
+              "bgr": rng.integers(0, 256, (20, 30, 3), np.uint8),
+              "bgra": rng.integers(0, 256, (20, 30, 4), np.uint8)}
+    for name, img in images.items():
+        path = tmp_path / f"{name}.png"
+        cv2.imwrite(str(path), img)
+        ours = read_gray_image(path)
+        ref = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+        assert ours.dtype == np.uint8 and ours.shape == ref.shape
+        assert np.abs(ours.astype(int) - ref).max() <= (0 if name.startswith("grey") else 1)
+    (tmp_path / "bad.png").write_bytes(b"\x89PNG\r\n\x1a\n truncated")
+    assert read_gray_image(tmp_path / "bad.png") is None
