@@ -76,11 +76,14 @@ def dataset(
     src = open_frames(session)
     try:
         cal = calibration or src.calibration_path
+        if cal is None:
+            raise ConfigError(f"{session} has no calibration; pass --calibration "
+                              f"calibration.yaml (from `studio calibrate`)")
+        from capture.keypoints.sources import check_image_sizes
+
+        check_image_sizes(src, read_calibration(cal), cal)
     finally:
         src.close()
-    if cal is None:
-        raise ConfigError(f"{session} has no calibration; pass --calibration calibration.yaml "
-                          f"(from `studio calibrate`)")
     if masks is None or keypoints is None:
         raise ConfigError(_missing_inputs_message(session, masks, keypoints, str(cal)))
     if subject is None:

@@ -119,6 +119,15 @@ def keypoints(
     frames_src = None if detector == "truth" else open_frames(source)
     cal_path = calibration or (frames_src.calibration_path if frames_src is not None else None)
     rig = read_calibration(cal_path) if cal_path is not None else None
+    if rig is not None:
+        from capture.keypoints.sources import check_image_sizes
+
+        src = frames_src or open_frames(source)
+        try:
+            check_image_sizes(src, rig, cal_path)
+        finally:
+            if src is not frames_src:
+                src.close()
     if rig is None and not no_multiview:
         console.print("note: no calibration (pass --calibration): multi-view filters skipped")
 

@@ -14,7 +14,7 @@ from typing import Protocol
 import cv2
 import numpy as np
 
-from rig.errors import FileFormatError
+from rig.errors import ConfigError, FileFormatError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff")
 
@@ -164,3 +164,23 @@ def open_frames(path: str | Path, cameras: list[str] | None = None
     if is_session(path):
         return SessionSource(path, cameras)
     return ImageFolderSource(path, cameras)
+
+
+def check_image_sizes(source: ImageFolderSource | SessionSource, rig, calibration: str | Path
+                      ) -> None:
+    """Raise ConfigError when a camera's frames differ in size from its calibration (the
+    multi-view filters and the crops would silently use the wrong cameras). Reads the first
+    frame of each camera the calibration also has."""
+    frames = source.frames()
+    if len(frames) == 0:
+        return
+    for name in source.cameras:
+        if name not in rig.names:
+            continue
+        h, w = source.read_rgb(name, int(frames[0])).shape[:2]
+        want = tuple(int(v) for v in rig[name].image_size)
+        if (w, h) != want:
+            raise ConfigError(f"camera {name!r}: frames are {w}x{h} px, the calibration "
+                              f"{calibration} says {want[0]}x{want[1]}; calibrate at the "
+                              f"recording's resolution (or scale the calibration: "
+                              f"rig.camera.Camera.scaled)")

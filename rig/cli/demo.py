@@ -37,7 +37,7 @@ def _run(argv: list[str], log: list[tuple[str, float, int]]) -> int:
 def demo(
     out: Annotated[Path, typer.Option("--out", help="Output folder of the demo.")] = Path("out/demo"),
     cameras: Annotated[int, typer.Option("--cameras", help="Cameras of the simulated studio.")] = 14,
-    quick: Annotated[bool, typer.Option("--quick", help="Smaller images and fewer frames.")] = False,
+    quick: Annotated[bool, typer.Option("--quick", help="Fewer frames.")] = False,
     seed: Annotated[int, typer.Option("--seed", help="Seed of the simulated studio.")] = 0,
 ) -> None:
     """Simulate a studio, calibrate it, render a session of the clothed subject, and run every
@@ -48,7 +48,7 @@ def demo(
     frames_cal = "30" if quick else "40"
     frames_ses = "10" if quick else "50"
     frames_track = "5" if quick else "20"
-    size = "512" if quick else "1024"
+    size = "1024"  # the calibration capture's resolution: every later stage uses that calibration
     steps: list[list[str]] = [
         ["sim", "rig", str(out / "studio.yaml"), "--cameras", str(cameras), "--seed", str(seed),
          "--force"],

@@ -99,3 +99,22 @@ def test_cli_errors(sim_session, tmp_path, capsys, args, message) -> None:
 def test_cli_missing_source(tmp_path, capsys) -> None:
     rc = main(["keypoints", str(tmp_path / "nowhere"), "-o", str(tmp_path / "kp.npz")])
     assert rc == 2 and "not found" in capsys.readouterr().err
+
+
+def test_cli_refuses_a_calibration_of_another_resolution(sim_session, tmp_path, capsys) -> None:
+    """Frames at 256 px with a calibration made at 512 px: a clear error, no output (the
+    multi-view filters would otherwise reject every detection without saying why)."""
+    from rig.formats.studio import read_calibration, write_calibration
+    from rig.rig import Rig
+
+    rig = read_calibration(sim_session / "ground_truth" / "calibration.yaml")
+    doubled = Rig([c.scaled(2.0) for c in rig.cameras], trigger=rig.trigger,
+                  world=rig.world)
+    cal = tmp_path / "cal512.yaml"
+    write_calibration(doubled, cal)
+    out = tmp_path / "kp.npz"
+    rc = main(["keypoints", str(sim_session), "-o", str(out), "--detector", "truth",
+               "--calibration", str(cal)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "cam00" in err and "256x256" in err and "512x512" in err
+    assert not out.exists()
