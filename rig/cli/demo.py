@@ -96,8 +96,10 @@ def demo(
                       "--frames", "100"])
     import shutil
 
-    # the demo owns its outputs: a rerun replaces the previous recording
-    shutil.rmtree(out / "recording", ignore_errors=True)
+    # the demo owns its outputs: a rerun replaces the previous recording and the masks (keying
+    # resumes by skipping frames whose masks exist, which would keep those of an older session)
+    for derived in ("recording", "masks"):
+        shutil.rmtree(out / derived, ignore_errors=True)
     for argv in steps:
         if _run(argv, log) != 0:
             break
