@@ -2,11 +2,16 @@
 
 Renders a simulated T-pose set (14 cameras at 1024 px; ``quick``: 8 at 512 px), builds the
 subject with ``capture.template.cli.build_template`` and measures, against the simulator's true
-template: the symmetric Chamfer distance (mean, p95, mm) of the visual hull alone, of the
-refined surface and of the final remeshed template, the joint errors (mm) and the time of every
-step. Writes bench/results/template.json and prints a table; asserts nothing.
+template: the symmetric Chamfer distance (mean, p95, mm) of the visual hull alone and of the
+final template, split by body region (each sample belongs to the region of its nearest true
+vertex: the joint that moves it most, and the skirt by its clothing label), the joint errors
+(mm) and the wall and CPU time of every step. Writes bench/results/template.json and prints a
+table; asserts nothing.
 
-    .venv/bin/python -m bench.bench_template [--quick] [--out DIR]
+    .venv/bin/python -m bench.bench_template [--quick] [--tpose DIR] [--out DIR]
+
+``--tpose`` reuses a set written by ``studio sim tpose`` (with its ``ground_truth``) instead of
+rendering one.
 """
 
 from __future__ import annotations
@@ -15,6 +20,7 @@ import argparse
 import json
 import os
 import platform
+import shutil
 import time
 from pathlib import Path
 
@@ -22,14 +28,69 @@ import numpy as np
 
 from rig.fileio import atomic_write_text
 
+REGIONS = {
+    "head": ("head", "neck"),
+    "torso": ("pelvis", "spine_lower", "spine_upper", "r_clavicle", "l_clavicle"),
+    "upper_arms": ("r_shoulder", "l_shoulder"),
+    "forearms": ("r_elbow", "l_elbow"),
+    "hands": ("r_wrist", "l_wrist", "r_hand", "l_hand"),
+    "legs": ("r_hip", "l_hip", "r_knee", "l_knee"),
+    "feet": ("r_ankle", "l_ankle", "r_toe", "l_toe"),
+}
+"""Body regions by the joint with the largest skinning weight (plus ``skirt`` by label)."""
 
-def main(out_dir: str | Path = "bench/results", quick: bool = False) -> dict:
+
+def vertex_regions(truth) -> tuple[list[str], np.ndarray]:
+    """``(region names, (N,) region index of every true vertex)``."""
+    names = list(REGIONS) + ["skirt"]
+    joint_region = {}
+    for k, joints in enumerate(REGIONS.values()):
+        for j in joints:
+            joint_region[truth.skeleton.joint_index(j)] = k
+    owner = np.argmax(truth.skin_weights, axis=1)
+    region = np.array([joint_region[int(j)] for j in owner], dtype=np.int64)
+    if "skirt" in truth.rigidity_table.names:
+        region[truth.vertex_labels == truth.rigidity_table.names.index("skirt")] = len(names) - 1
+    return names, region
+
+
+def chamfer_by_region(vertices, faces, truth, *, n_samples: int = 50000,
+                      rng: np.random.Generator) -> dict:
+    """Symmetric Chamfer mean / p95 (mm) overall and per body region, and each region's share
+    of the overall mean (``contribution_mm``: the regions' contributions add up to the mean)."""
+    from scipy.spatial import cKDTree
+
+    from capture.template.report import sample_surface, surface_distance
+
+    names, region = vertex_regions(truth)
+    a_pts = sample_surface(vertices, faces, n_samples, rng)
+    b_pts = sample_surface(truth.vertices, truth.faces, n_samples, rng)
+    a = surface_distance(a_pts, truth.vertices, truth.faces)
+    b = surface_distance(b_pts, vertices, faces)
+    tree = cKDTree(truth.vertices)
+    reg = region[tree.query(np.concatenate([a_pts, b_pts]))[1]]
+    both = 1000.0 * np.concatenate([a, b])
+    out = {"mean_mm": float(both.mean()), "p95_mm": float(np.percentile(both, 95)),
+           "max_mm": float(both.max()), "accuracy_mm": float(1000.0 * a.mean()),
+           "completeness_mm": float(1000.0 * b.mean()), "regions": {}}
+    for k, name in enumerate(names):
+        sel = reg == k
+        if sel.any():
+            out["regions"][name] = {
+                "area_fraction": round(float(sel.mean()), 4),
+                "mean_mm": round(float(both[sel].mean()), 3),
+                "p95_mm": round(float(np.percentile(both[sel], 95)), 3),
+                "contribution_mm": round(float(both[sel].sum() / len(both)), 3)}
+    return out
+
+
+def main(out_dir: str | Path = "bench/results", quick: bool = False,
+         tpose: str | Path | None = None) -> dict:
     import tempfile
 
     from capture.template.cli import TemplateConfig, build_template
     from capture.template.hull import visual_hull
     from capture.template.reconstruct import load_photo_set
-    from capture.template.report import chamfer
     from rig.formats.studio import read_calibration
     from rig.formats.subject import read_subject
     from rig.sim.session import SimSessionConfig, simulate_session
@@ -37,57 +98,72 @@ def main(out_dir: str | Path = "bench/results", quick: bool = False) -> dict:
     n_cam, px = (8, 512) if quick else (14, 1024)
     work = Path(tempfile.mkdtemp(prefix="bench-template-"))
     t0 = time.perf_counter()
-    simulate_session(work / "tpose", SimSessionConfig(n_cameras=n_cam, n_frames=1,
-                                                      image_size=(px, px), tpose_set=True),
-                     seed=0, progress=False)
+    if tpose is None:
+        tpose = work / "tpose"
+        simulate_session(tpose, SimSessionConfig(n_cameras=n_cam, n_frames=1,
+                                                 image_size=(px, px), tpose_set=True),
+                         seed=0, progress=False)
+    tpose = Path(tpose)
     sim_s = time.perf_counter() - t0
-    tpose = work / "tpose"
     gt = tpose / "ground_truth"
     truth = read_subject(gt / "subject")
     rng = np.random.default_rng(0)
     rig = read_calibration(gt / "calibration.yaml")
+    n_cam, px = len(rig), int(rig.cameras[0].image_size[0])
     photos = load_photo_set(tpose, rig, gt / "masks")
     hull = visual_hull(photos.cameras, photos.masks)
-    hull_stats = chamfer(hull.vertices, hull.faces, truth.vertices, truth.faces, rng=rng)
+    hull_stats = chamfer_by_region(hull.vertices, hull.faces, truth, rng=rng)
     cfg = TemplateConfig()
+    load0 = os.getloadavg()
+    c0 = time.process_time()
     report = build_template(tpose, gt / "calibration.yaml", work / "subject",
                             labels=gt / "subject", config=cfg)
+    cpu_s = time.process_time() - c0
     built = read_subject(work / "subject")
-    final = chamfer(built.vertices, built.faces, truth.vertices, truth.faces, rng=rng)
+    final = chamfer_by_region(built.vertices, built.faces, truth, rng=rng)
     joint_mm = 1000 * np.linalg.norm(built.skeleton.rest_joint_positions()
                                      - truth.skeleton.rest_joint_positions(), axis=1)
     result = {
         "cameras": n_cam, "image_px": px, "cpu_count": os.cpu_count(),
-        "load_average": list(os.getloadavg()), "python": platform.python_version(),
-        "simulate_s": round(sim_s, 1),
-        "hull": {"mean_mm": hull_stats.mean_mm, "p95_mm": hull_stats.p95_mm,
-                 "voxel_m": hull.voxel_m, "time_s": hull.elapsed_s},
-        "template": {"mean_mm": final.mean_mm, "p95_mm": final.p95_mm, "max_mm": final.max_mm,
-                     "accuracy_mm": final.to_truth_mean_mm,
-                     "completeness_mm": final.from_truth_mean_mm,
-                     "n_vertices": built.n_vertices},
+        "load_average_before": [round(x, 2) for x in load0],
+        "load_average": [round(x, 2) for x in os.getloadavg()],
+        "python": platform.python_version(), "simulate_s": round(sim_s, 1),
+        "hull": {**hull_stats, "voxel_m": hull.voxel_m, "time_s": hull.elapsed_s},
+        "template": {**final, "n_vertices": built.n_vertices},
         "joints_mm": dict(zip(built.skeleton.joint_names, np.round(joint_mm, 1).tolist())),
         "joint_median_mm": float(np.median(joint_mm)),
         "timings_s": report.timings_s, "total_s": report.total_s,
+        "cpu_s": round(cpu_s, 1), "cpu_timings_s": report.cpu_timings_s,
         "refine": report.refine, "n_sparse_points": report.n_sparse_points,
     }
+    shutil.rmtree(work, ignore_errors=True)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "template.json", json.dumps(result, indent=2) + "\n")
-    print(f"{'stage':28s} {'mean mm':>8s} {'p95 mm':>8s}")
-    print(f"{'visual hull':28s} {hull_stats.mean_mm:8.2f} {hull_stats.p95_mm:8.2f}")
-    print(f"{'final template':28s} {final.mean_mm:8.2f} {final.p95_mm:8.2f}")
-    print(f"joints: median {np.median(joint_mm):.1f} mm, max {joint_mm.max():.1f} mm")
+    print(f"{'region':14s} {'hull mean':>9s} {'p95':>6s} {'final mean':>10s} {'p95':>6s} "
+          f"{'share':>6s}")
+    for name, r in final["regions"].items():
+        h = hull_stats["regions"].get(name, {})
+        print(f"{name:14s} {h.get('mean_mm', float('nan')):9.2f} "
+              f"{h.get('p95_mm', float('nan')):6.2f} {r['mean_mm']:10.2f} {r['p95_mm']:6.2f} "
+              f"{r['contribution_mm']:6.3f}")
+    print(f"{'all':14s} {hull_stats['mean_mm']:9.2f} {hull_stats['p95_mm']:6.2f} "
+          f"{final['mean_mm']:10.2f} {final['p95_mm']:6.2f}")
+    print(f"joints: median {np.median(joint_mm):.1f} mm, max {joint_mm.max():.1f} mm ("
+          + ", ".join(f"{n} {e:.0f}" for n, e in zip(built.skeleton.joint_names, joint_mm)
+                      if e > 8.0) + ")")
+    print(f"  {'step':24s} {'wall s':>7s} {'cpu s':>7s}")
     for k, v in report.timings_s.items():
-        print(f"  {k:24s} {v:7.1f} s")
-    print(f"  {'total':24s} {report.total_s:7.1f} s  (load average {os.getloadavg()[0]:.1f} on "
-          f"{os.cpu_count()} cores)")
+        print(f"  {k:24s} {v:7.1f} {report.cpu_timings_s.get(k, float('nan')):7.1f}")
+    print(f"  {'total':24s} {report.total_s:7.1f} {cpu_s:7.1f}  (load average "
+          f"{load0[0]:.1f} before, {os.getloadavg()[0]:.1f} after, {os.cpu_count()} cores)")
     return result
 
 
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="8 cameras at 512 px")
+    ap.add_argument("--tpose", default=None, help="reuse this simulated T-pose set")
     ap.add_argument("--out", default="bench/results")
     args = ap.parse_args()
-    main(args.out, args.quick)
+    main(args.out, args.quick, args.tpose)

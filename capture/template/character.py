@@ -2,12 +2,14 @@
 
 Skeleton (:func:`fit_skeleton`): the T-pose's 21 OpenPose-order 2-D keypoints are triangulated
 with the calibration (confidence > ``min_confidence``, outlier views dropped), checked to be a
-T-pose, and the 23 studio joints placed inside the mesh: limb joints at the centroid of the
-mesh's cross-section perpendicular to the limb through the keypoint, spine joints at the
-centroid of horizontal cross-sections at heights interpolated between the hip and neck keypoints
-with the reference body's proportions (docs/skeleton.md), finger tips at the mesh's extreme point
-along the forearm. Left and right bone lengths are then made equal (their mean) and the skeleton
-built with :func:`rig.skeleton.make_studio_skeleton`.
+T-pose (a knee that a long skirt hides from every camera is placed between hip and ankle), and
+the 23 studio joints placed inside the mesh: limb joints at the centroid of the mesh's
+cross-section perpendicular to the limb through the keypoint (for the shoulders, ankles and neck
+taken a little further along, clear of the torso, the foot and the shoulders, and carried back),
+spine joints at the centroid of horizontal cross-sections at heights interpolated between the hip
+and neck keypoints with the reference body's proportions and offsets (docs/skeleton.md), finger
+tips at the mesh's extreme point along the forearm. Left and right bone lengths are then made
+equal (their mean) and the skeleton built with :func:`rig.skeleton.make_studio_skeleton`.
 
 Skinning (:func:`skinning_weights`): "bone heat" (Baran and Popovic 2007) on the reconstructed
 mesh: ``(L + M H) w_j = M H p_j`` per joint j, with L the cotangent Laplacian, M the lumped
@@ -49,6 +51,17 @@ _REF_HIP_NECK_M = 1.425 - 0.910
 _SPINE_FRACTIONS = {"pelvis": 0.035 / _REF_HIP_NECK_M, "spine_lower": 0.140 / _REF_HIP_NECK_M,
                     "spine_upper": 0.330 / _REF_HIP_NECK_M, "neck": 0.545 / _REF_HIP_NECK_M}
 _HEAD_BELOW_EARS = 0.024 / _REF_HIP_NECK_M
+_SPINE_BEHIND = {"pelvis": np.zeros(3),
+                 "spine_lower": np.array([0.0, 0.010, 0.0]) / _REF_HIP_NECK_M,
+                 "spine_upper": np.zeros(3)}
+"""The spine joints' offsets from the torso section's centre (+y: the back of a T-pose facing
+-y) per metre of hip-to-neck keypoint distance: the reference body's (docs/skeleton.md)."""
+_NECK_SECTION_ABOVE = 0.045 / _REF_HIP_NECK_M
+"""The neck joint's section is taken this far above it (clear of the shoulders)."""
+_SHOULDER_SECTION_OUT = 0.15
+"""The shoulder joint's section is taken this fraction of shoulder-to-wrist outwards."""
+_ANKLE_SECTION_ABOVE_M = 0.05
+"""The ankle joint's section is taken this far up the shin."""
 _CLAVICLE_IN = 0.025 / 0.175
 """Clavicle joints sit this fraction of the way from the spine to the shoulder."""
 _CLAVICLE_BELOW_SHOULDER = 0.010 / _REF_HIP_NECK_M
@@ -97,9 +110,22 @@ def read_keypoints(path: str | Path, *, frame: int = 0) -> Keypoints2D:
     return Keypoints2D([str(c) for c in data["cameras"]], uv[f], np.asarray(conf[f], float))
 
 
+_KNEE_FRACTION = (0.910 - 0.491) / (0.910 - 0.085)
+"""The knee keypoint's place from the hip to the ankle keypoint on the reference body
+(docs/skeleton.md) ..."""
+_KNEE_FORWARD = (0.005 + _KNEE_FRACTION * 0.030) / (0.910 - 0.085)
+"""... and its distance in front of that line (the ankle sits 3 cm behind the hip, the knee
+5 mm in front of it), per metre of hip-to-ankle distance."""
+
+
 def triangulate_landmarks(rig: Rig, keypoints: Keypoints2D, *, min_confidence: float = 0.4,
-                          max_reprojection_px: float = 8.0) -> np.ndarray:
+                          max_reprojection_px: float = 8.0,
+                          infer_hidden_knees: bool = True) -> np.ndarray:
     """``(21, 3)`` world landmarks from the 2-D keypoints (outlier views dropped).
+
+    A long skirt or dress can hide the knees from every camera: with ``infer_hidden_knees`` a
+    knee seen by fewer than two cameras is placed between its hip and ankle keypoints with the
+    reference body's proportions (:data:`_KNEE_FRACTION`).
 
     Raises:
         StudioError: a landmark seen by fewer than two cameras (names it and its cameras).
@@ -115,8 +141,12 @@ def triangulate_landmarks(rig: Rig, keypoints: Keypoints2D, *, min_confidence: f
     conf = np.stack([keypoints.confidence[index[c.name]] for c in cams])  # (C, M)
     use = (conf > min_confidence) & np.all(np.isfinite(uv), axis=-1)
     out = np.full((len(LANDMARKS), 3), np.nan)
+    hidden_knees = []
     for m, name in enumerate(LANDMARKS):
         views = use[:, m].copy()
+        if infer_hidden_knees and name in ("RKnee", "LKnee") and views.sum() < 2:
+            hidden_knees.append(name)
+            continue
         while True:
             if views.sum() < 2:
                 seen = [cams[c].name for c in np.nonzero(views)[0]]
@@ -133,6 +163,15 @@ def triangulate_landmarks(rig: Rig, keypoints: Keypoints2D, *, min_confidence: f
                 break
             views[worst] = False
         out[m] = X
+    if hidden_knees:
+        # the subject faces forward = left x up (docs/skeleton.md: left is +x, forward -y)
+        left = out[LANDMARKS.index("LShoulder")] - out[LANDMARKS.index("RShoulder")]
+        forward = np.cross(left, [0.0, 0.0, 1.0])
+        forward /= max(float(np.linalg.norm(forward)), 1e-9)
+    for name in hidden_knees:
+        hip, ankle = (out[LANDMARKS.index(name[0] + part)] for part in ("Hip", "Ankle"))
+        out[LANDMARKS.index(name)] = (hip + _KNEE_FRACTION * (ankle - hip) + _KNEE_FORWARD
+                                      * float(np.linalg.norm(ankle - hip)) * forward)
     return out
 
 
@@ -170,6 +209,32 @@ def check_tpose(landmarks: np.ndarray, *, max_arm_angle_deg: float = 25.0,
     if problems:
         raise StudioError("the T-pose photos do not show a T-pose: " + "; ".join(problems)
                           + ". Re-take the photos with the arms straight out to the sides")
+
+
+HAND_REACH_M = 0.25
+"""The hands' axes for the limb prior reach this far beyond the wrist keypoints (finger tips of
+a 2 m person; slabs beyond the tips hold no vertices and are skipped)."""
+
+
+def limb_axes(landmarks: np.ndarray) -> list:
+    """The limbs whose hull cross-sections keep uncarved corners in a T-pose, for
+    :func:`capture.template.refine.limb_prior`: both arms (shoulder to wrist keypoint, round;
+    a horizontal ring sees them side-on), both hands (from the wrist keypoint along the
+    forearm, flat: ellipses) and both legs (hip to ankle keypoint, ellipses)."""
+    from capture.template.refine import LimbAxis
+
+    L = {name: landmarks[i] for i, name in enumerate(LANDMARKS)}
+    out = []
+    for side in ("R", "L"):
+        shoulder, elbow, wrist = L[f"{side}Shoulder"], L[f"{side}Elbow"], L[f"{side}Wrist"]
+        # from just outside the shoulder keypoint (the torso is beside it) to the wrist
+        out.append(LimbAxis(shoulder, wrist, "circle", (0.02, 0.97)))
+        fore = (wrist - elbow) / np.linalg.norm(wrist - elbow)
+        out.append(LimbAxis(wrist, wrist + HAND_REACH_M * fore, "ellipse", (0.0, 1.0)))
+        # legs: the ring sees them all round, but not between them (each other's shadow) nor
+        # just below a skirt; from below the crotch to above the ankle
+        out.append(LimbAxis(L[f"{side}Hip"], L[f"{side}Ankle"], "ellipse", (0.3, 0.9)))
+    return out
 
 
 # ----------------------------------------------------------------------------------------------
@@ -217,22 +282,35 @@ def place_joints(landmarks: np.ndarray, vertices: np.ndarray, faces: np.ndarray)
         raise StudioError(f"the neck keypoint is only {scale:.2f} m above the hips: not a "
                           "standing T-pose")
 
-    def centred(p: np.ndarray, axis: np.ndarray, radius: float) -> np.ndarray:
-        c = _section_centroid(vertices, faces, p, axis / np.linalg.norm(axis), p, radius)
+    def centred(p: np.ndarray, axis: np.ndarray, radius: float, *, at_m: float = 0.0
+                ) -> np.ndarray:
+        """``p`` moved across ``axis`` onto the centre of the mesh's cross-section; with
+        ``at_m`` the section is taken that far along the axis (where it is clean of the
+        neighbouring part: above the shoulders, the foot, the torso) and its centre carried
+        back parallel to the axis."""
+        a = axis / np.linalg.norm(axis)
+        q = p + at_m * a
+        c = _section_centroid(vertices, faces, q, a, q, radius)
         if c is None:
             return p
         # keep the keypoint's position along the axis, take the section's centre across it
-        a = axis / np.linalg.norm(axis)
-        return c + ((p - c) @ a) * a
+        return p + (c - q) - ((c - q) @ a) * a
 
     for name, frac in _SPINE_FRACTIONS.items():
         p = hip_mid + up * frac * scale
-        J[name] = centred(p, up, 0.2 * scale / 0.515 + 0.05)
+        if name == "neck":
+            # the neck's own section, above the shoulders
+            J[name] = centred(p, up, 0.1, at_m=_NECK_SECTION_ABOVE * scale)
+        else:
+            # the spine runs behind the torso section's centre (reference body)
+            J[name] = centred(p, up, 0.2 * scale / 0.515 + 0.05) + _SPINE_BEHIND[name] * scale
     J["head"] = centred(0.5 * (L["REar"] + L["LEar"]) - up * _HEAD_BELOW_EARS * scale, up, 0.15)
     for side, s in (("R", "r"), ("L", "l")):
         shoulder, elbow, wrist = L[f"{side}Shoulder"], L[f"{side}Elbow"], L[f"{side}Wrist"]
         arm = wrist - shoulder
-        J[f"{s}_shoulder"] = centred(shoulder, arm, 0.08)
+        # the arm's section beyond the armpit (at the keypoint it runs into the torso)
+        J[f"{s}_shoulder"] = centred(shoulder, arm, 0.08,
+                                     at_m=_SHOULDER_SECTION_OUT * float(np.linalg.norm(arm)))
         J[f"{s}_elbow"] = centred(elbow, arm, 0.07)
         J[f"{s}_wrist"] = centred(wrist, wrist - elbow, 0.06)
         fore = (J[f"{s}_wrist"] - J[f"{s}_elbow"])
@@ -243,14 +321,15 @@ def place_joints(landmarks: np.ndarray, vertices: np.ndarray, faces: np.ndarray)
         lateral = np.linalg.norm(rel - along[:, None] * fore, axis=1)
         hand = (along > 0) & (lateral < 0.08)
         reach = float(along[hand].max()) if np.any(hand) else 0.18
-        J[f"{s}_hand"] = J[f"{s}_wrist"] + fore * reach * 0.97
+        J[f"{s}_hand"] = J[f"{s}_wrist"] + fore * reach
         clav = J["spine_upper"] + _CLAVICLE_IN * (J[f"{s}_shoulder"] - J["spine_upper"])
         clav[2] = J[f"{s}_shoulder"][2] - _CLAVICLE_BELOW_SHOULDER * scale
         J[f"{s}_clavicle"] = clav
         hip, knee, ankle = L[f"{side}Hip"], L[f"{side}Knee"], L[f"{side}Ankle"]
         J[f"{s}_hip"] = hip
         J[f"{s}_knee"] = centred(knee, hip - ankle, 0.09)
-        J[f"{s}_ankle"] = centred(ankle, knee - ankle, 0.07)
+        # the shin's section above the foot (at the ankle keypoint it cuts the instep)
+        J[f"{s}_ankle"] = centred(ankle, knee - ankle, 0.07, at_m=_ANKLE_SECTION_ABOVE_M)
         toe = L[f"{side}BigToe"]
         ball = J[f"{s}_ankle"] + 0.7 * (toe - J[f"{s}_ankle"])
         ball[0] = J[f"{s}_ankle"][0]

@@ -79,6 +79,40 @@ def remesh(vertices: np.ndarray, faces: np.ndarray, n_vertices: int, *,
     return v, f, method
 
 
+def fit_to_surface(vertices: np.ndarray, faces: np.ndarray, fine_vertices: np.ndarray,
+                   fine_faces: np.ndarray, *, smoothness: float = 0.1,
+                   max_offset_m: float = 0.004) -> np.ndarray:
+    """Move the remeshed vertices along their normals so the coarse mesh straddles the fine one.
+
+    Remeshing puts every vertex on the fine surface, so on convex parts whole triangles lie
+    inside it (by about L^2 / 8R for edges L on a radius R: 1 mm on a hand at 6000 vertices).
+    Samples ``x_s = sum_k b_sk v_k`` at each face's centroid and edge midpoints should land on
+    the fine surface: with their signed distances ``d_s`` (outside positive, clipped to
+    ``+-max_offset_m`` against creases), the normal offsets ``delta (N,)`` solve the linear least
+    squares ``min |B delta + d|^2 + smoothness delta^T L delta`` (B the barycentric weights,
+    L the graph Laplacian). Returns the moved vertices ``(N, 3)``; faces are unchanged.
+    """
+    from scipy import sparse
+    from scipy.sparse.linalg import splu
+
+    from capture.template.refine import mesh_laplacian
+    from capture.template.report import signed_distance
+
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    bary = np.array([[1 / 3, 1 / 3, 1 / 3], [0.5, 0.5, 0.0], [0.0, 0.5, 0.5], [0.5, 0.0, 0.5]])
+    n_s = len(bary)
+    rows = np.repeat(np.arange(len(f) * n_s), 3)
+    cols = np.repeat(f, n_s, axis=0).ravel()
+    B = sparse.csr_matrix((np.tile(bary, (len(f), 1)).ravel(), (rows, cols)),
+                          shape=(len(f) * n_s, len(v)))  # (T S, N)
+    d = np.clip(signed_distance(B @ v, fine_vertices, fine_faces), -max_offset_m, max_offset_m)
+    A = (B.T @ B + smoothness * mesh_laplacian(len(v), f)).tocsc()
+    delta = splu(A, permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True}).solve(
+        -(B.T @ d))
+    return v + delta[:, None] * vertex_normals(v, f)
+
+
 # ----------------------------------------------------------------------------------------------
 # colour
 def _face_visibility(views: list[UndistortedView], depth: list[np.ndarray],

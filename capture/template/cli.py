@@ -47,6 +47,9 @@ class TemplateConfig:
     """Subject name written to subject.yaml."""
     use_colmap: bool = True
     """Triangulate sparse SIFT points with COLMAP and use them in the refinement."""
+    fit_remeshed: bool = True
+    """Let the remeshed template straddle the refined surface (``cleanup.fit_to_surface``)
+    instead of having every vertex on it (chords inside: 0.2 mm of the mean Chamfer)."""
     check_pose: bool = True
     """Refuse photos that do not show a T-pose."""
     report: bool = True
@@ -64,12 +67,15 @@ class BuildReport:
     n_vertices: int
     n_nodes: int
     timings_s: dict[str, float]
+    """Wall time of every step."""
     silhouette_iou: dict[str, float]
     n_sparse_points: int
     refine: dict
     remesh_method: str
     texture_coverage: float
     labels_source: str
+    cpu_timings_s: dict[str, float] = field(default_factory=dict)
+    """CPU time of every step (all threads of this process)."""
 
     @property
     def total_s(self) -> float:
@@ -180,13 +186,15 @@ def build_template(tpose_dir: str | Path, calibration: str | Path, out_dir: str 
     if not keypoints.is_file():
         raise FileFormatError(keypoints, "no 2-D keypoints file (give --keypoints)")
     timings: dict[str, float] = {}
-    t = time.perf_counter()
+    cpu_timings: dict[str, float] = {}
+    t, c = time.perf_counter(), time.process_time()
 
     def lap(name: str) -> None:
-        nonlocal t
-        now = time.perf_counter()
+        nonlocal t, c
+        now, cpu = time.perf_counter(), time.process_time()
         timings[name] = round(now - t, 3)
-        t = now
+        cpu_timings[name] = round(cpu - c, 3)
+        t, c = now, cpu
         say(f"{name}: {timings[name]:.1f} s")
 
     rig = read_calibration(calibration)
@@ -219,12 +227,13 @@ def build_template(tpose_dir: str | Path, calibration: str | Path, out_dir: str 
         sparse_pts, n_sparse = sp.points, len(sp.points)
         lap("colmap")
     stack = refine.ImageStack(photos.cameras, photos.images)
-    L = {name: landmarks[i] for i, name in enumerate(character.LANDMARKS)}
-    axes = [(L["RShoulder"], L["RWrist"]), (L["LShoulder"], L["LWrist"])]
     verts, rstats = refine.refine_surface(hull_res.vertices, hull_res.faces, stack,
-                                          sparse_pts, axes, cfg.refine)
+                                          sparse_pts, character.limb_axes(landmarks),
+                                          cfg.refine, field=hull_res.field)
     lap("refine")
     v, f, method = cleanup.remesh(verts, hull_res.faces, cfg.n_vertices)
+    if cfg.fit_remeshed:
+        v = cleanup.fit_to_surface(v, f, verts, hull_res.faces)
     tex = cleanup.bake_texture(v, f, photos.cameras, photos.images, size_px=cfg.texture_px)
     lap("remesh+texture")
     skeleton = character.fit_skeleton(landmarks, v, f, check_pose=False)
@@ -252,7 +261,7 @@ def build_template(tpose_dir: str | Path, calibration: str | Path, out_dir: str 
         refine={k: (round(x, 3) if isinstance(x, float) else x)
                 for k, x in vars(rstats).items()},
         remesh_method=method, texture_coverage=round(tex.coverage, 4),
-        labels_source=label_source)
+        labels_source=label_source, cpu_timings_s=cpu_timings)
     _write_extras(out_dir, subject, tex.vertex_colors, report, photos if cfg.report else None)
     lap("write")
     return report

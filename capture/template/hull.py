@@ -67,6 +67,8 @@ class HullResult:
     views: np.ndarray
     """``(N,)`` number of cameras whose image contains each vertex."""
     elapsed_s: float
+    field: SilhouetteField | None = None
+    """The hull field that was carved (for later queries, e.g. hem heights)."""
 
 
 class UndistortedView:
@@ -208,18 +210,24 @@ def sample_bilinear(image: np.ndarray, uv: np.ndarray, border: float | None = No
 
     Outside the image: ``border`` when given, else the nearest edge value.
     """
+    return sample_bilinear32(image, uv, border).astype(np.float64)
+
+
+def sample_bilinear32(image: np.ndarray, uv: np.ndarray, border: float | None = None
+                      ) -> np.ndarray:
+    """:func:`sample_bilinear` in float32 (``cv2.remap`` with a two-channel map): ``(P,)``."""
     n = len(uv)
     if n == 0:
-        return np.zeros(0, dtype=np.float64)
+        return np.zeros(0, dtype=np.float32)
     cols = 1024
     rows = -(-n // cols)
-    pad = rows * cols - n
-    mx = np.concatenate([uv[:, 0], np.zeros(pad)]).astype(np.float32).reshape(rows, cols)
-    my = np.concatenate([uv[:, 1], np.zeros(pad)]).astype(np.float32).reshape(rows, cols)
+    m = np.zeros((rows * cols, 2), dtype=np.float32)
+    m[:n] = uv
     mode = cv2.BORDER_REPLICATE if border is None else cv2.BORDER_CONSTANT
-    out = cv2.remap(np.asarray(image, dtype=np.float32), mx, my, cv2.INTER_LINEAR,
-                    borderMode=mode, borderValue=0.0 if border is None else float(border))
-    return out.reshape(-1)[:n].astype(np.float64)
+    out = cv2.remap(np.asarray(image, dtype=np.float32), m.reshape(rows, cols, 2), None,
+                    cv2.INTER_LINEAR, borderMode=mode,
+                    borderValue=0.0 if border is None else float(border))
+    return out.reshape(-1)[:n]
 
 
 def _grid(lo: np.ndarray, h: float, shape: tuple[int, int, int]) -> np.ndarray:
@@ -342,7 +350,8 @@ def visual_hull(cameras: list[Camera], masks: list[np.ndarray],
     # skimage orients normals towards decreasing values (outside): check by the signed volume
     if _signed_volume(verts, faces) < 0:
         faces = faces[:, ::-1].copy()
-    return HullResult(verts, faces, h, field.view_counts(verts), time.perf_counter() - t0)
+    return HullResult(verts, faces, h, field.view_counts(verts), time.perf_counter() - t0,
+                      field)
 
 
 def _signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
@@ -377,37 +386,16 @@ def check_silhouettes(cameras: list[Camera], masks: list[np.ndarray], vertices: 
     with DepthRasterizer() as raster:
         for cam, mask in zip(cameras, masks, strict=True):
             view = UndistortedView(cam)
-            depth = raster.render(view, vertices, faces)
-            # back to the camera's own pixels: sample the canvas at each pixel's canvas position
-            w, h = cam.image_size
-            proj = cv2.remap(np.isfinite(depth).astype(np.uint8), *_inverse_maps(view),
-                             cv2.INTER_NEAREST) > 0
+            # compared on the distortion-free canvas (the mask resampled onto it, nearest):
+            # the pixels there are within a few per cent of the camera's own in area
+            proj = np.isfinite(raster.render(view, vertices, faces)) & view.valid
             m = np.asarray(mask, dtype=bool)
-            inter = np.logical_and(proj, m).sum()
-            union = np.logical_or(proj, m).sum()
+            mc = view.warp(m.astype(np.uint8), cv2.INTER_NEAREST) > 0
+            inter = np.logical_and(proj, mc).sum()
+            union = np.logical_or(proj, mc).sum()
             border = int(m[0].sum() + m[-1].sum() + m[:, 0].sum() + m[:, -1].sum())
             out.append(SilhouetteCheck(cam.name, float(inter / max(union, 1)), border))
     return out
-
-
-def _inverse_maps(view: UndistortedView) -> tuple[np.ndarray, np.ndarray]:
-    """Canvas position of every camera pixel (for resampling canvases back to the image)."""
-    cam = view.camera
-    w, h = cam.image_size
-    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-    uv = np.stack([u, v], axis=-1).reshape(-1, 2)
-    if cam.is_opencv:
-        und = cv2.undistortPoints(uv.reshape(-1, 1, 2), cam.K, cam.dist14, R=None, P=view.K,
-                                  criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30,
-                                            1e-9)).reshape(-1, 2)
-    else:
-        from rig.geometry.projection import unproject
-
-        rays = unproject(uv, cam)
-        und = np.stack([view.K[0, 0] * rays[:, 0] + view.K[0, 2],
-                        view.K[1, 1] * rays[:, 1] + view.K[1, 2]], axis=1)
-    und = und.reshape(h, w, 2).astype(np.float32)
-    return und[..., 0].copy(), und[..., 1].copy()
 
 
 def check_coverage(result: HullResult, cameras: list[Camera], *, min_views: int) -> None:

@@ -5,15 +5,19 @@ the rig in ``calibration.yaml`` and one foreground mask per camera (``MASKS/<cam
 or ``MASKS/<camera>.png``, 0 = background, anything else = subject). :func:`load_photo_set`
 reads and checks them; the error messages name the camera and the file.
 
-Sparse points (:func:`sparse_points`): SIFT features inside the masks, exhaustive matching with
-geometric verification, then triangulation with the rig's poses and intrinsics held fixed
-(``pycolmap.triangulate_points``). Only when the poses are unknown does :func:`sparse_points`
-fall back to full incremental SfM, whose model is then aligned to nothing (its scale is
+Sparse points (:func:`sparse_points`): SIFT features inside the masks of the images cut to the
+masks' bounding boxes (OpenCV's SIFT written into COLMAP's database in COLMAP's conventions,
+:func:`opencv_sift`, or COLMAP's own extraction), matching with geometric verification between
+neighbouring cameras (:func:`camera_pairs`), then triangulation with the rig's poses and
+intrinsics held fixed (``pycolmap.triangulate_points``); seeded, so the same photos give the
+same points. Only when the poses are unknown does :func:`sparse_points` fall back to exhaustive
+matching and full incremental SfM, whose model is then aligned to nothing (its scale is
 arbitrary). Dense stereo (``patch_match_stereo``) needs CUDA: :func:`dense_available` says
 whether this pycolmap has it; nothing here depends on it.
 
 Conventions: pixel centres at integer coordinates inside the suite (COLMAP's half-pixel shift is
-handled by :mod:`rig.formats.colmap`); world frame of the calibration; metres.
+handled by :mod:`rig.formats.colmap`, and by :func:`opencv_sift` for keypoints); world frame of
+the calibration; metres.
 """
 
 from __future__ import annotations
@@ -167,12 +171,25 @@ class SparseConfig:
 
     max_features: int = 4000
     """SIFT features per image (inside the mask)."""
+    detector: str = "opencv"
+    """``'opencv'``: OpenCV's SIFT (about 5x faster on the CPU), imported into COLMAP's
+    database as RootSIFT; ``'colmap'``: COLMAP's own SIFT extraction."""
+    contrast_threshold: float = 0.01
+    """OpenCV SIFT's contrast threshold (``detector='opencv'``)."""
+    max_pair_angle_deg: float | None = 95.0
+    """With known poses, match only camera pairs whose optical axes differ by less than this
+    (wider pairs share almost no features on a person); ``None`` matches every pair."""
+    crop: bool = True
+    """Cut each image to its mask's bounding box (plus a margin) before extracting features;
+    the cameras' principal points move with it (``Camera.cropped``)."""
     max_reprojection_px: float = 2.0
     """Points whose mean reprojection error exceeds this are dropped."""
     min_track_length: int = 3
     """Points seen by fewer images are dropped (two-view points are unreliable)."""
     num_threads: int = 2
     """CPU threads for extraction and matching."""
+    seed: int = 0
+    """Seed of COLMAP's RANSAC and triangulation (the same photos give the same points)."""
     known_poses: bool = True
     """Triangulate with the rig's poses fixed; ``False`` runs full incremental SfM."""
 
@@ -194,6 +211,29 @@ class SparseResult:
     elapsed_s: float
     method: str
     """``'triangulation (poses fixed)'`` or ``'incremental SfM'``."""
+    n_pairs: int = 0
+    """Image pairs matched."""
+
+
+_CROP_MARGIN_PX = 24
+"""Margin around the mask's bounding box kept by ``SparseConfig.crop`` (covers the 4 px mask
+dilation and SIFT's support at the silhouette)."""
+
+
+def _cropped(photos: PhotoSet) -> PhotoSet:
+    """The photo set cut to each mask's bounding box plus :data:`_CROP_MARGIN_PX`."""
+    cams, images, masks = [], [], []
+    for cam, img, mask in zip(photos.cameras, photos.images, photos.masks, strict=True):
+        ys, xs = np.nonzero(mask)
+        h, w = mask.shape
+        x0, y0 = max(int(xs.min()) - _CROP_MARGIN_PX, 0), max(int(ys.min()) - _CROP_MARGIN_PX, 0)
+        x1 = min(int(xs.max()) + _CROP_MARGIN_PX + 1, w)
+        y1 = min(int(ys.max()) + _CROP_MARGIN_PX + 1, h)
+        cams.append(cam.cropped(x0, y0, x1 - x0, y1 - y0))
+        images.append(np.ascontiguousarray(img[y0:y1, x0:x1]))
+        masks.append(np.ascontiguousarray(mask[y0:y1, x0:x1]))
+    return PhotoSet(Rig(cams, photos.rig.trigger, photos.rig.world), images, masks,
+                    photos.image_paths, photos.mask_paths)
 
 
 def _write_workspace(photos: PhotoSet, root: Path) -> tuple[Path, Path, list[str]]:
@@ -204,12 +244,60 @@ def _write_workspace(photos: PhotoSet, root: Path) -> tuple[Path, Path, list[str
     names = []
     for cam, img, mask in zip(photos.cameras, photos.images, photos.masks, strict=True):
         name = f"{cam.name}.png"
-        # a 4 px dilation keeps the features on the silhouette edge whose support straddles it
-        keep = cv2.dilate(mask.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0
-        cv2.imwrite(str(image_dir / name), cv2.cvtColor(img * keep[..., None], cv2.COLOR_RGB2BGR))
+        keep = _feature_mask(mask)
+        cv2.imwrite(str(image_dir / name), cv2.cvtColor(img * keep[..., None], cv2.COLOR_RGB2BGR),
+                    [cv2.IMWRITE_PNG_COMPRESSION, 1])
         cv2.imwrite(str(mask_dir / f"{name}.png"), keep.astype(np.uint8) * 255)
         names.append(name)
     return image_dir, mask_dir, names
+
+
+def _feature_mask(mask: np.ndarray) -> np.ndarray:
+    """Where features are kept: the mask dilated by 4 px (features on the silhouette edge,
+    whose support straddles it, are kept; the background is blacked out)."""
+    return cv2.dilate(mask.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0
+
+
+def opencv_sift(image: np.ndarray, mask: np.ndarray, max_features: int, *,
+                contrast_threshold: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
+    """SIFT keypoints and descriptors in COLMAP's database conventions.
+
+    Returns ``(keypoints (P, 4) float32: x, y (COLMAP pixels: centre of the top-left pixel at
+    (0.5, 0.5)), scale (sigma, px), orientation (rad)), descriptors (P, 128) uint8)``; the
+    descriptors are RootSIFT (L1-normalised, square root) scaled by 512 and clipped to 255 as
+    COLMAP stores its own (``Normalization.L1_ROOT``), so COLMAP's matcher and its distance
+    thresholds apply unchanged. The image's background (outside ``mask``) is blacked out.
+    ``contrast_threshold`` is OpenCV's (0.04 by default; 0.01 finds about twice the features on
+    the simulated subject's cloth, for 1.7x the triangulated points).
+    """
+    keep = _feature_mask(mask)
+    grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) * keep
+    # precise upscaling: the default 2x upsampling shifts keypoints by +0.25 px (measured here
+    # as points 0.1 mm deeper than the true surface)
+    sift = cv2.SIFT_create(nfeatures=max_features, contrastThreshold=contrast_threshold,
+                           enable_precise_upscale=True)
+    kps, desc = sift.detectAndCompute(grey, keep.astype(np.uint8) * 255)
+    if desc is None or len(kps) == 0:
+        return np.zeros((0, 4), np.float32), np.zeros((0, 128), np.uint8)
+    kp = np.array([(k.pt[0] + 0.5, k.pt[1] + 0.5, k.size / 2.0, -np.radians(k.angle))
+                   for k in kps], dtype=np.float32)
+    d = desc.astype(np.float64)
+    d /= np.maximum(d.sum(axis=1, keepdims=True), 1e-12)
+    d = np.minimum(np.rint(512.0 * np.sqrt(d)), 255.0).astype(np.uint8)
+    return kp, d
+
+
+def camera_pairs(cameras: list[Camera], max_angle_deg: float) -> list[tuple[int, int]]:
+    """Index pairs ``(i, j)``, ``i < j``, of cameras whose optical axes differ by less than
+    ``max_angle_deg`` (each camera keeps at least its two nearest by that angle)."""
+    z = np.stack([np.asarray(c.R_cam_world, dtype=np.float64)[2] for c in cameras])  # (C, 3)
+    ang = np.degrees(np.arccos(np.clip(z @ z.T, -1.0, 1.0)))
+    np.fill_diagonal(ang, np.inf)
+    ok = ang < max_angle_deg
+    for i, order in enumerate(np.argsort(ang, axis=1)):
+        ok[i, order[:2]] = True
+    ok |= ok.T
+    return [(i, j) for i in range(len(cameras)) for j in range(i + 1, len(cameras)) if ok[i, j]]
 
 
 def _database_with_known_cameras(db_path: Path, photos: PhotoSet, names: list[str]):
@@ -230,13 +318,65 @@ def _database_with_known_cameras(db_path: Path, photos: PhotoSet, names: list[st
     db.close()
 
 
+def _extract(photos: PhotoSet, db_path: Path, image_dir: Path, mask_dir: Path,
+             names: list[str], cfg: SparseConfig) -> None:
+    import pycolmap
+
+    if cfg.detector == "opencv":
+        db = pycolmap.Database.open(str(db_path))
+        for i, (img, mask) in enumerate(zip(photos.images, photos.masks, strict=True)):
+            kp, desc = opencv_sift(img, mask, cfg.max_features,
+                                   contrast_threshold=cfg.contrast_threshold)
+            db.write_keypoints(i + 1, kp)
+            db.write_descriptors(i + 1, pycolmap.FeatureDescriptors(
+                pycolmap.FeatureExtractorType.SIFT, desc))
+        db.close()
+        return
+    if cfg.detector != "colmap":
+        raise ConfigError(f"unknown feature detector {cfg.detector!r} (opencv or colmap)")
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.num_threads = cfg.num_threads
+    extraction.sift.max_num_features = cfg.max_features
+    reader = pycolmap.ImageReaderOptions()
+    reader.mask_path = str(mask_dir)
+    pycolmap.extract_features(db_path, image_dir, image_names=names,
+                              camera_mode=pycolmap.CameraMode.PER_IMAGE,
+                              reader_options=reader, extraction_options=extraction,
+                              device=pycolmap.Device.cpu)
+
+
+def _match(photos: PhotoSet, db_path: Path, root: Path, names: list[str],
+           cfg: SparseConfig) -> int:
+    """Match (and verify) the image pairs; returns the number of pairs."""
+    import pycolmap
+
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = cfg.num_threads
+    verify = pycolmap.TwoViewGeometryOptions()
+    verify.ransac.random_seed = cfg.seed
+    if cfg.known_poses and cfg.max_pair_angle_deg is not None:
+        pairs = camera_pairs(photos.cameras, cfg.max_pair_angle_deg)
+        pair_file = root / "pairs.txt"
+        pair_file.write_text("".join(f"{names[i]} {names[j]}\n" for i, j in pairs))
+        pairing = pycolmap.ImportedPairingOptions()
+        pairing.match_list_path = str(pair_file)
+        pycolmap.match_image_pairs(db_path, matching_options=matching, pairing_options=pairing,
+                                   verification_options=verify, device=pycolmap.Device.cpu)
+        return len(pairs)
+    pycolmap.match_exhaustive(db_path, matching_options=matching, verification_options=verify,
+                              device=pycolmap.Device.cpu)
+    n = len(names)
+    return n * (n - 1) // 2
+
+
 def sparse_points(photos: PhotoSet, config: SparseConfig | None = None, *,
                   workdir: str | Path | None = None) -> SparseResult:
     """SIFT, matching and triangulation of the T-pose photos with pycolmap.
 
     With ``known_poses`` (default) the rig's intrinsics and poses are held fixed: the
-    reconstruction is ``rig.formats.colmap.rig_to_reconstruction`` and COLMAP only triangulates.
-    Otherwise incremental SfM estimates the poses (scale and frame arbitrary).
+    reconstruction is ``rig.formats.colmap.rig_to_reconstruction`` and COLMAP only triangulates;
+    only neighbouring cameras are matched (``max_pair_angle_deg``). Otherwise incremental SfM
+    estimates the poses (scale and frame arbitrary) from exhaustive matches.
     """
     import pycolmap
 
@@ -244,25 +384,18 @@ def sparse_points(photos: PhotoSet, config: SparseConfig | None = None, *,
 
     cfg = config or SparseConfig()
     t0 = time.perf_counter()
+    work = _cropped(photos) if cfg.crop else photos
     tmp = Path(tempfile.mkdtemp(prefix="template-colmap-", dir=workdir))
     try:
-        image_dir, mask_dir, names = _write_workspace(photos, tmp)
+        image_dir, mask_dir, names = _write_workspace(work, tmp)
         db_path = tmp / "database.db"
         if cfg.known_poses:
-            _database_with_known_cameras(db_path, photos, names)
-        extraction = pycolmap.FeatureExtractionOptions()
-        extraction.num_threads = cfg.num_threads
-        extraction.sift.max_num_features = cfg.max_features
-        reader = pycolmap.ImageReaderOptions()
-        reader.mask_path = str(mask_dir)
-        pycolmap.extract_features(db_path, image_dir, image_names=names,
-                                  camera_mode=pycolmap.CameraMode.PER_IMAGE,
-                                  reader_options=reader, extraction_options=extraction,
-                                  device=pycolmap.Device.cpu)
-        matching = pycolmap.FeatureMatchingOptions()
-        matching.num_threads = cfg.num_threads
-        pycolmap.match_exhaustive(db_path, matching_options=matching,
-                                  device=pycolmap.Device.cpu)
+            _database_with_known_cameras(db_path, work, names)
+        elif cfg.detector == "opencv":
+            raise ConfigError("SparseConfig(known_poses=False) needs detector='colmap' (COLMAP "
+                              "must create the cameras itself)")
+        _extract(work, db_path, image_dir, mask_dir, names, cfg)
+        n_pairs = _match(work, db_path, tmp, names, cfg)
         db = pycolmap.Database.open(str(db_path))
         n_features = {}
         for image in db.read_all_images():
@@ -270,15 +403,15 @@ def sparse_points(photos: PhotoSet, config: SparseConfig | None = None, *,
         db.close()
         out = tmp / "sparse"
         out.mkdir()
+        options = pycolmap.IncrementalPipelineOptions()
+        options.num_threads = cfg.num_threads
+        options.random_seed = cfg.seed
+        options.triangulation.random_seed = cfg.seed
         if cfg.known_poses:
-            rec = rig_to_reconstruction(photos.rig, image_names=names)
-            options = pycolmap.IncrementalPipelineOptions()
-            options.num_threads = cfg.num_threads
+            rec = rig_to_reconstruction(work.rig, image_names=names)
             rec = pycolmap.triangulate_points(rec, db_path, image_dir, out, options=options)
             method = "triangulation (poses fixed)"
         else:
-            options = pycolmap.IncrementalPipelineOptions()
-            options.num_threads = cfg.num_threads
             models = pycolmap.incremental_mapping(db_path, image_dir, out, options=options)
             if not models:
                 raise ConfigError("incremental SfM registered no images: too few matches "
@@ -298,8 +431,11 @@ def sparse_points(photos: PhotoSet, config: SparseConfig | None = None, *,
     errors = np.array(errs)
     lengths = np.array(tracks, dtype=np.int64)
     keep = (errors <= cfg.max_reprojection_px) & (lengths >= cfg.min_track_length)
-    return SparseResult(points[keep], colors[keep], errors[keep], lengths[keep], n_features,
-                        time.perf_counter() - t0, method)
+    # COLMAP's point ids follow its threads' order: sort for a reproducible order
+    order = np.lexsort(points[keep].T[::-1]) if keep.any() else np.zeros(0, dtype=np.int64)
+    return SparseResult(points[keep][order], colors[keep][order], errors[keep][order],
+                        lengths[keep][order], n_features, time.perf_counter() - t0, method,
+                        n_pairs)
 
 
 def dense_available() -> bool:

@@ -70,6 +70,44 @@ def surface_distance(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray
     return out
 
 
+def closest_points(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, *,
+                   k: int = 24, chunk: int = 20000) -> tuple[np.ndarray, np.ndarray]:
+    """Closest points ``(P, 3)`` on the mesh to ``points (P, 3)`` and their faces ``(P,)``
+    (the same ``k`` nearest-centroid candidates as :func:`surface_distance`)."""
+    points = np.asarray(points, dtype=np.float64)
+    check_shape(points, (None, 3), "points")
+    tri = np.asarray(vertices, dtype=np.float64)[np.asarray(faces)]  # (T, 3, 3)
+    k = min(k, len(tri))
+    tree = cKDTree(tri.mean(axis=1))
+    out = np.empty_like(points)
+    face = np.empty(len(points), dtype=np.int64)
+    for s in range(0, len(points), chunk):
+        q = points[s:s + chunk]
+        _, idx = tree.query(q, k=k)
+        idx = idx.reshape(len(q), k)
+        t = tri[idx]  # (n, k, 3, 3)
+        cp = closest_points_on_triangles(q[:, None, :], t[..., 0, :], t[..., 1, :], t[..., 2, :])
+        best = np.argmin(np.linalg.norm(cp - q[:, None, :], axis=-1), axis=1)
+        rows = np.arange(len(q))
+        out[s:s + chunk] = cp[rows, best]
+        face[s:s + chunk] = idx[rows, best]
+    return out, face
+
+
+def signed_distance(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray
+                    ) -> np.ndarray:
+    """Distance ``(P,)`` from ``points (P, 3)`` to a closed, outward-oriented mesh, positive
+    outside: the sign is that of the offset along the closest face's normal (reliable where
+    the mesh is smooth on the scale of the distance)."""
+    cp, face = closest_points(points, vertices, faces)
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces)[face]
+    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    rel = np.asarray(points, dtype=np.float64) - cp
+    d = np.linalg.norm(rel, axis=1)
+    return np.where(np.einsum("ij,ij->i", rel, n) < 0, -d, d)
+
+
 def sample_surface(vertices: np.ndarray, faces: np.ndarray, n: int,
                    rng: np.random.Generator) -> np.ndarray:
     """``n`` points ``(n, 3)`` uniformly distributed over the surface area."""
@@ -146,6 +184,7 @@ def render_report(subject, vertex_colors: np.ndarray, *, size: tuple[int, int] =
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.collections import LineCollection
 
     from rig.geometry.projection import project
     from rig.sim.render import Renderer
@@ -182,8 +221,9 @@ def render_report(subject, vertex_colors: np.ndarray, *, size: tuple[int, int] =
             axes[row, 0].plot(*uvj.T, "o", color="red", ms=3)
             g = subject.graph
             uvn = project(g.nodes, cam)
-            for a, b in g.edges:
-                axes[row, 2].plot(*uvn[[a, b]].T, "-", color="tab:blue", lw=0.4)
+            # one collection for all edges (a plot call per edge took seconds)
+            axes[row, 2].add_collection(LineCollection(uvn[np.asarray(g.edges)],
+                                                       colors="tab:blue", linewidths=0.4))
             axes[row, 2].plot(*uvn.T, ".", color="tab:red", ms=1.5)
     fig.tight_layout()
     fig.canvas.draw()

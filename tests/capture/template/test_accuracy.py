@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import pytest
 
-# measured 2.1 mm mean / 5.8 mm p95 (docs/character-builder.md); the bounds leave 25 % for
-# other drawn subjects. The issue's targets (1.5 / 5 mm) are not reached yet.
-MAX_MEAN_MM = 2.7
-MAX_P95_MM = 7.5
+# the issue's targets (mean <= 1.5 mm, p95 <= 5 mm); measured 0.82 / 2.55 mm on this subject
+# and 0.86 / 2.71 mm on the subject of seed 1 (docs/character-builder.md)
+MAX_MEAN_MM = 1.5
+MAX_P95_MM = 5.0
+MAX_JOINT_MEDIAN_MM = 8.0
+"""Measured 2.4 mm (seed 0) and 2.9 mm (seed 1)."""
 
 
 @pytest.mark.slow
@@ -17,4 +19,4 @@ def test_studio_accuracy(tmp_path):
     result = main(tmp_path, quick=False)
     assert result["template"]["mean_mm"] < MAX_MEAN_MM
     assert result["template"]["p95_mm"] < MAX_P95_MM
-    assert result["joint_median_mm"] < 15.0
+    assert result["joint_median_mm"] < MAX_JOINT_MEDIAN_MM

@@ -9,13 +9,14 @@ from capture.template.report import chamfer
 from rig.formats.subject import read_subject
 from rig.mesh.ops import closedness
 
-# 8 cameras at 512 px (3.5 mm pixels at the subject), 2500 vertices: about twice the studio's
-# 14 x 1024 px errors (docs/character-builder.md), with room for the drawn subject
-MAX_CHAMFER_MEAN_MM = 6.0
+# 8 cameras at 512 px (3.5 mm pixels at the subject, too few views for the photo step on most
+# of the skirt), 2500 vertices: measured 4.1 mm mean / 16.6 mm p95 and joints 4.3 mm median,
+# 30 mm worst (the finger tips); the bounds leave room for the drawn subject
+MAX_CHAMFER_MEAN_MM = 5.0
 MAX_CHAMFER_P95_MM = 20.0
-MAX_JOINT_ERROR_MM = 40.0
-"""Median over the joints; the finger tips and the neck sit farthest (docs)."""
-MAX_WORST_JOINT_MM = 80.0
+MAX_JOINT_ERROR_MM = 10.0
+"""Median over the joints; the finger tips sit farthest (docs/character-builder.md)."""
+MAX_WORST_JOINT_MM = 45.0
 
 
 @pytest.fixture(scope="module")

@@ -51,6 +51,22 @@ def test_not_a_tpose_is_refused(rig, tpose_small):
         check_tpose(arm_down)
 
 
+MAX_INFERRED_KNEE_MM = 15.0
+"""A knee hidden under a skirt, placed with the reference body's proportions: the simulated
+bodies share them up to their drawn leg shape."""
+
+
+def test_knee_hidden_by_a_skirt_is_inferred(rig, tpose_small):
+    kp = read_keypoints(tpose_small / "ground_truth" / "landmarks2d.npz")
+    m = LANDMARKS.index("RKnee")
+    kp.confidence[:, m] = 0.0
+    X = triangulate_landmarks(rig, kp)
+    truth = np.load(tpose_small / "ground_truth" / "motion.npz")["landmarks"][0]
+    assert 1000 * np.linalg.norm(X[m] - truth[m]) < MAX_INFERRED_KNEE_MM
+    with pytest.raises(StudioError, match="'RKnee' is seen by fewer than two cameras"):
+        triangulate_landmarks(rig, kp, infer_hidden_knees=False)
+
+
 def test_keypoint_seen_by_one_camera(rig, tpose_small):
     kp = read_keypoints(tpose_small / "ground_truth" / "landmarks2d.npz")
     m = LANDMARKS.index("Nose")
