@@ -63,7 +63,9 @@ def demo(
                       "--floor-frame", "000000", "--truth",
                       str(out / "calibration_capture" / "ground_truth" / "calibration.yaml"),
                       "--export", "opencv", "--export", "colmap", "--export", "mrcal", "--force"])
-    steps.append(["sim", "session", str(out / "session"), "--cameras", str(cameras), "--frames",
+    # every take is rendered with the calibration capture's studio: one calibration serves all
+    truth_rig = str(out / "calibration_capture" / "ground_truth" / "calibration.yaml")
+    steps.append(["sim", "session", str(out / "session"), "--rig", truth_rig, "--frames",
                   frames_ses, "--motion", "dance", "--size", size, "--seed", str(seed), "--force"])
     # training data and the character: the estimated calibration, keyed masks, detected
     # keypoints and the template built from the T-pose photos, as a user's studio would have
@@ -78,7 +80,7 @@ def demo(
                       "--detector", "mediapipe", "--workers", "0", "-o",
                       str(out / "keypoints.npz"), "--force"])
     if "template" in have:
-        steps.append(["sim", "tpose", str(out / "tpose"), "--cameras", str(cameras), "--size",
+        steps.append(["sim", "tpose", str(out / "tpose"), "--rig", truth_rig, "--size",
                       size, "--seed", str(seed), "--force"])
         steps.append(["template", str(out / "tpose"), "--calibration", str(calibration), "-o",
                       str(out / "subject"), "--force"])

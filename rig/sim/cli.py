@@ -15,6 +15,15 @@ app = typer.Typer(help="Simulated studio: rigs, calibration captures, sessions a
 
 CamerasOpt = Annotated[int, typer.Option("--cameras", help="Number of cameras on the ring (11-14 typical).")]
 SeedOpt = Annotated[int, typer.Option("--seed", help="Random seed; the same seed gives the same bytes.")]
+RigOpt = Annotated[Path | None, typer.Option("--rig", help="Render with this studio: a calibration.yaml, e.g. the ground truth of `studio sim rig` or `sim calibration` (overrides --cameras).")]
+
+
+def _read_rig(path: Path | None):
+    if path is None:
+        return None
+    from rig.formats.studio import read_calibration
+
+    return read_calibration(path)
 
 
 def _check_cameras(n: int) -> None:
@@ -105,6 +114,7 @@ def sim_session(
     output_format: Annotated[str, typer.Option("--format", help="session (the recorder's format: raw Bayer frames, zstd) or images (PNG folders).")] = "session",
     workers: Annotated[int, typer.Option("--workers", help="Parallel render processes (0 = all cores).")] = 0,
     force: Annotated[bool, typer.Option("--force", help="Overwrite an existing folder.")] = False,
+    rig: RigOpt = None,
 ) -> None:
     """Render a multi-view session of the synthetic clothed subject, with its full truth.
 
@@ -118,10 +128,12 @@ def sim_session(
     _check_new_output(out, force)
     if output_format not in ("session", "images"):
         raise ConfigError(f"--format must be session or images, got {output_format!r}")
-    config = SimSessionConfig(n_cameras=cameras, n_frames=frames, motion=motion,
-                              image_size=(size, size), bayer=bayer, depth=depth,
+    studio = _read_rig(rig)
+    config = SimSessionConfig(n_cameras=len(studio) if studio else cameras, n_frames=frames,
+                              motion=motion, image_size=(size, size), bayer=bayer, depth=depth,
                               output_format=output_format)
-    summary = simulate_session(out, config, seed=seed, workers=workers or None, overwrite=force)
+    summary = simulate_session(out, config, seed=seed, workers=workers or None, overwrite=force,
+                               rig=studio)
     typer.echo(f"wrote {out}: {summary}")
 
 
@@ -133,13 +145,17 @@ def sim_tpose(
     size: Annotated[int, typer.Option("--size", help="Image width = height in pixels.")] = 1024,
     workers: Annotated[int, typer.Option("--workers", help="Parallel render processes (0 = all cores).")] = 0,
     force: Annotated[bool, typer.Option("--force", help="Overwrite an existing folder.")] = False,
+    rig: RigOpt = None,
 ) -> None:
     """Render the multi-view T-pose photo set for template reconstruction, with the true mesh."""
     from rig.sim.session import SimSessionConfig, simulate_session
 
     _check_cameras(cameras)
     _check_new_output(out, force)
-    config = SimSessionConfig(n_cameras=cameras, n_frames=1, motion="tpose", image_size=(size, size),
-                              background_frames=1, tpose_set=True)
-    summary = simulate_session(out, config, seed=seed, workers=workers or None, overwrite=force)
+    studio = _read_rig(rig)
+    config = SimSessionConfig(n_cameras=len(studio) if studio else cameras, n_frames=1,
+                              motion="tpose", image_size=(size, size), background_frames=1,
+                              tpose_set=True)
+    summary = simulate_session(out, config, seed=seed, workers=workers or None, overwrite=force,
+                               rig=studio)
     typer.echo(f"wrote {out}: {summary}")

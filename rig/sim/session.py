@@ -264,8 +264,13 @@ def build_subject_folder_data(sim_subject, name: str = "sim", graph_nodes: int =
 
 def simulate_session(out_dir: str | Path, config: SimSessionConfig | None = None, *, seed: int = 0,
                      workers: int | None = None, overwrite: bool = False,
-                     progress: bool = True) -> SessionSummary:
-    """Render a session (or, with ``tpose_set``, the T-pose photo set) with its truth."""
+                     progress: bool = True, rig=None) -> SessionSummary:
+    """Render a session (or, with ``tpose_set``, the T-pose photo set) with its truth.
+
+    ``rig``: the studio to render with (a ``rig.rig.Rig``, e.g. the truth of ``studio sim rig``
+    or ``studio sim calibration``, so that one calibration serves every take); its cameras are
+    scaled to ``config.image_size``. Default: a ring of ``config.n_cameras`` drawn from the seed.
+    """
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
 
     from rig.formats.studio import write_calibration
@@ -284,8 +289,17 @@ def simulate_session(out_dir: str | Path, config: SimSessionConfig | None = None
     t0 = time.perf_counter()
     ss = np.random.SeedSequence(seed)
     rig_ss, subject_ss, motion_ss = ss.spawn(3)
-    rig = make_studio_rig(StudioRigConfig(n_cameras=cfg.n_cameras, image_size=cfg.image_size,
-                                          frame_rate_hz=cfg.fps), rng=np.random.default_rng(rig_ss))
+    if rig is None:
+        rig = make_studio_rig(StudioRigConfig(n_cameras=cfg.n_cameras, image_size=cfg.image_size,
+                                              frame_rate_hz=cfg.fps),
+                              rng=np.random.default_rng(rig_ss))
+    else:
+        from rig.rig import Rig
+
+        scaled = [c if tuple(c.image_size) == tuple(cfg.image_size) else
+                  c.scaled(cfg.image_size[0] / c.image_size[0], cfg.image_size[1] / c.image_size[1])
+                  for c in rig.cameras]
+        rig = Rig(scaled, trigger=rig.trigger, world=rig.world, extra=dict(rig.extra))
     subject = make_subject(cfg.subject, rng=np.random.default_rng(subject_ss))
     motion = make_motion("tpose" if cfg.tpose_set else cfg.motion, subject.skeleton,
                          n_frames=cfg.n_frames, fps=cfg.fps, rng=np.random.default_rng(motion_ss))
