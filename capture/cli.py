@@ -70,6 +70,12 @@ def record(
                               field="calibration")
     cfg = RecordConfig(compress=compress, host=host, ring_seconds=ring_seconds)
     hw = build_studio_hardware(config)
+    loose = sorted(n for n, s in hw.settings.items() if s.trigger_source != "line")
+    if loose:
+        how = ("software trigger, no trigger box" if config.trigger_box.driver == "none"
+               else "free-run")
+        typer.echo(f"warning: not hardware-synchronized: cameras {', '.join(loose)} ({how}); "
+                   f"see docs/recording.md#synchronization", err=True)
     stop = threading.Event()
     old_term = signal.signal(signal.SIGTERM, lambda *_: stop.set())
     try:

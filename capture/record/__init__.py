@@ -2,5 +2,6 @@
 trigger-index matching, live status, diagnostics and the driver factory."""
 
 from capture.record.recorder import DiskFullError, RecordConfig, Recorder, RecordResult
+from capture.record.softtrigger import HostTrigger
 
-__all__ = ["DiskFullError", "RecordConfig", "RecordResult", "Recorder"]
+__all__ = ["DiskFullError", "HostTrigger", "RecordConfig", "RecordResult", "Recorder"]

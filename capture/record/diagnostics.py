@@ -187,8 +187,12 @@ def build_report(session: Path, *, host: str, cameras: list[str], n_expected: in
                  rate_hz: float, box_offset_ns: float | None,
                  runtime: dict[str, dict[str, Any]] | None, state: str, reason: str | None,
                  started_utc: str | None, stopped_utc: str | None, duration_s: float | None,
-                 box: dict[str, Any] | None) -> dict[str, Any]:
-    """The report of one host part, from its files on disk plus the recorder's counters."""
+                 box: dict[str, Any] | None,
+                 sync: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The report of one host part, from its files on disk plus the recorder's counters.
+
+    ``sync``: :meth:`capture.record.recorder.Recorder.synchronization` (plus the software
+    trigger's statistics); ``None``: every camera on the trigger box's line."""
     session = Path(session)
     pfile = session / "parts" / host / "pulses.bin"
     pulses = read_pulses(pfile) if pfile.is_file() else None
@@ -203,12 +207,17 @@ def build_report(session: Path, *, host: str, cameras: list[str], n_expected: in
         rep["acquisition"] = rt.get("acquisition")
         rep["anchors"] = rt.get("anchors")
         rep["matcher_clock_rate_ppm"] = rt.get("clock_rate_ppm")
+        rep["sync"] = ((sync or {}).get("cameras") or {}).get(name, "line")
+        rep["match_residual_ms"] = (rt.get("writer") or {}).get("match_residual_ms")
         rep["disconnects"] = _disconnects(rt.get("events", []), rep["segments"])
         rep["events"] = rt.get("events", [])
         cams.append(rep)
     written = sum((c["writer"] or {}).get("bytes_written", 0) for c in cams)
+    sync = dict(sync or {"summary": "hardware (trigger box)", "hardware_synchronized": True,
+                         "cameras": dict.fromkeys(cameras, "line")})
     return {
         "format": REPORT_FORMAT, "host": host, "state": state, "reason": reason,
+        "synchronization": sync,
         "started_utc": started_utc, "stopped_utc": stopped_utc, "duration_s": duration_s,
         "trigger": {"rate_hz": rate_hz, "frames_expected": n_expected,
                     "box_host_offset_ns": box_offset_ns, **(box or {})},
@@ -229,8 +238,12 @@ def _fmt(v: Any, spec: str = "") -> str:
 def report_text(report: dict[str, Any]) -> str:
     """The human-readable report."""
     t, tot = report["trigger"], report["totals"]
+    sync = report.get("synchronization") or {}
     lines = [f"host {report['host']}: {report['state']}"
              + (f" ({report['reason']})" if report.get("reason") else ""),
+             f"synchronization: {sync.get('summary', 'hardware (trigger box)')}"
+             + ("" if sync.get("hardware_synchronized", True) else
+                " -- frames with one trigger index were not exposed together"),
              f"trigger: {t.get('pulses', '?')} pulses at {t['rate_hz']:g} Hz from "
              f"{t.get('name', 'the trigger box')}, records lost: {_fmt(t.get('records_lost'))};"
              f" {t['frames_expected']} frames expected per camera",
@@ -257,6 +270,22 @@ def report_text(report: dict[str, Any]) -> str:
             f"{_fmt(c.get('clock_drift_ppm'), '.2f'):>9} "
             f"{_fmt(ring.get('high_water_fraction'), '.0%'):>8} "
             f"{_fmt(acq.get('reconnects')):>6}")
+    loose = [c for c in report["cameras"] if c.get("sync", "line") != "line"]
+    if loose:
+        lines += ["", "not hardware-synchronized (|exposure or predicted time - pulse| ms):"]
+        for c in loose:
+            r = c.get("match_residual_ms")
+            lines.append(f"  {c['camera']}: {c['sync']}, residual p50/p95/max "
+                         + (f"{r['p50']:.3f}/{r['p95']:.3f}/{r['max']:.3f}" if r else "-"))
+        st = sync.get("software_trigger") or {}
+        if st.get("trigger_spread_ms"):
+            sp = st["trigger_spread_ms"]
+            lines.append(f"  software trigger: pulse release to the last camera's trigger, "
+                         f"p50/p95/max {sp['p50']:.3f}/{sp['p95']:.3f}/{sp['max']:.3f} ms")
+            for cam, cs in (st.get("cameras") or {}).items():
+                if cs["skipped"] or cs["errors"]:
+                    lines.append(f"  {cam}: {cs['skipped']} pulses skipped, {cs['errors']} "
+                                 f"trigger errors ({cs['last_error']})")
     gaps = [c for c in report["cameras"] if c["missing_ranges"]]
     if gaps:
         lines += ["", "missing trigger indices:"]

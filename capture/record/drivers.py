@@ -5,8 +5,16 @@ library gives a :class:`MissingDriverError` that names the camera and what to in
 ``simulated`` cameras and trigger box come from
 :func:`rig.sim.hardware.make_simulated_studio_hardware`, seeded with ``simulation.seed``; the
 ``simulation`` section may also set ``image_size``, ``pixel_format``, ``frame_id_bits``,
-``frame_id_start``, ``auto_reconnect``, ``buffer_frames``, ``box`` (SimTriggerBoxConfig
-fields) and ``faults`` (per camera, FaultPlan fields).
+``frame_id_start``, ``auto_reconnect``, ``buffer_frames``, ``image_pool``, ``box``
+(SimTriggerBoxConfig fields) and ``faults`` (per camera, FaultPlan fields).
+
+How each camera is triggered (:func:`camera_trigger`; a camera entry's ``trigger:`` key
+overrides it): with a trigger box, ``line`` (DepthAI: FSYNC slave, its ``line_rate_hz`` set to
+the box rate), except V4L2 cameras, which free-run unless ``externally_triggered: true`` says
+they are wired to the box; without one (``trigger_box.driver: none``), the host software
+trigger (:class:`~capture.record.softtrigger.HostTrigger`) for the cameras that have one
+(simulated, Aravis) and ``free-run`` for the others (V4L2, DepthAI). Only ``line`` is
+hardware-synchronized.
 """
 
 from __future__ import annotations
@@ -51,7 +59,12 @@ CAMERA_DRIVERS: dict[str, DriverSpec] = {
 }
 
 SIM_KEYS = ("seed", "n_cameras", "image_size", "pixel_format", "frame_id_bits",
-            "frame_id_start", "auto_reconnect", "buffer_frames", "box", "faults")
+            "frame_id_start", "auto_reconnect", "buffer_frames", "image_pool", "box", "faults")
+TRIGGERS = ("line", "software", "free-run")
+SOFTWARE_TRIGGER_DRIVERS = ("simulated", "aravis")
+"""Drivers with a software trigger (V4L2 has no trigger API; DepthAI streams have none)."""
+FACTORY_KEYS = ("trigger",)
+"""Camera-entry keys the factory reads itself (the others are driver options)."""
 
 
 def camera_driver_class(driver: str, camera: str) -> type:
@@ -86,11 +99,69 @@ def camera_driver_class(driver: str, camera: str) -> type:
                                  f"{spec.cls}") from None
 
 
-def camera_settings(entry: CameraEntry, pixel_format: str | None = None) -> CameraSettings:
-    """Line-triggered settings from a STUDIO.yaml camera entry."""
+def camera_trigger(entry: CameraEntry, box_driver: str) -> str:
+    """``line``, ``software`` or ``free-run`` for one camera (see the module docstring);
+    a ``ConfigError`` names the camera and the fix when the choice cannot work."""
+    has_box = box_driver != "none"
+    wired = bool(entry.extra.get("externally_triggered", False))
+    want = entry.extra.get("trigger")
+    if want is None:
+        if entry.driver == "v4l2":
+            want = "line" if wired and has_box else "free-run"
+        elif entry.driver == "depthai":
+            want = "line" if has_box else "free-run"
+        else:
+            want = "line" if has_box else "software"
+    cam = f"camera {entry.name!r}"
+    if want not in TRIGGERS:
+        raise ConfigError(f"{cam}: trigger must be one of {', '.join(TRIGGERS)}, got {want!r}")
+    if want == "line" and not has_box:
+        raise ConfigError(f"{cam}: trigger 'line' needs a trigger box, but trigger_box.driver "
+                          f"is 'none'; use trigger: software or free-run")
+    if entry.driver == "v4l2" and wired and not has_box:
+        raise ConfigError(f"{cam} is externally_triggered (wired to a trigger box) but "
+                          f"trigger_box.driver is 'none'; name the box, or set "
+                          f"externally_triggered: false to let it free-run")
+    if entry.driver == "v4l2" and want == "line" and not wired:
+        raise ConfigError(f"{cam}: V4L2 cannot be switched to the trigger line; wire it to the "
+                          f"box, set external trigger with its vendor tool and add "
+                          f"externally_triggered: true, or let it free-run")
+    if want == "software":
+        if has_box:
+            raise ConfigError(f"{cam}: the software trigger replaces a trigger box "
+                              f"(trigger_box.driver: none); with a box, use trigger: line or "
+                              f"free-run")
+        if entry.driver not in SOFTWARE_TRIGGER_DRIVERS:
+            raise ConfigError(f"{cam}: driver {entry.driver!r} has no software trigger; use "
+                              f"trigger: free-run")
+    return want
+
+
+def camera_settings(entry: CameraEntry, pixel_format: str | None = None, *,
+                    trigger: str = "line", rate_hz: float | None = None) -> CameraSettings:
+    """Settings from a STUDIO.yaml camera entry: ``trigger`` as :func:`camera_trigger` chose,
+    free-running at ``rate_hz``."""
     return CameraSettings(exposure_us=entry.exposure_us, gain_db=entry.gain_db,
                           pixel_format=pixel_format or entry.pixel_format,
-                          trigger_source="line", trigger_line=entry.trigger_line or "Line0")
+                          trigger_source=trigger,
+                          trigger_line=(entry.trigger_line or "Line0") if trigger == "line"
+                          else None,
+                          frame_rate_hz=rate_hz if trigger == "free-run" else None)
+
+
+def driver_options(entry: CameraEntry, trigger: str, rate_hz: float) -> dict[str, Any]:
+    """The driver's options from a camera entry: its extra keys less the factory's; DepthAI
+    cameras on the FSYNC line get the box rate as ``line_rate_hz`` (continuous mode needs the
+    sensor at the trigger rate)."""
+    options = {k: v for k, v in entry.extra.items() if k not in FACTORY_KEYS}
+    if entry.driver == "depthai" and trigger == "line":
+        given = options.setdefault("line_rate_hz", rate_hz)
+        if not options.get("snapshot_trigger") and abs(float(given) - rate_hz) > 1e-9 * rate_hz:
+            raise ConfigError(f"camera {entry.name!r}: line_rate_hz {given} differs from the "
+                              f"trigger box rate {rate_hz}; in continuous FSYNC mode the sensor "
+                              f"must run at the box rate (drop line_rate_hz, or set "
+                              f"snapshot_trigger: true)")
+    return options
 
 
 @dataclass
@@ -100,6 +171,7 @@ class StudioHardware:
     cameras: list[CameraDriver]
     """In the configuration's (rig) order; not opened."""
     trigger_box: TriggerBox
+    """The trigger box, or a :class:`~capture.record.softtrigger.HostTrigger` without one."""
     rate_hz: float
     settings: dict[str, CameraSettings]
     drivers: dict[str, str]
@@ -137,7 +209,8 @@ def _fault_plans(sim: dict[str, Any], names: list[str]):
     return plans
 
 
-def _simulated(config: StudioConfig) -> StudioHardware:
+def _simulated(config: StudioConfig, triggers: dict[str, str]) -> StudioHardware:
+    from capture.record.softtrigger import HostTrigger
     from rig.sim.hardware import make_simulated_studio_hardware
     from rig.sim.studio_rig import StudioRigConfig, make_studio_rig
     from rig.sim.usb_triggerbox import SimTriggerBoxConfig
@@ -169,38 +242,50 @@ def _simulated(config: StudioConfig) -> StudioHardware:
         frame_id_bits=int(sim.get("frame_id_bits", 16)), frame_id_start=sim.get("frame_id_start"),
         box_config=SimTriggerBoxConfig(**box_cfg),
         auto_reconnect=bool(sim.get("auto_reconnect", False)),
-        buffer_frames=int(sim.get("buffer_frames", 64)))
-    settings = {c.name: camera_settings(c, cam.device.pixel_format)
+        buffer_frames=int(sim.get("buffer_frames", 64)),
+        image_pool=int(sim.get("image_pool", 4)))  # the recorder copies each frame at once
+    rate = config.trigger_box.rate_hz
+    settings = {c.name: camera_settings(c, cam.device.pixel_format, trigger=triggers[c.name],
+                                        rate_hz=rate)
                 for c, cam in zip(config.cameras, rig.cameras)}
-    return StudioHardware(list(hw.cameras), hw.trigger_box, config.trigger_box.rate_hz, settings,
+    box = HostTrigger() if config.trigger_box.driver == "none" else hw.trigger_box
+    return StudioHardware(list(hw.cameras), box, rate, settings,
                           {n: "simulated" for n in names}, hw, [hw.close])
 
 
 def build_studio_hardware(config: StudioConfig) -> StudioHardware:
-    """Driver objects for every camera and the trigger box of ``config`` (nothing opened)."""
+    """Driver objects for every camera and the trigger box of ``config`` (nothing opened).
+
+    ``trigger_box.driver: none`` gives the host software trigger: a rig that records, but is
+    not hardware-synchronized (docs/recording.md); the manifest and diagnostics say so."""
     drivers = {c.driver for c in config.cameras}
     box = config.trigger_box
-    if box.driver == "none":
-        raise ConfigError(f"{config.path}: trigger_box.driver is 'none'; recording needs the "
-                          f"trigger box as sync master (driver: usb or simulated)")
+    triggers = {c.name: camera_trigger(c, box.driver) for c in config.cameras}
     if "simulated" in drivers or box.driver == "simulated":
-        if drivers != {"simulated"} or box.driver != "simulated":
+        if drivers != {"simulated"} or box.driver not in ("simulated", "none"):
             raise ConfigError(f"{config.path}: simulated cameras need the simulated trigger box "
-                              f"and vice versa (cameras: {sorted(drivers)}, trigger box: "
-                              f"{box.driver})")
-        return _simulated(config)
+                              f"(or none) and vice versa (cameras: {sorted(drivers)}, trigger "
+                              f"box: {box.driver})")
+        return _simulated(config, triggers)
     cameras = []
     for entry in config.cameras:
         cls = camera_driver_class(entry.driver, entry.name)
+        options = driver_options(entry, triggers[entry.name], box.rate_hz)
         try:
-            cameras.append(cls(entry.name, entry.device, **entry.extra))
+            cameras.append(cls(entry.name, entry.device, **options))
         except TypeError as err:
             raise ConfigError(f"{config.path}: camera {entry.name!r}: driver {entry.driver!r} "
-                              f"rejects the options {sorted(entry.extra)} ({err})") from err
-    from rig.drivers.triggerbox_usb import UsbTriggerBox
+                              f"rejects the options {sorted(options)} ({err})") from err
+    if box.driver == "none":
+        from capture.record.softtrigger import HostTrigger
 
-    trigger = UsbTriggerBox(box.serial)
-    settings = {c.name: camera_settings(c) for c in config.cameras}
+        trigger: TriggerBox = HostTrigger()
+    else:
+        from rig.drivers.triggerbox_usb import UsbTriggerBox
+
+        trigger = UsbTriggerBox(box.serial)
+    settings = {c.name: camera_settings(c, trigger=triggers[c.name], rate_hz=box.rate_hz)
+                for c in config.cameras}
     return StudioHardware(cameras, trigger, box.rate_hz, settings,
                           {c.name: c.driver for c in config.cameras},
                           _closers=[trigger.close, *(c.close for c in cameras)])

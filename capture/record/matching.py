@@ -128,6 +128,9 @@ class PulseTable:
         idx, ts = self.arrays()
         if not idx.size:
             return None
+        j = k - int(idx[0])  # no record lost before k: its position is known, no search
+        if 0 <= j < idx.size and idx[j] == k:
+            return float(ts[j])
         j = int(np.searchsorted(idx, k))
         if j < idx.size and idx[j] == k:
             return float(ts[j])
@@ -264,8 +267,9 @@ class CameraMatcher:
     def last_trigger_index(self) -> int:
         return self._k_last
 
-    def push(self, item: Any, device_timestamp_ns: int, host_ns: int,
-             segment: int) -> list[tuple[Any, Assignment]]:
+    def push(self, item: Any, device_timestamp_ns: int, host_ns: int, segment: int, *,
+             host_timestamp_ns: int | None = None) -> list[tuple[Any, Assignment]]:
+        """Queue a frame (``host_timestamp_ns`` is not needed: the device clock is used)."""
         self._queue.append(_Pending(item, int(device_timestamp_ns), int(host_ns), segment,
                                     time.monotonic()))
         return self.poll()

@@ -2,6 +2,13 @@
 acquisition thread and one writer thread per camera, a shared compression pool, and a pulse
 logger that feeds the trigger box's pulse records to the trigger-index matchers.
 
+Each camera is synchronized one of three ways, by its ``CameraSettings.trigger_source``:
+``line`` (wired to the trigger box: hardware-synchronized), ``software`` (only with the host
+software trigger, :class:`~capture.record.softtrigger.HostTrigger`, in a rig without a box) or
+``free-run`` (nothing triggers it: frames get the pulse nearest their host-clock exposure time,
+:mod:`capture.record.freerun`). Only ``line`` is hardware-synchronized; the manifest and the
+diagnostics say which camera was recorded how.
+
 Nothing is dropped silently: a frame the RAM ring cannot hold becomes a ``host-overflow``
 record, a frame that matches no pulse an *unmatched* record, a disconnect an event and a
 visible gap; all of it is counted in the diagnostics report (docs/recording.md).
@@ -24,8 +31,11 @@ from pathlib import Path
 from typing import Any, Literal
 
 from capture.record import diagnostics
+from capture.record.chunkwriter import ChunkStreamWriter
+from capture.record.freerun import HostTimeMatcher, OffsetTracker
 from capture.record.matching import AnchorCoordinator, CameraMatcher, PulseTable
 from capture.record.ringbuffer import FrameRing
+from capture.record.softtrigger import HostTrigger
 from capture.record.status import CameraStatus, RecorderStatus
 from capture.record.writer import DISK_FULL_ERRNOS, CameraWriter
 from rig.drivers.base import (
@@ -40,7 +50,6 @@ from rig.drivers.base import (
 from rig.errors import ConfigError, StudioError
 from rig.formats.session import (
     CameraInfo,
-    CameraStreamWriter,
     DiskBudget,
     PulseLogWriter,
     check_name,
@@ -83,6 +92,12 @@ class RecordConfig:
     """After the box stops, how long frames still in flight are waited for."""
     match_tolerance: float = 0.25
     """A frame matches a pulse when its predicted box time is within this many periods."""
+    software_tolerance: float = 0.45
+    """Software-triggered cameras: a frame gets the trigger call that preceded its exposure
+    when it came at most this many periods after it (freerun.py)."""
+    free_run_tolerance: float = 0.5
+    """Free-running cameras: a frame gets the pulse nearest its exposure time when within this
+    many periods of it (0.5: always the nearest; freerun.py)."""
     anchor_frames: int = 8
     """Frames per segment used to anchor the trigger indices (matching.py)."""
     anchor_timeout_s: float = 1.0
@@ -100,6 +115,12 @@ class RecordConfig:
         if not 0 < self.match_tolerance < 0.5:
             raise ConfigError(f"match_tolerance must be in (0, 0.5) periods, got "
                               f"{self.match_tolerance}")
+        if not 0 < self.software_tolerance < 0.5:
+            raise ConfigError(f"software_tolerance must be in (0, 0.5) periods, got "
+                              f"{self.software_tolerance}")
+        if not 0 < self.free_run_tolerance <= 0.5:
+            raise ConfigError(f"free_run_tolerance must be in (0, 0.5] periods, got "
+                              f"{self.free_run_tolerance}")
         if self.ring_seconds <= 0:
             raise ConfigError(f"ring_seconds must be positive, got {self.ring_seconds}")
 
@@ -152,12 +173,23 @@ class AcquisitionThread(threading.Thread):
         self.failed: str | None = None
         self.exception: BaseException | None = None
 
+    def _read(self, timeout_s: float):
+        """The next frame and the ring slot it was written into (``None``: it was not). A
+        driver with ``read_into`` fills the next free slot in place; no copy, no allocation."""
+        read_into = getattr(self.camera, "read_into", None)
+        slot = self.ring.reserve() if read_into is not None else None
+        if slot is None:
+            return self.camera.read(timeout_s), None
+        frame = read_into(self.ring.slots[slot], timeout_s)
+        filled = frame is not None and self.ring.holds(frame.image, slot)
+        return frame, (slot if filled else None)
+
     def run(self) -> None:
         try:
             consecutive = 0
             while not self.stop_acquiring.is_set():
                 try:
-                    frame = self.camera.read(self.read_timeout_s)
+                    frame, slot = self._read(self.read_timeout_s)
                     consecutive = 0
                 except DeviceDisconnected as err:
                     self._disconnected(err)
@@ -176,7 +208,7 @@ class AcquisitionThread(threading.Thread):
                     continue
                 if frame is not None:
                     self.frames += 1
-                    self.ring.put_frame(frame, self.segment)
+                    self.ring.put_frame(frame, self.segment, in_slot=slot)
             self._drain()
         except BaseException as err:  # noqa: BLE001 - reported by the recorder
             self.exception = err
@@ -190,13 +222,13 @@ class AcquisitionThread(threading.Thread):
         deadline = time.monotonic() + 1.0
         while time.monotonic() < deadline:
             try:
-                frame = self.camera.read(0.02)
+                frame, slot = self._read(0.02)
             except DeviceError:
                 return
             if frame is None:
                 return
             self.frames += 1
-            self.ring.put_frame(frame, self.segment)
+            self.ring.put_frame(frame, self.segment, in_slot=slot)
 
     def _disconnected(self, err: DeviceDisconnected) -> None:
         lost_ns = time.monotonic_ns()
@@ -233,9 +265,16 @@ class PulseLogger(threading.Thread):
     """Polls the trigger box's pulse records into the pulse table and ``pulses.bin``."""
 
     def __init__(self, box: TriggerBox, table: PulseTable, log: PulseLogWriter, *,
-                 on_fatal: Callable[[str, Exception], None], poll_s: float = 0.004) -> None:
+                 on_fatal: Callable[[str, Exception], None], poll_s: float = 0.004,
+                 offset: OffsetTracker | None = None,
+                 call_tables: dict[str, PulseTable] | None = None) -> None:
         super().__init__(name="pulse logger", daemon=True)
         self.box = box
+        self.offset = offset
+        """Re-measures the box-to-host clock offset (for free-running cameras)."""
+        self.call_tables = call_tables or {}
+        """Software-triggered cameras: their own trigger calls (HostTrigger.trigger_calls)."""
+        self._calls_seen = dict.fromkeys(self.call_tables, 0)
         self.table = table
         self.log = log
         self.on_fatal = on_fatal
@@ -261,6 +300,13 @@ class PulseLogger(threading.Thread):
                 self.error = err
                 self.on_fatal("trigger-box-lost", err)
                 return
+            if self.offset is not None:
+                self.offset.update()
+            for cam, table in self.call_tables.items():
+                calls = self.box.trigger_calls(cam, self._calls_seen[cam])
+                if calls:
+                    table.extend(calls)
+                    self._calls_seen[cam] += len(calls)
             if not new:
                 return
             self.table.extend(new)
@@ -305,9 +351,11 @@ def box_host_offset_ns(box: TriggerBox) -> float | None:
 class Recorder:
     """Record ``cameras`` (rig order) triggered by ``trigger_box`` into ``session``.
 
-    ``settings``: per camera name (default: line trigger with the device's exposure and
-    format). ``rig_cameras``: every camera of the rig in order (other hosts record the rest).
-    ``drivers``: driver name per camera, for the manifest.
+    ``trigger_box``: a hardware box, or a :class:`HostTrigger` (software trigger, no box).
+    ``settings``: per camera name (default: the line trigger from a box, the software
+    trigger from a HostTrigger, with the device's exposure and format; ``free-run`` cameras
+    are matched by time). ``rig_cameras``: every camera of the rig in order (other hosts
+    record the rest). ``drivers``: driver name per camera, for the manifest.
     """
 
     def __init__(self, session: str | Path, cameras: Sequence[CameraDriver],
@@ -333,7 +381,22 @@ class Recorder:
             raise ConfigError(f"the trigger rate must be positive, got {rate_hz}")
         self.box = trigger_box
         self.rate_hz = float(rate_hz)
-        self.settings = {n: (settings or {}).get(n) or CameraSettings() for n in names}
+        self.software_trigger = isinstance(trigger_box, HostTrigger)
+        default = "software" if self.software_trigger else "line"
+        self.settings = {n: (settings or {}).get(n) or CameraSettings(trigger_source=default)
+                         for n in names}
+        self.sync_modes = {n: s.trigger_source for n, s in self.settings.items()}
+        """Per camera: ``line``, ``software`` or ``free-run``."""
+        for n, mode in self.sync_modes.items():
+            if mode == "software" and not self.software_trigger:
+                raise ConfigError(f"camera {n!r} is set to the software trigger, which needs "
+                                  f"the host software trigger (trigger_box.driver: none); with "
+                                  f"a trigger box, wire the camera to it (line) or let it "
+                                  f"free-run")
+            if mode == "line" and self.software_trigger:
+                raise ConfigError(f"camera {n!r} is set to the line trigger but the rig has no "
+                                  f"trigger box (trigger_box.driver: none); use the software "
+                                  f"trigger or free-run")
         self.config = config or RecordConfig()
         self.host = check_name(self.config.host or default_host(), "host")
         self.rig_cameras = list(rig_cameras) if rig_cameras is not None else names
@@ -426,7 +489,11 @@ class Recorder:
                 raise KeyboardInterrupt
             self.box.open()
             self.box.set_rate(self.rate_hz)
-            return self._record(frames, seconds, stop, on_status)
+            offset = self._offset_tracker()
+            if self.software_trigger:
+                self.box.attach([c for c in self.cameras
+                                 if self.sync_modes[c.name] == "software"])
+            return self._record(frames, seconds, stop, on_status, offset)
         finally:
             for cam in self.cameras:
                 with contextlib.suppress(DeviceError):
@@ -435,6 +502,36 @@ class Recorder:
                 self.box.close()
             self._restore_signals(old_xfsz, old_int)
 
+    def _offset_tracker(self) -> OffsetTracker | None:
+        """Box clock minus host clock for free-running cameras (``None``: there are none)."""
+        free = [n for n, m in self.sync_modes.items() if m == "free-run"]
+        if not free:
+            return None
+        if self.software_trigger:
+            return OffsetTracker(lambda: 0.0)  # the pulses are stamped with the host clock
+        tracker = OffsetTracker(lambda: box_host_offset_ns(self.box))
+        if tracker.value is None:
+            raise ConfigError(f"free-running cameras {free} are matched to the pulses by "
+                              f"time, which needs the trigger box's clock request; "
+                              f"{self.box.name} has none: wire the cameras to the box")
+        return tracker
+
+    def synchronization(self) -> dict[str, Any]:
+        """How the recording is synchronized (manifest and diagnostics)."""
+        unsynced = sorted(n for n, m in self.sync_modes.items() if m != "line")
+        if self.software_trigger:
+            summary = self.box.synchronization
+        elif unsynced:
+            summary = (f"trigger box; cameras {', '.join(unsynced)} free-run: not "
+                       f"hardware-synchronized")
+        else:
+            summary = "hardware (trigger box)"
+        return {"summary": summary, "hardware_synchronized": not unsynced,
+                "cameras": dict(self.sync_modes),
+                "free_run_tolerance_periods": (self.config.free_run_tolerance
+                                               if "free-run" in self.sync_modes.values()
+                                               else None)}
+
     @staticmethod
     def _restore_signals(old_xfsz, old_int) -> None:
         if old_xfsz is not None:
@@ -442,9 +539,10 @@ class Recorder:
         if old_int is not None:
             signal.signal(signal.SIGINT, old_int)
 
-    def _record(self, frames, seconds, stop, on_status) -> RecordResult:
+    def _record(self, frames, seconds, stop, on_status, offset) -> RecordResult:
         cfg = self.config
         infos = [self._camera_info(c) for c in self.cameras]
+        sync = self.synchronization()
         manifest = create_part(
             self.session, self.host, [c.name for c in self.cameras], take=self.take,
             subject=self.subject, rig_cameras=self.rig_cameras,
@@ -452,28 +550,45 @@ class Recorder:
             settings={"recorder": asdict(cfg), "frames": frames, "seconds": seconds,
                       "cameras": {i.name: i.settings for i in infos}},
             trigger={"rate_hz": self.rate_hz, "box": self.box.name, "serial": self.box.serial,
-                     "pulse_file": "pulses.bin"})
+                     "pulse_file": "pulses.bin", "synchronization": sync["summary"],
+                     "hardware_synchronized": sync["hardware_synchronized"],
+                     "camera_sync": sync["cameras"]})
         budget = DiskBudget(cfg.disk_budget_bytes) if cfg.disk_budget_bytes else None
         table = PulseTable(self.rate_hz)
-        coordinator = AnchorCoordinator([c.name for c in self.cameras], cfg.anchor_timeout_s)
+        # a software-triggered camera is matched against its own trigger calls (softtrigger.py)
+        self._call_tables = {c.name: PulseTable(self.rate_hz) for c in self.cameras
+                             if self.sync_modes[c.name] == "software"}
+        coordinator = AnchorCoordinator([c.name for c in self.cameras
+                                         if self.sync_modes[c.name] == "line"],
+                                        cfg.anchor_timeout_s)
         pool = (ThreadPoolExecutor(cfg.compression_workers or os.cpu_count() or 2,
                                    thread_name_prefix="compress")
                 if cfg.compress != "none" else None)
         self.rings, self.acquirers, self.writers = {}, {}, {}
         self.pulse_logger = None
-        streams: list[CameraStreamWriter] = []
+        streams: list[ChunkStreamWriter] = []
         try:
             for cam, info in zip(self.cameras, infos):
                 ring = FrameRing(self._ring_slots(info), info.frame_shape, info.dtype,
                                  name=cam.name)
-                stream = CameraStreamWriter(self.session / "cameras" / cam.name, info,
+                stream = ChunkStreamWriter(self.session / "cameras" / cam.name, info,
                                             chunk_bytes=cfg.chunk_bytes,
                                             fsync_interval_s=cfg.fsync_interval_s,
                                             budget=budget)
                 streams.append(stream)
-                matcher = CameraMatcher(cam.name, table, coordinator,
-                                        tolerance=cfg.match_tolerance,
-                                        anchor_frames=cfg.anchor_frames, stopping=self._stopping)
+                mode = self.sync_modes[cam.name]
+                if mode == "free-run":
+                    matcher = HostTimeMatcher(cam.name, table, offset,
+                                              tolerance=cfg.free_run_tolerance)
+                elif mode == "software":  # against its own trigger calls (host clock)
+                    matcher = HostTimeMatcher(cam.name, self._call_tables[cam.name],
+                                              lambda: 0.0, tolerance=cfg.software_tolerance,
+                                              rule="preceding")
+                else:
+                    matcher = CameraMatcher(cam.name, table, coordinator,
+                                            tolerance=cfg.match_tolerance,
+                                            anchor_frames=cfg.anchor_frames,
+                                            stopping=self._stopping)
                 self.rings[cam.name] = ring
                 self.writers[cam.name] = CameraWriter(
                     ring, stream, matcher, FrameIdUnwrapper.for_camera(cam), pool=pool,
@@ -484,8 +599,10 @@ class Recorder:
                     cam, ring, self.settings[cam.name], read_timeout_s=cfg.read_timeout_s,
                     reconnect_interval_s=cfg.reconnect_interval_s)
             pulse_log = PulseLogWriter(part_dir(self.session, self.host) / "pulses.bin")
-            self.pulse_logger = PulseLogger(self.box, table, pulse_log, on_fatal=lambda s, e:
-                                            self._set_fatal(s, f"{self.box.name}: {e}"))
+            self.pulse_logger = PulseLogger(
+                self.box, table, pulse_log, offset=None if self.software_trigger else offset,
+                call_tables=self._call_tables,
+                on_fatal=lambda s, e: self._set_fatal(s, f"{self.box.name}: {e}"))
             for cam in self.cameras:
                 cam.start()  # armed before the first pulse
             for t in [*self.writers.values(), *self.acquirers.values(), self.pulse_logger]:
@@ -550,7 +667,10 @@ class Recorder:
             box={"name": self.box.name, "serial": self.box.serial,
                  "pulses": table.total if table.total is not None else len(table),
                  "records_received": len(table),
-                 "records_lost": getattr(self.box, "lost_records", None)})
+                 "records_lost": getattr(self.box, "lost_records", None)},
+            sync={**sync, "software_trigger": self.box.stats() if self.software_trigger
+                  else None,
+                  "box_offset_measurements": None if offset is None else offset.samples})
         text = diagnostics.report_text(report)
         try:
             diagnostics.write_report(part_dir(self.session, self.host), report, text)
@@ -564,7 +684,7 @@ class Recorder:
             problems.append(f"could not update the manifest: {err}")
         return RecordResult(self.session, self.host, state, reason, report, text, problems)
 
-    def _abort_setup(self, manifest: dict, streams: list[CameraStreamWriter], pool,
+    def _abort_setup(self, manifest: dict, streams: list[ChunkStreamWriter], pool,
                      err: BaseException) -> None:
         """Undo a start that failed half-way; the part is left marked ``failed``."""
         self._stopping.set()
@@ -601,6 +721,8 @@ class Recorder:
         self.pulse_logger.stop()
         self.pulse_logger.poll()
         table.finish(total)
+        for calls in self._call_tables.values():
+            calls.finish(total)
         target = table.last_index if frames is None else min(frames - 1, table.last_index)
         deadline = time.monotonic() + self.config.drain_s
         while time.monotonic() < deadline and self._fatal is None:

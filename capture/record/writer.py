@@ -1,8 +1,12 @@
 """One writer thread per camera: ring buffer -> frame-id unwrapping -> trigger-index matching ->
 (optional) compression in a shared worker pool -> chunk files and index.
 
+The writer takes every entry queued in the ring at once (up to ``max_batch``) and writes the
+frames it resolved as one batch (:meth:`ChunkStreamWriter.write_batch`: one ``writev`` straight
+from the ring slots, one index write), so the per-call costs (system calls, lock and GIL round
+trips) are paid per batch, not per frame; the fsync runs on the stream's own sync thread.
 Compression never runs on the acquisition thread; results are written in device order (a
-deque of futures), and a ring slot is given back only after its frame is on disk. A write that
+deque of futures), and a ring slot is given back only after its frame is written. A write that
 fails with a full disk (ENOSPC, EFBIG from a file-size limit, EDQUOT) or another I/O error stops
 the writer's output cleanly: what was written stays valid (a torn record is cut), later frames
 are counted as not written, and the recorder is told so that it stops the recording.
@@ -10,41 +14,41 @@ are counted as not written, and the recorder is told so that it stops the record
 
 from __future__ import annotations
 
+import array
 import collections
 import errno
 import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import Executor, Future
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
 
 from capture.record.matching import Assignment, CameraMatcher
 from capture.record.ringbuffer import FrameRing, RingEntry
 from rig.drivers.base import FrameIdUnwrapper
-from rig.formats.session import (
-    FLAG_DUPLICATE,
-    FLAG_ID_IRREGULAR,
-    CameraStreamWriter,
-    FrameRecord,
-    encode,
-)
+from rig.formats.session import FLAG_DUPLICATE, FLAG_ID_IRREGULAR, FrameRecord, encode
+
+if TYPE_CHECKING:
+    from capture.record.chunkwriter import ChunkStreamWriter
 
 DISK_FULL_ERRNOS = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
 
 
 class CameraWriter(threading.Thread):
-    """Drains one camera's :class:`FrameRing` into its :class:`CameraStreamWriter`.
+    """Drains one camera's :class:`FrameRing` into its :class:`ChunkStreamWriter`.
 
     ``max_trigger_index``: frames matched to later pulses (the box overshoots ``--frames``)
     are not written, only counted (``beyond_range``). ``on_fatal(camera, error)`` is called
     once when writing fails.
     """
 
-    def __init__(self, ring: FrameRing, stream: CameraStreamWriter, matcher: CameraMatcher,
+    def __init__(self, ring: FrameRing, stream: ChunkStreamWriter, matcher: CameraMatcher,
                  unwrapper: FrameIdUnwrapper, *, pool: Executor | None = None,
                  zstd_level: int = 1, max_trigger_index: int | None = None,
                  on_fatal: Callable[[str, OSError], None] | None = None,
-                 max_in_flight: int = 64) -> None:
+                 max_in_flight: int = 64, max_batch: int = 16) -> None:
         super().__init__(name=f"writer {stream.info.name}", daemon=True)
         self.camera = stream.info.name
         self.ring = ring
@@ -56,6 +60,11 @@ class CameraWriter(threading.Thread):
         self.max_trigger_index = max_trigger_index
         self.on_fatal = on_fatal
         self.max_in_flight = max_in_flight
+        self.max_batch = max(1, max_batch)
+        self._out: list[tuple[RingEntry, FrameRecord, bytes | memoryview, int]] = []
+        """Records ready to be written: (entry, record, payload, raw bytes)."""
+        self.batches = 0
+        """Batches written (frames per batch = records_written / batches)."""
         self._in_flight: collections.deque[tuple[RingEntry, FrameRecord, Future]] = (
             collections.deque())
         self._segment = 0
@@ -73,25 +82,28 @@ class CameraWriter(threading.Thread):
         self.raw_bytes = 0
         self.last_trigger_index = -1
         self.events: list[dict[str, Any]] = []
+        self._residuals = array.array("d")  # |trigger-clock time - pulse time| per match, ns
 
     # ---------------------------------------------------------------------------- thread
     def run(self) -> None:
         try:
             while True:
-                entry = self.ring.get(0.02)
-                if entry is None:
+                entries = self.ring.get_batch(0.02, self.max_batch)
+                if not entries:
                     if self.ring.drained:
                         break
                     self._emit(self.matcher.poll())
-                    self._flush(block=False)
-                    continue
-                if entry.kind == "event":
-                    self._event(entry)
-                    continue
-                self._frame(entry)
+                for entry in entries:
+                    if entry.kind == "event":
+                        self._write_out()  # events stay in order with the frames around them
+                        self._event(entry)
+                    else:
+                        self._frame(entry)
                 self._flush(block=False)
+                self._write_out()
             self._emit(self.matcher.poll(final=True))
             self._flush(block=True)
+            self._write_out()
         except BaseException as err:  # noqa: BLE001 - reported by the recorder
             self.exception = err
             self._release_all()
@@ -119,7 +131,7 @@ class CameraWriter(threading.Thread):
         entry.data["unwrapped"] = step.frame_id
         entry.data["id_irregular"] = step.repeated or step.backwards
         self._emit(self.matcher.push(entry, entry.device_timestamp_ns, entry.host_ns,
-                                     entry.segment))
+                                     entry.segment, host_timestamp_ns=entry.host_timestamp_ns))
 
     # --------------------------------------------------------------------------- output
     def _emit(self, resolved: list[tuple[RingEntry, Assignment]]) -> None:
@@ -137,6 +149,8 @@ class CameraWriter(threading.Thread):
         if ti >= 0:
             self.matched += 1
             self.last_trigger_index = ti
+            if asg.residual_ns is not None:
+                self._residuals.append(abs(asg.residual_ns))
         elif asg.flags & FLAG_DUPLICATE:
             self.duplicates += 1
         else:
@@ -160,40 +174,47 @@ class CameraWriter(threading.Thread):
             return
         if pixels is None:
             self.overflow_records += int(entry.overflow)
-            self._write(entry, rec, b"")
+            self._out.append((entry, rec, b"", 0))
         elif self.pool is not None and pixels.shape == info.frame_shape:
             fut = self.pool.submit(encode, pixels, info.codec, self.zstd_level)
             self._in_flight.append((entry, rec, fut))
             if len(self._in_flight) >= self.max_in_flight:
                 self._flush(block=True, keep=self.max_in_flight // 2)
         else:
-            rec.codec = "none"
-            self._write(entry, rec, encode(pixels, "none"), raw=pixels.nbytes)
+            rec.codec = "none"  # the payload is a view of the ring slot: no copy
+            self._out.append((entry, rec, encode(pixels, "none"), pixels.nbytes))
 
     def _flush(self, block: bool, keep: int = 0) -> None:
+        """Move finished compressions (in device order) to the output batch."""
         while len(self._in_flight) > keep:
             entry, rec, fut = self._in_flight[0]
             if not block and not fut.done():
-                return
+                break
             self._in_flight.popleft()
-            payload = fut.result()
-            if self.error is not None:
-                self.not_written += 1
-                self.ring.release(entry)
-                continue
-            self._write(entry, rec, payload, raw=self.ring.pixels(entry).nbytes)
+            self._out.append((entry, rec, fut.result(), self.ring.pixels(entry).nbytes))
+        if len(self._out) >= self.max_batch:
+            self._write_out()
 
-    def _write(self, entry: RingEntry, rec: FrameRecord, payload, raw: int = 0) -> None:
-        try:
-            self.stream.write(rec, payload)
+    def _write_out(self) -> None:
+        """Write the output batch, then give its ring slots back."""
+        if not self._out:
+            return
+        batch, self._out = self._out, []
+        written = 0
+        if self.error is None:
+            try:
+                written = self.stream.write_batch([(rec, payload) for _, rec, payload, _ in
+                                                   batch])
+            except OSError as err:
+                written = getattr(err, "records_written", 0)
+                self._fail(err)
+            self.batches += 1
+        for _, rec, _, raw in batch[:written]:
             if rec.has_pixels:
                 self.frames_written += 1
                 self.raw_bytes += raw
-        except OSError as err:
-            self.not_written += 1
-            self._fail(err)
-        finally:
-            self.ring.release(entry)
+        self.not_written += len(batch) - written
+        self.ring.release_many([e for e, _, _, _ in batch])
 
     def _fail(self, err: OSError) -> None:
         if self.error is None:
@@ -205,6 +226,8 @@ class CameraWriter(threading.Thread):
                 self.on_fatal(self.camera, err)
 
     def _release_all(self) -> None:
+        self.ring.release_many([e for e, _, _, _ in self._out])
+        self._out = []
         while self._in_flight:
             entry, _, _ = self._in_flight.popleft()
             self.ring.release(entry)
@@ -225,6 +248,20 @@ class CameraWriter(threading.Thread):
                 "host_overflow_records": self.overflow_records,
                 "beyond_range": self.beyond_range, "not_written": self.not_written,
                 "bytes_written": self.bytes_written, "raw_bytes": self.raw_bytes,
+                "batches": self.batches, "syncs": self.stream.syncs,
+                "sync_seconds_max": round(self.stream.sync_seconds_max, 4),
                 "compression_ratio": (round(self.raw_bytes / self.bytes_written, 4)
                                       if self.bytes_written and self.raw_bytes else None),
-                "write_error": None if self.error is None else str(self.error)}
+                "write_error": None if self.error is None else str(self.error),
+                "match_residual_ms": self.residual_summary()}
+
+    def residual_summary(self) -> dict[str, float] | None:
+        """|predicted trigger-clock time - pulse time| of the matched frames, ms: the clock
+        map's jitter for triggered cameras, the exposure's distance from its pulse for
+        free-running ones."""
+        if not self._residuals:
+            return None
+        ms = np.frombuffer(self._residuals, dtype=np.float64) / 1e6
+        return {"p50": round(float(np.percentile(ms, 50)), 4),
+                "p95": round(float(np.percentile(ms, 95)), 4),
+                "max": round(float(ms.max()), 4)}

@@ -13,7 +13,9 @@ How the protocol maps (details in docs/drivers.md):
 * ``device_timestamp_ns``: the buffer timestamp, microsecond resolution. V4L2 drivers stamp with
   the host's ``CLOCK_MONOTONIC`` (flag TIMESTAMP_MONOTONIC; ``extra["timestamp_clock"]``), the
   clock of ``time.monotonic_ns()``, at the start of exposure or the end of the frame
-  (``extra["timestamp_source"]``: ``start-of-exposure`` / ``end-of-frame``).
+  (``extra["timestamp_source"]``: ``start-of-exposure`` / ``end-of-frame``); with the monotonic
+  clock it is also ``extra["host_timestamp_ns"]``, by which the recorder places the frames of
+  a free-running camera among the trigger pulses.
 * ``status``: V4L2_BUF_FLAG_ERROR -> INCOMPLETE, fewer bytes than the format's image size ->
   SIZE_MISMATCH, else OK.
 * Pixel formats: GREY, Y16, RGGB/GRBG/GBRG/BA81, RG16, RGB3 map to Mono8, Mono16, Bayer*8,
@@ -381,6 +383,8 @@ class V4L2Camera:
         if step.backwards or step.repeated:
             extra["frame_id_backwards" if step.backwards else "frame_id_repeated"] = True
         ts_ns = int(buff.timestamp.secs) * 1_000_000_000 + int(buff.timestamp.usecs) * 1000
+        if clock == "monotonic":  # the host clock: the recorder matches free-running frames by it
+            extra["host_timestamp_ns"] = ts_ns
         return Frame(image=image, camera=self._name, device_frame_id=seq,
                      device_timestamp_ns=ts_ns, host_monotonic_ns=host_ns, status=status,
                      extra=extra)

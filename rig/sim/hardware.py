@@ -35,6 +35,7 @@ import enum
 import functools
 import threading
 import time
+import weakref
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from types import TracebackType
@@ -98,12 +99,23 @@ def render_test_pattern(trigger_index: int, image_size: tuple[int, int],
     if not 0 <= trigger_index < 2**CODE_BITS:
         raise ConfigError(f"trigger index {trigger_index} does not fit the test pattern's "
                           f"{CODE_BITS} bits")
-    cell = _code_cell(image_size)
     img = _background(image_size, pixel_format, camera_index).copy()
-    full = np.iinfo(img.dtype).max
-    for j in range(CODE_BITS):
-        img[:cell, j * cell:(j + 1) * cell] = full if trigger_index >> j & 1 else 0
+    write_test_code(img, trigger_index)
     return img
+
+
+def write_test_code(image: np.ndarray, trigger_index: int) -> None:
+    """Write the code band of :func:`render_test_pattern` for ``trigger_index`` into
+    ``image`` ((H, W) or (H, W, 3)) in place; the rest of the image is left as it is."""
+    h, w = image.shape[:2]
+    cell = _code_cell((w, h))
+    bits = (int(trigger_index) >> _BIT_SHIFTS) & 1  # (32,) least significant first
+    cells = image[:cell, :CODE_BITS * cell].reshape(cell, CODE_BITS, cell, *image.shape[2:])
+    cells[...] = (bits * np.iinfo(image.dtype).max).astype(image.dtype).reshape(
+        1, CODE_BITS, 1, *([1] * (image.ndim - 2)))
+
+
+_BIT_SHIFTS = np.arange(CODE_BITS)
 
 
 def decode_test_pattern(image: np.ndarray) -> int:
@@ -243,6 +255,12 @@ class SimCameraConfig:
     """Readout + transfer time from the end of exposure to the host."""
     buffer_frames: int = 32
     """Frames captured but not yet read that the camera and driver can hold; more are lost."""
+    image_pool: int = 0
+    """0: every test-pattern frame is a new array (safe to keep). N >= 2: frames are views of N
+    preallocated buffers handed out in turn, as a real driver's buffer pool is; only the code
+    band is rewritten per frame, so a frame costs no allocation and no full-image copy. An
+    image then stays valid for the next N - 1 ``read`` calls only: copy it to keep it (the
+    recorder copies each frame into its ring at once). Ignored with a ``render`` callback."""
 
 
 @dataclass
@@ -291,6 +309,15 @@ class SimulatedCamera:
         self._last_delivery_ns = 0
         self._sw_index = 0
         self._free_run: list[int] = []  # [t0 host ns, next k]
+        if config.image_pool == 1 or config.image_pool < 0:
+            raise ConfigError(f"camera {config.name!r}: image_pool must be 0 or >= 2, got "
+                              f"{config.image_pool}")
+        self._pool: list[np.ndarray] = []  # preallocated test-pattern buffers (image_pool)
+        self._pool_dirty: list[bool] = []  # True: rows were zeroed (incomplete frame)
+        self._pool_next = 0
+        # read_into buffers holding this camera's pattern, per base array (by id, checked with
+        # a weak reference: a new array at a recycled id is a new entry): {address: background}
+        self._filled: dict[int, tuple[weakref.ref, dict[int, int]]] = {}
         self._unsubscribe = (trigger_box.subscribe(self._on_pulse, box_output)
                              if trigger_box is not None else None)
         self._check_frame_ids()
@@ -549,6 +576,20 @@ class SimulatedCamera:
     # -------------------------------------------------------------------------- read
     def read(self, timeout_s: float) -> Frame | None:
         """The next frame in device order, ``None`` if none arrives within ``timeout_s``."""
+        return self._deliver(timeout_s, None)
+
+    def read_into(self, out: np.ndarray, timeout_s: float) -> Frame | None:
+        """:meth:`read`, with the pixels written into ``out`` ((H, W) or (H, W, 3) of the
+        pixel format's dtype), which becomes the frame's image, as a driver whose DMA fills
+        the caller's buffers does (Aravis with preallocated buffers). Into a buffer it filled
+        before, the test pattern is rewritten only where it differs (the code band): real
+        hardware spends no CPU on pixels, and neither should the simulator of a recording.
+        So ``out`` must be written by nothing else between calls (a ring slot of the
+        recorder is). A buffer of another shape or dtype is ignored (the frame gets its own
+        image)."""
+        return self._deliver(timeout_s, out)
+
+    def _deliver(self, timeout_s: float, out: np.ndarray | None) -> Frame | None:
         deadline = time.monotonic_ns() + round(timeout_s * 1e9)
         with self._cond:
             if not self._opened:
@@ -578,29 +619,85 @@ class SimulatedCamera:
                 wake = [deadline, self._next_free_run_ns(), self._down_until_ns,
                         self._pending[0].record.delivery_host_ns if self._pending else None]
                 self._cond.wait((min(t for t in wake if t is not None) - now) / 1e9)
-        return self._make_frame(item)
+        return self._make_frame(item, out)
 
-    def _make_frame(self, item: _Pending) -> Frame:
+    def _pattern_into(self, out: np.ndarray, trigger_index: int) -> None:
+        """Write the test pattern of ``trigger_index`` into ``out``: in full the first time
+        (or after an incomplete frame zeroed rows of it), else only the code band."""
+        background = _background(self.image_size, self.pixel_format, self.camera_index)
+        filled = self._filled_of(out)
+        addr = out.__array_interface__["data"][0]
+        if filled.get(addr) != id(background):
+            np.copyto(out, background)
+            filled[addr] = id(background)
+        write_test_code(out, trigger_index)
+
+    def _filled_of(self, out: np.ndarray) -> dict[int, int]:
+        base = out.base if isinstance(out.base, np.ndarray) else out
+        entry = self._filled.get(id(base))
+        if entry is None or entry[0]() is not base:
+            entry = self._filled[id(base)] = (weakref.ref(base), {})
+        return entry[1]
+
+    def _mark_dirty(self, out: np.ndarray) -> None:
+        self._filled_of(out).pop(out.__array_interface__["data"][0], None)
+
+    def _pooled_pattern(self, trigger_index: int) -> tuple[np.ndarray, int]:
+        """(a pool buffer holding the test pattern of ``trigger_index``, its pool slot)."""
+        background = _background(self.image_size, self.pixel_format, self.camera_index)
+        if not self._pool or self._pool[0].shape != background.shape or (
+                self._pool[0].dtype != background.dtype):  # first frame or a new format
+            self._pool = [background.copy() for _ in range(self.config.image_pool)]
+            self._pool_dirty = [False] * self.config.image_pool
+            self._pool_next = 0
+        k = self._pool_next
+        self._pool_next = (k + 1) % len(self._pool)
+        if self._pool_dirty[k]:
+            np.copyto(self._pool[k], background)
+            self._pool_dirty[k] = False
+        write_test_code(self._pool[k], trigger_index)
+        return self._pool[k], k
+
+    def _make_frame(self, item: _Pending, out: np.ndarray | None = None) -> Frame:
         rec = item.record
-        image = (self.render(rec.trigger_index) if self.render is not None else
-                 render_test_pattern(rec.trigger_index, self.image_size, self.pixel_format,
-                              self.camera_index))
+        slot = None
         dtype, channels = PIXEL_FORMATS[self.pixel_format]
         w, h = self.image_size
         want = (h, w) if channels == 1 else (h, w, 3)
+        if out is not None and (out.shape != want or out.dtype != dtype):
+            out = None  # not a buffer for this format: the frame gets its own image
+        if out is not None and self.render is None:
+            self._pattern_into(out, rec.trigger_index)
+            image = out
+        elif self.render is not None:
+            image = self.render(rec.trigger_index)
+        elif self.config.image_pool:
+            image, slot = self._pooled_pattern(rec.trigger_index)
+        else:
+            image = render_test_pattern(rec.trigger_index, self.image_size, self.pixel_format,
+                                        self.camera_index)
         if not isinstance(image, np.ndarray) or image.shape != want or image.dtype != dtype:
             got = (f"{image.dtype} {image.shape}" if isinstance(image, np.ndarray)
                    else type(image).__name__)
             raise ShapeError(f"camera {self.name!r}: render() must return a {np.dtype(dtype)} "
                              f"array of shape {want} for {self.pixel_format}, got {got}")
+        if out is not None and image is not out:  # a render callback's image
+            np.copyto(out, image)
+            image = out
         if item.faults.incomplete:
-            image = image.copy()
+            if image is out:
+                self._mark_dirty(out)  # rewritten in full next time
+            elif slot is None:
+                image = image.copy()
+            else:
+                self._pool_dirty[slot] = True  # restored from the background on reuse
             top = h // 4 + int(item.faults.incomplete_row_fraction * (h - h // 4))
             image[top:min(h, top + max(1, h // 8))] = 0  # the packets of these rows never came
+        # host_timestamp_ns: exposure start in the host clock, as DepthAI's timesync gives it
         return Frame(image=image, camera=self.name, device_frame_id=rec.device_frame_id,
                      device_timestamp_ns=rec.device_timestamp_ns,
                      host_monotonic_ns=max(rec.delivery_host_ns, item.ready_ns),
-                     status=rec.status)
+                     status=rec.status, extra={"host_timestamp_ns": rec.trigger_host_ns})
 
 
 # ------------------------------------------------------------------------- whole studio
@@ -645,7 +742,7 @@ def make_simulated_studio_hardware(
         *, rng: np.random.Generator, image_size: tuple[int, int] | None = None,
         pixel_format: str | None = None, frame_id_bits: int = 16, frame_id_start: int | None = None,
         box_config: SimTriggerBoxConfig | None = None, auto_reconnect: bool = False,
-        buffer_frames: int = 32,
+        buffer_frames: int = 32, image_pool: int = 0,
         render: Callable[[str, int], np.ndarray] | None = None) -> SimulatedStudioHardware:
     """Build the box, its pyusb driver and one :class:`SimulatedCamera` per rig camera.
 
@@ -653,7 +750,7 @@ def make_simulated_studio_hardware(
     override the rig's (small images keep tests fast). ``frame_id_bits``: 16 (GigE, ids skip 0)
     or 32 (V4L2); ``frame_id_start`` defaults to 65401 / 2**32 - 100, so that ids wrap within
     seconds, as the Aravis fake camera's do. ``render(camera_name, trigger_index)`` replaces the
-    test pattern. ``buffer_frames``: see :class:`SimCameraConfig`. ``rng`` draws the camera
+    test pattern. ``buffer_frames``, ``image_pool``: see :class:`SimCameraConfig`. ``rng`` draws the camera
     clock offsets and seeds the box jitter. Camera ``i`` of ``C`` is wired to box output
     ``i * n_outputs // C`` (contiguous camera groups).
     """
@@ -687,7 +784,7 @@ def make_simulated_studio_hardware(
             pixel_format=pixel_format or cam.device.pixel_format or "Mono8",
             exposure_us=cam.device.exposure_us or 2000.0, frame_id_bits=frame_id_bits,
             frame_id_skips_zero=skips_zero, frame_id_start=start,
-            clock_offset_ns=int(offsets[i]), buffer_frames=buffer_frames)
+            clock_offset_ns=int(offsets[i]), buffer_frames=buffer_frames, image_pool=image_pool)
         cameras.append(SimulatedCamera(
             cfg, trigger_box=box, box_output=i * box_cfg.n_outputs // len(names),
             render=None if render is None else functools.partial(render, cam.name),

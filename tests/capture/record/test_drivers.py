@@ -55,9 +55,6 @@ def test_simulated_cameras_need_the_simulated_box(tmp_path):
     cfg.trigger_box.driver = "usb"
     with pytest.raises(ConfigError, match="simulated cameras need the simulated trigger box"):
         build_studio_hardware(cfg)
-    cfg.trigger_box.driver = "none"
-    with pytest.raises(ConfigError, match="needs the trigger box"):
-        build_studio_hardware(cfg)
 
 
 def test_missing_optional_library_names_camera_and_extra(monkeypatch):

@@ -13,9 +13,10 @@ import json
 import numpy as np
 import pytest
 
+from capture.record.chunkwriter import ChunkStreamWriter
 from capture.record.recorder import RecordConfig, Recorder
 from capture.session.verify import verify_session
-from rig.formats.session import CameraStreamWriter, open_session
+from rig.formats.session import open_session
 from rig.sim.hardware import Fate, FaultPlan, decode_test_pattern, render_test_pattern
 from tests.capture.simstudio import RATE_HZ, delivered, fates, sim_studio
 
@@ -126,19 +127,19 @@ def test_auto_reconnect_32_bit_wrapping_ids_and_zstd_bayer(tmp_path):
     assert cam1["writer"]["compression_ratio"] > 1.0
 
 
-class SlowStream(CameraStreamWriter):
+class SlowStream(ChunkStreamWriter):
     """cam01's disk is slow: its ring (4 slots) overflows."""
 
-    def write(self, record, payload=b""):
-        if self.info.name == "cam01" and payload:
+    def write_batch(self, items):
+        if self.info.name == "cam01":
             import time
 
-            time.sleep(0.02)
-        return super().write(record, payload)
+            time.sleep(0.02 * sum(1 for _, payload in items if len(payload)))
+        return super().write_batch(items)
 
 
 def test_ring_overflow_is_recorded_and_counted(tmp_path, monkeypatch):
-    monkeypatch.setattr("capture.record.recorder.CameraStreamWriter", SlowStream)
+    monkeypatch.setattr("capture.record.recorder.ChunkStreamWriter", SlowStream)
     n = 100
     with sim_studio(2) as hw:
         _, res = record(hw, tmp_path, n, ring_seconds=0.02)  # 4 slots at 200 Hz

@@ -67,3 +67,52 @@ def test_producer_and_consumer_threads_keep_order():
     t.join(10)
     assert seen == list(range(n))
     assert ring.high_water <= 8
+
+
+def test_a_slot_given_back_early_is_reused_only_after_the_older_ones():
+    ring = FrameRing(3, (4, 6), np.uint8)
+    for i in range(3):
+        ring.put_frame(frame(i), 0)
+    a, b, c = ring.get_batch(0.0, 10)
+    ring.release(c)  # e.g. a frame past --frames, dropped while a and b wait for the disk
+    assert ring.in_use == 3 and not ring.put_frame(frame(3), 0)  # no slot of a or b is reused
+    ring.release_many([a, b])
+    assert ring.in_use == 0
+    assert ring.put_frame(frame(4), 0)
+    overflow, e4 = ring.get_batch(0.0, 10)
+    assert overflow.overflow and (ring.pixels(e4) == 4).all()
+    assert e4.slot == 0  # slots still go round in order
+
+
+def test_batches_keep_order_with_events_and_host_timestamps():
+    ring = FrameRing(8, (4, 6), np.uint8)
+    f = frame(1)
+    f.extra["host_timestamp_ns"] = 123
+    ring.put_frame(f, 0)
+    ring.put_event("disconnect", 0)
+    ring.put_frame(frame(2), 1)
+    assert ring.queued == 3
+    first = ring.get_batch(0.0, 2)
+    assert [e.kind for e in first] == ["frame", "event"] and first[0].host_timestamp_ns == 123
+    rest = ring.get_batch(0.0, 2)
+    assert [(e.device_frame_id, e.segment, e.host_timestamp_ns) for e in rest] == [(2, 1, None)]
+    ring.close()
+    assert ring.get_batch(0.01, 2) == [] and ring.drained
+
+
+def test_a_reserved_slot_filled_in_place_is_queued_without_a_copy():
+    ring = FrameRing(2, (4, 6), np.uint8)
+    k = ring.reserve()
+    assert k == ring.reserve() == 0 and ring.in_use == 1  # asking again: the same slot
+    f = frame(5)
+    f.image = ring.slots[k]
+    ring.slots[k] = 5  # the driver's write
+    assert ring.holds(f.image, k) and not ring.holds(frame(5).image, k)
+    ring.put_frame(f, 0, in_slot=k)
+    other = frame(6)  # a frame the driver could not write in place: copied into the reserve
+    assert ring.reserve() == 1
+    ring.put_frame(other, 0)
+    assert ring.reserve() is None and not ring.put_frame(frame(7), 0)  # full: overflow
+    a, b, c = ring.get_batch(0.0, 5)
+    assert (a.slot, b.slot, c.overflow) == (0, 1, True)
+    assert (ring.pixels(a) == 5).all() and (ring.pixels(b) == 6).all()
