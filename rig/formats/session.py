@@ -76,7 +76,8 @@ FLAG_UNMATCHED = 1
 FLAG_DUPLICATE = 2
 """A second frame for a pulse that already has one: trigger index -1."""
 FLAG_HOST_ANCHORED = 4
-"""The segment's trigger indices were anchored on host arrival times (device clock restarted)."""
+"""The segment's trigger indices were anchored on host times: the device clock restarted, or
+the frames of a free-running or software-triggered camera were placed by host time."""
 FLAG_ID_IRREGULAR = 8
 """The device frame id repeated or stepped back without a reconnect."""
 FLAG_NAMES = {FLAG_UNMATCHED: "unmatched", FLAG_DUPLICATE: "duplicate",
