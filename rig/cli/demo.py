@@ -21,11 +21,14 @@ def _available() -> set[str]:
 
 
 def _run(argv: list[str], log: list[tuple[str, float, int]]) -> int:
-    from rig.cli.main import main
+    """Run one ``studio`` command in its own process, as a user would: the stages load native
+    libraries (EGL/llvmpipe, COLMAP, torch) that must not share one process."""
+    import subprocess
+    import sys
 
     typer.secho("\n$ studio " + " ".join(shlex.quote(a) for a in argv), bold=True)
     t0 = time.perf_counter()
-    code = main(argv)
+    code = subprocess.run([sys.executable, "-m", "rig.cli.main", *argv], check=False).returncode
     words = argv[:2] if len(argv) > 1 and "/" not in argv[1] and not argv[1].startswith("-") else argv[:1]
     log.append((" ".join(words), time.perf_counter() - t0, code))
     if code != 0:
