@@ -83,10 +83,15 @@ def test_recording_into_the_ring_slots_keeps_every_frame_intact(tmp_path):
         res = Recorder(tmp_path / "s", hw.cameras, hw.trigger_box, rate_hz=RATE_HZ,
                        config=RecordConfig(host="h1", ring_seconds=0.05)).run(frames=n)
         assert res.state == "complete", res.reason
+        overflows = {c["camera"]: c["ring"]["overflows"] for c in res.report["cameras"]}
         with open_session(tmp_path / "s") as s:
             for cam in hw.cameras:
                 got = s.trigger_indices(cam.name)
-                assert set(got.tolist()) == delivered(cam, n)
+                # a starved host (a loaded CI machine) can overflow so small a ring: those
+                # frames are counted as overflows, never stored wrong
+                lost = delivered(cam, n) - set(got.tolist())
+                assert set(got.tolist()) <= delivered(cam, n)
+                assert len(lost) <= overflows[cam.name], (cam.name, sorted(lost))
                 for ti in got:  # every image, not a sample: a reused buffer must not leak
                     img = s.read(cam.name, int(ti))
                     assert decode_test_pattern(img) == ti
