@@ -114,6 +114,13 @@ class DatasetReader:
         return state
 
 
+def crop_affine_of(crop: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``scale`` and ``offset`` (..., 2) with ``u_crop = scale * u + offset`` of stored crop
+    rows (..., 5) ``[x0, y0, scale_x, scale_y, size]`` (``u_crop = (u - x0 + 0.5) s - 0.5``)."""
+    crop = np.asarray(crop)
+    return crop[..., 2:4], crop[..., 2:4] * (0.5 - crop[..., 0:2]) - 0.5
+
+
 def frame_views(reader: DatasetReader, frame_row: int, dt_dtype: torch.dtype = torch.float32
                 ) -> dict[str, torch.Tensor]:
     """The multi-view supervision of one frame (row ``frame_row`` of ``reader.frames``), float32:
@@ -150,9 +157,7 @@ def frame_views(reader: DatasetReader, frame_row: int, dt_dtype: torch.dtype = t
     kp[cams] = np.where(np.isfinite(k), k, 0.0)
     conf[cams] = field("confidence")
     dt[torch.from_numpy(cams)] = torch.from_numpy(field("dt")).to(dt_dtype)
-    crop = field("dt_crop")  # (V, 5) [x0, y0, sx, sy, size]
-    scale[cams] = crop[:, 2:4]
-    offset[cams] = crop[:, 2:4] * (0.5 - crop[:, 0:2]) - 0.5
+    scale[cams], offset[cams] = crop_affine_of(field("dt_crop"))
     K[cams] = field("dt_K")
     return {"keypoints": torch.from_numpy(kp), "confidence": torch.from_numpy(conf),
             "dt": dt, "dt_scale": torch.from_numpy(scale),

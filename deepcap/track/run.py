@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from deepcap.character.subject import load_character
-from deepcap.data.loader import DatasetReader, frame_views
+from deepcap.data.loader import DatasetReader, crop_affine_of, frame_views
 from deepcap.evaluate.metrics import pose_metrics, vertex_error_mm
 from deepcap.track.mvbl import FrameObservation, FramePose, MultiViewTracker, TrackConfig
 from rig.errors import ConfigError, FileFormatError
@@ -99,13 +99,12 @@ def silhouette_iou(tracker: MultiViewTracker, pose: FramePose, reader: DatasetRe
         return out
     samples = [reader.read(int(reader.table[row, c]), ("mask", "input_crop")) for c in cams]
     size = samples[0]["mask"].shape[0]
-    crop = torch.as_tensor(np.stack([s["input_crop"] for s in samples]), dtype=V.dtype,
-                           device=V.device)  # (V, 5)
+    sc, of = crop_affine_of(np.stack([s["input_crop"] for s in samples]))  # (V, 2) each
     scale = torch.zeros(1, C, 2, dtype=V.dtype, device=V.device)
     offset = torch.zeros_like(scale)
     idx = torch.as_tensor(cams, device=V.device)
-    scale[0, idx] = crop[:, 2:4]
-    offset[0, idx] = crop[:, 2:4] * (0.5 - crop[:, 0:2]) - 0.5
+    scale[0, idx] = torch.as_tensor(sc, dtype=V.dtype, device=V.device)
+    offset[0, idx] = torch.as_tensor(of, dtype=V.dtype, device=V.device)
     uv = project_to_dt(V, tracker.cams, scale, offset)[0, idx]  # (V, N, 2)
     cover = coverage_mask(uv, tracker.character.faces, (size, size), method=tracker.cfg.raster,
                           front_only=tracker.front_only).cpu().numpy()
