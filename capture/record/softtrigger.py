@@ -31,12 +31,11 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Sequence
-from types import TracebackType
-from typing import Any, Self
+from typing import Any
 
 import numpy as np
 
-from rig.drivers.base import CameraDriver, DeviceError
+from rig.drivers.base import CameraDriver, DeviceError, OpenCloseContext
 from rig.errors import ConfigError
 
 SYNCHRONIZATION = "software trigger: not hardware-synchronized"
@@ -44,7 +43,7 @@ LEAD_S = 0.02
 """Time from ``start()`` to pulse 0 (the trigger threads are waiting by then)."""
 
 
-class HostTrigger:
+class HostTrigger(OpenCloseContext):
     """Software trigger pulses at ``set_rate`` Hz for the ``cameras`` attached (see module)."""
 
     synchronization = SYNCHRONIZATION
@@ -160,13 +159,6 @@ class HostTrigger:
         software triggers, from the ``start``-th one on (the caller counts what it has)."""
         return self._calls.get(camera, [])[start:]
 
-    def __enter__(self) -> Self:
-        self.open()
-        return self
-
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
-        self.close()
 
     def __repr__(self) -> str:
         return f"HostTrigger({[c.name for c in self._cameras]})"

@@ -32,8 +32,7 @@ from __future__ import annotations
 import threading
 import time
 from dataclasses import dataclass, fields
-from types import TracebackType
-from typing import Any, Self
+from typing import Any
 
 import numpy as np
 
@@ -46,6 +45,7 @@ from rig.drivers.base import (
     Frame,
     FrameIdUnwrapper,
     FrameStatus,
+    OpenCloseContext,
 )
 from rig.errors import ConfigError
 
@@ -161,7 +161,7 @@ def _find(devices: list[dict[str, str]], device: str) -> dict[str, str] | None:
     return None
 
 
-class AravisCamera:
+class AravisCamera(OpenCloseContext):
     """A GigE Vision / USB3 Vision camera through Aravis; see the module docstring.
 
     ``device``: the Aravis device id (``Basler-21234567``, ``Aravis-Fake-GV01``), the serial
@@ -238,13 +238,6 @@ class AravisCamera:
         """The underlying ``Aravis.Camera`` (``None`` when closed), for vendor features."""
         return self._cam
 
-    def __enter__(self) -> Self:
-        self.open()
-        return self
-
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
-        self.close()
 
     def __repr__(self) -> str:
         return f"AravisCamera({self._name!r}, {self.device!r})"

@@ -160,6 +160,19 @@ class CameraSettings:
 # ------------------------------------------------------------------------------------ protocols
 
 
+class OpenCloseContext:
+    """``with driver:`` opens it and closes it on exit (exceptions included): the context
+    manager of every driver, which only has to define ``open()`` and ``close()``."""
+
+    def __enter__(self) -> Self:
+        self.open()  # type: ignore[attr-defined]
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()  # type: ignore[attr-defined]
+
+
 @runtime_checkable
 class CameraDriver(Protocol):
     """A camera as the recorder drives it.

@@ -34,8 +34,7 @@ import math
 import time
 from dataclasses import dataclass, fields
 from pathlib import Path
-from types import TracebackType
-from typing import Any, Literal, Self
+from typing import Any, Literal
 
 import numpy as np
 
@@ -47,6 +46,7 @@ from rig.drivers.base import (
     Frame,
     FrameIdUnwrapper,
     FrameStatus,
+    OpenCloseContext,
 )
 from rig.errors import ConfigError
 
@@ -133,7 +133,7 @@ def apply_initial_control(control, settings: CameraSettings, options: DepthAIOpt
         control.setExternalTrigger(1, 0)  # one frame per rising edge, none discarded
 
 
-class DepthAICamera:
+class DepthAICamera(OpenCloseContext):
     """One OAK camera socket (or a host-side replay); see the module docstring.
 
     ``device``: device id (MxId), IP address, USB name, or ``replay:<video file>``.
@@ -212,13 +212,6 @@ class DepthAICamera:
         """The ``dai.Device`` (``None`` for replays and when closed)."""
         return self._device
 
-    def __enter__(self) -> Self:
-        self.open()
-        return self
-
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
-        self.close()
 
     def __repr__(self) -> str:
         return f"DepthAICamera({self._name!r}, {self.device!r})"

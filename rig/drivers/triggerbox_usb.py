@@ -12,10 +12,15 @@ import bisect
 import errno
 import struct
 import threading
-from types import TracebackType
-from typing import Any, Self
+from typing import Any
 
-from rig.drivers.base import DeviceDisconnected, DeviceError, DeviceNotFound, DeviceTimeout
+from rig.drivers.base import (
+    DeviceDisconnected,
+    DeviceError,
+    DeviceNotFound,
+    DeviceTimeout,
+    OpenCloseContext,
+)
 
 # ----------------------------------------------------------------------- protocol (version 1.0)
 
@@ -85,7 +90,7 @@ def _usb():
     return usb
 
 
-class UsbTriggerBox:
+class UsbTriggerBox(OpenCloseContext):
     """The trigger box over USB; implements :class:`rig.drivers.base.TriggerBox`.
 
     ``serial``: pick the box with this USB serial string (required when several are plugged
@@ -139,13 +144,6 @@ class UsbTriggerBox:
     def running(self) -> bool:
         return self._reader is not None
 
-    def __enter__(self) -> Self:
-        self.open()
-        return self
-
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
-        self.close()
 
     # ---------------------------------------------------------------------------- opening
     def _read_serial(self, dev: Any) -> str | None:

@@ -34,8 +34,7 @@ import select
 import time
 from dataclasses import dataclass, fields
 from pathlib import Path
-from types import TracebackType
-from typing import Any, Self
+from typing import Any
 
 import numpy as np
 
@@ -48,6 +47,7 @@ from rig.drivers.base import (
     Frame,
     FrameIdUnwrapper,
     FrameStatus,
+    OpenCloseContext,
 )
 from rig.errors import ConfigError
 
@@ -110,7 +110,7 @@ def _fourcc_str(code: int) -> str:
     return "".join(chr(code >> (8 * i) & 0xFF) for i in range(4))
 
 
-class V4L2Camera:
+class V4L2Camera(OpenCloseContext):
     """A V4L2 capture device through linuxpy's MMAP streaming; see the module docstring.
 
     ``device``: ``/dev/videoN`` or a stable ``/dev/v4l/by-id/...`` path (which names the serial).
@@ -185,13 +185,6 @@ class V4L2Camera:
         """The underlying ``linuxpy.video.device.Device`` (``None`` when closed)."""
         return self._dev
 
-    def __enter__(self) -> Self:
-        self.open()
-        return self
-
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
-        self.close()
 
     def __repr__(self) -> str:
         return f"V4L2Camera({self._name!r}, {self.device!r})"

@@ -50,6 +50,7 @@ from rig.drivers.base import (
     DeviceError,
     Frame,
     FrameStatus,
+    OpenCloseContext,
     wrap_frame_id,
 )
 from rig.drivers.triggerbox_usb import UsbTriggerBox
@@ -272,7 +273,7 @@ class _Pending:
     """Link epoch of the capture: +1 at every link loss."""
 
 
-class SimulatedCamera:
+class SimulatedCamera(OpenCloseContext):
     """A simulated camera driver; see the module docstring for triggers, faults and reconnects."""
 
     def __init__(self, config: SimCameraConfig, *, trigger_box: SimTriggerBoxDevice | None = None,
@@ -369,13 +370,6 @@ class SimulatedCamera:
         rate = 1.0 + self.fault_plan.clock_drift_ppm * 1e-6
         return self.config.clock_offset_ns + round((host_ns - self._boot_host_ns) * rate)
 
-    def __enter__(self) -> Self:
-        self.open()
-        return self
-
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
-        self.close()
 
     def __repr__(self) -> str:
         return f"SimulatedCamera({self.name!r})"
