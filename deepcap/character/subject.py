@@ -9,7 +9,6 @@ edges, Kmax nodes per vertex (padded columns).
 from __future__ import annotations
 
 import re
-import zipfile
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
@@ -17,10 +16,11 @@ from typing import Any
 
 import numpy as np
 import torch
-import yaml
 from torch import Tensor
 
 from rig.errors import FileFormatError, ShapeError
+from rig.formats.subject import read_npz
+from rig.formats.yamlio import load_yaml
 
 FORMAT = "studio-subject/1"
 SKELETON_FORMAT = "studio-skeleton/1"
@@ -368,19 +368,6 @@ def _normalise_rows(w: np.ndarray) -> np.ndarray:
 
 # ----------------------------------------------------------------------------------------------
 # reading a subject folder
-def _load_yaml(path: Path) -> Any:
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise FileFormatError(path, "file not found") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise FileFormatError(path, f"cannot read: {err}") from None
-    try:
-        return yaml.safe_load(text)
-    except yaml.YAMLError as err:
-        raise FileFormatError(path, f"not valid YAML: {err}") from None
-
-
 def read_obj_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """Vertices (N, 3) float64 and triangles (T, 3) int64 (0-based) of an OBJ, in file order.
 
@@ -422,24 +409,6 @@ def read_obj_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return vertices, faces
 
 
-def _read_npz(path: Path, names: tuple[str, ...]) -> dict[str, np.ndarray]:
-    if not path.is_file():
-        raise FileFormatError(path, "file not found")
-    out = {}
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            for name in names:
-                if name not in data.files:
-                    raise FileFormatError(path, "missing array", field=name)
-                try:
-                    out[name] = data[name]
-                except ValueError as err:
-                    raise FileFormatError(path, f"unreadable array: {err}", field=name) from None
-    except (zipfile.BadZipFile, OSError, EOFError) as err:
-        raise FileFormatError(path, f"not a readable .npz archive: {err}") from None
-    return out
-
-
 def _expect(path: Path, name: str, a: np.ndarray, shape: tuple, kind: str) -> np.ndarray:
     """Shape (None = any) and dtype kind ('f' float, 'i' integer) of one array."""
     ok_kind = a.dtype.kind == "f" if kind == "f" else a.dtype.kind in "iu"
@@ -476,7 +445,7 @@ def load_character(folder: str | Path, dtype: torch.dtype = torch.float32,
     """
     folder = Path(folder)
     ypath = folder / "subject.yaml"
-    head = _load_yaml(ypath)
+    head = load_yaml(ypath)
     if not isinstance(head, Mapping):
         raise FileFormatError(ypath, "expected a mapping")
     if head.get("format") != FORMAT:
@@ -501,14 +470,14 @@ def load_character(folder: str | Path, dtype: torch.dtype = torch.float32,
     if n == 0 or len(faces) == 0:
         raise FileFormatError(paths["template"], "the template needs vertices and faces",
                               field="f")
-    skeleton = SkeletonTensors.from_dict(_load_yaml(paths["skeleton"]), paths["skeleton"],
+    skeleton = SkeletonTensors.from_dict(load_yaml(paths["skeleton"]), paths["skeleton"],
                                          dtype=dtype, device=device)
     j, m = skeleton.n_joints, skeleton.n_landmarks
     sp, gp, rp = paths["skinning"], paths["graph"], paths["rigidity"]
-    skin = _read_npz(sp, ("vertex_weights", "node_weights"))
-    graph = _read_npz(gp, ("nodes", "edges", "vertex_node_indices", "vertex_node_weights",
+    skin = read_npz(sp, ("vertex_weights", "node_weights"))
+    graph = read_npz(gp, ("nodes", "edges", "vertex_node_indices", "vertex_node_weights",
                            "landmark_node"))
-    rig = _read_npz(rp, ("vertex_rigidity", "node_rigidity", "edge_weights"))
+    rig = read_npz(rp, ("vertex_rigidity", "node_rigidity", "edge_weights"))
     nodes = _expect(gp, "nodes", graph["nodes"], (None, 3), "f")
     k = len(nodes)
     edges = _expect(gp, "edges", graph["edges"], (None, 2), "i")
