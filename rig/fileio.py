@@ -72,3 +72,17 @@ def atomic_dir(path: str | Path, *, overwrite: bool = False) -> Iterator[Path]:
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def read_text(path: str | Path) -> str:
+    """A UTF-8 text file's contents; FileFormatError naming the file when it is missing or
+    unreadable."""
+    from rig.errors import FileFormatError
+
+    path = Path(path)
+    try:
+        return path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise FileFormatError(path, "file not found") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise FileFormatError(path, f"cannot read: {err}") from None

@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from rig.errors import FileFormatError
-from rig.fileio import atomic_write_text
+from rig.fileio import atomic_write_text, read_text
 from rig.skeleton import Dof, Joint, Landmark, Skeleton
 
 SKELETON_HEADER = "Skeletool Skeleton Definition V1.0"
@@ -200,12 +200,7 @@ def write_character(folder: str | Path, stem: str, skeleton: Skeleton, vertices:
 # ----------------------------------------------------------------------------------------------
 # reading
 def _lines(path: Path) -> list[tuple[int, list[str]]]:
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise FileFormatError(path, "file not found") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise FileFormatError(path, f"cannot read: {err}") from None
+    text = read_text(path)
     return [(n, ln.split()) for n, ln in enumerate(text.splitlines(), 1) if ln.strip()]
 
 

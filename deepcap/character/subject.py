@@ -19,6 +19,7 @@ import torch
 from torch import Tensor
 
 from rig.errors import FileFormatError, ShapeError
+from rig.fileio import read_text
 from rig.formats.subject import read_npz
 from rig.formats.yamlio import load_yaml
 
@@ -374,12 +375,7 @@ def read_obj_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
     Only ``v`` and ``f`` lines are used (``f`` corners ``a``, ``a/ta``, ``a/ta/na`` or
     ``a//na``; negative indices count back); everything else is ignored.
     """
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise FileFormatError(path, "file not found") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise FileFormatError(path, f"cannot read: {err}") from None
+    text = read_text(path)
     v: list[list[float]] = []
     f: list[list[int]] = []
     for lineno, line in enumerate(text.splitlines(), start=1):

@@ -24,7 +24,7 @@ import numpy as np
 
 from rig.camera import Camera
 from rig.errors import FileFormatError, StudioError
-from rig.fileio import atomic_dir
+from rig.fileio import atomic_dir, read_text
 from rig.formats.studio import camera_from_dict
 from rig.rig import Rig, WorldFrame
 
@@ -232,12 +232,7 @@ def read_colmap(path: str | Path) -> Rig:
 
 def _data_lines(file: Path) -> list[tuple[int, str]]:
     """(line number, stripped text) of every line; comments blanked, blank lines kept."""
-    try:
-        text = file.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise FileFormatError(file, "file not found") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise FileFormatError(file, f"cannot read: {err}") from None
+    text = read_text(file)
     return [(n, "" if line.strip().startswith("#") else line.strip())
             for n, line in enumerate(text.splitlines(), start=1)]
 

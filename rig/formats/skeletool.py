@@ -28,7 +28,7 @@ import numpy as np
 
 from rig.camera import Camera
 from rig.errors import FileFormatError, StudioError
-from rig.fileio import atomic_write_text
+from rig.fileio import atomic_write_text, read_text
 from rig.formats.studio import camera_from_dict
 from rig.rig import Rig, WorldFrame
 
@@ -99,12 +99,7 @@ def read_skeletool(path: str | Path) -> Rig:
     """Read a Skeletool ``.calibration`` file. Raises :class:`FileFormatError` naming the file,
     the camera and the field (with the line number)."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise FileFormatError(path, "file not found") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise FileFormatError(path, f"cannot read: {err}") from None
+    text = read_text(path)
     lines = [(n, line.split()) for n, line in enumerate(text.splitlines(), start=1)]
     lines = [(n, tok) for n, tok in lines if tok]
     if not lines or " ".join(lines[0][1]) != HEADER:

@@ -32,7 +32,7 @@ import cv2
 import numpy as np
 
 from rig.errors import ConfigError, FileFormatError
-from rig.fileio import atomic_dir
+from rig.fileio import atomic_dir, read_text
 from rig.formats.yamlio import dump_yaml, flow, load_yaml
 from rig.mesh.graph import EmbeddedGraph
 from rig.mesh.rigidity import RigidityTable
@@ -400,12 +400,7 @@ def read_obj(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray
     face_uv (T, 3) int64)``. Every face must be a triangle with a ``vt`` index on each corner;
     normals, groups, objects, materials and smoothing lines are ignored.
     """
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise FileFormatError(path, "file not found") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise FileFormatError(path, f"cannot read: {err}") from None
+    text = read_text(path)
     v: list[list[float]] = []
     vt: list[list[float]] = []
     fv: list[list[int]] = []
@@ -482,12 +477,7 @@ def _read_texture(path: Path) -> np.ndarray:
 
 
 def _read_mtl(path: Path, texture_file: str) -> None:
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise FileFormatError(path, "file not found") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise FileFormatError(path, f"cannot read: {err}") from None
+    text = read_text(path)
     maps = [ln.split(None, 1)[1].strip() for ln in text.splitlines()
             if ln.strip().startswith("map_Kd") and len(ln.split(None, 1)) == 2]
     if texture_file not in maps:

@@ -9,6 +9,7 @@ import numpy as np
 import yaml
 
 from rig.errors import FileFormatError
+from rig.fileio import read_text
 
 
 class _FlowList(list):
@@ -80,12 +81,7 @@ def dump_yaml(data: Any) -> str:
 def load_yaml(path: str | Path) -> Any:
     """Read a YAML file with the safe loader; errors name the file and the line."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise FileFormatError(path, "file not found") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise FileFormatError(path, f"cannot read: {err}") from None
+    text = read_text(path)
     try:
         return yaml.safe_load(text)
     except yaml.YAMLError as err:
