@@ -121,13 +121,15 @@ def crop_affine_of(crop: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return crop[..., 2:4], crop[..., 2:4] * (0.5 - crop[..., 0:2]) - 0.5
 
 
-def frame_views(reader: DatasetReader, frame_row: int, dt_dtype: torch.dtype = torch.float32
-                ) -> dict[str, torch.Tensor]:
+def frame_views(reader: DatasetReader, frame_row: int, dt_dtype: torch.dtype = torch.float32,
+                with_dt: bool = True) -> dict[str, torch.Tensor]:
     """The multi-view supervision of one frame (row ``frame_row`` of ``reader.frames``), float32:
     ``keypoints`` (C, M, 2) full-image pixels (0 where missing), ``confidence`` (C, M) (0 where
     missing or the camera has no sample), ``dt`` (C, D, D) (``dt_dtype``: float16 keeps the
     stored values and halves the copy), ``dt_scale`` and ``dt_offset`` (C, 2) with
     ``u_dt = dt_scale * u + dt_offset``, ``dt_K`` (C, 3, 3), ``views`` (C,) bool.
+    ``with_dt=False`` leaves out the distance images (``dt``), the bulk of the bytes (PoseNet's
+    losses need only the keypoints).
 
     A frame's samples are consecutive rows of one shard (docs/dataset-format.md), so each field
     is one slice of its memory map."""
@@ -149,20 +151,24 @@ def frame_views(reader: DatasetReader, frame_row: int, dt_dtype: torch.dtype = t
 
     kp = np.zeros((C, M, 2), np.float32)
     conf = np.zeros((C, M), np.float32)
-    dt = torch.zeros((C, D, D), dtype=dt_dtype)
+    dt = torch.zeros((C, D, D) if with_dt else (C, 0, 0), dtype=dt_dtype)
     scale = np.zeros((C, 2), np.float32)
     offset = np.zeros((C, 2), np.float32)
     K = np.zeros((C, 3, 3), np.float32)
     k = field("keypoints")
     kp[cams] = np.where(np.isfinite(k), k, 0.0)
     conf[cams] = field("confidence")
-    dt[torch.from_numpy(cams)] = torch.from_numpy(field("dt")).to(dt_dtype)
+    if with_dt:
+        dt[torch.from_numpy(cams)] = torch.from_numpy(field("dt")).to(dt_dtype)
     scale[cams], offset[cams] = crop_affine_of(field("dt_crop"))
     K[cams] = field("dt_K")
-    return {"keypoints": torch.from_numpy(kp), "confidence": torch.from_numpy(conf),
-            "dt": dt, "dt_scale": torch.from_numpy(scale),
-            "dt_offset": torch.from_numpy(offset), "dt_K": torch.from_numpy(K),
-            "views": torch.from_numpy(views)}
+    out = {"keypoints": torch.from_numpy(kp), "confidence": torch.from_numpy(conf),
+           "dt_scale": torch.from_numpy(scale),
+           "dt_offset": torch.from_numpy(offset), "dt_K": torch.from_numpy(K),
+           "views": torch.from_numpy(views)}
+    if with_dt:
+        out["dt"] = dt
+    return out
 
 
 @dataclass
@@ -282,8 +288,10 @@ class StudioTrainingDataset(Dataset):
 
     def __init__(self, path: str | Path, augment: AugmentConfig | None = None, *, seed: int = 0,
                  multiview: bool = True, dt_dtype: torch.dtype = torch.float32,
-                 defer_augmentation: bool = False) -> None:
+                 defer_augmentation: bool = False, with_dt: bool = True) -> None:
         self.reader = DatasetReader(path)
+        self.with_dt = with_dt
+        """Include every view's distance image (``dt``) in multi-view samples."""
         self.defer_augmentation = defer_augmentation
         """Draw the factors (``augment``) but leave the image as stored: the trainer applies
         them to the batch on its device with :func:`augment_batch`."""
@@ -326,7 +334,8 @@ class StudioTrainingDataset(Dataset):
                "input_confidence": torch.from_numpy(conf.astype(np.float32)),
                "augment": torch.from_numpy(factors.astype(np.float32))}
         if self.multiview:
-            out.update(frame_views(r, int(np.searchsorted(r.frames, frame)), self.dt_dtype))
+            out.update(frame_views(r, int(np.searchsorted(r.frames, frame)), self.dt_dtype,
+                                   self.with_dt))
         return out
 
 
