@@ -33,6 +33,7 @@ import numpy as np
 
 from rig.errors import ConfigError, FileFormatError
 from rig.fileio import atomic_dir, read_text
+from rig.formats.arrays import read_npz
 from rig.formats.yamlio import dump_yaml, flow, load_yaml
 from rig.mesh.graph import EmbeddedGraph
 from rig.mesh.rigidity import RigidityTable
@@ -440,28 +441,6 @@ def _obj_index(i: int, count_so_far: int) -> int:
     if i == 0:
         raise ValueError("OBJ indices start at 1")
     return i - 1 if i > 0 else count_so_far + i
-
-
-def read_npz(path: Path, required: tuple[str, ...], optional: tuple[str, ...] = ()
-             ) -> dict[str, np.ndarray]:
-    """The named arrays of an ``.npz`` (never unpickling); missing ones name the field."""
-    if not path.is_file():
-        raise FileFormatError(path, "file not found")
-    out: dict[str, np.ndarray] = {}
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            for name in required + optional:
-                if name not in data.files:
-                    if name in optional:
-                        continue
-                    raise FileFormatError(path, "missing array", field=name)
-                try:
-                    out[name] = data[name]
-                except ValueError as err:
-                    raise FileFormatError(path, f"unreadable array: {err}", field=name) from None
-    except (zipfile.BadZipFile, OSError, EOFError) as err:
-        raise FileFormatError(path, f"not a readable .npz archive: {err}") from None
-    return out
 
 
 def _read_texture(path: Path) -> np.ndarray:
