@@ -1,7 +1,8 @@
 """``keypoints.npz`` (format ``studio-keypoints/1``, docs/keypoints.md): per frame and camera the
 21 studio landmarks (docs/conventions.md, OpenPose order) in image pixels with a confidence.
 
-Arrays (``numpy.load(path, allow_pickle=False)``), F frames, C cameras, M = 21 landmarks:
+Arrays (``numpy.load(path, allow_pickle=False)``; the suite reads them with
+``rig.formats.arrays.read_npz``), F frames, C cameras, M = 21 landmarks:
 
 - ``format`` () str ``studio-keypoints/1``; ``detector`` () str; ``info`` () str (JSON: how the
   file was made, filter settings and counts);
@@ -26,6 +27,7 @@ import numpy as np
 
 from rig.errors import ConfigError, FileFormatError, ShapeError
 from rig.fileio import atomic_path
+from rig.formats.arrays import ArraySpec, read_npz
 from rig.skeleton import STUDIO_LANDMARKS
 
 KEYPOINTS_FORMAT = "studio-keypoints/1"
@@ -183,36 +185,42 @@ def write_keypoints(path: str | Path, kp: Keypoints) -> None:
         np.savez(fh, **arrays)
 
 
+_TEXT = ArraySpec((), kind="U")
+_ARRAYS = {"format": _TEXT, "cameras": ArraySpec((None,), kind="U"),
+           "frames": ArraySpec((None,), kind="iu"),
+           "landmarks": ArraySpec((N_LANDMARKS,), kind="U"),
+           "uv": ArraySpec((None, None, N_LANDMARKS, 2), kind="f"),
+           "confidence": ArraySpec((None, None, N_LANDMARKS), kind="f")}
+_OPTIONAL = {"detector": _TEXT, "info": _TEXT,
+             "source": ArraySpec((None, None, N_LANDMARKS), kind="u")}
+
+
 def read_keypoints(path: str | Path) -> Keypoints:
     """Read a ``keypoints.npz``; errors name the file and the field."""
     path = Path(path)
+    if not path.exists():
+        raise FileFormatError(path, "keypoints file not found (make one with `studio "
+                                    "keypoints`)")
+    data = read_npz(path, _ARRAYS, _OPTIONAL,
+                    expected="keypoints from `studio keypoints`, docs/keypoints.md")
+    fmt = str(data["format"])
+    if fmt != KEYPOINTS_FORMAT:
+        raise FileFormatError(path, f"expected {KEYPOINTS_FORMAT!r}, got {fmt!r}", field="format")
+    names = tuple(str(n) for n in data["landmarks"])
+    if names != LANDMARK_NAMES:
+        raise FileFormatError(path, f"expected the 21 studio landmarks {LANDMARK_NAMES}, "
+                                    f"got {names}", field="landmarks")
     try:
-        data = np.load(path, allow_pickle=False)
-    except FileNotFoundError:
-        raise FileFormatError(path, "keypoints file not found") from None
-    except (OSError, ValueError) as err:
-        raise FileFormatError(path, f"not a readable .npz file: {err}") from None
-    with data:
-        for key in ("format", "cameras", "frames", "uv", "confidence", "landmarks"):
-            if key not in data.files:
-                raise FileFormatError(path, "missing array", field=key)
-        fmt = str(data["format"])
-        if fmt != KEYPOINTS_FORMAT:
-            raise FileFormatError(path, f"expected {KEYPOINTS_FORMAT!r}, got {fmt!r}",
-                                  field="format")
-        names = tuple(str(n) for n in data["landmarks"])
-        if names != LANDMARK_NAMES:
-            raise FileFormatError(path, f"expected the 21 studio landmarks {LANDMARK_NAMES}, "
-                                        f"got {names}", field="landmarks")
-        try:
-            info = json.loads(str(data["info"])) if "info" in data.files else {}
-        except json.JSONDecodeError as err:
-            raise FileFormatError(path, f"not JSON: {err}", field="info") from None
-        try:
-            return Keypoints(
-                cameras=[str(c) for c in data["cameras"]], frames=data["frames"],
-                uv=data["uv"], confidence=data["confidence"],
-                detector=str(data["detector"]) if "detector" in data.files else "unknown",
-                source=data["source"] if "source" in data.files else None, info=info)
-        except (ShapeError, ConfigError) as err:
-            raise FileFormatError(path, str(err)) from None
+        info = json.loads(str(data["info"])) if "info" in data else {}
+    except json.JSONDecodeError as err:
+        raise FileFormatError(path, f"not JSON: {err}", field="info") from None
+    if not isinstance(info, dict):
+        raise FileFormatError(path, "expected a JSON object", field="info")
+    try:
+        return Keypoints(
+            cameras=[str(c) for c in data["cameras"]], frames=data["frames"],
+            uv=data["uv"], confidence=data["confidence"],
+            detector=str(data["detector"]) if "detector" in data else "unknown",
+            source=data.get("source"), info=info)
+    except (ShapeError, ConfigError) as err:
+        raise FileFormatError(path, str(err)) from None

@@ -25,6 +25,7 @@ Full cameras (R, t, distortion) are the same for every sample: :meth:`DatasetRea
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,14 +35,95 @@ import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
 from rig.errors import ConfigError, FileFormatError
+from rig.formats.arrays import ArraySpec, read_npy, read_npz
 from rig.formats.yamlio import load_yaml
 
 DATASET_FORMAT = "studio-dataset/1"
 
 
+FIELD_SHAPES: dict[str, tuple] = {
+    "image": (None, None, 3), "mask": (None, None), "input_crop": (5,), "input_K": (3, 3),
+    "dt": (None, None), "dt_crop": (5,), "dt_K": (3, 3), "keypoints": (None, 2),
+    "confidence": (None,), "frame": (), "camera": (),
+}
+"""The fields a reader uses and their per-sample shapes (None: the size the manifest states)."""
+_PLAIN_NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]{0,127}$")
+"""Shard and field names become file names: no separators, no '..', no leading dot."""
+
+
+def _is_int(x: object) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def _names(mpath: Path, value: object, key: str) -> list[str]:
+    if (not isinstance(value, list) or not value
+            or not all(isinstance(v, str) and v for v in value)):
+        raise FileFormatError(mpath, "expected a non-empty list of names", field=key)
+    if len(set(value)) != len(value):
+        raise FileFormatError(mpath, "names must be unique", field=key)
+    return list(value)
+
+
+def _plain(mpath: Path, name: object, key: str) -> str:
+    if not isinstance(name, str) or not _PLAIN_NAME.match(name) or ".." in name:
+        raise FileFormatError(mpath, f"expected a plain file name (letters, digits, '.', '_', "
+                                     f"'-'), got {name!r}", field=key)
+    return name
+
+
+def _fields(mpath: Path, fields: object) -> dict[str, dict]:
+    if not isinstance(fields, dict):
+        raise FileFormatError(mpath, "expected a mapping of field name to {shape, dtype}",
+                              field="fields")
+    for name, spec in fields.items():
+        _plain(mpath, name, "fields")
+        key = f"fields.{name}"
+        if not isinstance(spec, dict):
+            raise FileFormatError(mpath, "expected {shape: [...], dtype: ...}", field=key)
+        shape = spec.get("shape")
+        if not isinstance(shape, list) or not all(_is_int(n) and n >= 0 for n in shape):
+            raise FileFormatError(mpath, f"expected a list of sizes, got {shape!r}",
+                                  field=f"{key}.shape")
+        try:
+            dtype = np.dtype(spec.get("dtype"))
+        except (TypeError, ValueError):
+            dtype = None
+        if not isinstance(spec.get("dtype"), str) or dtype is None or dtype.hasobject:
+            raise FileFormatError(mpath, f"expected a numpy dtype name, got "
+                                         f"{spec.get('dtype')!r}", field=f"{key}.dtype")
+    for name, want in FIELD_SHAPES.items():
+        if name not in fields:
+            raise FileFormatError(mpath, "missing field (written by `studio dataset`)",
+                                  field=f"fields.{name}")
+        got = tuple(fields[name]["shape"])
+        if len(got) != len(want) or any(w is not None and w != g for w, g in zip(want, got)):
+            pretty = "[" + ", ".join("?" if w is None else str(w) for w in want) + "]"
+            raise FileFormatError(mpath, f"expected shape {pretty}, got {list(got)}",
+                                  field=f"fields.{name}.shape")
+    return fields
+
+
+def _shards(mpath: Path, shards: object) -> list[dict]:
+    if not isinstance(shards, list):
+        raise FileFormatError(mpath, "expected a list of {name, frames, samples}", field="shards")
+    for i, s in enumerate(shards):
+        if not isinstance(s, dict) or not _is_int(s.get("samples")) or s["samples"] < 0:
+            raise FileFormatError(mpath, f"expected {{name, frames, samples >= 0}}, got {s!r}",
+                                  field=f"shards[{i}]")
+        _plain(mpath, s.get("name"), f"shards[{i}].name")
+    if len({s["name"] for s in shards}) != len(shards):
+        raise FileFormatError(mpath, "shard names must be unique", field="shards")
+    return shards
+
+
 class DatasetReader:
     """Random access to the samples of a dataset folder; shard arrays are memory-mapped on first
-    use (in each process: safe to use from DataLoader workers)."""
+    use (in each process: safe to use from DataLoader workers).
+
+    Every manifest key the reader uses is checked (presence and type), ``index.npy`` against
+    the manifest, and each shard array's shape and dtype against the manifest's ``fields``
+    before it is mapped; problems are :class:`FileFormatError` naming the file and the field.
+    """
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
@@ -53,16 +135,25 @@ class DatasetReader:
         self.manifest = load_yaml(mpath)
         if not isinstance(self.manifest, dict) or self.manifest.get("format") != DATASET_FORMAT:
             raise FileFormatError(mpath, f"expected format {DATASET_FORMAT!r}", field="format")
-        self.camera_names: list[str] = list(self.manifest["cameras"])
-        self.fields: dict = self.manifest["fields"]
-        self.shards: list[str] = [s["name"] for s in self.manifest["shards"]]
-        self.index = np.load(self.path / "index.npy", allow_pickle=False)
-        if self.index.ndim != 2 or self.index.shape[1] != 4:
-            raise FileFormatError(self.path / "index.npy", f"expected (N, 4), got "
-                                                           f"{self.index.shape}")
-        if len(self.index) != self.manifest["counts"]["samples"]:
-            raise FileFormatError(self.path / "index.npy", "sample count differs from the "
-                                                           "manifest")
+        m = self.manifest
+        for key in ("cameras", "fields", "shards", "counts"):
+            if key not in m:
+                raise FileFormatError(mpath, "missing key (docs/dataset-format.md lists the "
+                                             "manifest)", field=key)
+        self.camera_names: list[str] = _names(mpath, m.get("cameras"), "cameras")
+        if m.get("landmarks") is not None:
+            _names(mpath, m["landmarks"], "landmarks")
+        self.fields: dict = _fields(mpath, m.get("fields"))
+        shards = _shards(mpath, m.get("shards"))
+        self.shards: list[str] = [s["name"] for s in shards]
+        self.shard_samples: list[int] = [s["samples"] for s in shards]
+        counts = m.get("counts")
+        if not isinstance(counts, dict) or not _is_int(counts.get("samples")):
+            raise FileFormatError(mpath, "expected a mapping with samples: int", field="counts")
+        ipath = self.path / "index.npy"
+        self.index = read_npy(ipath, ArraySpec((None, 4), kind="iu"),
+                              expected="(N, 4) int64 frame, camera, shard, row")
+        self._check_index(ipath, counts["samples"])
         frames = np.unique(self.index[:, 0])
         self.frames = frames
         """(F,) trigger indices with at least one sample."""
@@ -71,6 +162,32 @@ class DatasetReader:
         self.table[np.searchsorted(frames, self.index[:, 0]), self.index[:, 1]] = np.arange(
             len(self.index))
         self._maps: dict[tuple[int, str], np.ndarray] = {}
+
+    def _check_index(self, ipath: Path, n_samples: int) -> None:
+        idx = self.index.astype(np.int64, copy=False)
+        if len(idx) != n_samples:
+            raise FileFormatError(ipath, f"holds {len(idx)} samples, dataset.yaml says "
+                                         f"{n_samples}")
+        if not len(idx):
+            return
+        frame, camera, shard, row = idx.T
+        for what, col, hi in (("frame", frame, None), ("camera", camera, len(self.camera_names)),
+                              ("shard", shard, len(self.shards))):
+            bad = (col < 0) | (col >= hi if hi is not None else False)
+            if bad.any():
+                i = int(np.argmax(bad))
+                raise FileFormatError(ipath, f"row {i}: {what} {int(col[i])} out of range"
+                                             + (f" 0..{hi - 1}" if hi is not None else ""))
+        limit = np.asarray(self.shard_samples, np.int64)[shard]
+        bad = (row < 0) | (row >= limit)
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise FileFormatError(ipath, f"row {i}: row {int(row[i])} of shard "
+                                         f"{self.shards[int(shard[i])]!r} out of range "
+                                         f"0..{int(limit[i]) - 1}")
+        pairs = frame * len(self.camera_names) + camera
+        if len(np.unique(pairs)) != len(pairs):
+            raise FileFormatError(ipath, "two samples for the same frame and camera")
 
     def __len__(self) -> int:
         return len(self.index)
@@ -86,18 +203,35 @@ class DatasetReader:
     def cameras(self) -> dict[str, np.ndarray]:
         """The full cameras: names (C,), image_size (C, 2), K (C, 3, 3), dist (C, 14),
         R_cam_world (C, 3, 3), t_cam_world (C, 3)."""
-        with np.load(self.path / "cameras.npz", allow_pickle=False) as d:
-            return {k: d[k] for k in d.files}
+        C = len(self.camera_names)
+        path = self.path / "cameras.npz"
+        out = read_npz(path, {
+            "names": ArraySpec((C,), kind="U"), "image_size": ArraySpec((C, 2), kind="iu"),
+            "K": ArraySpec((C, 3, 3), kind="f", finite=True),
+            "dist": ArraySpec((C, None), kind="f", finite=True),
+            "R_cam_world": ArraySpec((C, 3, 3), kind="f", finite=True),
+            "t_cam_world": ArraySpec((C, 3), kind="f", finite=True)},
+            expected="the full cameras written by `studio dataset`")
+        if out["names"].tolist() != self.camera_names:
+            raise FileFormatError(path, f"cameras {out['names'].tolist()} differ from "
+                                        f"dataset.yaml's {self.camera_names}", field="names")
+        return out
 
     def _array(self, shard: int, name: str) -> np.ndarray:
         key = (shard, name)
         a = self._maps.get(key)
         if a is None:
             p = self.path / "shards" / self.shards[shard] / f"{name}.npy"
-            try:
-                a = np.load(p, mmap_mode="r", allow_pickle=False)
-            except FileNotFoundError:
-                raise FileFormatError(p, "shard array missing") from None
+            if name not in self.fields:
+                raise FileFormatError(self.path / "dataset.yaml", f"no field {name!r}",
+                                      field="fields")
+            if not p.is_file():
+                raise FileFormatError(p, "shard array missing (rerun `studio dataset` to "
+                                         "rebuild the shard)")
+            spec = self.fields[name]
+            a = read_npy(p, ArraySpec((self.shard_samples[shard], *spec["shape"]),
+                                      dtype=spec["dtype"]), mmap_mode="r",
+                         expected=f"the {name!r} array of shard {self.shards[shard]!r}")
             self._maps[key] = a
         return a
 

@@ -36,6 +36,7 @@ from deepcap.evaluate.metrics import pose_metrics, vertex_error_mm
 from deepcap.track.mvbl import FrameObservation, FramePose, MultiViewTracker, TrackConfig
 from rig.errors import ConfigError, FileFormatError
 from rig.fileio import atomic_path, atomic_write_text
+from rig.formats.arrays import ArraySpec, read_npz
 from rig.formats.yamlio import dump_yaml, load_yaml
 from rig.geometry.torch_ops import CameraTensors
 
@@ -140,6 +141,20 @@ def _pose_arrays(poses: list[FramePose]) -> dict[str, np.ndarray]:
     return out
 
 
+def _read_checkpoint(path: Path) -> dict[str, np.ndarray]:
+    """The arrays of ``.partial.npz`` (:func:`_pose_arrays`), every one with a row per frame."""
+    a = read_npz(path, ("frames", "theta", "root_rotation", "root_translation",
+                        "keypoint_rms_px", "silhouette_rms_dt_px", "seconds"),
+                 ("node_rotations", "node_translations"),
+                 expected="the checkpoint of an interrupted `studio track`; delete it to start "
+                          "again")
+    lengths = {k: len(v) if v.ndim else -1 for k, v in a.items()}
+    if len(set(lengths.values())) != 1 or ("node_rotations" in a) != ("node_translations" in a):
+        raise FileFormatError(path, f"arrays of different lengths {lengths}; delete it to start "
+                                    f"again")
+    return a
+
+
 def _poses_from_arrays(a: dict, dtype: torch.dtype, device: str) -> list[FramePose]:
     def t(x):
         return torch.as_tensor(x, dtype=dtype, device=device)
@@ -192,11 +207,15 @@ def default_truth(dataset: Path) -> Path | None:
 
 def evaluate_against_truth(arrays: dict, truth: Path, joint_names) -> dict:
     """Metrics of tracked ``arrays`` against a ``motion.npz`` on the frames both have."""
-    with np.load(truth, allow_pickle=False) as z:
-        gt = {k: z[k] for k in ("frames", "joints") if k in z.files}
-        gt_vertices = z["vertices"] if "vertices" in z.files else None
-    if "frames" not in gt or "joints" not in gt:
-        raise FileFormatError(truth, "expected arrays 'frames' and 'joints' (a motion.npz)")
+    gt = read_npz(truth, {"frames": ArraySpec((None,), kind="iu"),
+                          "joints": ArraySpec((None, None, 3), kind="f")},
+                  {"vertices": ArraySpec((None, None, 3), kind="f")},
+                  expected="a motion.npz with frames (F,) and joints (F, J, 3)")
+    gt_vertices = gt.get("vertices")
+    if len(gt["joints"]) != len(gt["frames"]) or (gt_vertices is not None
+                                                  and len(gt_vertices) != len(gt["frames"])):
+        raise FileFormatError(truth, f"{len(gt['frames'])} frames but joints (or vertices) for "
+                                     f"{len(gt['joints'])}", field="joints")
     pos = {int(f): i for i, f in enumerate(gt["frames"])}
     rows = [i for i, f in enumerate(arrays["frames"]) if int(f) in pos]
     if not rows:
@@ -256,9 +275,12 @@ def run_tracking(job: TrackJob, cfg: TrackConfig | None = None,
     partial, partial_json = out / ".partial.npz", out / ".partial.json"
     done: list[FramePose] = []
     if partial.is_file() and partial_json.is_file():
-        if json.loads(partial_json.read_text()) == settings:
-            with np.load(partial, allow_pickle=False) as z:
-                done = _poses_from_arrays({k: z[k] for k in z.files}, job.dtype, job.device)
+        try:
+            same = json.loads(partial_json.read_text()) == settings
+        except (OSError, ValueError):
+            same = False  # an unreadable record of the settings: start again
+        if same:
+            done = _poses_from_arrays(_read_checkpoint(partial), job.dtype, job.device)
         # other settings: start again (the checkpoint is replaced below)
     atomic_write_text(partial_json, json.dumps(settings, sort_keys=True))
     todo = rows[len(done):]

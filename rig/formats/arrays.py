@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import os
 import struct
+import tokenize
 import zipfile
 import zlib
 from collections.abc import Iterable, Mapping
@@ -42,11 +43,12 @@ MAX_HEADER_BYTES = 10_000
 MAX_DEFLATE_RATIO = 1100
 """zlib's deflate expands at most 1032:1; a member claiming more is corrupt."""
 
-# what a broken file can make numpy or zipfile raise (zlib.error and struct.error are plain
-# Exceptions; a deeply nested header gives RecursionError, a RuntimeError)
-_READ_ERRORS = (OSError, EOFError, ValueError, TypeError, OverflowError, zipfile.BadZipFile,
-                zipfile.LargeZipFile, NotImplementedError, RuntimeError, zlib.error, struct.error,
-                MemoryError)
+# what a broken file can make numpy or zipfile raise (zlib.error, struct.error and numpy's
+# header tokenizer's TokenError are plain Exceptions; a deeply nested header gives
+# RecursionError, a RuntimeError)
+_READ_ERRORS = (OSError, EOFError, ValueError, TypeError, OverflowError, SyntaxError,
+                tokenize.TokenError, zipfile.BadZipFile, zipfile.LargeZipFile,
+                NotImplementedError, RuntimeError, zlib.error, struct.error, MemoryError)
 
 
 @dataclass(frozen=True)
@@ -147,7 +149,8 @@ def _size_problem(shape: tuple[int, ...], dtype: np.dtype, want: int, have: int)
 
 
 def _cannot(path: Path, what: str, expected: str | None, err: BaseException) -> FileFormatError:
-    detail = str(err).splitlines()[0] if str(err) else type(err).__name__
+    first = err.args[0] if err.args and isinstance(err.args[0], str) else str(err)
+    detail = first.splitlines()[0] if first.strip() else type(err).__name__
     hint = f" (expected {expected})" if expected else ""
     return FileFormatError(path, f"not a readable {what}{hint}: {detail}")
 
