@@ -32,6 +32,7 @@ from capture.keying.matte import (
 )
 from rig.errors import ConfigError, FileFormatError, ShapeError
 from rig.fileio import atomic_path
+from rig.formats.arrays import ArraySpec, read_npz
 
 DEFAULT_NOISE = (1.0 / 8000.0, 6.0 / 8000.0)
 """(gain, floor) used when a plate cannot tell: 8000 e- full well, 6 e- read noise."""
@@ -295,17 +296,19 @@ def save_background(model: BackgroundModel, path: str | Path) -> None:
 def load_background(path: str | Path) -> BackgroundModel:
     """Read a model written by :func:`save_background`."""
     path = Path(path)
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            if str(z["format"]) != "studio-key-background/1":
-                raise FileFormatError(path, "not a keying background model", field="format")
-            return BackgroundModel(camera=str(z["camera"]),
-                                   linear=z["linear"].astype(np.float32),
-                                   noise=(float(z["noise"][0]), float(z["noise"][1])),
-                                   source=str(z["source"]), n_frames=int(z["n_frames"]),
-                                   coverage=float(z["coverage"]), cfa=str(z["cfa"]) or None)
-    except (OSError, KeyError, ValueError) as err:
-        raise FileFormatError(path, f"cannot read the background model ({err})") from err
+    text = ArraySpec((), kind="U")
+    z = read_npz(path, {"format": text, "camera": text,
+                        "linear": ArraySpec((None, None, 3), kind="f", finite=True),
+                        "noise": ArraySpec((2,), kind="f", finite=True), "source": text,
+                        "n_frames": ArraySpec((), kind="iu"),
+                        "coverage": ArraySpec((), kind="f", finite=True), "cfa": text},
+                 expected="a keying background model written by `studio key`")
+    if str(z["format"]) != "studio-key-background/1":
+        raise FileFormatError(path, "not a keying background model", field="format")
+    return BackgroundModel(camera=str(z["camera"]), linear=z["linear"].astype(np.float32),
+                           noise=(float(z["noise"][0]), float(z["noise"][1])),
+                           source=str(z["source"]), n_frames=int(z["n_frames"]),
+                           coverage=float(z["coverage"]), cfa=str(z["cfa"]) or None)
 
 
 __all__ = ["BackgroundConfig", "BackgroundModel", "background_from_plates",
