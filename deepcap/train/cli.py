@@ -81,7 +81,7 @@ def train(
     job = TrainJob(dataset, output, cfg, stage=stage, device=device, resume=resume,  # type: ignore[arg-type]
                    force=force, subject=subject, truth=truth, stop_after=stop_after)
     rank0 = int(os.environ.get("RANK", "0")) == 0
-    console = Console(stderr=False)
+    console = Console(soft_wrap=True)
     if rank0:
         note = (" (the small CPU profile: a smoke-sized model, not the paper's)"
                 if cfg.profile == "small" else "")

@@ -397,7 +397,7 @@ def _run_phase(job: TrainJob, dist: Dist, device: torch.device, phase: Phase, fi
         if not dist.all_finite(loss):
             bad = [k for k, v in terms.items() if not torch.isfinite(v)] or ["total"]
             raise TrainingDiverged(f"{phase.name} step {step}: the {', '.join(bad)} loss is "
-                                   f"{float(loss)}; training stopped, the last good checkpoint "
+                                   f"{float(loss.detach())}; training stopped, the last good checkpoint "
                                    f"in {job.output / 'checkpoints'} is kept (lower the "
                                    f"learning rate or check the dataset)")
         opt.zero_grad(set_to_none=True)
