@@ -769,6 +769,48 @@ def read_json(path: Path) -> Any:
         raise FileFormatError(path, f"unreadable JSON ({err})") from err
 
 
+_PART_FIELDS: dict[str, tuple[type, ...]] = {
+    "host": (str,), "status": (str,), "take": (str, type(None)), "subject": (str, type(None)),
+    "start_time_utc": (str, type(None)), "stop_time_utc": (str, type(None)),
+    "recovered_utc": (str, type(None)), "stop_reason": (str, type(None)),
+    "start_host_ns": (int, type(None)), "software": (dict, type(None)),
+    "studio_config": (dict, type(None)), "calibration": (dict, type(None)),
+    "trigger": (dict, type(None)), "settings": (dict, type(None)),
+    "pulses": (int, type(None)), "frames_expected": (int, type(None)),
+    "frames_written": (int, type(None)),
+}
+"""Types of the manifest part's fields (docs/session-format.md); unknown fields are kept."""
+
+
+def check_part_manifest(path: Path, m: Any) -> dict[str, Any]:
+    """``m`` (a parsed ``parts/<host>/manifest.json``) if every field the readers use has its
+    documented type; otherwise :class:`FileFormatError` naming the file and the field. Camera
+    names and the calibration copy's file name must stay inside the session folder."""
+    if not isinstance(m, dict) or m.get("format") != SESSION_FORMAT:
+        raise FileFormatError(path, f"expected format {SESSION_FORMAT!r}", field="format")
+    for key, types in _PART_FIELDS.items():
+        v = m.get(key)
+        if not isinstance(v, types) or isinstance(v, bool):
+            want = " or ".join("null" if t is type(None) else t.__name__ for t in types)
+            raise FileFormatError(path, f"expected {want}, got {v!r}", field=key)
+        if isinstance(v, int) and v < 0 and key != "start_host_ns":
+            raise FileFormatError(path, f"expected a count >= 0, got {v}", field=key)
+    if "cameras" not in m:
+        raise FileFormatError(path, "missing: the cameras this host records", field="cameras")
+    for key in ("cameras", "rig_cameras"):
+        names = m.get(key, [])
+        if not isinstance(names, list) or not all(isinstance(n, str) and _NAME_RE.match(n)
+                                                  for n in names):
+            raise FileFormatError(path, "expected a list of camera names (letters, digits, '.', "
+                                        f"'_', '-'), got {names!r}", field=key)
+    cal = m.get("calibration")
+    if cal and cal.get("file") is not None and (
+            not isinstance(cal["file"], str) or not _NAME_RE.match(cal["file"])):
+        raise FileFormatError(path, f"expected a file name inside the part folder, got "
+                                    f"{cal['file']!r}", field="calibration.file")
+    return m
+
+
 def read_parts(session: Path) -> dict[str, dict[str, Any]]:
     """Manifests of every host part, by host name (sorted)."""
     session = Path(session)
@@ -779,10 +821,7 @@ def read_parts(session: Path) -> dict[str, dict[str, Any]]:
         raise FileFormatError(session, "not a session folder: no parts/<host>/manifest.json")
     parts = {}
     for f in files:
-        m = read_json(f)
-        if not isinstance(m, dict) or m.get("format") != SESSION_FORMAT:
-            raise FileFormatError(f, f"expected format {SESSION_FORMAT!r}", field="format")
-        parts[f.parent.name] = m
+        parts[f.parent.name] = check_part_manifest(f, read_json(f))
     return parts
 
 

@@ -16,6 +16,7 @@ from capture.keypoints.format import read_keypoints
 from rig.cli.main import main
 from rig.errors import FileFormatError
 from rig.formats.studio import read_calibration
+from tests.one_line import one_line_error
 
 CFG = DatasetConfig(input_size_px=32, dt_size_px=32, frames_per_shard=3)
 """Small crops: each test copies the dataset."""
@@ -35,17 +36,6 @@ def copy(dataset, tmp_path) -> Path:
     out = tmp_path / "dataset"
     shutil.copytree(dataset, out)
     return out
-
-
-def one_line_error(capsys, code: int, *names: str) -> str:
-    """The command's single stderr line; asserts exit code 2 and that it names ``names``."""
-    err = capsys.readouterr().err
-    assert "Traceback" not in err, err
-    lines = [ln for ln in err.splitlines() if ln.strip()]
-    assert code == 2 and len(lines) == 1 and lines[0].startswith("error: "), (code, err)
-    for name in names:
-        assert name in lines[0], (name, lines[0])
-    return lines[0]
 
 
 def track(dataset: Path, tmp_path: Path, *extra: str) -> int:
