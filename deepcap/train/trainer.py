@@ -121,6 +121,16 @@ class Dist:
 
             dist.barrier()
 
+    def mean(self, values: dict[str, torch.Tensor]) -> dict[str, float]:
+        """The values averaged over the processes (the global batch's means, for the log)."""
+        t = torch.stack([v.detach().to(torch.float64) for v in values.values()])
+        if self.world > 1:
+            import torch.distributed as dist
+
+            dist.all_reduce(t)
+            t = t / self.world
+        return dict(zip(values, t.tolist()))
+
     def all_finite(self, x: torch.Tensor) -> bool:
         ok = torch.isfinite(x).all().to(torch.float32).reshape(1)
         if self.world > 1:
@@ -410,11 +420,10 @@ def _run_phase(job: TrainJob, dist: Dist, device: torch.device, phase: Phase, fi
                                    f"kept")
         opt.step()
         done = step + 1
+        means = dist.mean({"total": loss, **terms})
         if logs is not None:
             rec = {"step": step, "phase": phase.name, "network": phase.network,
-                   "lr": phase.learning_rate, "loss": float(loss.detach()),
-                   "losses": {"total": float(loss.detach()),
-                              **{k: float(v.detach()) for k, v in terms.items()}},
+                   "lr": phase.learning_rate, "loss": means["total"], "losses": means,
                    "grad_norm": float(gnorm),
                    "steps_per_s": (local + 1 - (first - phase.start))
                    / max(time.perf_counter() - t_phase, 1e-9)}
