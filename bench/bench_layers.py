@@ -29,21 +29,14 @@ import torch
 
 from deepcap.character import Character
 from deepcap.layers import CharacterModel
-from deepcap.layers.ops import vertex_normals
-from deepcap.layers.visibility import boundary_vertices, coverage_mask
-from deepcap.losses import (
-    arap_loss,
-    hierarchical_weights,
-    keypoint_graph_loss,
-    keypoint_loss,
-    limit_loss,
-)
-from deepcap.losses.silhouette import (
-    crop_affine,
-    directional_weights,
-    project_to_dt,
-    projected_normals,
-    silhouette_loss,
+from deepcap.layers.visibility import coverage_mask
+from deepcap.losses import hierarchical_weights
+from deepcap.losses.silhouette import crop_affine, project_to_dt
+from deepcap.train.objectives import (
+    defnet_objective,
+    deformed_prediction,
+    pose_prediction,
+    posenet_objective,
 )
 from rig.fileio import atomic_write_text
 from rig.geometry.torch_ops import cameras_to_tensors, project_points
@@ -139,7 +132,9 @@ def _sync(device: torch.device) -> None:
 
 def train_step(model: CharacterModel, b: Batch, raster: str, timings: dict | None = None,
                front_only: bool = False) -> torch.Tensor:
-    """One forward + backward of every layer and loss; per-stage wall times into ``timings``."""
+    """One forward + backward of the product's training objectives (``deepcap.train
+    .objectives``: PoseNet's and DefNet's losses on the same batch); per-stage wall times into
+    ``timings``."""
     dev = b.theta.device
     clock = [time.perf_counter()]
 
@@ -150,35 +145,20 @@ def train_step(model: CharacterModel, b: Batch, raster: str, timings: dict | Non
             timings[name] = timings.get(name, 0.0) + now - clock[0]
             clock[0] = now
 
-    c, cams = model.character, model.cams
-    kin = model.kinematics(b.theta, b.alpha)
-    mark("kinematics")
-    Q, aligned = model.alignment(kin.landmarks, b.cam_index, b.keypoints, b.confidence)
-    mark("alignment")
-    R = cams.R_cam_world[b.cam_index]
-    out = model.assemble(kin.joint_transforms, kin.landmarks, R, aligned.t, b.A, b.T,
-                         aligned.near_singular)
+    c = model.character
+    pred = pose_prediction(model, b.theta, b.alpha, b.cam_index, b.keypoints, b.confidence)
+    mark("pose")
+    deformed = deformed_prediction(model, pred, b.A, b.T)
     mark("deformation")
-    uv = project_to_dt(out.vertices, cams, b.scale, b.offset)
-    with torch.no_grad():
-        cover = coverage_mask(uv, c.faces, (DT_SIZE, DT_SIZE), method=raster,
-                              front_only=front_only)
-        boundary = boundary_vertices(uv, cover)
-    mark("raster_boundary")
-    with torch.no_grad():
-        V = out.vertices.detach()
-        rho = directional_weights(b.dt, uv.detach(), projected_normals(
-            V, vertex_normals(V, c.faces), cams, b.scale))
-    mark("rho")
+    views = torch.ones(b.dt.shape[:2], dtype=torch.bool, device=dev)
+    w = LOSS_WEIGHTS
+    total_def, _ = defnet_objective(model, deformed, b.A, b.T, b.keypoints, b.confidence, b.dt,
+                                    b.scale, b.offset, views, w["sil"], w["kpg"], w["arap"],
+                                    front_only, raster, mark)
     lam = hierarchical_weights(c.skeleton.landmark_names, 0, 3, device=dev)
-    losses = {
-        "sil": silhouette_loss(b.dt, uv, boundary, rho),
-        "kp": keypoint_loss(out.landmarks, cams, b.keypoints, b.confidence, lam),
-        "kpg": keypoint_graph_loss(out.deformed_landmarks, cams, b.keypoints, b.confidence),
-        "arap": arap_loss(b.A, b.T, c.nodes, c.edges, c.edge_weights),
-        "limit": limit_loss(b.theta, c.skeleton.limits),
-    }
-    total = sum(LOSS_WEIGHTS[k] * v.mean() for k, v in losses.items())
+    total_pose, _ = posenet_objective(model, pred, b.keypoints, b.confidence, lam, w["kp"],
+                                      w["limit"])
+    total = total_def + total_pose
     mark("losses")
     total.backward()
     mark("backward")

@@ -11,6 +11,7 @@ and the unweighted terms, so a log and a NaN check can name each one.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -99,26 +100,37 @@ def deformed_prediction(model: CharacterModel, pose: PosePrediction, A: Tensor |
 def defnet_objective(model: CharacterModel, pred: DeformedPrediction, A: Tensor, T: Tensor,
                      keypoints: Tensor, confidence: Tensor, dt: Tensor, dt_scale: Tensor,
                      dt_offset: Tensor, views: Tensor, w_silhouette: float, w_kpgraph: float,
-                     w_arap: float, front_only: bool = False
+                     w_arap: float, front_only: bool = False, raster: str = "torch",
+                     mark: Callable[[str], None] | None = None
                      ) -> tuple[Tensor, dict[str, Tensor]]:
     """DefNet's loss: (total (), {"silhouette", "kpgraph", "arap"} batch means).
 
     Args:
         dt: (B, C, D, D) distance images; dt_scale, dt_offset: (B, C, 2) image -> DT pixels;
         views: (B, C) bool, the frame has a sample (a DT) of camera c.
+        raster: the coverage rasteriser (``deepcap.layers.visibility.coverage_mask``).
+        mark: called with ``raster_boundary``, ``rho`` and ``losses`` after each part (the
+            layer benchmark times them).
     """
     c, cams = model.character, model.cams
     uv = project_to_dt(pred.vertices, cams, dt_scale, dt_offset)  # (B, C, N, 2)
     with torch.no_grad():
         D = dt.shape[-1]
-        cover = coverage_mask(uv.detach(), c.faces, (D, D), front_only=front_only)
+        cover = coverage_mask(uv.detach(), c.faces, (D, D), method=raster,  # type: ignore[arg-type]
+                              front_only=front_only)
         boundary = boundary_vertices(uv.detach(), cover) & views[..., None]
+        if mark:
+            mark("raster_boundary")
         V = pred.vertices.detach()
         rho = directional_weights(dt, uv.detach(), projected_normals(
             V, vertex_normals(V, c.faces), cams, dt_scale))
+        if mark:
+            mark("rho")
     sil = silhouette_loss(dt, uv, boundary, rho).mean()
     kpg = keypoint_graph_loss(pred.deformed_landmarks, cams, keypoints, confidence,
                               model.min_confidence).mean()
     arap = arap_loss(A, T, c.nodes, c.edges, c.edge_weights).mean()
     total = w_silhouette * sil + w_kpgraph * kpg + w_arap * arap
+    if mark:
+        mark("losses")
     return total, {"silhouette": sil, "kpgraph": kpg, "arap": arap}

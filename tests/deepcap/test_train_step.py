@@ -1,4 +1,5 @@
-"""The benchmark's training step (every layer and loss, forward + backward) runs and trains."""
+"""The product's training objectives (every layer and loss, forward + backward), as the layer
+benchmark runs them, train the network outputs."""
 
 from __future__ import annotations
 
@@ -18,8 +19,8 @@ def test_two_steps_reduce_the_loss(character64):
     stages: dict = {}
     first = train_step(model, b, "torch", stages)
     assert torch.isfinite(first)
-    assert set(stages) == {"kinematics", "alignment", "deformation", "raster_boundary", "rho",
-                           "losses", "backward"}
+    assert set(stages) == {"pose", "deformation", "raster_boundary", "rho", "losses",
+                           "backward"}
     params = (b.theta, b.alpha, b.A, b.T)
     for x in params:
         assert x.grad is not None and torch.isfinite(x.grad).all()
