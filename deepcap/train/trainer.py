@@ -344,6 +344,49 @@ def _batch_to(batch: dict, device: torch.device) -> dict:
     return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
 
 
+def step_objective(model: CharacterModel, posenet: torch.nn.Module, net: torch.nn.Module,
+                   phase: Phase, local: int, b: dict, cfg: TrainConfig, front_only: bool,
+                   names: list[str], mark: Callable[[str], None] | None = None
+                   ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """The objective of one training step on batch ``b`` (on the device), before backward.
+
+    ``net`` is the network being trained (PoseNet, or DefNet with ``posenet`` frozen),
+    possibly DDP-wrapped; ``local`` the step within the phase. ``mark(name)`` is called after
+    ``augment``, ``network``, ``layers`` and inside the DefNet objective (the training
+    benchmark times the parts)."""
+    image = augment_batch(b["image"], b["mask"], b["augment"])
+    if mark:
+        mark("augment")
+    kp, conf = b["keypoints"], b["confidence"]
+    if phase.network == "posenet":
+        st = phase.stage
+        assert st is not None
+        theta, alpha = net(image)
+        if mark:
+            mark("network")
+        pred = pose_prediction(model, theta, alpha, b["camera"], kp, conf)
+        lam = landmark_weights(names, st, local, phase.iterations, device=kp.device)
+        w_lim = limit_weight(st, local, phase.iterations)
+        out = posenet_objective(model, pred, kp, conf, lam, st.w_keypoints, w_lim)
+        if mark:
+            mark("layers_losses")
+        return out
+    with torch.no_grad():
+        theta, alpha = posenet(image)
+    A, T = net(image)
+    if mark:
+        mark("network")
+    with torch.no_grad():
+        pred = pose_prediction(model, theta, alpha, b["camera"], kp, conf)
+    deformed = deformed_prediction(model, pred, A, T)
+    if mark:
+        mark("layers")
+    d = cfg.defnet
+    return defnet_objective(model, deformed, A, T, kp, conf, b["dt"].to(torch.float32),
+                            b["dt_scale"], b["dt_offset"], b["views"], d.w_silhouette,
+                            d.w_kpgraph, d.w_arap, front_only, mark=mark)
+
+
 def _run_phase(job: TrainJob, dist: Dist, device: torch.device, phase: Phase, first: int,
                model: CharacterModel, nets: dict, optims: dict, front_only: bool,
                train_ids: np.ndarray, val_ids: np.ndarray, truth: dict | None, settings: dict,
@@ -385,25 +428,8 @@ def _run_phase(job: TrainJob, dist: Dist, device: torch.device, phase: Phase, fi
     for local, batch in enumerate(loader, start=first - phase.start):
         step = phase.start + local
         b = _batch_to(batch, device)
-        image = augment_batch(b["image"], b["mask"], b["augment"])
-        kp, conf = b["keypoints"], b["confidence"]
-        if phase.network == "posenet":
-            st = phase.stage
-            theta, alpha = net(image)
-            pred = pose_prediction(model, theta, alpha, b["camera"], kp, conf)
-            lam = landmark_weights(names, st, local, phase.iterations, device=device)
-            w_lim = limit_weight(st, local, phase.iterations)
-            loss, terms = posenet_objective(model, pred, kp, conf, lam, st.w_keypoints, w_lim)
-        else:
-            with torch.no_grad():
-                theta, alpha = posenet(image)
-                pred = pose_prediction(model, theta, alpha, b["camera"], kp, conf)
-            A, T = net(image)
-            d = cfg.defnet
-            loss, terms = defnet_objective(
-                model, deformed_prediction(model, pred, A, T), A, T, kp, conf,
-                b["dt"].to(torch.float32), b["dt_scale"], b["dt_offset"], b["views"],
-                d.w_silhouette, d.w_kpgraph, d.w_arap, front_only)
+        loss, terms = step_objective(model, posenet, net, phase, local, b, cfg, front_only,
+                                     names)
         if not dist.all_finite(loss):
             bad = [k for k, v in terms.items() if not torch.isfinite(v)] or ["total"]
             raise TrainingDiverged(f"{phase.name} step {step}: the {', '.join(bad)} loss is "
