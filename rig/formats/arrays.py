@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import IO, Any, Literal
 
 import numpy as np
+import numpy.lib._format_impl as _format_impl
 
 from rig.errors import FileFormatError
 
@@ -126,6 +127,10 @@ def _read_header(fh: IO[bytes]) -> tuple[tuple[int, ...], bool, np.dtype, int]:
     elif version == (2, 0):
         shape, fortran, dtype = np.lib.format.read_array_header_2_0(
             fh, max_header_size=MAX_HEADER_BYTES)
+    elif version == (3, 0) and hasattr(_format_impl, "_read_array_header"):
+        # 3.0 is 2.0 with a UTF-8 header (numpy writes it for non-latin-1 field names)
+        shape, fortran, dtype = _format_impl._read_array_header(
+            fh, version, max_header_size=MAX_HEADER_BYTES)
     else:
         raise ValueError(f"unsupported .npy format version {version[0]}.{version[1]}")
     return tuple(int(s) for s in shape), bool(fortran), dtype, fh.tell()
