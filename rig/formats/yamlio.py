@@ -87,5 +87,9 @@ def load_yaml(path: str | Path) -> Any:
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
-        problem = getattr(err, "problem", None) or str(err)
+        problem = getattr(err, "problem", None) or str(err).splitlines()[0]
+        if isinstance(err, yaml.reader.ReaderError):  # a character YAML does not allow
+            where = f" at character {err.position}"
+        # one line: the CLI prints the message as the error line
+        problem = " ".join(str(problem).split())
         raise FileFormatError(path, f"not valid YAML{where}: {problem}") from None
