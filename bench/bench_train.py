@@ -108,7 +108,7 @@ def step_times(dataset: Path, batch: int, device: torch.device, repeats: int) ->
                                    with_dt=phase.network == "defnet")
         rng = np.random.default_rng(0)
 
-        def step() -> dict:
+        def step(ds=ds, rng=rng, phase=phase, net=net, opt=opt) -> dict:
             parts: dict = {}
             clock = [time.perf_counter()]
 

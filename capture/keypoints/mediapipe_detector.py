@@ -155,7 +155,7 @@ def _detect_one(path, cameras: list[str], c: int, frames: np.ndarray, config: Me
                 tick: Callable[[], None] | None) -> tuple[np.ndarray, np.ndarray]:
     """Detect camera ``cameras[c]`` of the frame source at ``path`` (opened here, so that a
     worker process opens its own)."""
-    from capture.keypoints.sources import open_frames
+    from rig.formats.frames import open_frames
 
     src = open_frames(path, cameras)
     name = cameras[c]

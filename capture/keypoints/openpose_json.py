@@ -27,6 +27,7 @@ import numpy as np
 from capture.keypoints.format import N_LANDMARKS, Keypoints, apply_mapping
 from rig.errors import ConfigError, FileFormatError
 from rig.fileio import atomic_write_text
+from rig.formats.frames import natural_key
 from rig.skeleton import STUDIO_LANDMARK_BODY25_INDEX
 
 OpenPoseModel = Literal["BODY_25", "BODY_25B"]
@@ -120,11 +121,6 @@ def _camera_dirs(folder: Path) -> dict[str, Path]:
                 raise FileFormatError(folder, f"two folders for camera {name!r}", camera=name)
             dirs[name] = d
     return dirs
-
-
-def natural_key(name: str) -> list:
-    """Sort key that puts cam2 before cam10."""
-    return [int(t) if t.isdigit() else t for t in _DIGITS.split(name)]
 
 
 def read_openpose_folder(folder: str | Path, *, model: str = "BODY_25",

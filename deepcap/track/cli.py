@@ -32,9 +32,10 @@ def track(
                                          show_default=False)],
     subject: Annotated[Path | None, typer.Option("--subject", help="Subject folder (default: "
                                                  "the dataset's copy).")] = None,
-    truth: Annotated[Path | None, typer.Option("--truth", help="motion.npz of true poses for "
-                                               "the metrics (default: the simulator's truth of "
-                                               "the dataset's session, if any).")] = None,
+    truth: Annotated[Path | None, typer.Option("--truth", help="motion.npz of true poses "
+                                               "(the simulator's SESSION/ground_truth/"
+                                               "motion.npz): write metrics.json (none "
+                                               "without).")] = None,
     frames: Annotated[str | None, typer.Option("--frames", help="FIRST:STOP trigger indices "
                                                "to track (STOP excluded).")] = None,
     iterations: Annotated[int, typer.Option("--iterations", help="Adam iterations per frame.")]

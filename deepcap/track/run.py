@@ -37,7 +37,7 @@ from deepcap.track.mvbl import FrameObservation, FramePose, MultiViewTracker, Tr
 from rig.errors import ConfigError, FileFormatError
 from rig.fileio import atomic_path, atomic_write_text
 from rig.formats.arrays import ArraySpec, read_npz
-from rig.formats.yamlio import dump_yaml, load_yaml
+from rig.formats.yamlio import dump_yaml
 from rig.geometry.torch_ops import CameraTensors
 
 TRACK_FORMAT = "studio-track/1"
@@ -52,7 +52,8 @@ class TrackJob:
     subject: Path | None = None
     """Subject folder; default the dataset's copy (DATASET/subject)."""
     truth: Path | None = None
-    """A ``motion.npz`` of true poses (the simulator's ground_truth/motion.npz) for metrics."""
+    """A ``motion.npz`` of true poses (the simulator's ground_truth/motion.npz) for metrics;
+    without it there are none (the truth is never looked up)."""
     frames: tuple[int | None, int | None] = (None, None)
     """Trigger-index range [first, stop) to track; None: from the start / to the end."""
     device: str = "cpu"
@@ -191,20 +192,6 @@ def _geometry(tracker: MultiViewTracker, poses: list[FramePose], batch: int = 16
             "vertices": np.concatenate(vertices)}
 
 
-def default_truth(dataset: Path) -> Path | None:
-    """The simulator's truth of the session the dataset was built from, if it exists."""
-    try:
-        manifest = load_yaml(dataset / "dataset.yaml")
-        src = Path(manifest["source"]["path"])
-    except (KeyError, TypeError, FileFormatError):
-        return None
-    for base in (src, dataset.parent / src):  # absolute, or relative to the dataset's folder
-        p = base / "ground_truth" / "motion.npz"
-        if p.is_file():
-            return p
-    return None
-
-
 def evaluate_against_truth(arrays: dict, truth: Path, joint_names) -> dict:
     """Metrics of tracked ``arrays`` against a ``motion.npz`` on the frames both have."""
     gt = read_npz(truth, {"frames": ArraySpec((None,), kind="iu"),
@@ -252,11 +239,10 @@ def run_tracking(job: TrackJob, cfg: TrackConfig | None = None,
     if not job.dataset.is_dir():
         raise ConfigError(f"{job.dataset} not found (expected a training set from "
                           f"`studio dataset`)")
-    if not (job.dataset / "dataset.yaml").is_file() and (
-            (job.dataset / "session.yaml").is_file() or (job.dataset / "ground_truth").is_dir()):
-        raise ConfigError(f"{job.dataset} is a recording, not a training set: build one with "
-                          f"`studio dataset {job.dataset} -o DATASET ...` (docs/dataset-format.md)"
-                          f" and track that")
+    if not (job.dataset / "dataset.yaml").is_file():
+        raise ConfigError(f"{job.dataset} is not a training set (no dataset.yaml); for a "
+                          f"recording, build one with `studio dataset {job.dataset} -o DATASET "
+                          f"...` (docs/dataset-format.md) and track that")
     reader = DatasetReader(job.dataset)
     subject = job.subject or job.dataset / "subject"
     if not subject.is_dir():
@@ -303,7 +289,7 @@ def run_tracking(job: TrackJob, cfg: TrackConfig | None = None,
     row_of = {int(f): i for i, f in enumerate(reader.frames)}
     arrays["silhouette_iou"] = np.stack([silhouette_iou(tracker, p, reader, row_of[p.frame])
                                          for p in done])  # (F, C)
-    truth = job.truth or default_truth(job.dataset)
+    truth = job.truth  # scoring only where asked for: the session's truth is never looked up
     metrics = (evaluate_against_truth(arrays, truth, character.skeleton.joint_names)
                if truth is not None else None)
     with atomic_path(out / "track.npz") as tmp:

@@ -28,6 +28,7 @@ import numpy as np
 from rig.camera import Camera
 from rig.errors import FileFormatError, StudioError
 from rig.fileio import atomic_dir, atomic_path
+from rig.formats.frames import natural_key
 from rig.formats.studio import camera_from_dict
 from rig.rig import Rig, WorldFrame
 
@@ -179,11 +180,6 @@ def read_mrcal(path: str | Path) -> Rig:
                                                      f"in {path.name}"))
 
 
-def _natural_key(text: str) -> list:
-    """``cam2`` before ``cam10``: digit runs compare as numbers."""
-    return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", text)]
-
-
 def _ordered_files(folder: Path) -> list[Path]:
     files = [p for p in folder.iterdir() if p.suffix == SUFFIX and p.is_file()]
     if not files:
@@ -196,7 +192,7 @@ def _ordered_files(folder: Path) -> list[Path]:
                 raise FileFormatError(file, f"rig index {b} used by two files",
                                       field="file name")
         return indexed
-    return sorted(files, key=lambda p: _natural_key(p.name))
+    return sorted(files, key=lambda p: natural_key(p.name))
 
 
 def _load(file: Path, name: str):

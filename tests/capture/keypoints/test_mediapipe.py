@@ -11,9 +11,9 @@ from capture.keypoints.mediapipe_detector import (
     MediapipePoseDetector,
     mediapipe_available,
 )
-from capture.keypoints.sources import open_frames
 from capture.keypoints.truth import mirror_permutation, read_truth
 from rig.errors import ConfigError
+from rig.formats.frames import open_frames
 
 needs_mediapipe = pytest.mark.skipif(
     not mediapipe_available(),

@@ -1,5 +1,6 @@
 """``studio track`` end to end on a small simulated session turned into a training set: the
-result files, the metrics against the simulator's truth, resuming, and bad input."""
+result files, the metrics against the simulator's truth (only with ``--truth``), resuming, and
+bad input."""
 
 from __future__ import annotations
 
@@ -33,6 +34,12 @@ MPJPE_MM = 25.0
 
 
 @pytest.fixture(scope="module")
+def truth(tmp_path_factory) -> Path:
+    """The small session's true motion (the scoring input, passed with ``--truth``)."""
+    return small_session(tmp_path_factory) / "ground_truth" / "motion.npz"
+
+
+@pytest.fixture(scope="module")
 def dataset(tmp_path_factory) -> Path:
     session = small_session(tmp_path_factory)
     kp = truth_detector(session, TruthNoise(noise_px=1.0, confidence_range=(0.8, 1.0)),
@@ -46,10 +53,10 @@ def dataset(tmp_path_factory) -> Path:
     return out
 
 
-def test_track_command_writes_the_result_and_metrics(dataset, tmp_path, capsys):
+def test_track_command_writes_the_result_and_metrics(dataset, truth, tmp_path, capsys):
     out = tmp_path / "result"
     code = main(["track", str(dataset), "-o", str(out), "--frames", "0:3", "--iterations", "20",
-                 "--first-iterations", "60", "--device", "cpu"])
+                 "--first-iterations", "60", "--device", "cpu", "--truth", str(truth)])
     assert code == 0, capsys.readouterr().err
     manifest = load_yaml(out / "track.yaml")
     assert manifest["format"] == "studio-track/1" and manifest["counts"]["frames"] == 3
@@ -88,6 +95,9 @@ def test_an_interrupted_run_resumes_where_it_stopped(dataset, tmp_path):
         # the resumed run warm-starts frame 2 from the checkpoint's float64 copy of frame 1
         assert np.abs(a["joints"] - b["joints"]).max() < 1e-4
     assert ref["counts"]["frames"] == 4
+    # no --truth: no metrics (the dataset's session has a truth, but it is not looked up)
+    assert ref["metrics"] is None and ref["truth"] is None
+    assert not (tmp_path / "straight" / "metrics.json").exists()
 
 
 def test_bad_inputs_are_clear_errors(dataset, tmp_path, tmp_path_factory):
@@ -107,7 +117,8 @@ def test_bad_inputs_are_clear_errors(dataset, tmp_path, tmp_path_factory):
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
 @pytest.mark.gpu
-def test_cuda_matches_the_cpu(dataset, tmp_path):
-    cpu = run_tracking(TrackJob(dataset, tmp_path / "cpu", frames=(0, 2)), FAST)
-    gpu = run_tracking(TrackJob(dataset, tmp_path / "gpu", frames=(0, 2), device="cuda"), FAST)
+def test_cuda_matches_the_cpu(dataset, truth, tmp_path):
+    cpu = run_tracking(TrackJob(dataset, tmp_path / "cpu", truth=truth, frames=(0, 2)), FAST)
+    gpu = run_tracking(TrackJob(dataset, tmp_path / "gpu", truth=truth, frames=(0, 2),
+                                device="cuda"), FAST)
     assert abs(cpu["metrics"]["GLE_mm"] - gpu["metrics"]["GLE_mm"]) < 1.0
