@@ -311,8 +311,8 @@ def check_subject(folder: Path) -> dict:
     """Light check of a subject folder (docs/subject-format.md): its header and files."""
     ypath = folder / "subject.yaml"
     if not ypath.is_file():
-        raise FileFormatError(folder, "not a subject folder: no subject.yaml (the simulator "
-                                      "writes one to SESSION/ground_truth/subject)")
+        raise FileFormatError(folder, "not a subject folder: no subject.yaml (`studio "
+                                      "template` builds one from T-pose photos)")
     d = load_yaml(ypath)
     if not isinstance(d, dict) or d.get("format") != "studio-subject/1":
         raise FileFormatError(ypath, "expected format 'studio-subject/1'", field="format")

@@ -17,17 +17,13 @@ from rig.errors import ConfigError
 
 def _missing_inputs_message(session: Path, masks: Path | None, keypoints: Path | None,
                             calibration: str) -> str:
-    simulated = (session / "ground_truth").is_dir()
     lines = []
     if masks is None:
-        lines.append(f"--masks MASKS is required: make them with `studio key {session} -o MASKS`"
-                     + (f" (or use the simulator's true masks: --masks "
-                        f"{session / 'ground_truth' / 'masks'})" if simulated else ""))
+        lines.append(f"--masks MASKS is required: make them with `studio key {session} -o "
+                     f"MASKS`")
     if keypoints is None:
         lines.append(f"--keypoints KP.npz is required: make it with `studio keypoints {session} "
-                     f"--calibration {calibration} -o KP.npz`"
-                     + (" (add --detector truth for the simulator's truth)" if simulated
-                        else ""))
+                     f"--calibration {calibration} -o KP.npz`")
     return "; ".join(lines)
 
 
@@ -40,7 +36,9 @@ def dataset(
     calibration: Annotated[Path | None, typer.Option("--calibration", help="calibration.yaml "
                                                      "(default: the session's copy).")] = None,
     subject: Annotated[Path | None, typer.Option("--subject", help="Subject folder "
-                                                 "(docs/subject-format.md).")] = None,
+                                                 "(docs/subject-format.md) from `studio "
+                                                 "template`; required.",
+                                                 show_default=False)] = None,
     masks: Annotated[Path | None, typer.Option("--masks", help="Masks MASKS/<camera>/<frame>"
                                                ".png from `studio key`.")] = None,
     keypoints: Annotated[Path | None, typer.Option("--keypoints", help="keypoints.npz from "
@@ -69,6 +67,10 @@ def dataset(
     from capture.keypoints.sources import open_frames
     from rig.formats.studio import read_calibration
 
+    if subject is None:
+        raise ConfigError("--subject SUBJECT is required: build the subject from T-pose photos "
+                          "with `studio template TPOSE --calibration CALIBRATION -o SUBJECT` "
+                          "(docs/subject-format.md)")
     if not session.exists():
         raise ConfigError(f"{session} not found (expected a session or an image folder)")
     if frames_per_shard < 1 or input_size < 8 or dt_size < 8:
@@ -86,12 +88,6 @@ def dataset(
         src.close()
     if masks is None or keypoints is None:
         raise ConfigError(_missing_inputs_message(session, masks, keypoints, str(cal)))
-    if subject is None:
-        guess = session / "ground_truth" / "subject"
-        if not guess.is_dir():
-            raise ConfigError("--subject SUBJECT is required (a subject folder, "
-                              "docs/subject-format.md)")
-        subject = guess
     rig = read_calibration(cal)
     kp = read_keypoints(keypoints)
     cfg = DatasetConfig(input_size_px=input_size, dt_size_px=dt_size,

@@ -241,11 +241,19 @@ def test_cli_without_calibration(sim_session, sim_keypoints, tmp_path, capsys) -
 
 
 def test_cli_names_the_commands_that_make_missing_inputs(sim_session, tmp_path, capsys) -> None:
+    gt = sim_session / "ground_truth"
     rc = main(["dataset", str(sim_session), "-o", str(tmp_path / "ds"), "--calibration",
-               str(sim_session / "ground_truth" / "calibration.yaml")])
+               str(gt / "calibration.yaml"), "--subject", str(gt / "subject")])
     assert rc == 2
     err = capsys.readouterr().err
-    assert "studio key" in err and "ground_truth" in err and "studio keypoints" in err
+    assert "studio key" in err and "studio keypoints" in err
+    assert "ground_truth" not in err.replace(str(gt), "")  # never offers the truth as input
+    # no subject: required, and the command that builds one is named
+    rc = main(["dataset", str(sim_session), "-o", str(tmp_path / "ds"), "--calibration",
+               str(gt / "calibration.yaml")])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "--subject" in err and "studio template" in err and len(err.strip().splitlines()) == 1
 
 
 def test_cli_missing_masks_folder(sim_session, sim_keypoints, tmp_path, capsys) -> None:
