@@ -28,6 +28,8 @@ import numpy as np
 from rig.errors import FileFormatError, StudioError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm")
+NOT_CAMERAS = frozenset({"ground_truth"})
+"""Sub-folders never listed as cameras: the simulator's truth is for scoring only (``--truth``)."""
 
 
 def natural_key(name: str) -> list:
@@ -209,7 +211,7 @@ def find_capture(root: str | Path, camera_order: list[str] | None = None) -> Cap
                           "recorded session")
     cams: dict[str, dict[str, Path]] = {}
     for sub in sorted(root.iterdir(), key=lambda p: natural_key(p.name)):
-        if not sub.is_dir() or sub.name.startswith("."):
+        if not sub.is_dir() or sub.name.startswith(".") or sub.name in NOT_CAMERAS:
             continue
         imgs = {p.stem: p for p in sub.iterdir()
                 if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith(".")}

@@ -24,7 +24,7 @@ def _console():
     return console if console.is_terminal else Console(width=160)
 
 
-def _summary(console, raw, filtered, report, truth_session: Path | None) -> None:
+def _summary(console, raw, filtered, report, truth: Path | None) -> None:
     from rich.table import Table
 
     from capture.keypoints.format import SOURCE_INTERPOLATED, SOURCE_REPROJECTED
@@ -42,12 +42,11 @@ def _summary(console, raw, filtered, report, truth_session: Path | None) -> None
                       str(int((src[:, c] == SOURCE_REPROJECTED).sum())) if src is not None else "-",
                       str(int((src[:, c] == SOURCE_INTERPOLATED).sum())) if src is not None else "-")
     console.print(table)
-    if truth_session is not None:
+    if truth is not None:
         from capture.keypoints.truth import compare_to_truth
 
-        before, after = compare_to_truth(raw, truth_session), compare_to_truth(filtered,
-                                                                                truth_session)
-        console.print(f"against the simulator's truth (visible landmarks): median "
+        before, after = compare_to_truth(raw, truth), compare_to_truth(filtered, truth)
+        console.print(f"against the simulator's truth {truth} (visible landmarks): median "
                       f"{before.median_all_px:.2f} px -> {after.median_all_px:.2f} px, p90 "
                       f"{before.p90_px:.2f} -> {after.p90_px:.2f} px, detected "
                       f"{100 * before.overall_detection_rate:.1f}% -> "
@@ -88,6 +87,10 @@ def keypoints(
     outlier_rate: Annotated[float, typer.Option("--outlier-rate", help="truth: gross errors.")]
     = 0.0,
     seed: Annotated[int, typer.Option("--seed", help="truth: seed of the injected errors.")] = 0,
+    truth: Annotated[Path | None, typer.Option("--truth", help="The simulator's true "
+                                               "landmarks (SESSION/ground_truth/"
+                                               "landmarks2d.npz): print the error against "
+                                               "them.")] = None,
     raw_output: Annotated[Path | None, typer.Option("--raw", help="Also write the unfiltered "
                                                     "detections here.")] = None,
     force: Annotated[bool, typer.Option("--force", help="Overwrite existing outputs.")] = False,
@@ -99,7 +102,6 @@ def keypoints(
     from capture.keypoints.filtering import FilterConfig, filter_keypoints
     from capture.keypoints.format import write_keypoints
     from capture.keypoints.sources import open_frames
-    from capture.keypoints.truth import truth_path
     from rig.formats.studio import read_calibration
 
     if detector not in DETECTORS:
@@ -114,8 +116,10 @@ def keypoints(
             raise ConfigError(f"{p} already exists; pass --force to overwrite")
     if not source.exists():
         raise ConfigError(f"{source} not found (expected a session or an image folder)")
+    if truth is not None and not truth.is_file():
+        raise ConfigError(f"--truth {truth} not found (expected the simulator's "
+                          f"ground_truth/landmarks2d.npz)")
     console = _console()
-    has_truth = truth_path(source).is_file()
     frames_src = None if detector == "truth" else open_frames(source)
     cal_path = calibration or (frames_src.calibration_path if frames_src is not None else None)
     rig = read_calibration(cal_path) if cal_path is not None else None
@@ -161,5 +165,5 @@ def keypoints(
     if raw_output is not None:
         write_keypoints(raw_output, raw)
     write_keypoints(output, filtered)
-    _summary(console, raw, filtered, report, source if has_truth else None)
+    _summary(console, raw, filtered, report, truth)
     console.print(f"wrote {output}")

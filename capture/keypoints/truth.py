@@ -48,12 +48,14 @@ class TruthNoise:
 
 
 def truth_path(session: str | Path) -> Path:
-    return Path(session) / "ground_truth" / "landmarks2d.npz"
+    """``SESSION/ground_truth/landmarks2d.npz``, or ``session`` itself when it names the file."""
+    path = Path(session)
+    return path if path.suffix == ".npz" else path / "ground_truth" / "landmarks2d.npz"
 
 
 def read_truth(session: str | Path) -> tuple[Keypoints, np.ndarray]:
-    """The true landmarks of a simulated session as keypoints (confidence 1 where visible, all
-    points present) and the (F, C, M) visibility."""
+    """The true landmarks of a simulated session (or of its ``landmarks2d.npz``) as keypoints
+    (confidence 1 where visible, all points present) and the (F, C, M) visibility."""
     path = truth_path(session)
     if not path.is_file():
         raise FileFormatError(path, "no simulator truth (ground_truth/landmarks2d.npz); the "

@@ -56,14 +56,18 @@ def test_cli_truth_with_injected_errors_improves(sim_session, tmp_path, capsys) 
     rc = main(["keypoints", str(sim_session), "-o", str(out), "--raw", str(raw),
                "--detector", "truth", "--noise-px", "1.5", "--dropout-rate", "0.1",
                "--outlier-rate", "0.03", "--seed", "3", "--calibration",
-               str(sim_session / "ground_truth" / "calibration.yaml")])
+               str(sim_session / "ground_truth" / "calibration.yaml"), "--truth",
+               str(sim_session / "ground_truth" / "landmarks2d.npz")])
     assert rc == 0
     printed = capsys.readouterr().out
-    assert "against the simulator's truth" in printed
+    assert "against the simulator's truth" in printed  # only with --truth: below
     before = compare_to_truth(read_keypoints(raw), sim_session)
     after = compare_to_truth(read_keypoints(out), sim_session)
     assert after.overall_detection_rate > before.overall_detection_rate
     assert after.median_all_px < before.median_all_px
+    # without --truth nothing is compared
+    rc = main(["keypoints", str(sim_session), "-o", str(out), "--detector", "truth", "--force"])
+    assert rc == 0 and "against" not in capsys.readouterr().out
     # a second run refuses to overwrite
     rc = main(["keypoints", str(sim_session), "-o", str(out), "--detector", "truth"])
     assert rc == 2 and "--force" in capsys.readouterr().err
