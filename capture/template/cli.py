@@ -3,6 +3,8 @@
 :func:`build_template` is the library entry point (used by the command, the tests and the
 benchmark); :func:`template` is the thin command. Steps (docs/character-builder.md):
 
+0. without ``--masks`` / ``--keypoints``: the photos keyed and their keypoints detected by the
+   suite's own stages (:mod:`capture.template.inputs`), never the simulator's truth;
 1. photos, masks, calibration (:mod:`capture.template.reconstruct`), input checks;
 2. 3-D keypoints (triangulated) and the T-pose check (:mod:`capture.template.character`);
 3. visual hull (:mod:`capture.template.hull`), its re-projection checked against every mask;
@@ -24,6 +26,7 @@ import numpy as np
 import typer
 
 from capture.template.hull import HullConfig
+from capture.template.inputs import prepare_inputs
 from capture.template.reconstruct import SparseConfig
 from capture.template.refine import RefineConfig
 from rig.errors import ConfigError, FileFormatError, StudioError
@@ -76,6 +79,10 @@ class BuildReport:
     labels_source: str
     cpu_timings_s: dict[str, float] = field(default_factory=dict)
     """CPU time of every step (all threads of this process)."""
+    masks: str = ""
+    """The masks folder used (``studio template`` makes one in ``SUBJECT_inputs/``)."""
+    keypoints: str = ""
+    """The keypoints file used (``studio template`` makes one in ``SUBJECT_inputs/``)."""
 
     @property
     def total_s(self) -> float:
@@ -149,7 +156,7 @@ def _default_table(names: tuple[str, ...]):
 
 
 def build_template(tpose_dir: str | Path, calibration: str | Path, out_dir: str | Path, *,
-                   masks_dir: str | Path | None = None, keypoints: str | Path | None = None,
+                   masks_dir: str | Path, keypoints: str | Path,
                    labels: str | Path | None = None, config: TemplateConfig | None = None,
                    overwrite: bool = False, frame: int = 0, log=None) -> BuildReport:
     """Build a rigged subject folder from a T-pose photo set.
@@ -158,8 +165,9 @@ def build_template(tpose_dir: str | Path, calibration: str | Path, out_dir: str 
         tpose_dir: ``<camera>/<frame:06d>.png`` photos (a ``studio sim tpose`` folder works).
         calibration: ``calibration.yaml`` of the rig.
         out_dir: the subject folder to write.
-        masks_dir: foreground masks, same layout (default ``TPOSE/ground_truth/masks``).
-        keypoints: ``keypoints.npz`` (default ``TPOSE/ground_truth/landmarks2d.npz``).
+        masks_dir: foreground masks, same layout (``studio key``;
+            :func:`capture.template.inputs.prepare_inputs` makes them).
+        keypoints: ``keypoints.npz`` (``studio keypoints``; ``prepare_inputs`` makes it).
         labels: clothing labels: a subject folder, painted points (.npz) or label images.
         log: optional ``callable(str)`` for progress lines.
     Raises:
@@ -181,8 +189,7 @@ def build_template(tpose_dir: str | Path, calibration: str | Path, out_dir: str 
     tpose_dir, out_dir = Path(tpose_dir), Path(out_dir)
     if out_dir.exists() and not overwrite:
         raise ConfigError(f"{out_dir} already exists (use --force to replace it)")
-    masks_dir = Path(masks_dir) if masks_dir else tpose_dir / "ground_truth" / "masks"
-    keypoints = Path(keypoints) if keypoints else tpose_dir / "ground_truth" / "landmarks2d.npz"
+    masks_dir, keypoints = Path(masks_dir), Path(keypoints)
     if not keypoints.is_file():
         raise FileFormatError(keypoints, "no 2-D keypoints file (give --keypoints)")
     timings: dict[str, float] = {}
@@ -261,7 +268,8 @@ def build_template(tpose_dir: str | Path, calibration: str | Path, out_dir: str 
         refine={k: (round(x, 3) if isinstance(x, float) else x)
                 for k, x in vars(rstats).items()},
         remesh_method=method, texture_coverage=round(tex.coverage, 4),
-        labels_source=label_source, cpu_timings_s=cpu_timings)
+        labels_source=label_source, cpu_timings_s=cpu_timings, masks=str(masks_dir),
+        keypoints=str(keypoints))
     _write_extras(out_dir, subject, tex.vertex_colors, report, photos if cfg.report else None)
     lap("write")
     return report
@@ -297,12 +305,13 @@ def template(
     graph_nodes: Annotated[int, typer.Option("--graph-nodes", help="Embedded-graph nodes.")]
     = 500,
     masks: Annotated[Path | None, typer.Option("--masks", help="Foreground masks "
-                                               "<camera>/000000.png (default: "
-                                               "TPOSE/ground_truth/masks).")] = None,
-    keypoints: Annotated[Path | None, typer.Option("--keypoints", help="keypoints.npz: "
-                                                   "cameras, frames, uv (F,C,21,2), confidence "
-                                                   "(F,C,21) (default: TPOSE/ground_truth/"
-                                                   "landmarks2d.npz).")] = None,
+                                               "<camera>/000000.png from `studio key` "
+                                               "(default: the photos keyed into "
+                                               "OUT_inputs/masks).")] = None,
+    keypoints: Annotated[Path | None, typer.Option("--keypoints", help="keypoints.npz from "
+                                                   "`studio keypoints` (default: detected with "
+                                                   "MediaPipe into OUT_inputs/keypoints.npz)."
+                                                   )] = None,
     labels: Annotated[Path | None, typer.Option("--labels", help="Clothing labels: a subject "
                                                 "folder (nearest point), painted points (.npz: "
                                                 "points, labels, names[, rigidity]) or a folder "
@@ -327,8 +336,10 @@ def template(
     console = Console(stderr=True)
     cfg = TemplateConfig(n_vertices=vertices, graph_nodes=graph_nodes, name=name,
                          use_colmap=not no_colmap)
-    report = build_template(tpose, calibration, out, masks_dir=masks, keypoints=keypoints,
-                            labels=labels, config=cfg, overwrite=force,
-                            log=lambda m: console.print(f"[dim]{m}[/dim]"))
+    inputs = prepare_inputs(tpose, calibration, out, masks_dir=masks, keypoints=keypoints,
+                            overwrite=force, log=print)
+    report = build_template(tpose, calibration, out, masks_dir=inputs.masks_dir,
+                            keypoints=inputs.keypoints, labels=labels, config=cfg,
+                            overwrite=force, log=lambda m: console.print(f"[dim]{m}[/dim]"))
     print(f"wrote {report.subject_dir}: {report.n_vertices} vertices, {report.n_nodes} graph "
           f"nodes, {report.n_sparse_points} sparse points, in {report.total_s:.0f} s")

@@ -33,11 +33,14 @@ def tpose_small(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def built_small(tpose_small, tmp_path_factory):
     """``(BuildReport, subject folder)`` built from :func:`tpose_small` (no COLMAP, 2500
-    vertices, 200 nodes, labels from the true subject)."""
+    vertices, 200 nodes). The builder's own accuracy: the simulator's exact masks, landmarks and
+    clothing labels as inputs (the suite's keyed and detected ones: bench/bench_template.py and
+    tests/rig/test_demo_truth.py)."""
     from capture.template.cli import TemplateConfig, build_template
 
     out = tmp_path_factory.mktemp("subject") / "S"
     cfg = TemplateConfig(n_vertices=2500, graph_nodes=200, texture_px=512, use_colmap=False)
-    report = build_template(tpose_small, tpose_small / "ground_truth" / "calibration.yaml", out,
-                            labels=tpose_small / "ground_truth" / "subject", config=cfg)
+    gt = tpose_small / "ground_truth"
+    report = build_template(tpose_small, gt / "calibration.yaml", out, masks_dir=gt / "masks",
+                            keypoints=gt / "landmarks2d.npz", labels=gt / "subject", config=cfg)
     return report, out

@@ -105,7 +105,8 @@ def test_masks_that_disagree_are_named(tpose_small, tmp_path):
     cfg = TemplateConfig(n_vertices=1500, graph_nodes=100, use_colmap=False, report=False)
     with pytest.raises(StudioError, match="masks disagree.*cam0"):
         build_template(tpose_small, tpose_small / "ground_truth" / "calibration.yaml",
-                       tmp_path / "S", masks_dir=masks, config=cfg)
+                       tmp_path / "S", masks_dir=masks,
+                       keypoints=tpose_small / "ground_truth" / "landmarks2d.npz", config=cfg)
 
 
 def test_cut_off_subject_is_named(tpose_small, tmp_path):
@@ -121,4 +122,5 @@ def test_cut_off_subject_is_named(tpose_small, tmp_path):
     cfg = TemplateConfig(n_vertices=1500, graph_nodes=100, use_colmap=False, report=False)
     with pytest.raises(StudioError, match="touches the image border in cam04"):
         build_template(tpose_small, tpose_small / "ground_truth" / "calibration.yaml",
-                       tmp_path / "S", masks_dir=masks, config=cfg)
+                       tmp_path / "S", masks_dir=masks,
+                       keypoints=tpose_small / "ground_truth" / "landmarks2d.npz", config=cfg)

@@ -1,0 +1,76 @@
+"""Masks and keypoints that ``studio template`` makes itself when none are given: keyed and
+detected by the suite's own stages, compared here with the simulator's truth."""
+
+from __future__ import annotations
+
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+
+from capture.keypoints.mediapipe_detector import mediapipe_available
+from capture.template.character import read_keypoints, triangulate_landmarks
+from capture.template.inputs import inputs_dir, prepare_inputs
+from rig.errors import ConfigError
+from rig.formats.studio import read_calibration
+
+MIN_KEYED_IOU = 0.97
+"""Keyed mask vs the true mask, per camera: measured 0.987-0.993 on the 8-camera, 512 px set
+(the soft edge and the shadow on the floor)."""
+MAX_LANDMARK_MEDIAN_MM = 45.0
+"""Triangulated MediaPipe landmarks vs the simulator's: measured 32 mm median. BlazePose's points
+are not the simulator's landmarks (ears, eyes, toes on the surface; hips higher), so this checks
+that every landmark was found in enough views, not the detector's accuracy."""
+
+needs_mediapipe = pytest.mark.skipif(not mediapipe_available(),
+                                     reason="mediapipe is not installed (extra: keypoints)")
+
+
+@pytest.fixture(scope="module")
+def made(tpose_small, tmp_path_factory):
+    """``(inputs, calibration path, subject path)``: nothing given, everything made."""
+    root = tmp_path_factory.mktemp("made")
+    cal = root / "calibration.yaml"
+    shutil.copyfile(tpose_small / "ground_truth" / "calibration.yaml", cal)
+    lines: list[str] = []
+    inputs = prepare_inputs(tpose_small, cal, root / "S", log=lines.append)
+    return inputs, cal, root / "S", lines
+
+
+@needs_mediapipe
+def test_masks_are_keyed_beside_the_subject(made, tpose_small):
+    inputs, _, subject, lines = made
+    assert inputs.masks_dir == inputs_dir(subject) / "masks" == subject.parent / "S_inputs" / "masks"
+    assert inputs.masks_source.startswith("keyed") and any("--masks" in m for m in lines)
+    for cam in read_calibration(tpose_small / "ground_truth" / "calibration.yaml").names:
+        keyed = cv2.imread(str(inputs.masks_dir / cam / "000000.png"), cv2.IMREAD_GRAYSCALE) > 127
+        true = cv2.imread(str(tpose_small / "ground_truth" / "masks" / cam / "000000.png"),
+                          cv2.IMREAD_GRAYSCALE) > 127
+        assert (keyed & true).sum() / (keyed | true).sum() > MIN_KEYED_IOU, cam
+
+
+@needs_mediapipe
+def test_keypoints_are_detected(made, tpose_small):
+    inputs, cal, subject, lines = made
+    assert inputs.keypoints == inputs_dir(subject) / "keypoints.npz"
+    assert inputs.keypoints_source.startswith("detected") and any("--keypoints" in m
+                                                                   for m in lines)
+    X = triangulate_landmarks(read_calibration(cal), read_keypoints(inputs.keypoints))
+    truth = np.load(tpose_small / "ground_truth" / "motion.npz")["landmarks"][0]
+    assert np.median(1000 * np.linalg.norm(X - truth, axis=1)) < MAX_LANDMARK_MEDIAN_MM
+
+
+@needs_mediapipe
+def test_made_inputs_are_not_replaced_without_force(made, tpose_small):
+    _, cal, subject, _ = made
+    with pytest.raises(ConfigError, match="S_inputs already exists.*--force"):
+        prepare_inputs(tpose_small, cal, subject)
+
+
+def test_given_inputs_are_used_as_they_are(tpose_small, tmp_path):
+    gt = tpose_small / "ground_truth"
+    inputs = prepare_inputs(tpose_small, gt / "calibration.yaml", tmp_path / "S",
+                            masks_dir=gt / "masks", keypoints=gt / "landmarks2d.npz")
+    assert (inputs.masks_source, inputs.keypoints_source) == ("given", "given")
+    assert not inputs_dir(tmp_path / "S").exists()
