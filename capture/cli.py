@@ -48,6 +48,9 @@ def record(
                                              "session (default: the host name).")] = None,
     ring_seconds: Annotated[float, typer.Option("--ring-seconds", help="RAM buffer per camera, "
                                                 "seconds.")] = 4.0,
+    calibration: Annotated[Path | None, typer.Option("--calibration", help="calibration.yaml "
+                                                     "to store in the session (default: the "
+                                                     "studio configuration's).")] = None,
 ) -> None:
     """Record the studio's cameras, synchronized by the trigger box, into a session folder.
 
@@ -64,10 +67,14 @@ def record(
     if session.exists() and not session.is_dir():
         raise ConfigError(f"--session {session} exists and is not a folder")
     config = read_studio_config(studio)
-    calibration = config.calibration_path()
-    if calibration is not None and not calibration.is_file():
-        raise FileFormatError(studio, f"calibration file {calibration} not found",
-                              field="calibration")
+    if calibration is not None:
+        if not calibration.is_file():
+            raise ConfigError(f"--calibration {calibration} not found")
+    else:
+        calibration = config.calibration_path()
+        if calibration is not None and not calibration.is_file():
+            raise FileFormatError(studio, f"calibration file {calibration} not found",
+                                  field="calibration")
     cfg = RecordConfig(compress=compress, host=host, ring_seconds=ring_seconds)
     hw = build_studio_hardware(config)
     loose = sorted(n for n, s in hw.settings.items() if s.trigger_source != "line")
