@@ -1,0 +1,78 @@
+"""``studio infer``: monocular capture with a trained subject model (docs/inference.md)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from deepcap.track.cli import _frame_range
+from rig.errors import ConfigError
+
+
+def resolve_device(device: str) -> str:
+    import torch
+
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError("--device cuda: no CUDA device is available (use --device cpu)")
+    return device
+
+
+def infer(
+    model: Annotated[Path, typer.Argument(help="A model folder from `studio train`.",
+                                          show_default=False)],
+    source: Annotated[Path, typer.Argument(help="A video file, an image folder, or a "
+                                           "(recorded or simulated) session with --camera.",
+                                           show_default=False)],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Result folder to write.",
+                                         show_default=False)],
+    camera: Annotated[str | None, typer.Option("--camera", help="The camera of a source with "
+                                               "several.")] = None,
+    calibration: Annotated[Path | None, typer.Option("--calibration", help="calibration.yaml "
+                                                     "with the camera (default: the source's "
+                                                     "copy).")] = None,
+    fov: Annotated[float | None, typer.Option("--fov", help="Horizontal field of view in "
+                                              "degrees of an uncalibrated camera (default "
+                                              "60).")] = None,
+    masks: Annotated[Path | None, typer.Option("--masks", help="Person masks "
+                                               "MASKS/<camera>/<frame>.png.")] = None,
+    key: Annotated[bool, typer.Option("--key", help="Green-screen footage: key it with "
+                                      "`studio key` for the masks.")] = False,
+    keypoints: Annotated[Path | None, typer.Option("--keypoints", help="keypoints.npz (default: "
+                                                   "MediaPipe, run here).")] = None,
+    frames: Annotated[str | None, typer.Option("--frames", help="FIRST:STOP frame indices "
+                                               "(STOP excluded).")] = None,
+    batch: Annotated[int, typer.Option("--batch", help="Frames per network batch.")] = 16,
+    no_smooth: Annotated[bool, typer.Option("--no-smooth", help="No 5-frame Gaussian "
+                                            "smoothing.")] = False,
+    posenet_only: Annotated[bool, typer.Option("--posenet-only", help="Skip DefNet (the "
+                                               "skinned template).")] = False,
+    device: Annotated[str, typer.Option("--device", help="cpu, cuda or auto.")] = "auto",
+    force: Annotated[bool, typer.Option("--force", help="Replace an existing result.")] = False,
+) -> None:
+    """Capture the subject's dense surface from one camera: per frame the person's crop,
+    PoseNet and DefNet, the deformed template placed by the single-view global alignment, then
+    5-frame Gaussian smoothing. Writes RESULT/result.npz and result.yaml; an interrupted run
+    continues when run again."""
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from deepcap.infer.run import InferJob, run_inference
+
+    job = InferJob(model, source, output, camera=camera, calibration=calibration, fov_deg=fov,
+                   masks=masks, key=key, keypoints=keypoints, frames=_frame_range(frames),
+                   device=resolve_device(device), batch_size=batch, smooth=not no_smooth,
+                   use_defnet=not posenet_only, force=force)
+    console = Console(soft_wrap=True)
+    with Progress(TextColumn("inferring"), BarColumn(), MofNCompleteColumn(),
+                  TimeElapsedColumn(), console=console, transient=True) as bar:
+        task = bar.add_task("infer", total=None)
+        m = run_inference(job, lambda done, total: bar.update(task, completed=done,
+                                                                total=total))
+    f = m["frames"]
+    console.print(f"{output}: {f['processed']} frames ({m['networks']}), {f['skipped']} "
+                  f"skipped" + ("" if m["camera"]["calibrated"] else
+                                f"; {m['camera']['note']}"))
