@@ -161,6 +161,8 @@ def run_inference(job: InferJob, progress: Callable[[int, int], None] | None = N
                    "masks": None if inputs.masks_folder is None else str(inputs.masks_folder)},
         "counts": {"vertices": character.n_vertices, "joints": character.n_joints,
                    "nodes": character.n_nodes},
+        "joints": list(character.skeleton.joint_names),
+        "landmarks": list(character.skeleton.landmark_names),
         "arrays": "result.npz",
     }
     atomic_write_text(out / "result.yaml", dump_yaml(manifest))
