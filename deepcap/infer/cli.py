@@ -76,3 +76,24 @@ def infer(
     console.print(f"{output}: {f['processed']} frames ({m['networks']}), {f['skipped']} "
                   f"skipped" + ("" if m["camera"]["calibrated"] else
                                 f"; {m['camera']['note']}"))
+
+
+def export(
+    result: Annotated[Path, typer.Argument(help="A result of `studio infer` (or, for onnx, a "
+                                           "model folder).", show_default=False)],
+    to: Annotated[str, typer.Option("--to", help="obj, ply, gltf, usd, video or onnx.",
+                                    show_default=False)],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Folder to write.",
+                                         show_default=False)],
+    fps: Annotated[float | None, typer.Option("--fps", help="Frame rate of animations and "
+                                              "videos (default: the source's, else 25).")]
+    = None,
+) -> None:
+    """Write a result as files other tools open: an OBJ or PLY sequence, an animated glTF
+    (.glb, morph targets), USD with time-sampled points, an overlay video of the mesh over the
+    input, or the networks as ONNX checked against PyTorch."""
+    from deepcap.infer.export import export as run_export
+
+    written = run_export(result, to, output, fps)
+    typer.echo(f"wrote {len(written)} file(s) to {output}" + (
+        f": {written[0].name}" if len(written) == 1 else ""))

@@ -147,7 +147,7 @@ def run_inference(job: InferJob, progress: Callable[[int, int], None] | None = N
         "subject": model.manifest["subject"]["name"],
         "source": str(job.source.resolve()), "camera": {
             "name": cam.name, "calibrated": inputs.camera_known,
-            "image_size": list(cam.image_size), "K": cam.K.tolist(),
+            "image_size": list(cam.image_size), "K": cam.K.tolist(), "dist": cam.dist.tolist(),
             "R_cam_world": cam.R_cam_world.tolist(), "t_cam_world": cam.t_cam_world.tolist(),
             "note": None if inputs.camera_known else (
                 f"no calibration: a pinhole with {job.fov_deg or 60.0} degrees horizontal field "
