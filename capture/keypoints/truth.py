@@ -20,7 +20,8 @@ from capture.keypoints.format import (
     N_LANDMARKS,
     Keypoints,
 )
-from rig.errors import ConfigError, FileFormatError
+from rig.errors import ConfigError, FileFormatError, ShapeError
+from rig.formats.arrays import ArraySpec, read_npz
 
 
 @dataclass
@@ -60,14 +61,21 @@ def read_truth(session: str | Path) -> tuple[Keypoints, np.ndarray]:
     if not path.is_file():
         raise FileFormatError(path, "no simulator truth (ground_truth/landmarks2d.npz); the "
                                     "truth detector needs a simulated session (studio sim session)")
-    with np.load(path, allow_pickle=False) as d:
-        cameras = [str(c) for c in d["cameras"]]
-        frames, uv, visible = d["frames"], d["uv"].astype(np.float64), d["visible"].astype(bool)
-    if uv.shape[2] != N_LANDMARKS:
-        raise FileFormatError(path, f"expected {N_LANDMARKS} landmarks, got {uv.shape[2]}",
-                              field="uv")
+    d = read_npz(path, {"cameras": ArraySpec((None,), kind="U"),
+                        "frames": ArraySpec((None,), kind="iu"),
+                        "uv": ArraySpec((None, None, N_LANDMARKS, 2), kind="f"),
+                        "visible": ArraySpec((None, None, N_LANDMARKS), kind="b")},
+                 expected="the simulator's landmarks2d.npz")
+    cameras = [str(c) for c in d["cameras"]]
+    uv, visible = d["uv"].astype(np.float64), d["visible"]
+    if visible.shape != uv.shape[:3]:
+        raise FileFormatError(path, f"expected shape {uv.shape[:3]} (as uv), got "
+                                    f"{visible.shape}", field="visible")
     conf = np.all(np.isfinite(uv), axis=-1).astype(np.float64)
-    return Keypoints(cameras, frames, uv, conf, "truth"), visible
+    try:
+        return Keypoints(cameras, d["frames"], uv, conf, "truth"), visible
+    except (ShapeError, ConfigError) as err:
+        raise FileFormatError(path, str(err)) from None
 
 
 def mirror_permutation(groups: tuple[str, ...] = tuple(LIMB_GROUPS)) -> np.ndarray:
