@@ -7,7 +7,7 @@ from capture.keying.background import (
     background_from_plates,
     estimate_background,
 )
-from capture.keying.distance import CropParams, distance_transform, distance_transform_crop
+from rig.geometry.distance_crops import CropParams, distance_transform, distance_transform_crop
 from capture.keying.matte import KeyConfig, KeyResult, key_frame, suppress_spill
 
 __all__ = ["BackgroundConfig", "BackgroundModel", "CropParams", "KeyConfig", "KeyResult",

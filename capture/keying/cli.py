@@ -263,7 +263,7 @@ def key_job(spec: SourceSpec, camera: str, frames: list[str], opts: KeyJobOption
     import cv2
 
     from capture.keying.background import load_background
-    from capture.keying.distance import distance_transform_crop
+    from rig.geometry.distance_crops import distance_transform_crop
     from capture.keying.matte import foreground_rgba, key_frame
 
     cv2.setNumThreads(1)
