@@ -12,9 +12,9 @@ import pytest
 import yaml
 
 from capture.dataset.build import DatasetConfig, build_dataset
-from capture.keypoints.format import read_keypoints
 from rig.cli.main import main
 from rig.errors import FileFormatError
+from rig.formats.keypoints import read_keypoints
 from rig.formats.studio import read_calibration
 from tests.one_line import one_line_error
 

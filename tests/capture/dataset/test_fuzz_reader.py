@@ -18,8 +18,8 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from capture.dataset.build import DatasetConfig, build_dataset
-from capture.keypoints.format import read_keypoints
 from deepcap.data.loader import DatasetReader, frame_views
+from rig.formats.keypoints import read_keypoints
 from rig.formats.studio import read_calibration
 from tests.fuzzing import (
     DEFAULT,

@@ -1,4 +1,4 @@
-"""Fuzzing the keypoints reader (capture.keypoints.format.read_keypoints, tests/fuzzing.py):
+"""Fuzzing the keypoints reader (rig.formats.keypoints.read_keypoints, tests/fuzzing.py):
 keypoint files broken byte-wise, with arrays of the wrong dtype and shape, missing and extra
 arrays, hostile camera names and texts. Reading gives keypoints or one one-line error."""
 
@@ -14,7 +14,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from capture.keypoints.format import N_LANDMARKS, Keypoints, read_keypoints, write_keypoints
+from rig.formats.keypoints import N_LANDMARKS, Keypoints, read_keypoints, write_keypoints
 from tests.fuzzing import (
     DEFAULT,
     HOSTILE_NAMES,
