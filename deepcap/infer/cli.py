@@ -97,3 +97,66 @@ def export(
     written = run_export(result, to, output, fps)
     typer.echo(f"wrote {len(written)} file(s) to {output}" + (
         f": {written[0].name}" if len(written) == 1 else ""))
+
+
+def finetune(
+    model: Annotated[Path, typer.Argument(help="A model folder from `studio train`.",
+                                          show_default=False)],
+    source: Annotated[Path, typer.Argument(help="The target video, image folder or session "
+                                           "camera.", show_default=False)],
+    output: Annotated[Path, typer.Option("-o", "--output", help="New model folder.",
+                                         show_default=False)],
+    camera: Annotated[str | None, typer.Option("--camera", help="The camera of a source with "
+                                               "several.")] = None,
+    calibration: Annotated[Path | None, typer.Option("--calibration", help="calibration.yaml "
+                                                     "with the camera.")] = None,
+    fov: Annotated[float | None, typer.Option("--fov", help="Horizontal field of view of an "
+                                              "uncalibrated camera, degrees.")] = None,
+    masks: Annotated[Path | None, typer.Option("--masks", help="Person masks "
+                                               "MASKS/<camera>/<frame>.png.")] = None,
+    key: Annotated[bool, typer.Option("--key", help="Key a green screen for the masks.")]
+    = False,
+    keypoints: Annotated[Path | None, typer.Option("--keypoints", help="keypoints.npz "
+                                                   "(default: MediaPipe, run here).")] = None,
+    frames: Annotated[str | None, typer.Option("--frames", help="FIRST:STOP frame indices.")]
+    = None,
+    profile: Annotated[str | None, typer.Option("--profile", help="paper (250 iterations each "
+                                                "at batch 90 / 50) or small (a CPU-sized run; "
+                                                "default without a GPU).")] = None,
+    device: Annotated[str, typer.Option("--device", help="cpu, cuda or auto.")] = "auto",
+    force: Annotated[bool, typer.Option("--force", help="Replace an existing model in "
+                                        "OUTPUT.")] = False,
+) -> None:
+    """Adapt a subject model to an in-the-wild video (paper Sec. 3.4): PoseNet, then DefNet,
+    fine-tuned on its frames with the single-view keypoint and silhouette losses. Writes a new
+    model folder; the original is unchanged."""
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from deepcap.infer.finetune import FinetuneJob, FinetuneSettings
+    from deepcap.infer.finetune import finetune as run_finetune
+
+    dev = resolve_device(device)
+    profile = profile or ("paper" if dev.startswith("cuda") else "small")
+    if profile not in ("paper", "small"):
+        raise ConfigError(f"--profile must be paper or small, got {profile!r}")
+    settings = FinetuneSettings() if profile == "paper" else FinetuneSettings.small()
+    job = FinetuneJob(model, source, output, settings, camera=camera, calibration=calibration,
+                      fov_deg=fov, masks=masks, key=key, keypoints=keypoints,
+                      frames=_frame_range(frames), device=dev, force=force)
+    console = Console(soft_wrap=True)
+    if profile == "small":
+        console.print("fine-tuning with the small CPU profile (not the paper's 250 x 90 / 50)")
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                  TimeElapsedColumn(), TextColumn("{task.fields[loss]}"), console=console,
+                  transient=True) as bar:
+        task = bar.add_task("fine-tuning", total=None, loss="")
+
+        def progress(name: str, done: int, total: int, loss: float) -> None:
+            bar.update(task, description=name, completed=done, total=total,
+                       loss=f"loss {loss:.4g}")
+
+        m = run_finetune(job, progress)
+    ft = m["finetuned"]
+    console.print(f"{output}: {', '.join(ft['networks'])} adapted on {ft['frames']} frames in "
+                  f"{ft['seconds']:.0f} s" + (f" ({ft['note']})" if ft["note"] else ""))

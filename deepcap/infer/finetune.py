@@ -1,0 +1,227 @@
+"""``studio finetune``: in-the-wild domain adaptation (paper Sec. 3.4, Sec. 4).
+
+Both networks are fine-tuned on the unlabelled frames of the target video with the training
+losses restricted to the one camera that filmed them: PoseNet with the single-view keypoint loss
+(weight 1e-6, no limit term), then DefNet, PoseNet frozen, with the single-view silhouette,
+keypoint-graph and ARAP losses at their training weights (1k, 0.05, 1.5k); 250 iterations each
+at learning rate 1e-6 and the training batch sizes (90, 50). The silhouette needs the person's
+mask: without masks only PoseNet is adapted. Writes a new model folder (the old one is left
+as it was) whose ``model.yaml`` records the adaptation.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from deepcap.character.subject import load_character
+from deepcap.infer.inputs import open_inputs
+from deepcap.infer.run import MIN_LANDMARKS
+from deepcap.layers.character_model import CharacterModel
+from deepcap.networks.model import check_subject, load_model, save_weights
+from deepcap.track.mvbl import is_closed
+from deepcap.train.objectives import (
+    defnet_objective,
+    deformed_prediction,
+    pose_prediction,
+    posenet_objective,
+)
+from deepcap.train.trainer import make_optimizer
+from rig.errors import ConfigError, StudioError
+from rig.fileio import atomic_write_text
+from rig.formats.yamlio import dump_yaml, load_yaml
+from rig.geometry.crops import person_crop
+from rig.geometry.distance_crops import distance_transform_crop
+from rig.geometry.torch_ops import cameras_to_tensors
+
+
+@dataclass
+class FinetuneSettings:
+    """The paper's adaptation schedule (Sec. 4); ``small`` scales it for a CPU."""
+
+    posenet_iterations: int = 250
+    defnet_iterations: int = 250
+    learning_rate: float = 1e-6
+    posenet_batch: int = 90
+    defnet_batch: int = 50
+    w_keypoints: float = 1e-6
+    w_silhouette: float = 1000.0
+    w_kpgraph: float = 0.05
+    w_arap: float = 1500.0
+    seed: int = 0
+
+    @classmethod
+    def small(cls) -> FinetuneSettings:
+        """A CPU-sized adaptation: 40 iterations each at batch 8 / 4, learning rate 1e-5."""
+        return cls(posenet_iterations=40, defnet_iterations=40, learning_rate=1e-5,
+                   posenet_batch=8, defnet_batch=4)
+
+
+@dataclass
+class FinetuneJob:
+    model: Path
+    source: Path
+    output: Path
+    settings: FinetuneSettings
+    camera: str | None = None
+    calibration: Path | None = None
+    fov_deg: float | None = None
+    masks: Path | None = None
+    key: bool = False
+    keypoints: Path | None = None
+    frames: tuple[int | None, int | None] = (None, None)
+    device: str = "cpu"
+    force: bool = False
+
+
+def _targets(job: FinetuneJob, size: int, min_conf: float) -> tuple[dict, object]:
+    """The target frames as tensors: image (F, 3, S, S), keypoints (F, 1, M, 2), confidence
+    (F, 1, M), and with masks dt (F, 1, D, D), dt_scale / dt_offset (F, 1, 2)."""
+    inputs = open_inputs(job.source, job.output, camera=job.camera,
+                         calibration=job.calibration, fov_deg=job.fov_deg,
+                         keypoints=job.keypoints, masks=job.masks, key=job.key,
+                         frames=job.frames)
+    cam = inputs.camera
+    imgs, kps, confs, dts, crops = [], [], [], [], []
+    for i, f in enumerate(inputs.frames):
+        uv, conf = inputs.keypoints_uv[i], inputs.keypoints_confidence[i]
+        ok = (conf >= min_conf) & np.isfinite(uv).all(-1)
+        if ok.sum() < MIN_LANDMARKS:
+            continue
+        try:
+            image = inputs.source.read_rgb(cam.name, int(f))
+            mask = inputs.mask(int(f))
+        except StudioError:
+            continue
+        if inputs.masks is not None and (mask is None or not mask.any()):
+            continue
+        crop, _, _ = person_crop(image, mask, uv[ok], size, 0.1)
+        imgs.append(crop)
+        kps.append(np.where(ok[:, None], uv, 0.0))
+        confs.append(np.where(ok, conf, 0.0))
+        if mask is not None:
+            dt, params = distance_transform_crop(mask)
+            dts.append(dt)
+            crops.append(params.to_array())
+    if not imgs:
+        raise ConfigError(f"{job.source}: no frame with {MIN_LANDMARKS} or more confident "
+                          f"keypoints to adapt on")
+    dev = torch.device(job.device)
+    t = {"image": torch.from_numpy(np.stack(imgs)).permute(0, 3, 1, 2).contiguous(),
+         "keypoints": torch.tensor(np.stack(kps), dtype=torch.float32)[:, None],
+         "confidence": torch.tensor(np.stack(confs), dtype=torch.float32)[:, None]}
+    if dts:
+        c = np.stack(crops)
+        t["dt"] = torch.tensor(np.stack(dts), dtype=torch.float32)[:, None]
+        t["dt_scale"] = torch.tensor(c[:, 2:4], dtype=torch.float32)[:, None]
+        t["dt_offset"] = torch.tensor(c[:, 2:4] * (0.5 - c[:, 0:2]) - 0.5,
+                                      dtype=torch.float32)[:, None]
+    return {k: v.to(dev) for k, v in t.items()}, inputs
+
+
+def finetune(job: FinetuneJob, progress: Callable[[str, int, int, float], None] | None = None
+             ) -> dict:
+    """Adapt the model of ``job`` to its target frames; returns the new model manifest."""
+    out = job.output
+    if out.resolve() == job.model.resolve():
+        raise ConfigError("the fine-tuned model needs its own folder (-o), not the model's")
+    if (out / "model.yaml").is_file() and not job.force:
+        raise ConfigError(f"{out} already holds a model; pass --force to replace it")
+    st = job.settings
+    model = load_model(job.model, job.device)
+    character = load_character(model.subject_folder, device=job.device)
+    check_subject(model.manifest, character, job.model)
+    min_conf = float(model.manifest.get("min_confidence", 0.4))
+    data, inputs = _targets(job, 256, min_conf)
+    cams = cameras_to_tensors([inputs.camera], dtype=torch.float32, device=job.device)
+    layers = CharacterModel(character, cams, min_conf)
+    front = is_closed(character.faces)
+    names = list(character.skeleton.landmark_names)
+    lam = torch.full((len(names),), 3.0, device=job.device)  # the late-stage weights
+    g = torch.Generator().manual_seed(st.seed)
+    n = len(data["image"])
+    cam0 = torch.zeros(1, dtype=torch.long, device=job.device)
+    t0 = time.perf_counter()
+    log: dict = {}
+
+    def batch(size: int) -> dict:
+        idx = torch.randint(n, (size,), generator=g).to(job.device)
+        b = {k: v[idx] for k, v in data.items()}
+        b["image"] = b["image"].float() / 255
+        b["camera"] = cam0.expand(size)
+        return b
+
+    posenet, defnet = model.posenet, model.defnet
+    stages = [("posenet", st.posenet_iterations)]
+    if defnet is not None and "dt" in data:
+        stages.append(("defnet", st.defnet_iterations))
+    for name, iterations in stages:
+        net = posenet if name == "posenet" else defnet
+        posenet.train(name == "posenet").requires_grad_(name == "posenet")
+        if defnet is not None:
+            defnet.train(name == "defnet").requires_grad_(name == "defnet")
+        opt = make_optimizer(net)
+        for group in opt.param_groups:
+            group["lr"] = st.learning_rate
+        losses = []
+        for it in range(iterations):
+            b = batch(st.posenet_batch if name == "posenet" else st.defnet_batch)
+            if name == "posenet":
+                theta, alpha = posenet(b["image"])
+                pred = pose_prediction(layers, theta, alpha, b["camera"], b["keypoints"],
+                                       b["confidence"])
+                loss, _ = posenet_objective(layers, pred, b["keypoints"], b["confidence"], lam,
+                                            st.w_keypoints, 0.0)
+            else:
+                with torch.no_grad():
+                    theta, alpha = posenet(b["image"])
+                    pred = pose_prediction(layers, theta, alpha, b["camera"], b["keypoints"],
+                                           b["confidence"])
+                A, T = defnet(b["image"])
+                views = torch.ones(len(A), 1, dtype=torch.bool, device=A.device)
+                loss, _ = defnet_objective(layers, deformed_prediction(layers, pred, A, T), A, T,
+                                           b["keypoints"], b["confidence"], b["dt"],
+                                           b["dt_scale"], b["dt_offset"], views,
+                                           st.w_silhouette, st.w_kpgraph, st.w_arap, front)
+            if not torch.isfinite(loss):
+                raise ConfigError(f"fine-tuning {name}, iteration {it}: the loss is "
+                                  f"{float(loss.detach())}; the model was not changed")
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            losses.append(float(loss.detach()))
+            if progress:
+                progress(name, it + 1, iterations, losses[-1])
+        log[name] = {"iterations": iterations, "loss_first": losses[0] if losses else None,
+                     "loss_last": losses[-1] if losses else None,
+                     "loss_mean_first_10": float(np.mean(losses[:10])) if losses else None,
+                     "loss_mean_last_10": float(np.mean(losses[-10:])) if losses else None}
+    posenet.eval()
+    if defnet is not None:
+        defnet.eval()
+    out.mkdir(parents=True, exist_ok=True)
+    for f in ("config.yaml",):
+        shutil.copyfile(job.model / f, out / f)
+    if (out / "subject").resolve() != model.subject_folder.resolve():
+        shutil.rmtree(out / "subject", ignore_errors=True)
+        shutil.copytree(model.subject_folder, out / "subject")
+    save_weights(out / "posenet.safetensors", posenet)
+    if defnet is not None:
+        save_weights(out / "defnet.safetensors", defnet)
+    manifest = load_yaml(job.model / "model.yaml")
+    manifest["finetuned"] = {
+        "from": str(job.model.resolve()), "source": str(job.source.resolve()),
+        "camera": inputs.camera.name, "frames": int(n),
+        "masks": inputs.masks_folder is not None, "settings": dataclasses.asdict(st),
+        "networks": [s for s, _ in stages], "log": log,
+        "seconds": round(time.perf_counter() - t0, 1),
+        "note": None if "dt" in data else "no masks: DefNet was not adapted"}
+    atomic_write_text(out / "model.yaml", dump_yaml(manifest))
+    return manifest
