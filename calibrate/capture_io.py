@@ -19,22 +19,17 @@ or on request through OpenCV's bilinear demosaicing to grey.
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from rig.errors import FileFormatError, StudioError
+from rig.formats.frames import natural_key
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm")
 NOT_CAMERAS = frozenset({"ground_truth"})
 """Sub-folders never listed as cameras: the simulator's truth is for scoring only (``--truth``)."""
-
-
-def natural_key(name: str) -> list:
-    """Sort key that orders embedded numbers numerically: cam2 < cam10."""
-    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
 
 
 @dataclass(frozen=True)

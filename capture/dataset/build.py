@@ -223,7 +223,7 @@ def read_mask(path: Path, camera: str, size: tuple[int, int]) -> np.ndarray:
 
 def build_shard(job: ShardJob, tick: Callable[[int], None] | None = None) -> dict:
     """Build one shard folder (atomically); returns its summary (also its ``shard.json``)."""
-    from capture.keypoints.sources import open_frames
+    from rig.formats.frames import open_frames
 
     cfg = job.config
     specs = field_specs(cfg)
@@ -383,7 +383,7 @@ def build_dataset(source: str | Path, rig: Rig, keypoints: Keypoints, masks: str
         overwrite: replace an existing dataset built from other inputs.
         provenance: extra entries for the manifest's ``source`` section (file names, hashes).
     """
-    from capture.keypoints.sources import open_frames
+    from rig.formats.frames import open_frames
 
     cfg = config or DatasetConfig()
     t0 = time.perf_counter()

@@ -64,7 +64,7 @@ def dataset(
 
     from capture.dataset.build import DatasetConfig, build_dataset, sha256_file
     from capture.keypoints.format import read_keypoints
-    from capture.keypoints.sources import open_frames
+    from rig.formats.frames import open_frames
     from rig.formats.studio import read_calibration
 
     if subject is None:
@@ -81,7 +81,7 @@ def dataset(
         if cal is None:
             raise ConfigError(f"{session} has no calibration; pass --calibration "
                               f"calibration.yaml (from `studio calibrate`)")
-        from capture.keypoints.sources import check_image_sizes
+        from rig.formats.frames import check_image_sizes
 
         check_image_sizes(src, read_calibration(cal), cal)
     finally:

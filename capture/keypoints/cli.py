@@ -94,6 +94,9 @@ def keypoints(
     raw_output: Annotated[Path | None, typer.Option("--raw", help="Also write the unfiltered "
                                                     "detections here.")] = None,
     force: Annotated[bool, typer.Option("--force", help="Overwrite existing outputs.")] = False,
+    cameras_opt: Annotated[str | None, typer.Option("--cameras", help="Comma-separated camera "
+                                                    "names to detect in (default: all).")]
+    = None,
 ) -> None:
     """Detect the 21 studio landmarks in every camera and frame, fix left/right swaps and
     outliers across views, fill gaps and filter the tracks in time (docs/keypoints.md)."""
@@ -101,7 +104,7 @@ def keypoints(
 
     from capture.keypoints.filtering import FilterConfig, filter_keypoints
     from capture.keypoints.format import write_keypoints
-    from capture.keypoints.sources import open_frames
+    from rig.formats.frames import open_frames
     from rig.formats.studio import read_calibration
 
     if detector not in DETECTORS:
@@ -120,11 +123,12 @@ def keypoints(
         raise ConfigError(f"--truth {truth} not found (expected the simulator's "
                           f"ground_truth/landmarks2d.npz)")
     console = _console()
-    frames_src = None if detector == "truth" else open_frames(source)
+    only = [c.strip() for c in cameras_opt.split(",") if c.strip()] if cameras_opt else None
+    frames_src = None if detector == "truth" else open_frames(source, only)
     cal_path = calibration or (frames_src.calibration_path if frames_src is not None else None)
     rig = read_calibration(cal_path) if cal_path is not None else None
     if rig is not None:
-        from capture.keypoints.sources import check_image_sizes
+        from rig.formats.frames import check_image_sizes
 
         src = frames_src or open_frames(source)
         try:
