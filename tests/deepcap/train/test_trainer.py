@@ -28,22 +28,6 @@ def losses(model: Path) -> list[tuple[int, str, float]]:
     return [(r["step"], r["phase"], r["loss"]) for r in map(json.loads, lines)]
 
 
-@pytest.fixture(scope="module")
-def config_file(tmp_path_factory) -> Path:
-    f = tmp_path_factory.mktemp("cfg") / "tiny.yaml"
-    f.write_text(dump_yaml(tiny_config().to_dict()))
-    return f
-
-
-@pytest.fixture(scope="module")
-def trained(train_dataset, truth_motion, config_file, tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("model") / "model"
-    code = main(["train", str(train_dataset), "-o", str(out), "--config", str(config_file),
-                 "--truth", str(truth_motion), "--device", "cpu"])
-    assert code == 0
-    return out
-
-
 def test_the_model_folder_holds_both_networks_and_what_infer_needs(trained):
     m = load_yaml(trained / "model.yaml")
     assert m["format"] == "studio-model/1"
