@@ -1,17 +1,21 @@
 """Character-builder benchmark: reconstruction accuracy against the true mesh, and time.
 
-Renders a simulated T-pose set (14 cameras at 1024 px; ``quick``: 8 at 512 px), builds the
-subject with ``capture.template.cli.build_template`` and measures, against the simulator's true
-template: the symmetric Chamfer distance (mean, p95, mm) of the visual hull alone and of the
-final template, split by body region (each sample belongs to the region of its nearest true
-vertex: the joint that moves it most, and the skirt by its clothing label), the joint errors
-(mm) and the wall and CPU time of every step. Writes bench/results/template.json and prints a
-table; asserts nothing.
+Every input comes from the suite's own stages, as in ``studio demo``: a simulated calibration
+capture calibrated by ``calibrate`` (the floor board sets the world frame), a T-pose set
+rendered with that studio (14 cameras at 1024 px; ``quick``: 8 at 512 px), its masks keyed and
+its keypoints detected with MediaPipe (:func:`capture.template.inputs.prepare_inputs`, what
+``studio template`` does without ``--masks`` and ``--keypoints``), no clothing labels. The
+simulator's truth is read only to score: against the true template, the symmetric Chamfer
+distance (mean, p95, mm) of the visual hull alone and of the final template, split by body
+region (each sample belongs to the region of its nearest true vertex: the joint that moves it
+most, and the skirt by its true clothing label), the joint errors (mm), and the wall and CPU
+time of every step. Writes bench/results/template.json and prints a table; asserts nothing.
 
-    .venv/bin/python -m bench.bench_template [--quick] [--tpose DIR] [--out DIR]
+    .venv/bin/python -m bench.bench_template [--quick] [--seed N] [--out DIR]
+    .venv/bin/python -m bench.bench_template --tpose DIR --calibration FILE
 
-``--tpose`` reuses a set written by ``studio sim tpose`` (with its ``ground_truth``) instead of
-rendering one.
+``--tpose`` reuses a set written by ``studio sim tpose`` (its ``ground_truth`` scores);
+``--calibration`` is then that studio's calibration from ``studio calibrate``.
 """
 
 from __future__ import annotations
@@ -84,50 +88,86 @@ def chamfer_by_region(vertices, faces, truth, *, n_samples: int = 50000,
     return out
 
 
+def _calibrate(work: Path, n_cam: int, px: int, seed: int):
+    """``(estimated calibration path, true rig)``: a simulated board capture (1024 px: the
+    floor board that sets the world frame is too small at 512) of a studio drawn from ``seed``,
+    calibrated by the suite and scaled to ``px`` (the true rig renders the T-pose set)."""
+    from calibrate.pipeline import CalibrationConfig, calibrate_capture
+    from rig.boards import read_board
+    from rig.formats.studio import read_calibration, write_calibration
+    from rig.rig import Rig
+    from rig.sim.calibration_capture import CalibrationCaptureConfig, simulate_calibration_capture
+
+    capture = work / "calibration_capture"
+    simulate_calibration_capture(capture, CalibrationCaptureConfig(n_cameras=n_cam),
+                                 rng=np.random.default_rng(seed), progress=False)
+    est = calibrate_capture(capture, read_board(capture / "board.yaml"),
+                            CalibrationConfig(floor_frame="000000"), progress=False).rig
+    est = Rig([c.scaled(px / c.width) for c in est.cameras], trigger=est.trigger,
+              world=est.world, extra=dict(est.extra))
+    write_calibration(est, work / "calibration.yaml")
+    return work / "calibration.yaml", read_calibration(capture / "ground_truth" / "calibration.yaml")
+
+
 def main(out_dir: str | Path = "bench/results", quick: bool = False,
-         tpose: str | Path | None = None) -> dict:
+         tpose: str | Path | None = None, seed: int = 0,
+         calibration: str | Path | None = None) -> dict:
     import tempfile
 
     from capture.template.cli import TemplateConfig, build_template
     from capture.template.hull import visual_hull
+    from capture.template.inputs import prepare_inputs
     from capture.template.reconstruct import load_photo_set
     from rig.formats.studio import read_calibration
     from rig.formats.subject import read_subject
     from rig.sim.session import SimSessionConfig, simulate_session
 
+    if (tpose is None) != (calibration is None):
+        raise SystemExit("--tpose and --calibration go together (a simulated set and its "
+                         "studio's calibration from `studio calibrate`)")
     n_cam, px = (8, 512) if quick else (14, 1024)
     work = Path(tempfile.mkdtemp(prefix="bench-template-"))
     t0 = time.perf_counter()
     if tpose is None:
+        calibration, true_rig = _calibrate(work, n_cam, px, seed)
+        calibrate_s = time.perf_counter() - t0
         tpose = work / "tpose"
         simulate_session(tpose, SimSessionConfig(n_cameras=n_cam, n_frames=1,
                                                  image_size=(px, px), tpose_set=True),
-                         seed=0, progress=False)
-    tpose = Path(tpose)
-    sim_s = time.perf_counter() - t0
-    gt = tpose / "ground_truth"
-    truth = read_subject(gt / "subject")
-    rng = np.random.default_rng(0)
-    rig = read_calibration(gt / "calibration.yaml")
+                         seed=seed, progress=False, rig=true_rig)
+    else:
+        calibrate_s = 0.0
+    tpose, calibration = Path(tpose), Path(calibration)
+    sim_s = time.perf_counter() - t0 - calibrate_s
+    truth = read_subject(tpose / "ground_truth" / "subject")  # scoring only
+    rng = np.random.default_rng(seed)
+    rig = read_calibration(calibration)
     n_cam, px = len(rig), int(rig.cameras[0].image_size[0])
-    photos = load_photo_set(tpose, rig, gt / "masks")
+    t1 = time.perf_counter()
+    inputs = prepare_inputs(tpose, calibration, work / "subject")
+    inputs_s = time.perf_counter() - t1
+    photos = load_photo_set(tpose, rig, inputs.masks_dir)
     hull = visual_hull(photos.cameras, photos.masks)
     hull_stats = chamfer_by_region(hull.vertices, hull.faces, truth, rng=rng)
     cfg = TemplateConfig()
     load0 = os.getloadavg()
     c0 = time.process_time()
-    report = build_template(tpose, gt / "calibration.yaml", work / "subject",
-                            labels=gt / "subject", config=cfg)
+    report = build_template(tpose, calibration, work / "subject", masks_dir=inputs.masks_dir,
+                            keypoints=inputs.keypoints, config=cfg)
     cpu_s = time.process_time() - c0
     built = read_subject(work / "subject")
     final = chamfer_by_region(built.vertices, built.faces, truth, rng=rng)
     joint_mm = 1000 * np.linalg.norm(built.skeleton.rest_joint_positions()
                                      - truth.skeleton.rest_joint_positions(), axis=1)
     result = {
-        "cameras": n_cam, "image_px": px, "cpu_count": os.cpu_count(),
+        "cameras": n_cam, "image_px": px, "seed": seed, "cpu_count": os.cpu_count(),
+        "inputs": {"calibration": "studio calibrate of a simulated capture" if calibrate_s
+                   else str(calibration), "masks": inputs.masks_source,
+                   "keypoints": inputs.keypoints_source, "labels": "none"},
         "load_average_before": [round(x, 2) for x in load0],
         "load_average": [round(x, 2) for x in os.getloadavg()],
         "python": platform.python_version(), "simulate_s": round(sim_s, 1),
+        "calibrate_s": round(calibrate_s, 1), "key_and_detect_s": round(inputs_s, 1),
         "hull": {**hull_stats, "voxel_m": hull.voxel_m, "time_s": hull.elapsed_s},
         "template": {**final, "n_vertices": built.n_vertices},
         "joints_mm": dict(zip(built.skeleton.joint_names, np.round(joint_mm, 1).tolist())),
@@ -140,6 +180,8 @@ def main(out_dir: str | Path = "bench/results", quick: bool = False,
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "template.json", json.dumps(result, indent=2) + "\n")
+    print(f"inputs: {result['inputs']['calibration']}, masks {inputs.masks_source}, keypoints "
+          f"{inputs.keypoints_source} ({inputs_s:.1f} s), no labels; seed {seed}")
     print(f"{'region':14s} {'hull mean':>9s} {'p95':>6s} {'final mean':>10s} {'p95':>6s} "
           f"{'share':>6s}")
     for name, r in final["regions"].items():
@@ -163,7 +205,11 @@ def main(out_dir: str | Path = "bench/results", quick: bool = False,
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="8 cameras at 512 px")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the simulated studio and "
+                    "subject")
     ap.add_argument("--tpose", default=None, help="reuse this simulated T-pose set")
+    ap.add_argument("--calibration", default=None, help="with --tpose: its studio's "
+                    "calibration from `studio calibrate`")
     ap.add_argument("--out", default="bench/results")
     args = ap.parse_args()
-    main(args.out, args.quick, args.tpose)
+    main(args.out, args.quick, args.tpose, args.seed, args.calibration)

@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import pytest
 
-# the issue's targets (mean <= 1.5 mm, p95 <= 5 mm); measured 0.82 / 2.55 mm on this subject
-# and 0.86 / 2.71 mm on the subject of seed 1 (docs/character-builder.md)
+# the issue's targets (mean <= 1.5 mm, p95 <= 5 mm), on the suite's own inputs (estimated
+# calibration, keyed masks, MediaPipe keypoints): measured 0.91 / 3.08 mm on this subject
+# (docs/character-builder.md)
 MAX_MEAN_MM = 1.5
 MAX_P95_MM = 5.0
-MAX_JOINT_MEDIAN_MM = 8.0
-"""Measured 2.4 mm (seed 0) and 2.9 mm (seed 1)."""
+MAX_JOINT_MEDIAN_MM = 20.0
+"""Measured 15.1 mm (seed 0): the skeleton follows MediaPipe's landmarks, whose wrists, hips and
+ankles are not the simulator's joints (2.4 mm with the simulator's exact landmarks)."""
 
 
 @pytest.mark.slow
