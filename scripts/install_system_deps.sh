@@ -2,8 +2,10 @@
 # System packages the suite needs on Debian/Ubuntu. Runs apt-get as root or through sudo;
 # prints what is missing and carries on otherwise (the Python install may still work).
 # STUDIO_ARAVIS=1 also installs Aravis and the GObject-introspection headers PyGObject builds on.
+# chromium: the headless browser the report's test opens the page in (through Playwright, whose
+# own browser downloads are not used).
 set -eu
-pkgs=(libegl1 libegl-mesa0 libgl1-mesa-dri libgl1 libgles2 libglib2.0-0 libusb-1.0-0 git)
+pkgs=(libegl1 libegl-mesa0 libgl1-mesa-dri libgl1 libgles2 libglib2.0-0 libusb-1.0-0 git chromium)
 if [ "${STUDIO_ARAVIS:-0}" = "1" ]; then
   pkgs+=(aravis-tools gir1.2-aravis-0.8 libaravis-0.8-0 libgirepository1.0-dev libcairo2-dev pkg-config iproute2 util-linux)
 fi
