@@ -10,7 +10,7 @@ Result folder (``studio-result/1``, docs/inference.md)::
                           skipped frames with the reason, settings, counts
     RESULT/result.npz     frames (F,), vertices (F, N, 3) float32 (the template's topology),
                           joints (F, J, 3), landmarks (F, M, 3), theta (F, D),
-                          root_rotation_cam (F, 3) (PoseNet's alpha), translation (F, 3),
+                          root_rotation_cam (F, 3) (Euler angles of PoseNet's root), translation (F, 3),
                           node_rotations, node_translations (F, K, 3) (DefNet; zeros without),
                           crops (F, 5), keypoint_confidence (F,), landmarks_used (F,),
                           near_singular (F,) bool, faces (T, 3); world coordinates of the
@@ -83,12 +83,16 @@ def _settings(job: InferJob, model: SubjectModel, inputs: MonocularInputs) -> di
                                                                    model.defnet is not None)}
 
 
-def run_inference(job: InferJob, progress: Callable[[int, int], None] | None = None) -> dict:
-    """Infer every frame of ``job`` and write the result folder; returns the manifest."""
+def run_inference(job: InferJob, progress: Callable[[int, int], None] | None = None,
+                  model: SubjectModel | None = None) -> dict:
+    """Infer every frame of ``job`` and write the result folder; returns the manifest.
+
+    ``model``: the networks of ``job.model`` already loaded (and possibly wrapped, as the
+    benchmark's mean-pose baseline does); default: loaded from ``job.model``."""
     out = job.output
     if (out / "result.yaml").is_file() and not job.force:
         raise ConfigError(f"{out} already holds a result; pass --force to replace it")
-    model = load_model(job.model, job.device)
+    model = model or load_model(job.model, job.device)
     character = load_character(model.subject_folder, device=job.device)
     check_subject(model.manifest, character, job.model)
     inputs = open_inputs(job.source, out, camera=job.camera, calibration=job.calibration,
@@ -224,7 +228,8 @@ def _infer_batch(model: SubjectModel, layers: CharacterModel, inputs: MonocularI
         "vertices": d.vertices.cpu().numpy().astype(np.float32),
         "joints": pred.world_joints().cpu().double().numpy(),
         "landmarks": pred.landmarks.cpu().double().numpy(),
-        "theta": theta.cpu().double().numpy(), "root_rotation_cam": alpha.cpu().double().numpy(),
+        "theta": theta.cpu().double().numpy(),
+        "root_rotation_cam": _euler(alpha).cpu().double().numpy(),
         "translation": pred.translation.cpu().double().numpy(),
         "node_rotations": (A if A is not None else zeros).cpu().double().numpy(),
         "node_translations": (T if T is not None else zeros).cpu().double().numpy(),
@@ -233,6 +238,13 @@ def _infer_batch(model: SubjectModel, layers: CharacterModel, inputs: MonocularI
         "landmarks_used": (c > 0).sum(1).astype(np.int64),
         "near_singular": np.zeros(len(done), bool),
     }, skipped
+
+
+def _euler(alpha: torch.Tensor) -> torch.Tensor:
+    """(B, 3) Euler angles of PoseNet's root output, matrices (B, 3, 3) or angles (B, 3)."""
+    from rig.geometry.torch_ops import matrix_to_euler_xyz
+
+    return matrix_to_euler_xyz(alpha) if alpha.dim() == 3 else alpha
 
 
 def _empty(layers: CharacterModel) -> dict:

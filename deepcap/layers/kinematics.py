@@ -77,7 +77,8 @@ class KinematicsLayer:
 
         Args:
             theta: (B, D) joint angles, radians, in the skeleton's DOF order.
-            alpha: (B, 3) root rotation (Euler a, b, g: ``R = Rz(g) Ry(b) Rx(a)``).
+            alpha: (B, 3) root rotation (Euler a, b, g: ``R = Rz(g) Ry(b) Rx(a)``), or the
+                rotation matrix itself (B, 3, 3) (PoseNet's 6D output, docs/training.md).
             t: (B, 3) root translation; ``None`` for 0 (the camera-root-relative pose).
         Returns:
             joint transforms (B, J, 4, 4) and landmarks (B, M, 3).
@@ -87,7 +88,10 @@ class KinematicsLayer:
         sk = self.skeleton
         check_tensor(theta, (None, sk.n_dofs), "theta", like=sk.offsets)
         B = theta.shape[0]
-        check_tensor(alpha, (None, 3), "alpha", like=sk.offsets)
+        if alpha.dim() == 3:
+            check_tensor(alpha, (None, 3, 3), "alpha", like=sk.offsets)
+        else:
+            check_tensor(alpha, (None, 3), "alpha", like=sk.offsets)
         check_batch("alpha", alpha, B)
         if t is not None:
             check_tensor(t, (None, 3), "t", like=sk.offsets)
@@ -99,7 +103,7 @@ class KinematicsLayer:
         R_local = R_dof[:, self._slots[:, 0]]  # (B, J, 3, 3)
         for s in range(1, self._slots.shape[1]):
             R_local = mat_mul(R_local, R_dof[:, self._slots[:, s]])
-        root_R = euler_xyz_to_matrix(alpha)  # (B, 3, 3)
+        root_R = alpha if alpha.dim() == 3 else euler_xyz_to_matrix(alpha)  # (B, 3, 3)
         root_p = theta.new_zeros(B, 3) if t is None else t
         # joint 0 is the root; deeper levels are filled in order (index_copy keeps autograd)
         R = torch.cat([root_R.unsqueeze(1), theta.new_zeros(B, J - 1, 3, 3)], dim=1)

@@ -47,11 +47,20 @@ class NetworkConfig:
     """Normalisation layers (module docstring)."""
     pretrained: str | None = None
     """Local file with ImageNet weights of the backbone (never downloaded), or None."""
+    root_rotation: Literal["6d", "euler"] = "6d"
+    """PoseNet's root-rotation output (DefNet ignores it): ``6d``, two matrix columns
+    orthonormalised by Gram-Schmidt (Zhou et al., CVPR 2019: continuous, no gimbal lock), or
+    ``euler``, the paper's three angles. Relative to cameras on a ring, the root's Euler angles
+    jump by up to 180 degrees between neighbouring cameras and pass through gimbal lock
+    (docs/training.md), which the regression cannot follow."""
 
     def __post_init__(self) -> None:
         if self.backbone not in BACKBONES:
             raise ConfigError(f"network backbone {self.backbone!r} is not one of "
                               f"{sorted(BACKBONES)}")
+        if self.root_rotation not in ("6d", "euler"):
+            raise ConfigError(f"network root_rotation must be 6d or euler, got "
+                              f"{self.root_rotation!r}")
         if self.norm not in ("batch", "frozen", "group"):
             raise ConfigError(f"network norm must be batch, frozen or group, got {self.norm!r}")
         if not 32 <= self.input_size_px <= 1024:

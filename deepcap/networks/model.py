@@ -96,7 +96,8 @@ def _load_weights(path: Path, net: torch.nn.Module) -> None:
 def _network_config(d: dict, where: Path) -> NetworkConfig:
     try:
         return NetworkConfig(backbone=d["backbone"], input_size_px=int(d["input_size_px"]),
-                             norm=d["norm"], pretrained=None)
+                             norm=d["norm"], pretrained=None,
+                             root_rotation=d.get("root_rotation", "euler"))
     except (KeyError, TypeError, ValueError) as err:
         raise FileFormatError(where, f"network description incomplete ({err})") from None
 

@@ -1,8 +1,9 @@
 """PoseNet and DefNet (paper Secs. 3.2, 3.3): a backbone and one fully connected layer.
 
 - PoseNet: ``(B, 3, S, S) -> theta (B, D)`` joint angles (radians, the skeleton's DOF order) and
-  ``alpha (B, 3)`` the root rotation relative to the input camera (Euler, ``R = Rz Ry Rx``,
-  docs/conventions.md). The global translation is not regressed: the global alignment layer
+  ``alpha`` the root rotation relative to the input camera: a rotation matrix (B, 3, 3) from six
+  outputs (the default, ``root_rotation: 6d``), or the paper's Euler angles (B, 3) (``R = Rz Ry
+  Rx``, docs/conventions.md). The global translation is not regressed: the global alignment layer
   solves it in closed form (Eqs. 4-5).
 - DefNet: ``(B, 3, S, S) -> A (B, K, 3)`` node Euler angles (radians) and ``T (B, K, 3)`` node
   translations (metres), the 6K outputs of the paper.
@@ -38,22 +39,43 @@ class PoseNet(nn.Module):
         self.cfg = cfg or NetworkConfig()
         self.n_dofs = int(n_dofs)
         self.backbone = make_backbone(self.cfg)
-        self.head = nn.Linear(self.backbone.features, self.n_dofs + 3)
+        self.six_d = self.cfg.root_rotation == "6d"
+        self.head = nn.Linear(self.backbone.features, self.n_dofs + (6 if self.six_d else 3))
         nn.init.zeros_(self.head.weight)
         nn.init.zeros_(self.head.bias)
+        if self.six_d:
+            self.set_output_bias(alpha=torch.zeros(3))
 
     def set_output_bias(self, theta: Tensor | None = None, alpha: Tensor | None = None) -> None:
-        """Start the head at joint angles ``theta`` (D,) and root rotation ``alpha`` (3,)."""
+        """Start the head at joint angles ``theta`` (D,) and root rotation ``alpha`` (3,) Euler
+        angles (or a (3, 3) matrix)."""
+        from rig.geometry.torch_ops import euler_xyz_to_matrix
+
         with torch.no_grad():
             if theta is not None:
                 self.head.bias[:self.n_dofs] = theta.to(self.head.bias)
             if alpha is not None:
-                self.head.bias[self.n_dofs:] = alpha.to(self.head.bias)
+                alpha = alpha.to(self.head.bias)
+                if self.six_d:
+                    R = alpha if alpha.dim() == 2 else euler_xyz_to_matrix(alpha[None])[0]
+                    self.head.bias[self.n_dofs:] = R[:, :2].reshape(6)
+                else:
+                    if alpha.dim() == 2:
+                        from rig.geometry.torch_ops import matrix_to_euler_xyz
+
+                        alpha = matrix_to_euler_xyz(alpha)
+                    self.head.bias[self.n_dofs:] = alpha
 
     def forward(self, image: Tensor) -> tuple[Tensor, Tensor]:
-        """image (B, 3, S, S) in [0, 1] -> theta (B, D), alpha (B, 3)."""
+        """image (B, 3, S, S) in [0, 1] -> theta (B, D), alpha (B, 3, 3) rotation matrices
+        (``root_rotation: 6d``) or (B, 3) Euler angles (``euler``)."""
         out = self.head(self.backbone(image))
-        return out[:, :self.n_dofs], out[:, self.n_dofs:]
+        theta, root = out[:, :self.n_dofs], out[:, self.n_dofs:]
+        if self.six_d:
+            import roma
+
+            root = roma.special_gramschmidt(root.reshape(-1, 3, 2), epsilon=1e-6)
+        return theta, root
 
 
 class DefNet(nn.Module):

@@ -54,7 +54,7 @@ from deepcap.losses.silhouette import (
     silhouette_loss,
 )
 from rig.errors import ConfigError, ShapeError
-from rig.geometry.torch_ops import CameraTensors, rays_world
+from rig.geometry.torch_ops import CameraTensors, matrix_to_euler_xyz, rays_world
 
 
 @dataclass
@@ -160,15 +160,6 @@ class FramePose:
     """(K, 3) node translations (``deform``)."""
     stats: dict = field(default_factory=dict)
     """keypoint_rms_px, silhouette_rms_dt_px, iterations, seconds, initialised."""
-
-
-def matrix_to_euler_xyz(R: Tensor) -> Tensor:
-    """Euler angles (a, b, g) with ``R = Rz(g) Ry(b) Rx(a)`` of rotations (..., 3, 3) -> (..., 3)
-    (b in [-pi/2, pi/2])."""
-    b = torch.asin(torch.clamp(-R[..., 2, 0], -1.0, 1.0))
-    a = torch.atan2(R[..., 2, 1], R[..., 2, 2])
-    g = torch.atan2(R[..., 1, 0], R[..., 0, 0])
-    return torch.stack([a, b, g], dim=-1)
 
 
 def triangulate_landmarks(keypoints: Tensor, confidence: Tensor, cams: CameraTensors,

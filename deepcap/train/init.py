@@ -17,10 +17,10 @@ import torch
 
 from deepcap.data.loader import DatasetReader
 from deepcap.layers.character_model import CharacterModel
-from deepcap.track.mvbl import MultiViewTracker, TrackConfig, matrix_to_euler_xyz
+from deepcap.track.mvbl import MultiViewTracker, TrackConfig
 from deepcap.track.run import observation
 from rig.errors import ConfigError, StudioError
-from rig.geometry.torch_ops import euler_xyz_to_matrix
+from rig.geometry.torch_ops import euler_xyz_to_matrix, matrix_to_euler_xyz
 
 
 def initial_root_rotation(model: CharacterModel, reader: DatasetReader, samples: np.ndarray,

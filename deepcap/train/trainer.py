@@ -527,7 +527,8 @@ def _write_model(job: TrainJob, reader: DatasetReader, character, subject: Path,
                     "samples": int(len(reader))},
         "networks": {
             "posenet": net_record("posenet", cfg.posenet_network,
-                                  {"outputs": {"theta": character.n_dofs, "alpha": 3}}),
+                                  {"outputs": {"theta": character.n_dofs, "alpha": 6 if
+                                              cfg.posenet_network.root_rotation == "6d" else 3}}),
             "defnet": None if defnet is None else net_record(
                 "defnet", cfg.defnet_network,
                 {"outputs": {"A": character.n_nodes, "T": character.n_nodes},

@@ -123,7 +123,7 @@ def test_bad_sources_give_one_line(trained, train_session, tmp_path, capsys):
 
 def test_eval_scores_against_the_truth_like_independent_code(result, train_session, tmp_path,
                                                            capsys):
-    from scipy.spatial import procrustes
+    from scipy.spatial.transform import Rotation
 
     from deepcap.evaluate.metrics import EVAL_JOINTS, procrustes_align
 
@@ -137,12 +137,14 @@ def test_eval_scores_against_the_truth_like_independent_code(result, train_sessi
         names = load_yaml(result / "result.yaml")["joints"]
     assert np.isclose(row["GLE_mm"], 1e3 * np.linalg.norm(pj[:, 0] - gj[:, 0], axis=1).mean())
     idx = [names.index(n) for n in EVAL_JOINTS]
-    for f in range(len(pj)):  # the Procrustes alignment equals scipy's on standardised shapes
-        g_std, p_std, _ = procrustes(gj[f, idx], pj[f, idx])
-        ours = procrustes_align(pj[f, idx], gj[f, idx])
-        c = gj[f, idx].mean(0)
-        scale = np.linalg.norm(gj[f, idx] - c)
-        assert np.allclose((ours - c) / scale, p_std, atol=1e-9)
+    for f in range(len(pj)):  # the Procrustes alignment equals scipy's Kabsch rotation + scale
+        # (scipy.spatial.procrustes would allow a reflection; the metric does not)
+        P = pj[f, idx] - pj[f, idx].mean(0)
+        G = gj[f, idx] - gj[f, idx].mean(0)
+        R, _ = Rotation.align_vectors(G, P)
+        RP = R.apply(P)
+        expected = (RP * G).sum() / (P * P).sum() * RP + gj[f, idx].mean(0)
+        assert np.allclose(procrustes_align(pj[f, idx], gj[f, idx]), expected, atol=1e-9)
     # AMVIoU against OpenCV's rasteriser (which fills up to a pixel more along edges)
     cal = read_calibration(truth / "calibration.yaml")
     with np.load(result / "result.npz") as z, np.load(truth / "motion.npz") as g:

@@ -41,6 +41,17 @@ def test_matches_rig_forward_kinematics(layer, skeleton):
                                rtol=0, atol=FK_TOL)
 
 
+def test_a_root_matrix_equals_its_euler_angles(layer, skeleton):
+    """PoseNet's 6D root arrives as a matrix: the same pose as the angles, against rig's FK."""
+    import roma
+
+    theta, alpha, t = _pose(np.random.default_rng(5), skeleton, 8)
+    R = roma.euler_to_rotmat("xyz", torch.tensor(alpha))  # extrinsic x, y, z: Rz Ry Rx
+    out = layer(torch.tensor(theta), R, torch.tensor(t))
+    np.testing.assert_allclose(out.landmarks.numpy(), skeleton.landmarks(theta, alpha, t),
+                               rtol=0, atol=1e-9)
+
+
 def test_root_relative_is_translation_zero(layer, skeleton):
     theta, alpha, _ = _pose(np.random.default_rng(1), skeleton, 4)
     out = layer(torch.tensor(theta), torch.tensor(alpha))

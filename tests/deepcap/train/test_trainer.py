@@ -31,7 +31,8 @@ def losses(model: Path) -> list[tuple[int, str, float]]:
 def test_the_model_folder_holds_both_networks_and_what_infer_needs(trained):
     m = load_yaml(trained / "model.yaml")
     assert m["format"] == "studio-model/1"
-    assert m["networks"]["posenet"]["outputs"] == {"theta": 27, "alpha": 3}
+    assert m["networks"]["posenet"]["outputs"] == {"theta": 27, "alpha": 6}  # 6D root
+    assert m["networks"]["posenet"]["root_rotation"] == "6d"
     assert m["networks"]["defnet"]["outputs"]["A"] == m["subject"]["n_nodes"]
     assert (trained / "subject" / "subject.yaml").is_file()
     assert load_yaml(trained / "config.yaml")["posenet"]["batch_size"] == 4
