@@ -93,6 +93,8 @@ def demo_steps(out: Path, cameras: int, quick: bool, seed: int, have: set[str]
             steps.append(["track", str(out / "dataset"), "-o", str(out / "track"), "--frames",
                           "0:" + frames_track, "--truth",
                           str(session / "ground_truth" / "motion.npz"), "--force"])
+    if calibrated and {"dataset", "train"} <= have:
+        steps += _model_steps(out, quick, seed, have, truth_rig)
     if "record" in have:
         # the simulated studio's configuration names its true calibration: the recording
         # stores the estimated one, as a studio would after `studio calibrate`
@@ -102,35 +104,151 @@ def demo_steps(out: Path, cameras: int, quick: bool, seed: int, have: set[str]
     return steps
 
 
+HELD_OUT_CAMERA = "cam05"
+"""The camera of the held-out monocular take: never a network input in training."""
+
+
+def train_settings(quick: bool) -> dict:
+    """The demo's training overrides of the ``small`` profile (docs/training.md): the held-out
+    camera, and for ``--quick`` a shorter schedule."""
+    cfg: dict = {"profile": "small", "validation_camera": HELD_OUT_CAMERA}
+    if quick:
+        cfg["posenet"] = {"batch_size": 8, "stages": [
+            {"iterations": 120, "learning_rate": 1e-3, "w_keypoints": 0.01,
+             "limit_schedule": [[0.0, 1.0], [1.0 / 3.0, 0.1], [0.5, 0.0]]},
+            {"iterations": 40, "learning_rate": 2e-4, "w_keypoints": 1e-4},
+            {"iterations": 40, "learning_rate": 1e-4, "w_keypoints": 1e-5}]}
+        cfg["defnet"] = {"iterations": 60, "batch_size": 4, "learning_rate": 1e-4}
+        cfg.update(validation_every=100, checkpoint_every=50)
+    return cfg
+
+
+def _model_steps(out: Path, quick: bool, seed: int, have: set[str], truth_rig: str
+                 ) -> list[list[str]]:
+    """Train on the session, then deploy on a held-out monocular take: another motion, another
+    look (paint, light, lens) and a camera whose views were never a training input."""
+    frames = "8" if quick else "24"
+    heldout, cam = out / "heldout", HELD_OUT_CAMERA
+    cal = str(out / "calibration.yaml")
+    steps = [["train", str(out / "dataset"), "-o", str(out / "model"), "--config",
+              str(out / "train.yaml"), "--device", "cpu", "--force", "--truth",
+              str(out / "session" / "ground_truth" / "motion.npz")],
+             # the same seed draws the same subject; the motion and the look differ
+             ["sim", "session", str(heldout), "--rig", truth_rig, "--frames", frames, "--motion",
+              "kick", "--look", "other", "--size", "1024", "--seed", str(seed), "--force"]]
+    if "infer" not in have:
+        return steps
+    mono = [str(heldout), "--camera", cam, "--calibration", cal, "--key"]
+    steps += [["infer", str(out / "model"), *mono, "-o", str(out / "result_posenet"),
+               "--posenet-only", "--device", "cpu", "--force"],
+              ["infer", str(out / "model"), *mono, "-o", str(out / "result"), "--device", "cpu",
+               "--force"]]
+    rows = [str(out / "result_posenet"), str(out / "result")]
+    labels = ["PoseNet", "PoseNet + DefNet"]
+    if "finetune" in have:
+        steps += [["finetune", str(out / "model"), *mono, "-o", str(out / "model_finetuned"),
+                   "--profile", "small", "--device", "cpu", "--force"],
+                  ["infer", str(out / "model_finetuned"), *mono, "-o",
+                   str(out / "result_finetuned"), "--device", "cpu", "--force"]]
+        rows.append(str(out / "result_finetuned"))
+        labels.append("PoseNet + DefNet, fine-tuned")
+    if "export" in have:
+        best = rows[-1]
+        steps += [["export", best, "--to", "gltf", "-o", str(out / "export")],
+                  ["export", best, "--to", "video", "-o", str(out / "export")]]
+    if "eval" in have:
+        steps.append(["eval", *rows, "--truth", str(heldout / "ground_truth"), "-o",
+                      str(out / "eval"), *[a for lab in labels for a in ("--label", lab)],
+                      "--pose-every", "1", "--iou-every", "1"])
+    return steps
+
+
+def stage_name(argv: list[str]) -> str:
+    """The stage a command line belongs to: ``sim session``, ``rig show``, or the command."""
+    return " ".join(argv[:2]) if argv[0] in ("sim", "rig") and len(argv) > 1 else argv[0]
+
+
+def write_train_settings(out: Path, quick: bool) -> Path:
+    """``OUT/train.yaml``: the demo's overrides of the small training profile."""
+    import yaml
+
+    from rig.fileio import atomic_write_text
+
+    path = out / "train.yaml"
+    atomic_write_text(path, "# studio demo's overrides of the small training profile "
+                      "(docs/training.md)\n" + yaml.safe_dump(train_settings(quick),
+                                                             sort_keys=False))
+    return path
+
+
 @app.callback()
 def demo(
     out: Annotated[Path, typer.Option("--out", help="Output folder of the demo.")] = Path("out/demo"),
     cameras: Annotated[int, typer.Option("--cameras", help="Cameras of the simulated studio.")] = 14,
-    quick: Annotated[bool, typer.Option("--quick", help="Fewer frames.")] = False,
+    quick: Annotated[bool, typer.Option("--quick", help="Fewer frames and training steps.")]
+    = False,
     seed: Annotated[int, typer.Option("--seed", help="Seed of the simulated studio.")] = 0,
+    until: Annotated[str | None, typer.Option("--until", help="Stop after the first stage of "
+                                              "this name (e.g. dataset, train, 'sim session')."
+                                              )] = None,
+    start: Annotated[str | None, typer.Option("--from", help="Start at the first stage of this "
+                                              "name, on the outputs earlier runs left in OUT."
+                                              )] = None,
 ) -> None:
-    """Simulate a studio, calibrate it, render a session of the clothed subject, and run every
-    later stage that is installed, printing what each produced."""
+    """Simulate a studio, calibrate it, render a session of the clothed subject, build the
+    training data and the character, train the model, deploy it on a held-out monocular take,
+    evaluate it, and write OUT/report.html; every stage runs through the same ``studio``
+    command a user types."""
+    import json
     import shutil
 
+    from rig.errors import ConfigError
+    from rig.fileio import atomic_write_text
+
     have = _available()
-    out.mkdir(parents=True, exist_ok=True)
-    log: list[tuple[str, float, int]] = []
     steps = demo_steps(out, cameras, quick, seed, have)
+    names = [stage_name(a) for a in steps]
+    for opt, name in (("--until", until), ("--from", start)):
+        if name is not None and name not in names:
+            raise ConfigError(f"{opt} {name!r} is not a stage of the demo (stages: "
+                              f"{', '.join(dict.fromkeys(names))})")
+    first = names.index(start) if start is not None else 0
+    steps = steps[first:names.index(until) + 1 if until is not None else len(steps)]
+    if not steps:
+        raise ConfigError(f"--from {start!r} comes after --until {until!r}")
+    out.mkdir(parents=True, exist_ok=True)
+    if any(a[0] == "train" for a in steps):
+        write_train_settings(out, quick)
+    log: list[tuple[str, float, int]] = []
     # the demo owns its outputs: a rerun replaces the previous recording and the masks (keying
     # resumes by skipping frames whose masks exist, which would keep those of an older session)
-    for derived in ("recording", "masks"):
-        shutil.rmtree(out / derived, ignore_errors=True)
+    running = {a[0] for a in steps}
+    for derived, stage in (("recording", "record"), ("masks", "key")):
+        if stage in running:
+            shutil.rmtree(out / derived, ignore_errors=True)
+    record = []
     for argv in steps:
-        if _run(argv, log) != 0:
+        code = _run(argv, log)
+        record.append({"stage": stage_name(argv), "argv": ["studio", *argv],
+                       "seconds": round(log[-1][1], 1), "exit_code": code})
+        atomic_write_text(out / "stages.json", json.dumps(
+            {"quick": quick, "cameras": cameras, "seed": seed, "stages": record}, indent=1)
+            + "\n")
+        if code != 0:
             break
+    if "report" in have and until is None and all(r["exit_code"] == 0 for r in record):
+        _run(["report", str(out), "--truth", str(out / "session" / "ground_truth"), "-o",
+              str(out / "report.html")], log)
     typer.secho("\ndemo summary", bold=True)
     for name, secs, code in log:
         typer.echo(f"  {'ok ' if code == 0 else 'FAILED'} studio {name:<22} {secs:7.1f} s")
+    typer.echo(f"  {sum(s for _, s, _ in log):.0f} s in all")
     missing = [c for c in ("calibrate", "record", "key", "keypoints", "dataset", "template",
-                           "track", "train", "infer", "eval") if c not in have]
+                           "track", "train", "infer", "finetune", "export", "eval", "report")
+               if c not in have]
     if missing:
         typer.echo(f"  not yet part of the suite: {', '.join(missing)}")
-    typer.echo(f"  outputs under {out}/")
+    typer.echo(f"  outputs under {out}/" + ("  (report: report.html)"
+                                            if (out / "report.html").exists() else ""))
     if any(code != 0 for _, _, code in log):
         raise typer.Exit(1)

@@ -115,6 +115,9 @@ def sim_session(
     workers: Annotated[int, typer.Option("--workers", help="Parallel render processes (0 = all cores).")] = 0,
     force: Annotated[bool, typer.Option("--force", help="Overwrite an existing folder.")] = False,
     rig: RigOpt = None,
+    look: Annotated[str, typer.Option("--look", help="studio (the default green screen) or "
+                                      "other (another paint, light and lens: a held-out "
+                                      "take).")] = "studio",
 ) -> None:
     """Render a multi-view session of the synthetic clothed subject, with its full truth.
 
@@ -128,10 +131,14 @@ def sim_session(
     _check_new_output(out, force)
     if output_format not in ("session", "images"):
         raise ConfigError(f"--format must be session or images, got {output_format!r}")
+    from rig.sim.studio_scene import LOOKS
+
+    if look not in LOOKS:
+        raise ConfigError(f"--look must be one of {', '.join(LOOKS)}, got {look!r}")
     studio = _read_rig(rig)
     config = SimSessionConfig(n_cameras=len(studio) if studio else cameras, n_frames=frames,
                               motion=motion, image_size=(size, size), bayer=bayer, depth=depth,
-                              output_format=output_format)
+                              output_format=output_format, scene=LOOKS[look]())
     summary = simulate_session(out, config, seed=seed, workers=workers or None, overwrite=force,
                                rig=studio)
     typer.echo(f"wrote {out}: {summary}")

@@ -78,6 +78,18 @@ def _default_lights() -> tuple[StudioLight, ...]:
     )
 
 
+def _other_lights() -> tuple[StudioLight, ...]:
+    return (
+        # one warm key light from the other side, a cool fill, and two screen lights
+        StudioLight((-1.6, 2.2, 3.2), irradiance=1.1, color_rgb=(1.0, 0.86, 0.68),
+                    spot_exponent=4.0, casts_shadow=True),
+        StudioLight((2.4, -0.8, 1.6), (0.0, 0.0, 1.1), irradiance=0.35,
+                    color_rgb=(0.85, 0.92, 1.0), spot_exponent=2.0),
+        StudioLight((2.9, 1.2, 4.0), (-3.4, -1.6, 1.5), irradiance=0.3, spot_exponent=1.5),
+        StudioLight((-2.2, -2.4, 4.0), (2.6, 3.0, 1.5), irradiance=0.3, spot_exponent=1.5),
+    )
+
+
 @dataclass(frozen=True)
 class StudioSceneConfig:
     """The studio's look and the camera pipeline. Radiance is linear, 1 = sensor full scale."""
@@ -559,3 +571,18 @@ def render_empty_studio(renderer: Renderer, camera: Camera, config: StudioSceneC
 __all__ = ["StudioFrame", "StudioLight", "StudioSceneConfig", "bayer_mosaic",
            "render_empty_studio", "render_studio_frame", "screen_radiance", "sensor_readout",
            "studio_background_mesh", "tone_lut"]
+
+
+def other_studio_look(**overrides) -> StudioSceneConfig:
+    """A studio that looks unlike the default one, for held-out takes (paper Sec. 3.4: the
+    in-the-wild fine-tuning closes the gap to a new look): bluer, darker paint, one warm key
+    light from the other side with a cool fill, stronger unevenness from another pattern,
+    lower exposure and a slightly soft lens."""
+    look = dict(screen_srgb=(0.12, 0.50, 0.36), lights=_other_lights(), ambient=0.14,
+                unevenness=0.25, lighting_seed=7, exposure=0.65, lens_blur_sigma_px=0.7)
+    look.update(overrides)
+    return StudioSceneConfig(**look)
+
+
+LOOKS = {"studio": StudioSceneConfig, "other": other_studio_look}
+"""Named studio looks of ``studio sim session --look``."""

@@ -24,7 +24,8 @@ from tests.rig.truth_audit import AuditedRun, run_audited, run_python, run_studi
 
 needs_mediapipe = pytest.mark.skipif(not mediapipe_available(),
                                      reason="mediapipe is not installed (extra: keypoints)")
-EVERY_STAGE = {"calibrate", "key", "keypoints", "template", "dataset", "track", "record"}
+EVERY_STAGE = {"calibrate", "key", "keypoints", "template", "dataset", "track", "record", "train",
+               "infer", "finetune", "export", "eval"}
 
 
 # ------------------------------------------------------------------------------- the hook
@@ -93,6 +94,39 @@ def test_the_demo_names_the_truth_only_after_truth(tmp_path):
     assert track[track.index("--truth") + 1].endswith("session/ground_truth/motion.npz")
     template = steps[commands.index("template")]
     assert "--masks" not in template and "--keypoints" not in template
+
+
+def test_the_demo_deploys_on_a_held_out_take_and_camera(tmp_path):
+    """Inference, fine-tuning and evaluation run on another motion in another look, through the
+    camera the training never took as input, on the estimated calibration."""
+    from rig.cli.demo import HELD_OUT_CAMERA, stage_name, train_settings
+
+    out = tmp_path / "demo"
+    steps = demo_steps(out, 14, True, 0, EVERY_STAGE)
+    names = [stage_name(a) for a in steps]
+    assert names.index("dataset") < names.index("train") < names.index("infer") \
+        < names.index("finetune") < names.index("export") < names.index("eval")
+    assert train_settings(True)["validation_camera"] == HELD_OUT_CAMERA
+    heldout = [a for a in steps if a[:2] == ["sim", "session"]][-1]
+    assert heldout[heldout.index("--look") + 1] == "other"
+    assert heldout[heldout.index("--motion") + 1] != "dance"
+    session = [a for a in steps if a[:2] == ["sim", "session"]][0]
+    assert heldout[heldout.index("--seed") + 1] == session[session.index("--seed") + 1]  # subject
+    for argv in steps:
+        if argv[0] in ("infer", "finetune"):
+            assert argv[2] == str(heldout[2])
+            assert argv[argv.index("--camera") + 1] == HELD_OUT_CAMERA
+            assert argv[argv.index("--calibration") + 1] == str(out / "calibration.yaml")
+    ev = steps[names.index("eval")]
+    assert ev[ev.index("--truth") + 1] == str(out / "heldout" / "ground_truth")
+
+
+def test_until_names_a_stage_or_is_one_line(tmp_path):
+    r = run_studio(["demo", "--out", str(tmp_path / "d"), "--until", "nope"])
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "--until" in lines[0] and "dataset" in lines[0], lines
+    assert not (tmp_path / "d").exists()
 
 
 def test_the_demo_skips_what_is_not_installed(tmp_path):
