@@ -7,8 +7,8 @@ from capture.keying.background import (
     background_from_plates,
     estimate_background,
 )
-from rig.geometry.distance_crops import CropParams, distance_transform, distance_transform_crop
 from capture.keying.matte import KeyConfig, KeyResult, key_frame, suppress_spill
+from rig.geometry.distance_crops import CropParams, distance_transform, distance_transform_crop
 
 __all__ = ["BackgroundConfig", "BackgroundModel", "CropParams", "KeyConfig", "KeyResult",
            "background_from_plates", "distance_transform", "distance_transform_crop",

@@ -263,8 +263,8 @@ def key_job(spec: SourceSpec, camera: str, frames: list[str], opts: KeyJobOption
     import cv2
 
     from capture.keying.background import load_background
-    from rig.geometry.distance_crops import distance_transform_crop
     from capture.keying.matte import foreground_rgba, key_frame
+    from rig.geometry.distance_crops import distance_transform_crop
 
     cv2.setNumThreads(1)
     src = open_source(spec)

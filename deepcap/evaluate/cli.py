@@ -38,13 +38,22 @@ def evaluate(
     if labels and len(labels) != len(results):
         raise ConfigError(f"--label given {len(labels)} times for {len(results)} results")
     t = read_truth(truth)
-    rows = [score(read_prediction(r, labels[i] if labels else None), t, pose_every, iou_every)
-            for i, r in enumerate(results)]
+    preds = [read_prediction(r, labels[i] if labels else None) for i, r in enumerate(results)]
+    for p in preds:
+        if not p.calibrated:
+            typer.echo(f"note: {p.label} was inferred with a guessed camera (no calibration): "
+                       f"its GLE and IoU are in that camera's frame, not the truth's world; "
+                       f"MPJPE (Procrustes) and 3DPCK are frame-free", err=True)
+    rows = [score(p, t, pose_every, iou_every) for p in preds]
     md = tables_markdown(rows)
     typer.echo(md)
     if output is not None:
         output.mkdir(parents=True, exist_ok=True)
         atomic_write_text(output / "tables.md", md)
+        def finite(v):  # strict JSON: NaN (a metric with no frame) is null
+            return None if isinstance(v, float) and v != v else v
+
+        clean = [{k: finite(v) for k, v in r.items()} for r in rows]
         atomic_write_text(output / "metrics.json", json.dumps(
-            {"truth": str(truth), "results": rows}, indent=1) + "\n")
+            {"truth": str(truth), "results": clean}, indent=1, allow_nan=False) + "\n")
         typer.echo(f"wrote {output / 'tables.md'} and {output / 'metrics.json'}")

@@ -42,6 +42,8 @@ class Prediction:
     camera: str | None
     """The input camera (None for a multi-view result)."""
     kind: str
+    calibrated: bool = True
+    """False for a result inferred with a guessed camera (``--fov``)."""
 
 
 def read_prediction(folder: Path, label: str | None = None) -> Prediction:
@@ -50,7 +52,8 @@ def read_prediction(folder: Path, label: str | None = None) -> Prediction:
         m = load_yaml(folder / "result.yaml")
         a = read_npz(folder / "result.npz", ("frames", "joints", "vertices", "faces"))
         return Prediction(label or folder.name, a["frames"], a["joints"], a["vertices"],
-                          a["faces"], list(m["joints"]), m["camera"]["name"], m["networks"])
+                          a["faces"], list(m["joints"]), m["camera"]["name"], m["networks"],
+                          bool(m["camera"].get("calibrated", True)))
     if (folder / "track.yaml").is_file():
         m = load_yaml(folder / "track.yaml")
         a = read_npz(folder / "track.npz", ("frames", "joints", "vertices"))

@@ -138,8 +138,13 @@ def export_gltf(m: dict, a: dict, out: Path, fps: float) -> Path:
         animations = [g.Animation(name="capture", samplers=[g.AnimationSampler(
             input=t_acc, output=w_acc, interpolation="STEP")], channels=[g.AnimationChannel(
                 sampler=0, target=g.AnimationChannelTarget(node=0, path="weights"))])]
+    # glTF is y-up: the node turns the studio's z-up world (or a guessed camera's y-down,
+    # z-forward frame) upright; the vertices stay in the result's coordinates
+    h = float(np.sqrt(0.5))
+    up = [-h, 0.0, 0.0, h] if m["camera"].get("calibrated", True) else [1.0, 0.0, 0.0, 0.0]
     gl = g.GLTF2(
-        scene=0, scenes=[g.Scene(nodes=[0])], nodes=[g.Node(mesh=0, name=m["subject"])],
+        scene=0, scenes=[g.Scene(nodes=[0])],
+        nodes=[g.Node(mesh=0, name=m["subject"], rotation=up)],
         meshes=[mesh], accessors=accessors, bufferViews=views,
         buffers=[g.Buffer(byteLength=sum(len(b) for b in blobs))],
         images=[g.Image(bufferView=image_view, mimeType="image/png")],
@@ -162,7 +167,10 @@ def export_usd(m: dict, a: dict, out: Path, fps: float) -> Path:
     p = out / "result.usda"
     with atomic_path(p) as tmp:
         stage = Usd.Stage.CreateNew(str(tmp))
-        UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z)
+        # the studio's world is z-up; a guessed camera's frame has y down: -y is up, which USD
+        # cannot declare, so such a stage says y and is upside down (docs/inference.md)
+        UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z if m["camera"].get("calibrated", True)
+                               else UsdGeom.Tokens.y)
         UsdGeom.SetStageMetersPerUnit(stage, 1.0)
         frames = a["frames"]
         stage.SetStartTimeCode(float(frames[0]))
@@ -203,6 +211,7 @@ def export_video(m: dict, a: dict, out: Path, fps: float) -> Path:
     src = open_frames(Path(m["source"]), [cam.name])
     kp = read_keypoints(m["inputs"]["keypoints"])
     ci = kp.cameras.index(cam.name) if cam.name in kp.cameras else None
+    min_conf = float(m.get("min_confidence", 0.4))  # the model's threshold (paper Eq. 2)
     krow = {int(f): i for i, f in enumerate(kp.frames)}
     faces = a["faces"]
     out.mkdir(parents=True, exist_ok=True)
@@ -218,7 +227,7 @@ def export_video(m: dict, a: dict, out: Path, fps: float) -> Path:
             draw_mesh(img, cam, V.astype(np.float64), faces)
             if ci is not None and int(f) in krow:
                 for (u, v), c in zip(kp.uv[krow[int(f)], ci], kp.confidence[krow[int(f)], ci]):
-                    if c >= 0.4 and np.isfinite(u):
+                    if c >= min_conf and np.isfinite(u):
                         cv2.circle(img, (int(round(u)), int(round(v))), 3, (255, 220, 0), -1)
             frame = av.VideoFrame.from_ndarray(img[:stream.height, :stream.width], format="rgb24")
             for packet in stream.encode(frame):

@@ -25,7 +25,7 @@ from deepcap.character.subject import load_character
 from deepcap.infer.inputs import open_inputs
 from deepcap.infer.run import MIN_LANDMARKS
 from deepcap.layers.character_model import CharacterModel
-from deepcap.networks.model import check_subject, load_model, save_weights
+from deepcap.networks.model import check_subject, crop_size, load_model, save_weights
 from deepcap.track.mvbl import is_closed
 from deepcap.train.objectives import (
     defnet_objective,
@@ -139,7 +139,7 @@ def finetune(job: FinetuneJob, progress: Callable[[str, int, int, float], None] 
     character = load_character(model.subject_folder, device=job.device)
     check_subject(model.manifest, character, job.model)
     min_conf = float(model.manifest.get("min_confidence", 0.4))
-    data, inputs = _targets(job, 256, min_conf)
+    data, inputs = _targets(job, crop_size(model.manifest), min_conf)
     cams = cameras_to_tensors([inputs.camera], dtype=torch.float32, device=job.device)
     layers = CharacterModel(character, cams, min_conf)
     front = is_closed(character.faces)

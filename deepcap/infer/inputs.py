@@ -95,6 +95,9 @@ def open_inputs(source: Path, out: Path, *, camera: str | None = None,
     if not source.exists():
         raise ConfigError(f"{source}: not found (expected a video file, an image folder or a "
                           f"session)")
+    if calibration is not None and fov_deg is not None:
+        raise ConfigError("--fov guesses an uncalibrated camera; it cannot go with "
+                          "--calibration")
     src = open_frames(source, [camera] if camera else None)
     if len(src.cameras) > 1:
         raise ConfigError(f"{source} has {len(src.cameras)} cameras ({', '.join(src.cameras)}): "

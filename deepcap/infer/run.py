@@ -35,7 +35,7 @@ from deepcap.character.subject import load_character
 from deepcap.infer.inputs import MonocularInputs, open_inputs
 from deepcap.infer.smoothing import KERNEL_FRAMES, smooth_sequence
 from deepcap.layers.character_model import CharacterModel
-from deepcap.networks.model import SubjectModel, check_subject, load_model
+from deepcap.networks.model import SubjectModel, check_subject, crop_size, load_model
 from deepcap.train.objectives import deformed_prediction, pose_prediction
 from rig.errors import ConfigError, StudioError
 from rig.fileio import atomic_path, atomic_write_text
@@ -79,6 +79,7 @@ def _settings(job: InferJob, model: SubjectModel, inputs: MonocularInputs) -> di
             "source": str(job.source.resolve()), "camera": inputs.camera.name,
             "frames": [int(inputs.frames[0]), int(inputs.frames[-1]), len(inputs.frames)],
             "keypoints": str(inputs.keypoints_file), "masks": str(inputs.masks_folder),
+            "batch": int(job.batch_size), "smooth": bool(job.smooth),
             "K": inputs.camera.K.round(6).tolist(), "defnet": bool(job.use_defnet and
                                                                    model.defnet is not None)}
 
@@ -93,6 +94,8 @@ def run_inference(job: InferJob, progress: Callable[[int, int], None] | None = N
     if (out / "result.yaml").is_file() and not job.force:
         raise ConfigError(f"{out} already holds a result; pass --force to replace it")
     model = model or load_model(job.model, job.device)
+    if job.force:
+        shutil.rmtree(out / "inputs", ignore_errors=True)  # made for another run: remade
     character = load_character(model.subject_folder, device=job.device)
     check_subject(model.manifest, character, job.model)
     inputs = open_inputs(job.source, out, camera=job.camera, calibration=job.calibration,
@@ -100,8 +103,7 @@ def run_inference(job: InferJob, progress: Callable[[int, int], None] | None = N
                          key=job.key, frames=job.frames)
     cams = cameras_to_tensors([inputs.camera], dtype=torch.float32, device=job.device)
     layers = CharacterModel(character, cams, float(model.manifest.get("min_confidence", 0.4)))
-    size = int(model.manifest["networks"]["posenet"].get("input_size_px", 256))
-    size = 256 if size < 256 else size  # crops as the training set stores them
+    size = crop_size(model.manifest)
     settings = _settings(job, model, inputs)
     chunks = out / ".chunks"
     if job.force and (out / "result.yaml").is_file():
@@ -157,12 +159,14 @@ def run_inference(job: InferJob, progress: Callable[[int, int], None] | None = N
                 f"no calibration: a pinhole with {job.fov_deg or 60.0} degrees horizontal field "
                 f"of view at the origin; metric scale and placement follow from that guess")},
         "networks": "posenet + defnet" if use_def else "posenet",
+        "min_confidence": layers.min_confidence,
         "frames": {"processed": int(len(arrays["frames"])), "skipped": len(skipped),
                    "first": int(arrays["frames"][0]), "last": int(arrays["frames"][-1])},
         "skipped": skipped,
         "smoothing": {"gaussian_kernel_frames": KERNEL_FRAMES} if job.smooth else None,
-        "inputs": {"keypoints": str(inputs.keypoints_file),
-                   "masks": None if inputs.masks_folder is None else str(inputs.masks_folder)},
+        "inputs": {"keypoints": str(Path(inputs.keypoints_file).resolve()),
+                   "masks": None if inputs.masks_folder is None
+                   else str(Path(inputs.masks_folder).resolve())},
         "counts": {"vertices": character.n_vertices, "joints": character.n_joints,
                    "nodes": character.n_nodes},
         "joints": list(character.skeleton.joint_names),
@@ -236,7 +240,8 @@ def _infer_batch(model: SubjectModel, layers: CharacterModel, inputs: MonocularI
         "crops": np.stack(crops), "keypoint_confidence": np.where(
             c > 0, c, np.nan).__array__().astype(np.float64).mean(1, where=c > 0),
         "landmarks_used": (c > 0).sum(1).astype(np.int64),
-        "near_singular": np.zeros(len(done), bool),
+        "near_singular": (pred.near_singular.cpu().numpy().astype(bool)
+                          if pred.near_singular is not None else np.zeros(len(done), bool)),
     }, skipped
 
 

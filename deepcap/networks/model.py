@@ -116,6 +116,13 @@ class SubjectModel:
         return self.folder / self.manifest["subject"]["folder"]
 
 
+def crop_size(manifest: dict) -> int:
+    """Side (px) of the person crop a model's networks are fed: the training set's 256 (paper
+    Sec. 3.1), or the network's input size when that is larger (the network resizes inside)."""
+    size = int(manifest["networks"]["posenet"].get("input_size_px", 256))
+    return max(256, size)
+
+
 def load_model(folder: str | Path, device: torch.device | str = "cpu") -> SubjectModel:
     """Read a model folder; networks in eval mode on ``device``."""
     folder = Path(folder)

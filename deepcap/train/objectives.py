@@ -36,7 +36,7 @@ class PosePrediction:
     theta: Tensor
     """(B, D) joint angles."""
     alpha: Tensor
-    """(B, 3) camera-relative root rotation."""
+    """(B, 3) camera-relative root rotation (Euler angles), or (B, 3, 3) (PoseNet's 6D root)."""
     joint_transforms: Tensor
     """(B, J, 4, 4) camera-root-relative joint transforms."""
     landmarks_cam: Tensor
@@ -47,6 +47,8 @@ class PosePrediction:
     """(B, 3) global translation from the alignment layer."""
     landmarks: Tensor
     """(B, M, 3) world landmarks."""
+    near_singular: Tensor | None = None
+    """(B,) bool: the alignment's rays were nearly parallel (Eqs. 4-5 ill-conditioned)."""
 
     def world_joints(self) -> Tensor:
         """(B, J, 3) world joint positions."""
@@ -67,7 +69,7 @@ def pose_prediction(model: CharacterModel, theta: Tensor, alpha: Tensor, camera:
     Q, aligned = model.alignment(kin.landmarks, camera, keypoints, confidence)
     R = model.cams.R_cam_world[camera]
     return PosePrediction(theta, alpha, kin.joint_transforms, kin.landmarks, R, aligned.t,
-                          Q + aligned.t[:, None])
+                          Q + aligned.t[:, None], aligned.near_singular)
 
 
 def posenet_objective(model: CharacterModel, pred: PosePrediction, keypoints: Tensor,

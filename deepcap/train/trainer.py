@@ -246,6 +246,11 @@ def train(job: TrainJob, on_step: Callable[[int, int, Phase, dict], None] | None
     record = subject_record(character, subject)
     train_ids, val_ids = split_samples(reader, cfg)
     phases = make_phases(cfg, job.stage)
+    uneven = sorted({f"{p.network} {p.batch_size}" for p in phases if p.batch_size % dist.world})
+    if uneven:  # before any step: the paper's 90 / 50 split over 3 processes fails at DefNet
+        raise ConfigError(f"the batch sizes ({', '.join(uneven)}) do not divide by the "
+                          f"{dist.world} processes; pick a process count that divides each, or "
+                          f"set posenet.batch_size / defnet.batch_size in --config")
     truth = _read_truth(job.truth) if job.truth is not None else None
 
     out, ckdir, logdir = job.output, job.output / "checkpoints", job.output / "logs"

@@ -390,6 +390,15 @@ def pixel_rays_paper(uv: Tensor, cams: CameraTensors,
 
 
 # --- rotations -------------------------------------------------------------------------------
+def matrix_to_euler_xyz(R: Tensor) -> Tensor:
+    """Euler angles (a, b, g) with ``R = Rz(g) Ry(b) Rx(a)`` of rotations (..., 3, 3) -> (..., 3)
+    (b in [-pi/2, pi/2])."""
+    b = torch.asin(torch.clamp(-R[..., 2, 0], -1.0, 1.0))
+    a = torch.atan2(R[..., 2, 1], R[..., 2, 2])
+    g = torch.atan2(R[..., 1, 0], R[..., 0, 0])
+    return torch.stack([a, b, g], dim=-1)
+
+
 def euler_xyz_to_matrix(angles: Tensor) -> Tensor:
     """Euler angles (..., 3) = (a, b, g) radians -> (..., 3, 3) ``Rz(g) @ Ry(b) @ Rx(a)``."""
     _check(angles, (..., 3), "angles")
