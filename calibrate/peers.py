@@ -10,7 +10,7 @@ solvers rather than set-ups:
   outlier rejection and regularization. The board is a grid of ``(rows - 1) x (cols - 1)``
   corners with spacing ``square_size_m``; missing corners carry weight -1.
 - :func:`solve_cv2_multiview`: OpenCV 5's ``cv2.calibrateMultiview`` on full board views only
-  (a partial view wrecks it, docs/field-notes.md), intrinsics seeded per camera by
+  (a partial view wrecks it, docs/implementation-notes.md Sec. 1), intrinsics seeded per camera by
   ``cv2.calibrateCamera``.
 
 Both return a :class:`rig.rig.Rig` whose world frame is the first camera's frame, with the

@@ -29,7 +29,7 @@ Corner ids (what a detector reports, ``corner_points()[id]``):
   ``[c p, c p + a] x [r p, r p + a]`` (``a`` = tag_size, ``p = a (1 + tag_spacing)``), the tag
   grid of ``cv2.aruco.GridBoard``. Its 4 corners are ``4 t + k`` in ArUco order k = 0 top-left,
   1 top-right, 2 bottom-right, 3 bottom-left, as seen on the printed face. The grid has no black
-  squares between tags (Kalibr's squares defeat AprilTag-3 detectors, docs/field-notes.md).
+  squares between tags (Kalibr's squares defeat AprilTag-3 detectors, docs/implementation-notes.md Sec. 1).
 
 Double-sided boards carry a second print of the same layout on the back face, at z = thickness.
 Its marker/tag ids follow the front's (``n_markers_per_face + i``) so a detector can tell the

@@ -181,12 +181,9 @@ class DepthRasterizer:
     def __init__(self, near_m: float = 0.05, far_m: float = 100.0) -> None:
         import moderngl
 
-        from rig.errors import StudioError
+        from rig.gl import standalone_context
 
-        try:
-            self.ctx = moderngl.create_standalone_context(backend="egl", require=330)
-        except Exception as err:  # moderngl raises plain Exception for EGL failures
-            raise StudioError(f"cannot create a headless OpenGL (EGL) context: {err}") from err
+        self.ctx = standalone_context(330)
         self.ctx.enable(moderngl.DEPTH_TEST)
         self.prog = self.ctx.program(vertex_shader=_DEPTH_VS, fragment_shader=_DEPTH_FS)
         self.near_m, self.far_m = near_m, far_m

@@ -1,4 +1,4 @@
-"""The paper's skeletal-pose and surface metrics (DeepCap Sec. 5, Tab. 3), in numpy.
+"""The paper's skeletal-pose and surface metrics (DeepCap Sec. 5, Tabs. 1 and 2), in numpy.
 
 Pose metrics on the 14 commonly used joints (VNect's set, :data:`EVAL_JOINTS`), per frame:
 

@@ -167,16 +167,18 @@ def export_usd(m: dict, a: dict, out: Path, fps: float) -> Path:
     p = out / "result.usda"
     with atomic_path(p) as tmp:
         stage = Usd.Stage.CreateNew(str(tmp))
-        # the studio's world is z-up; a guessed camera's frame has y down: -y is up, which USD
-        # cannot declare, so such a stage says y and is upside down (docs/inference.md)
-        UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z if m["camera"].get("calibrated", True)
-                               else UsdGeom.Tokens.y)
+        # the studio's world is z-up; a guessed camera's frame has y down, so that stage says
+        # y-up and /capture turns 180 degrees about x (docs/inference.md)
+        calibrated = bool(m["camera"].get("calibrated", True))
+        UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z if calibrated else UsdGeom.Tokens.y)
         UsdGeom.SetStageMetersPerUnit(stage, 1.0)
         frames = a["frames"]
         stage.SetStartTimeCode(float(frames[0]))
         stage.SetEndTimeCode(float(frames[-1]))
         stage.SetTimeCodesPerSecond(fps)
         root = UsdGeom.Xform.Define(stage, "/capture")
+        if not calibrated:
+            root.AddRotateXOp().Set(180.0)
         stage.SetDefaultPrim(root.GetPrim())
         mesh = UsdGeom.Mesh.Define(stage, f"/capture/{_usd_name(m['subject'])}")
         faces = a["faces"]

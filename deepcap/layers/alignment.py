@@ -13,7 +13,7 @@ whose normal equations give (Eqs. 4-5, with the confidences the paper's Eq. 2 ca
 
 Confidences below 0.4 count as missing (weight 0), and so do non-finite detections. When ``W``
 is near singular (every valid ray parallel, or fewer than two rays) ``1e-5`` is added to its
-diagonal (docs/field-notes.md Sec. 3); the null direction then gets no translation. ``t`` is
+diagonal (docs/implementation-notes.md Sec. 2); the null direction then gets no translation. ``t`` is
 differentiable with respect to the landmarks, the detections and the confidences.
 """
 

@@ -2,7 +2,7 @@
 
 The paper renders a depth map with a custom CUDA rasteriser and takes the vertices on a
 foreground/background discontinuity as boundary vertices ``B_c`` of Eq. 11. No differentiable
-rasteriser is needed (docs/field-notes.md Sec. 3): rasterise a coverage mask, and a vertex is on
+rasteriser is needed (docs/implementation-notes.md Sec. 2): rasterise a coverage mask, and a vertex is on
 the boundary if an uncovered pixel lies in the 3x3 window around the pixel it projects into
 (``round(u), round(v)``: pixel centres at integers). Pixels outside the image count as
 uncovered; a vertex whose own pixel is outside the image (or that is behind the camera) is not a

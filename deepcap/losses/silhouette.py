@@ -27,9 +27,9 @@ the wrong mesh-to-image assignments the paper warns about - while the vertices o
 facing side already pull the part the right way. The rule is the usual normal-compatibility test
 of contour matching. It also holds for signed distance images (negative inside the silhouette,
 whose gradient is again the outward direction), which additionally pull a too-thin model
-outwards. Note the brief's example ("rho = 1 when the normal points the way the distance
-decreases") is the opposite sign: with the paper's D (zero on the foreground) it would switch
-off exactly the overshooting vertices, the only ones with a non-zero D. rho is computed without
+outwards. The opposite sign ("rho = 1 when the normal points the way the distance
+decreases") would, with the paper's D (zero on the foreground), switch off exactly the
+overshooting vertices, the only ones with a non-zero D. rho is computed without
 gradient (a weight, like the boundary set).
 """
 

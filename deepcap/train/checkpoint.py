@@ -4,7 +4,7 @@ A checkpoint holds everything a resumed run needs to continue exactly: the netwo
 and buffers (``net.<name>.<key>``), the optimisers' state (``optim.<name>.state.<param>.<key>``
 tensors; their param groups and scalar state in the metadata), the torch random generator
 states (``rng.cpu``, ``rng.cuda.<i>``) and a JSON metadata record (``studio`` key: format, the
-next step, the settings fingerprint, what the log held). No pickle anywhere: safetensors holds
+next step, the phase, the settings fingerprint, the optimisers' param groups and scalars). No pickle anywhere: safetensors holds
 tensors only, the rest is JSON. The schedule is a function of the step (``schedule.py``), so the
 step is its whole state.
 """

@@ -103,7 +103,8 @@ class TrainConfig:
     """Hold out this camera instead: it is never an input during training (its views still
     supervise other inputs' losses) and validation runs on it."""
     validation_every: int = 1000
-    """Steps between validation passes (and at the end of each network's training)."""
+    """Steps between validation passes (and at the end of every phase: each PoseNet stage and
+    DefNet)."""
     validation_samples: int = 64
     """At most this many held-out samples per validation pass (spread evenly)."""
     checkpoint_every: int = 1000

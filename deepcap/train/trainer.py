@@ -265,6 +265,9 @@ def train(job: TrainJob, on_step: Callable[[int, int, Phase, dict], None] | None
     dist.barrier()
     if job.force:
         existing = []
+    if (existing and not job.resume and phases[0].network == "defnet"
+            and (out / "posenet.safetensors").is_file() and existing[-1][0] <= phases[0].start):
+        existing = []  # a finished `--stage posenet` run: DefNet starts from its PoseNet
     if existing and not job.resume:
         raise ConfigError(f"{out} holds checkpoints of a training run; pass --resume to continue "
                           f"it or --force to start over")
@@ -444,8 +447,9 @@ def _run_phase(job: TrainJob, dist: Dist, device: torch.device, phase: Phase, fi
             bad = [k for k, v in terms.items() if not torch.isfinite(v)] or ["total"]
             raise TrainingDiverged(f"{phase.name} step {step}: the {', '.join(bad)} loss is "
                                    f"{float(loss.detach())}; training stopped, the last good checkpoint "
-                                   f"in {job.output / 'checkpoints'} is kept (lower the "
-                                   f"learning rate or check the dataset)")
+                                   f"in {job.output / 'checkpoints'} is kept (check the "
+                                   f"dataset and --resume, or start over with a lower learning "
+                                   f"rate: --force --config)")
         opt.zero_grad(set_to_none=True)
         loss.backward()
         gnorm = torch.nn.utils.clip_grad_norm_(params, float("inf"))

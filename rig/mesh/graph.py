@@ -1,6 +1,6 @@
 """The embedded deformation graph of a template mesh (DeepCap Sec. 3.1, 3.3 and 4).
 
-Construction (paper Sec. 4 plus docs/field-notes.md Sec. 3):
+Construction (paper Sec. 4 plus docs/implementation-notes.md Sec. 2):
 
 1. decimate the template to about ``K = n_nodes`` vertices (quadric decimation);
 2. each decimated vertex snaps to the closest template vertex (Euclidean); that vertex is the node,

@@ -3,7 +3,7 @@
 DeepCap (Sec. 3.1, Eq. 13) segments the template into non-rigidity classes with per-vertex
 rigidity ``s_i`` and weights the ARAP term of graph edge (k, l) by ``u_kl``, "the average of all
 per-vertex rigidity weights s_i for all vertices which are connected to node k or l". The default
-class values are those of the original lab's public conventions (docs/field-notes.md Sec. 3):
+class values are those of the original lab's public conventions (docs/implementation-notes.md Sec. 2):
 loose cloth 10, pants 15, scarf and socks 50, skin, face and shoes 200 (larger is stiffer).
 
 Which vertices are "connected" to a node (``mode``):

@@ -38,6 +38,7 @@ import numpy as np
 from rig.camera import Camera
 from rig.errors import ConfigError, ShapeError, StudioError, check_shape
 from rig.geometry.projection import project, unproject, world_to_camera
+from rig.gl import standalone_context
 
 GL_SRGB8 = 0x8C41
 _FLOATS_PER_CORNER = 11  # position 3, normal 3, uv 2, colour 3
@@ -413,11 +414,7 @@ class Renderer:
         self.near_m, self.far_m = float(near_m), float(far_m)
         self.max_fov_scale = float(max_fov_scale)
         self._gl_depth = 0
-        try:
-            self.ctx = moderngl.create_standalone_context(backend="egl", require=330)
-        except Exception as err:  # moderngl raises plain Exception for EGL failures
-            raise StudioError(f"cannot create a headless OpenGL (EGL) context: {err}; install "
-                              "Mesa's EGL (libegl1, libgl1-mesa-dri) or a GPU driver") from err
+        self.ctx = standalone_context(330)
         self.ctx.enable(moderngl.DEPTH_TEST)
         self.scratch: dict[str, Any] = {}
         """Per-renderer cache for scene modules (static geometry, shadow maps)."""

@@ -191,7 +191,10 @@ def test_every_export_opens_in_another_reader(result, tmp_path):
     scene = trimesh.load(tmp_path / "gltf" / "result.glb")
     (geom,) = scene.geometry.values()
     assert _same_point_set(geom.vertices, V[0]) and len(geom.faces) == len(mesh.faces)
+    T, _ = scene.graph[scene.graph.nodes_geometry[0]]  # glTF is y-up: the studio's z is its y
+    assert np.allclose(T[:3, :3], [[1, 0, 0], [0, 0, 1], [0, -1, 0]], atol=1e-6)
     stage = Usd.Stage.Open(str(tmp_path / "usd" / "result.usda"))
+    assert UsdGeom.GetStageUpAxis(stage) == UsdGeom.Tokens.z  # a calibrated studio world
     mesh = UsdGeom.Mesh(next(p for p in stage.Traverse() if p.IsA(UsdGeom.Mesh)))
     attr = mesh.GetPointsAttr()
     assert attr.GetTimeSamples() == [float(f) for f in frames]
@@ -223,3 +226,41 @@ def test_finetuning_adapts_both_networks_in_a_new_folder(trained, train_session,
     assert not torch.equal(before.posenet.head.weight, after.posenet.head.weight)
     assert not torch.equal(before.defnet.head.weight, after.defnet.head.weight)
     assert (out / "subject" / "subject.yaml").is_file()
+
+
+def test_a_guessed_camera_is_said_and_exported_upright(trained, train_session, train_keypoints,
+                                                       train_dataset, tmp_path, capsys):
+    """Without a calibration: a pinhole of the given field of view at the origin (y down,
+    z forward); result.yaml says so and the glTF / USD scenes turn that frame y-up."""
+    import trimesh
+    from pxr import Usd, UsdGeom
+
+    from tests.one_line import one_line_error
+
+    args = [str(train_session), "--camera", CAMERA, "--masks",
+            str(train_session / "ground_truth" / "masks"), "--keypoints", str(train_keypoints),
+            "--frames", "0:2", "--no-smooth", "--device", "cpu"]
+    capsys.readouterr()
+    code = main(["infer", str(trained), *args, "--fov", "50", "--calibration",
+                 str(train_dataset / "calibration.yaml"), "-o", str(tmp_path / "both")])
+    one_line_error(capsys, code, "--fov", "--calibration")
+    assert not (tmp_path / "both" / "result.yaml").exists()
+    out = tmp_path / "guess"
+    assert main(["infer", str(trained), *args, "--fov", "50", "-o", str(out)]) == 0
+    m = load_yaml(out / "result.yaml")
+    assert m["camera"]["calibrated"] is False and "50.0 degrees" in m["camera"]["note"]
+    w, h = read_calibration(train_dataset / "calibration.yaml")[CAMERA].image_size
+    K = np.array(m["camera"]["K"])  # fx = fy = (W / 2) / tan(fov / 2), centred
+    assert abs(K[0, 0] - (w / 2) / np.tan(np.radians(25.0))) < 1e-6 * K[0, 0]
+    assert np.allclose(K[:2, 2], [(w - 1) / 2, (h - 1) / 2], atol=0.51)
+    assert K[0, 0] == K[1, 1]
+    assert main(["export", str(out), "--to", "gltf", "-o", str(tmp_path / "g")]) == 0
+    scene = trimesh.load(tmp_path / "g" / "result.glb")
+    T, _ = scene.graph[scene.graph.nodes_geometry[0]]  # camera y down -> glTF y up
+    assert np.allclose(T[:3, :3], np.diag([1.0, -1.0, -1.0]), atol=1e-6)
+    assert main(["export", str(out), "--to", "usd", "-o", str(tmp_path / "u")]) == 0
+    stage = Usd.Stage.Open(str(tmp_path / "u" / "result.usda"))
+    assert UsdGeom.GetStageUpAxis(stage) == UsdGeom.Tokens.y
+    M = np.array(UsdGeom.Xformable(stage.GetPrimAtPath("/capture"))
+                 .ComputeLocalToWorldTransform(0.0))
+    assert np.allclose(M[:3, :3], np.diag([1.0, -1.0, -1.0]), atol=1e-6)

@@ -136,6 +136,24 @@ def test_defnet_alone_needs_a_trained_posenet(train_dataset, tmp_path, capsys):
     assert "--stage posenet" in capsys.readouterr().err
 
 
+def test_defnet_continues_a_posenet_only_run_without_resume(train_dataset, config_file,
+                                                            tmp_path):
+    """--stage posenet, then --stage defnet into the same folder: DefNet trains on the frozen
+    PoseNet that the first run wrote, bit for bit."""
+    from safetensors.torch import load_file
+
+    out = tmp_path / "m"
+    base = ["train", str(train_dataset), "-o", str(out), "--config", str(config_file),
+            "--device", "cpu"]
+    assert main([*base, "--stage", "posenet"]) == 0
+    pose = load_file(out / "posenet.safetensors")
+    assert main([*base, "--stage", "defnet"]) == 0
+    after = load_file(out / "posenet.safetensors")
+    assert pose.keys() == after.keys() and all(torch.equal(pose[k], after[k]) for k in pose)
+    assert (out / "defnet.safetensors").is_file()
+    assert "defnet" in load_yaml(out / "model.yaml")["networks"]
+
+
 def test_validation_holds_out_the_last_frames(train_dataset):
     from deepcap.data.loader import DatasetReader
     from deepcap.train.trainer import split_samples

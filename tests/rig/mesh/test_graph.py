@@ -91,7 +91,7 @@ def heap_dijkstra(vertices, faces, sources):
 
 
 def reference_weights(dist, node_vertex_index, edges, r_min, kmax, scale=0.5):
-    """Dense (N, K) weights written straight from the paper / field-notes definition."""
+    """Dense (N, K) weights written straight from the paper / docs/implementation-notes.md definition."""
     k_count, n = dist.shape
     nbrs = [[] for _ in range(k_count)]
     for a, b in edges:
