@@ -418,6 +418,11 @@ def main(argv: list[str] | None = None) -> dict:
         "cpu_seconds_per_camera_at_max_rate": best["cpu_seconds_per_camera"] if best else None,
         "steps": steps,
     }
+    result["summary"] = {
+        "record: max zero-drop rate Hz (14 cams)": result["max_zero_drop_rate_hz"],
+        "record: write MB/s at that rate": result["write_mb_s_at_max_rate"],
+        "record: ratio to raw parallel write": result["write_ratio_to_raw"],
+    }
     a.out.parent.mkdir(parents=True, exist_ok=True)
     a.out.write_text(json.dumps(result, indent=2))
     print(f"\n{'metric':<46} value")
@@ -431,6 +436,11 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"load average start {load_start}, end {result['machine']['load_average_at_end']}")
     print(f"wrote {a.out}")
     return result
+
+
+def bench(out_dir: Path | str, quick: bool = False) -> dict:
+    """``make bench``'s entry (bench/run_all.py): writes OUT_DIR/record.json."""
+    return main(["--out", str(Path(out_dir) / "record.json"), *(["--quick"] if quick else [])])
 
 
 if __name__ == "__main__":

@@ -196,10 +196,21 @@ def main(argv: list[str] | None = None) -> int:
                     help="JSON output file")
     args = ap.parse_args(argv)
     res = run(args.size, args.cameras, args.frames, args.repeat)
+    res["summary"] = {
+        "render: studio frame ms (1024 px)": round(res["studio_frame"]["median_s"] * 1e3, 1),
+        "render: x fillConvexPoly mask": round(res["ratio_to_fillconvexpoly"]["studio_frame"],
+                                               2),
+    }
     atomic_write_text(args.out, json.dumps(res, indent=2) + "\n")
     print_table(res)
     print(f"wrote {args.out}")
     return 0
+
+
+def bench(out_dir: Path | str, quick: bool = False) -> int:
+    """``make bench``'s entry (bench/run_all.py): writes OUT_DIR/render.json."""
+    return main(["--out", str(Path(out_dir) / "render.json"),
+                 *(["--frames", "1", "--repeat", "1"] if quick else [])])
 
 
 if __name__ == "__main__":

@@ -1,11 +1,13 @@
 """Run every benchmark: ``python -m bench.run_all --out bench/results [--quick]``.
 
-Each ``bench/bench_*.py`` module with a top-level ``main(out_dir, quick)`` runs in its own
-subprocess (a crash or a leak in one does not touch the others), writing its JSON under
-``--out``; modules with another entry point are listed as skipped with the command to run
-them. Afterwards the JSON files the run wrote are collected into ``OUT/summary.json`` and one
-table is printed: module, status, seconds, files, and the ``summary`` entries of each JSON.
-Exit status 1 when any benchmark failed. Nothing here asserts a time.
+Each ``bench/bench_*.py`` module with a top-level ``main(out_dir, quick)`` (or, where ``main``
+is a command line, ``bench(out_dir, quick)``) runs in its own subprocess (a crash or a leak in
+one does not touch the others), writing its JSON under ``--out``; a module with neither is
+listed as skipped with the command to run it. Afterwards the JSON files each run wrote (new or
+changed while it ran) are collected into ``OUT/summary.json``, and one table of every module's
+``summary`` figures, with the machine it ran on, is printed and written to ``OUT/summary.md``
+(the table the README shows). Exit status 1 when any benchmark failed. Nothing here asserts a
+time.
 """
 
 from __future__ import annotations
@@ -23,8 +25,8 @@ from rig.fileio import atomic_write_text
 
 BENCH_DIR = Path(__file__).resolve().parent
 REPO = BENCH_DIR.parent
-_RUNNER = ("import sys; from pathlib import Path; from bench.{module} import main; "
-           "main(Path(sys.argv[1]), sys.argv[2] == '1')")
+_RUNNER = ("import sys; from pathlib import Path; from bench.{module} import {entry}; "
+           "{entry}(Path(sys.argv[1]), sys.argv[2] == '1')")
 
 
 @dataclass
@@ -37,14 +39,22 @@ class BenchRun:
     summary: dict = field(default_factory=dict)
 
 
-def has_main(path: Path) -> bool:
-    """True when ``path`` defines ``def main(out_dir, quick, ...)`` at module level."""
+def entry_point(path: Path) -> str | None:
+    """``main`` when ``path`` defines ``def main(out_dir, quick, ...)`` at module level, else
+    ``bench`` when it defines ``def bench(out_dir, quick, ...)``, else None."""
     tree = ast.parse(path.read_text(), filename=str(path))
+    found = set()
     for node in tree.body:
-        if isinstance(node, ast.FunctionDef) and node.name == "main":
+        if isinstance(node, ast.FunctionDef) and node.name in ("main", "bench"):
             names = [a.arg for a in node.args.posonlyargs + node.args.args]
-            return names[:2] == ["out_dir", "quick"]
-    return False
+            if names[:2] == ["out_dir", "quick"]:
+                found.add(node.name)
+    return "main" if "main" in found else "bench" if "bench" in found else None
+
+
+def has_main(path: Path) -> bool:
+    """True when ``path`` can be run by ``make bench`` (:func:`entry_point`)."""
+    return entry_point(path) is not None
 
 
 def discover(bench_dir: Path = BENCH_DIR) -> list[tuple[str, bool]]:
@@ -52,27 +62,73 @@ def discover(bench_dir: Path = BENCH_DIR) -> list[tuple[str, bool]]:
     return [(p.stem, has_main(p)) for p in sorted(bench_dir.glob("bench_*.py"))]
 
 
+def _stamps(out_dir: Path) -> dict[str, tuple[int, int]]:
+    return {p.name: (p.stat().st_mtime_ns, p.stat().st_size) for p in out_dir.glob("*.json")
+            if p.name != "summary.json"}
+
+
 def run_one(module: str, out_dir: Path, quick: bool, timeout_s: float | None) -> BenchRun:
     run = BenchRun(module)
-    start = time.time()
+    entry = entry_point(BENCH_DIR / f"{module}.py") or "main"
+    before = _stamps(out_dir)
     t0 = time.perf_counter()
     try:
-        proc = subprocess.run([sys.executable, "-c", _RUNNER.format(module=module), str(out_dir),
+        proc = subprocess.run([sys.executable, "-c",
+                               _RUNNER.format(module=module, entry=entry), str(out_dir),
                                "1" if quick else "0"], cwd=REPO, timeout=timeout_s, check=False)
         run.status = "ok" if proc.returncode == 0 else f"failed (rc {proc.returncode})"
     except subprocess.TimeoutExpired:
         run.status = f"timeout ({timeout_s:.0f} s)"
     run.seconds = time.perf_counter() - t0
-    for path in sorted(out_dir.glob("*.json")):
-        if path.name != "summary.json" and path.stat().st_mtime >= start - 1.0:
-            run.files.append(path.name)
-            try:
-                data = json.loads(path.read_text())
-            except (OSError, json.JSONDecodeError):
-                continue
-            if isinstance(data, dict) and isinstance(data.get("summary"), dict):
-                run.summary.update(data["summary"])
+    for name, stamp in sorted(_stamps(out_dir).items()):  # what this run wrote, nothing older
+        if before.get(name) == stamp:
+            continue
+        run.files.append(name)
+        try:
+            data = json.loads((out_dir / name).read_text())
+        except (OSError, json.JSONDecodeError):
+            continue
+        if isinstance(data, dict) and isinstance(data.get("summary"), dict):
+            run.summary.update(data["summary"])
     return run
+
+
+def machine() -> dict:
+    """What the figures were measured on."""
+    import os
+    import platform
+
+    info = {"platform": platform.platform(), "cpus": os.cpu_count(), "python":
+            platform.python_version()}
+    try:
+        with open("/proc/cpuinfo") as f:
+            info["cpu"] = next((ln.split(":", 1)[1].strip() for ln in f
+                                if ln.startswith("model name")), platform.processor())
+    except OSError:
+        info["cpu"] = platform.processor()
+    try:
+        import torch
+
+        info["torch"] = torch.__version__
+        info["gpu"] = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
+    except Exception:  # noqa: BLE001 - no torch: the machine line says so
+        info["gpu"] = None
+    return info
+
+
+def summary_markdown(runs: list[BenchRun], info: dict, quick: bool) -> str:
+    """One Markdown table of every module's summary figures, with the machine."""
+    gpu = info.get("gpu") or "no GPU"
+    lines = [f"Measured {time.strftime('%Y-%m-%d')} on {info.get('cpu')} ({info.get('cpus')} "
+             f"cores), {gpu}, Python {info.get('python')}, torch {info.get('torch', '-')}"
+             f"{' (--quick)' if quick else ''}.", "",
+             "| benchmark | status | s | figure | value |", "|---|---|---|---|---|"]
+    for r in runs:
+        items = list(r.summary.items()) or [("-", "-")]
+        for i, (k, v) in enumerate(items):
+            head = (f"{r.module} | {r.status} | {r.seconds:.0f}" if i == 0 else " | | ")
+            lines.append(f"| {head} | {k} | {_fmt(v)} |")
+    return "\n".join(lines) + "\n"
 
 
 def _fmt(value) -> str:
@@ -114,9 +170,14 @@ def main(argv: list[str] | None = None) -> int:
     for r in runs:
         for name in r.files:
             collected[name] = json.loads((out_dir / name).read_text())
+    info = machine()
     atomic_write_text(out_dir / "summary.json", json.dumps(
-        {"runs": [r.__dict__ for r in runs], "results": collected}, indent=2) + "\n")
+        {"machine": info, "quick": args.quick, "runs": [r.__dict__ for r in runs],
+         "results": collected}, indent=2) + "\n")
+    md = summary_markdown(runs, info, args.quick)
+    atomic_write_text(out_dir / "summary.md", md)
     print_summary(runs)
+    print(f"\n{md}wrote {out_dir / 'summary.md'} and {out_dir / 'summary.json'}")
     return 1 if any(r.status.startswith(("failed", "timeout")) for r in runs) else 0
 
 

@@ -25,3 +25,44 @@ def test_the_calibration_benchmark_is_runnable(capsys):
     out = capsys.readouterr().out
     assert "bench_calibration" in out and "triangulation_ratio = 0.35" in out
     assert "error_target_met = yes" in out
+
+
+def test_a_command_line_main_runs_through_bench(tmp_path):
+    from bench.run_all import entry_point
+
+    cli = tmp_path / "bench_d.py"
+    cli.write_text("def main(argv=None):\n    return 0\n\n"
+                   "def bench(out_dir, quick=False):\n    return main([])\n")
+    assert entry_point(cli) == "bench" and has_main(cli)
+
+
+def test_make_bench_runs_every_benchmark():
+    """No benchmark is left out of ``make bench`` (the recorder and renderer were)."""
+    assert all(runnable for _, runnable in discover()), discover()
+
+
+def test_each_run_collects_only_what_it_wrote(tmp_path, monkeypatch):
+    """Two fake benchmarks run one after the other: the second's row holds its own file and
+    figures, not the first's written a moment before."""
+    import bench.run_all as ra
+
+    pkg = tmp_path / "bench"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    for name, fig in (("bench_x", 1), ("bench_y", 2)):
+        (pkg / f"{name}.py").write_text(
+            "import json\nfrom pathlib import Path\n"
+            "def main(out_dir, quick=False):\n"
+            f"    (Path(out_dir) / '{name}.json').write_text(json.dumps("
+            f"{{'summary': {{'{name} figure': {fig}}}}}))\n")
+    monkeypatch.setattr(ra, "BENCH_DIR", pkg)
+    monkeypatch.setattr(ra, "REPO", tmp_path)
+    out = tmp_path / "results"
+    out.mkdir()
+    a = ra.run_one("bench_x", out, True, 60)
+    b = ra.run_one("bench_y", out, True, 60)
+    assert a.status == b.status == "ok"
+    assert a.files == ["bench_x.json"] and b.files == ["bench_y.json"]
+    assert b.summary == {"bench_y figure": 2}
+    md = ra.summary_markdown([a, b], {"cpu": "test cpu", "cpus": 2, "python": "3.12"}, True)
+    assert "| bench_y | ok |" in md and "bench_y figure | 2 |" in md and "test cpu" in md
