@@ -26,6 +26,9 @@ def evaluate(
                                             "pose metrics (paper: 10).")] = 10,
     iou_every: Annotated[int, typer.Option("--iou-every", help="Every n-th frame for the IoU "
                                            "metrics (paper: 100).")] = 100,
+    raw_bones: Annotated[bool, typer.Option("--raw-bones", help="Score the predicted joints "
+                                            "as they are, without rescaling the bones to the "
+                                            "true lengths (the paper rescales).")] = False,
 ) -> None:
     """Score results against a truth with the paper's metrics: GLE, 3DPCK, AUC, MPJPE (Tab. 1)
     and AMVIoU, RVIoU, SVIoU (Tab. 2), printed as the paper's tables; only scoring reads the
@@ -42,14 +45,15 @@ def evaluate(
     for p in preds:
         if not p.calibrated:
             typer.echo(f"note: {p.label} was inferred with a guessed camera (no calibration): "
-                       f"its GLE and IoU are in that camera's frame, not the truth's world; "
-                       f"MPJPE (Procrustes) and 3DPCK are frame-free", err=True)
-    rows = [score(p, t, pose_every, iou_every) for p in preds]
+                       f"its GLE, 3DPCK, AUC and IoU compare that camera's frame with the "
+                       f"truth's world; only MPJPE (Procrustes-aligned) is frame-free", err=True)
+    rows = [score(p, t, pose_every, iou_every, rescale=not raw_bones) for p in preds]
     md = tables_markdown(rows)
     typer.echo(md)
     if output is not None:
         output.mkdir(parents=True, exist_ok=True)
         atomic_write_text(output / "tables.md", md)
+
         def finite(v):  # strict JSON: NaN (a metric with no frame) is null
             return None if isinstance(v, float) and v != v else v
 

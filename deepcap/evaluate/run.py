@@ -9,7 +9,8 @@ metrics too.
 
 - Pose (Tab. 1): GLE (root position error, mm), 3DPCK at 150 mm after root alignment, AUC over
   0..150 mm, MPJPE after Procrustes, on the 14 standard joints, every ``pose_every``-th common
-  frame (paper: every 10th).
+  frame (paper: every 10th), after rescaling the predicted bones to the true lengths as the
+  paper does (``deepcap/evaluate/bones.py``; ``rescale=False`` scores the raw joints).
 - Surface (Tab. 2): AMVIoU (all views), RVIoU (all but the input view), SVIoU (the input view),
   every ``iou_every``-th common frame (paper: every 100th), with the true translation applied
   (the mesh moved so that its root sits on the true root), in %, against the truth's masks.
@@ -23,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from deepcap.evaluate.bones import rescale_bones
 from deepcap.evaluate.metrics import pose_metrics
 from rig.errors import ConfigError, FileFormatError
 from rig.formats.arrays import read_npz
@@ -133,7 +135,7 @@ def silhouette_metrics(pred: Prediction, truth: Truth, rows: list[int], trows: l
 
 
 def evaluate(pred: Prediction, truth: Truth, pose_every: int = 10, iou_every: int = 100,
-             device: str = "cpu") -> dict:
+             device: str = "cpu", rescale: bool = True) -> dict:
     """The metrics of one prediction (module docstring)."""
     rows, trows = _common(pred, truth, pose_every)
     if not rows:
@@ -141,8 +143,12 @@ def evaluate(pred: Prediction, truth: Truth, pose_every: int = 10, iou_every: in
     if truth.joints.shape[1:] != pred.joints.shape[1:]:
         raise ConfigError(f"{pred.label}: {pred.joints.shape[1]} joints per frame, the truth "
                           f"has {truth.joints.shape[1]}")
-    m = pose_metrics(pred.joints[rows], truth.joints[trows], pred.joint_names)
+    joints = pred.joints[rows]
+    if rescale:  # the paper's protocol (Sec. 5); GLE is unchanged
+        joints = rescale_bones(joints, truth.joints[trows], pred.joint_names)
+    m = pose_metrics(joints, truth.joints[trows], pred.joint_names)
     out = {"label": pred.label, "kind": pred.kind, "frames_pose": len(rows),
+           "bones_rescaled": bool(rescale),
            **{k: m[k] for k in ("GLE_mm", "3DPCK", "AUC", "MPJPE_mm")}}
     if truth.vertices is not None and truth.vertices.shape[1:] == pred.vertices.shape[1:]:
         from deepcap.evaluate.metrics import vertex_error_mm
