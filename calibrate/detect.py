@@ -53,6 +53,9 @@ class Detection:
     """(width, height) of the image."""
     rejected: int = 0
     """Corners dropped by the consistency checks."""
+    unrefined: int = 0
+    """Corners where the symmetry refinement failed: they keep OpenCV's position, with
+    ``DetectionConfig.fallback_sigma_px``."""
 
 
 @dataclass
@@ -89,14 +92,34 @@ class DetectionConfig:
     outlines than this holds no board, and gets no second pass. On the simulated ring that
     ended 261 of the 284 images without the board after one pass; every image the two-window
     search found markers in had markers in the first pass already."""
+    aruco_coarse_window_px: int | None = 7
+    """With the cascade: where the first pass finds neither a marker nor
+    ``min_marker_candidates`` outlines, one more pass on the image downsampled by 2 with this
+    threshold window (about 14 px at full resolution) before the image is taken to hold no
+    board. The 3 px window alone misses large markers: on caliscope's real 4-webcam recording
+    (1280x720, markers 15-75 px) it saw nothing in 22 of the 239 frames with markers, 3 of
+    them views where OpenCV finds 6-12 corners; with this pass nothing was missed. ``None``:
+    no such pass."""
+    aruco_last_windows_px: tuple[int, ...] = (23,)
+    """With the cascade: the windows of OpenCV's default search (3, 13, 23) that
+    ``aruco_threshold_windows_px`` leaves out, tried last where the board is still incomplete,
+    so that the cascade finds every marker OpenCV's default search finds."""
     bayer: str = "white-balance"
     """How a recorded session's Bayer frames become grey: ``white-balance`` (each site scaled
     to neutral, full resolution, no interpolation) or ``demosaic`` (OpenCV's bilinear
     demosaicing to grey); :func:`calibrate.capture_io.to_gray` has the measurement."""
     max_sigma_px: float = 0.2
-    """Refined corners less certain than this are dropped: on the simulated ring the only one
-    above 0.1 px (of 8,678) was a corner OpenCV had placed 3.5 px off, which the refinement
-    could not bring back (the 99.9th percentile of sigma was 0.1 px)."""
+    """Refined corners less certain than this count as failed refinements and keep OpenCV's
+    corner (``fallback_sigma_px``): on the simulated ring the only one above 0.1 px (of 8,678)
+    was a corner OpenCV had placed 3.5 px off, which the refinement could not bring back (the
+    99.9th percentile of sigma was 0.1 px). Before the fallback such corners were dropped."""
+    fallback_sigma_px: float = 0.25
+    """Sigma of a corner whose symmetry refinement failed (it did not converge, moved more
+    than ``SymmetryRefineConfig.max_shift_px``, or came out less certain than
+    ``max_sigma_px``): it keeps OpenCV's corner with this uncertainty instead of being
+    dropped. OpenCV's ChArUco corners on the simulated ring: 0.13 px RMS per axis, 99th
+    percentile 0.95 px; blurred, compressed webcam frames are worse, so about twice the RMS.
+    Its weight in the solve is then small (clipped at a tenth of the median corner's)."""
     symmetry: SymmetryRefineConfig = field(default_factory=SymmetryRefineConfig)
 
 
@@ -239,37 +262,82 @@ def _missing_markers(board: Board, corners, ids: np.ndarray, image_size: tuple[i
     return missing
 
 
+def _merge_markers(corners: tuple, ids: np.ndarray, more, more_ids) -> tuple[tuple, np.ndarray]:
+    """``corners, ids`` plus the markers of ``more`` whose ids are not in ``ids`` yet."""
+    if more_ids is None or len(more_ids) == 0:
+        return corners, ids
+    have = set(ids.tolist())
+    more_ids = np.asarray(more_ids).reshape(-1)
+    new = [k for k, i in enumerate(more_ids.tolist()) if i not in have]
+    return corners + tuple(more[k] for k in new), np.concatenate([ids, more_ids[new]])
+
+
+def _coarse_markers(gray: np.ndarray, board: Board, window: int) -> tuple[tuple, np.ndarray, int]:
+    """Markers found on the image downsampled by 2 (area average) with one threshold window,
+    their corners mapped back to full resolution (pixel centres at integers: x = 2 x' + 0.5),
+    and the number of marker-shaped outlines that did not decode."""
+    h, w = gray.shape[:2]
+    small = cv2.resize(gray, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+    corners, ids, rejected = _marker_detector(board, (window,)).detectMarkers(small)
+    ids = np.zeros(0, np.int64) if ids is None else ids.reshape(-1).astype(np.int64)
+    corners = tuple((np.asarray(c, np.float32) * 2.0 + 0.5).astype(np.float32) for c in corners)
+    return corners, ids, len(rejected)
+
+
 def _find_markers(gray: np.ndarray, board: Board, windows: tuple[int, ...], cascade: bool,
-                  min_candidates: int) -> tuple[tuple, np.ndarray]:
+                  min_candidates: int, coarse_window: int | None = None,
+                  last_windows: tuple[int, ...] = ()) -> tuple[tuple, np.ndarray]:
     """ArUco markers ((M,) corner arrays (1, 4, 2), (M,) ids) with the threshold windows,
-    as a cascade (``DetectionConfig.aruco_cascade``) or in one search."""
-    if not cascade or len(windows) == 1:
+    as a cascade (``DetectionConfig.aruco_cascade``) or in one search.
+
+    The cascade, each step only where the steps before leave the board incomplete (no marker,
+    or a marker missing that a homography of the found ones puts in the image at a readable
+    size): (1) the first window at full resolution; (2) where that found no marker and fewer
+    than ``min_candidates`` outlines, the half-resolution pass with ``coarse_window`` (large
+    markers, which the 3 px window misses: the board held close to a 720p webcam), and no
+    board when that finds nothing either; (3) the other windows at full resolution; (4)
+    ``last_windows`` (the rest of OpenCV's default search). Full-resolution markers take
+    precedence over half-resolution ones of the same id."""
+    if not cascade or len(windows) == 1 and coarse_window is None and not last_windows:
         corners, ids, _rej = _marker_detector(board, windows).detectMarkers(gray)
         return tuple(corners), np.zeros(0, np.int64) if ids is None else ids.reshape(-1)
+    size = (gray.shape[1], gray.shape[0])
     corners, ids, rejected = _marker_detector(board, windows[:1]).detectMarkers(gray)
     ids = np.zeros(0, np.int64) if ids is None else ids.reshape(-1)
     corners = tuple(corners)
+    coarse: tuple[tuple, np.ndarray] = ((), np.zeros(0, np.int64))
     if len(ids) == 0 and len(rejected) < min_candidates:
-        return corners, ids
-    if len(ids) and not _missing_markers(board, corners, ids, (gray.shape[1], gray.shape[0])):
-        return corners, ids
-    more, more_ids, _rej = _marker_detector(board, windows[1:]).detectMarkers(gray)
-    if more_ids is None:
-        return corners, ids
-    have = set(ids.tolist())
-    new = [k for k, i in enumerate(more_ids.reshape(-1).tolist()) if i not in have]
-    return corners + tuple(more[k] for k in new), np.concatenate([ids, more_ids.reshape(-1)[new]])
+        if coarse_window is None:
+            return corners, ids
+        c_corners, c_ids, c_rejected = _coarse_markers(gray, board, coarse_window)
+        if len(c_ids) == 0 and c_rejected < min_candidates:
+            return corners, ids  # no board: most images of a studio capture end here
+        coarse = (c_corners, c_ids)
+
+    def complete(c, i) -> bool:
+        return len(i) > 0 and not _missing_markers(board, c, i, size)
+
+    for step in (windows[1:], tuple(last_windows)):
+        both = _merge_markers(corners, ids, *coarse)
+        if complete(*both):
+            return both
+        if step:
+            more, more_ids, _rej = _marker_detector(board, step).detectMarkers(gray)
+            corners, ids = _merge_markers(corners, ids, more, more_ids)
+    return _merge_markers(corners, ids, *coarse)
 
 
 def _detect_charuco(gray: np.ndarray, board: Board, windows: tuple[int, ...] | None = None,
-                    cascade: bool = True, min_candidates: int = 2
+                    cascade: bool = True, min_candidates: int = 2,
+                    coarse_window: int | None = None, last_windows: tuple[int, ...] = ()
                     ) -> tuple[np.ndarray, np.ndarray]:
     """(P,) corner ids and (P, 2) OpenCV ChArUco corners. ``windows=None``: OpenCV's own marker
     search per face (its defaults, as OpenCV's users get them); else one marker search for all
     faces (:func:`_find_markers`) and OpenCV's corner interpolation per face."""
     ids_all, uv_all = [], []
     if windows is not None:
-        markers, marker_ids = _find_markers(gray, board, tuple(windows), cascade, min_candidates)
+        markers, marker_ids = _find_markers(gray, board, tuple(windows), cascade, min_candidates,
+                                            coarse_window, tuple(last_windows))
         if len(marker_ids) == 0:
             return np.zeros(0, dtype=np.int64), np.zeros((0, 2))
     for face in range(board.n_faces):
@@ -365,7 +433,9 @@ def detect_board(image: np.ndarray, board: Board, camera: str = "", frame: str =
     gray = _gray(image)
     finder = {"charuco": partial(_detect_charuco, windows=cfg.aruco_threshold_windows_px,
                                  cascade=cfg.aruco_cascade,
-                                 min_candidates=cfg.min_marker_candidates),
+                                 min_candidates=cfg.min_marker_candidates,
+                                 coarse_window=cfg.aruco_coarse_window_px,
+                                 last_windows=cfg.aruco_last_windows_px),
               "aprilgrid": _detect_aprilgrid, "chessboard": _detect_chessboard}[board.kind]
     if board.inverted:
         gray = 255 - gray  # a white-on-black print seen as the detectors expect it
@@ -380,14 +450,19 @@ def detect_board(image: np.ndarray, board: Board, camera: str = "", frame: str =
     fallback = np.nanmedian(square_px) if np.any(np.isfinite(square_px)) else 20.0
     square_px = np.where(np.isfinite(square_px), square_px, fallback)
     sigma = np.full(len(ids), 0.1)
+    fell_back = np.zeros(len(ids), dtype=bool)
     if board.kind != "aprilgrid" and cfg.refine == "symmetry":
         sym = SymmetryRefineConfig(**{**cfg.symmetry.__dict__,
                                       "radius_fraction": symmetry_radius(board, cfg.symmetry)})
-        uv, s, ok = refine_corners_symmetry(gray, uv, square_px, sym,
-                                            affine=local_affine(board, ids, uv, square_px))
+        refined, s, ok = refine_corners_symmetry(gray, uv, square_px, sym,
+                                                 affine=local_affine(board, ids, uv, square_px))
         sigma = np.hypot(s, cfg.sigma_floor_px)
         ok &= sigma <= cfg.max_sigma_px
-        ids, uv, sigma, square_px = ids[ok], uv[ok], sigma[ok], square_px[ok]
+        # where the symmetry refinement fails (blur, compression, a corner at the image edge),
+        # the corner keeps OpenCV's position with OpenCV's uncertainty: the view is not lost
+        uv = np.where(ok[:, None], refined, uv)
+        sigma = np.where(ok, sigma, cfg.fallback_sigma_px)
+        fell_back = ~ok
     elif cfg.refine == "subpix":
         win = int(np.clip(0.2 * np.median(square_px), 2, 8))
         uv = cv2.cornerSubPix(gray, uv.astype(np.float32).reshape(-1, 1, 2), (win, win), (-1, -1),
@@ -400,7 +475,7 @@ def detect_board(image: np.ndarray, board: Board, camera: str = "", frame: str =
         return None
     h, w = gray.shape[:2]
     return Detection(camera=camera, frame=frame, ids=ids, uv=uv, sigma_px=sigma,
-                     image_size=(w, h), rejected=rejected)
+                     image_size=(w, h), rejected=rejected, unrefined=int(np.sum(fell_back[keep])))
 
 
 # ----------------------------------------------------------------------------------------------
