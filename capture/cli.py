@@ -163,6 +163,9 @@ def info(directory: DirArg) -> None:
                           str(a["missing"]), str(a["status_counts"].get("incomplete", 0)),
                           f"{size / 1e6:.1f}", ranges_text(a["missing_ranges"], 4) or "-")
         console.print(table)
+        for cam, why in s.not_started.items():
+            console.print(f"  {cam}: never started ({why}): the recorder stopped before it "
+                          f"opened the camera's stream; no frames")
 
 
 @session_app.command("verify")
@@ -207,5 +210,8 @@ def export(
     with open_session(directory) as s:
         counts = export_images(s, images, cameras=names or None,
                                frames=parse_frame_range(frames), raw=raw, overwrite=force)
+        not_started = list(s.not_started)
     typer.echo(f"wrote {sum(counts.values())} images to {images} ("
                + ", ".join(f"{c}: {n}" for c, n in counts.items()) + ")")
+    if not_started and not names:
+        typer.echo(f"cameras that never started (no frames): {', '.join(not_started)}")

@@ -23,6 +23,7 @@ from rig.formats.session import (
     FLAG_HOST_ANCHORED,
     FLAG_UNMATCHED,
     HOST_OVERFLOW,
+    INDEX_DTYPE,
     STATUS_NAMES,
     read_index,
     read_pulses,
@@ -199,7 +200,9 @@ def build_report(session: Path, *, host: str, cameras: list[str], n_expected: in
     period = 1e9 / rate_hz
     cams = []
     for name in cameras:
-        rows = read_index(session / "cameras" / name / "index.bin")
+        index = session / "cameras" / name / "index.bin"
+        # a camera whose stream never opened (the recorder was killed first) has no frames
+        rows = read_index(index) if index.exists() else np.zeros(0, INDEX_DTYPE)
         rep = analyze_camera(name, rows, n_expected, pulses, period, box_offset_ns)
         rt = (runtime or {}).get(name, {})
         rep["ring"] = rt.get("ring")

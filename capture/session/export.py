@@ -1,6 +1,7 @@
 """``studio session export``: a session's frames as ``OUT/<camera>/<frame:06d>.png`` (frame =
 trigger index), the layout the calibration and training stages read. Missing frames stay
-missing files; Bayer mosaics are demosaiced to RGB unless ``raw``."""
+missing files; Bayer mosaics are demosaiced to RGB unless ``raw``. Cameras that never started
+(:attr:`rig.formats.session.Session.not_started`) have no frames and get no folder."""
 
 from __future__ import annotations
 
@@ -46,6 +47,11 @@ def export_images(session: Session, out: str | Path, *, cameras: Sequence[str] |
     """Write the selected frames; returns the number of images written per camera."""
     out = Path(out)
     names = list(cameras) if cameras else list(session.cameras)
+    idle = [c for c in names if c in session.not_started]
+    if idle:
+        raise ConfigError(f"{session.path}: cameras {idle} never started (no frames; "
+                          f"{session.not_started[idle[0]]}); recorded cameras: "
+                          f"{', '.join(session.cameras)}")
     unknown = [c for c in names if c not in session.cameras]
     if unknown:
         raise ConfigError(f"{session.path}: no cameras {unknown} (cameras: "

@@ -7,10 +7,17 @@ is either a torn tail (the file ends inside a record: a crash while writing) or 
 which case the scan resynchronises on the next valid header. ``repair=True`` cuts torn tails,
 rewrites ``index.bin`` from the scan (leaving out records whose payload fails its checksum),
 marks parts left in state ``recording`` as ``recovered`` and writes their missing diagnostics.
+
+A camera that never started (the recorder was stopped before it wrote the camera's
+``camera.json``: no description, no chunk) has no frames; in a part that did not complete it
+is a note, not a problem, so a session killed at any moment verifies once repaired. A
+description lost while chunks exist is rebuilt by ``repair`` from the chunk header and the
+frame records (:func:`rebuild_camera_info`).
 """
 
 from __future__ import annotations
 
+import json
 import os
 import zlib
 from dataclasses import dataclass, field
@@ -19,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from rig.drivers.base import PIXEL_FORMATS
 from rig.errors import FileFormatError
 from rig.fileio import atomic_write_bytes
 from rig.formats.session import (
@@ -29,9 +37,12 @@ from rig.formats.session import (
     PULSE_RECORD,
     CameraInfo,
     FrameRecord,
+    chunk_files,
     chunk_name,
     merged_camera_order,
+    never_started,
     part_dir,
+    parts_without_manifest,
     read_json,
     read_parts,
     read_pulses,
@@ -57,6 +68,8 @@ class ChunkScan:
     torn_bytes: int = 0
     """Bytes after the last whole record that form no record (a torn tail)."""
     problems: list[str] = field(default_factory=list)
+    header: dict[str, Any] | None = None
+    """The chunk header (:func:`rig.formats.session.unpack_chunk_header`); ``None`` if torn."""
 
 
 def _read_at(fh, offset: int, n: int) -> bytes:
@@ -89,6 +102,7 @@ def scan_chunk(path: Path, number: int, camera: str, *, check_payloads: bool = T
             scan.problems.append(f"{path}: no valid chunk header")
             scan.torn_bytes = size
             return scan
+        scan.header = head
         if head["camera"] != camera or head["chunk"] != number:
             scan.problems.append(f"{path}: header says camera {head['camera']!r} chunk "
                                  f"{head['chunk']}, expected {camera!r} chunk {number}")
@@ -138,6 +152,8 @@ class CameraCheck:
     chunks: int = 0
     torn_bytes: int = 0
     index_records: int = 0
+    not_started: str | None = None
+    """Why the camera never started (no frames); ``None`` when it has a stream."""
     problems: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
@@ -171,9 +187,11 @@ class VerifyReport:
                  f"{'camera':<10} {'host':<12} {'frames':>7} {'records':>7} {'missing':>7} "
                  f"{'chunks':>6}  trigger indices"]
         for c in self.cameras:
+            what = (f"never started ({c.not_started})" if c.not_started
+                    else ranges_text(c.trigger_ranges, 6))
             lines.append(f"{c.camera:<10} {c.host:<12} {c.frames:>7} {c.records:>7} "
-                         f"{c.missing:>7} {c.chunks:>6}  {ranges_text(c.trigger_ranges, 6)}")
-        gaps = [c for c in self.cameras if c.missing_ranges]
+                         f"{c.missing:>7} {c.chunks:>6}  {what}")
+        gaps = [c for c in self.cameras if c.missing_ranges and not c.not_started]
         if gaps:
             lines += ["gaps (trigger indices without an image):"]
             lines += [f"  {c.camera}: {ranges_text(c.missing_ranges)}" for c in gaps]
@@ -208,15 +226,18 @@ def _check_camera(session: Path, cam: str, host: str, check_payloads: bool,
                   ) -> tuple[CameraCheck, list[FrameRecord], list[ChunkScan]]:
     folder = session / "cameras" / cam
     check = CameraCheck(cam, host)
-    if not (folder / "camera.json").is_file():
-        check.problems.append(f"{folder}: camera.json is missing")
+    check.not_started = never_started(folder)
+    if check.not_started is not None:
         return check, [], []
-    try:
-        CameraInfo.from_dict(read_json(folder / "camera.json"), folder / "camera.json")
-    except FileFormatError as err:
-        check.problems.append(str(err))
-    numbers = sorted(int(p.name[6:12]) for p in folder.glob("chunk-*.sfr")
-                     if p.name[6:12].isdigit())
+    if not (folder / "camera.json").is_file():
+        check.problems.append(f"{folder}: camera.json is missing, the chunks are not "
+                              f"(verify --repair rebuilds it from them)")
+    else:
+        try:
+            CameraInfo.from_dict(read_json(folder / "camera.json"), folder / "camera.json")
+        except FileFormatError as err:
+            check.problems.append(str(err))
+    numbers = [int(p.name[6:12]) for p in chunk_files(folder)]
     if numbers != list(range(len(numbers))):
         check.problems.append(f"{folder}: chunk numbers {numbers} are not 0..{len(numbers) - 1}")
     scans, records = [], []
@@ -275,6 +296,9 @@ def verify_session(session: str | Path, *, repair: bool = False,
     for cam in extra:
         problems.append(f"{session / 'cameras' / cam}: camera folder that no part's manifest "
                         f"lists")
+    for host in parts_without_manifest(session):
+        notes.append(f"part {host!r} has no manifest: its recorder was stopped before it "
+                     f"started recording (nothing of it was recorded)")
     for host, m in parts.items():
         status = m.get("status")
         if status == "recording":
@@ -288,6 +312,18 @@ def verify_session(session: str | Path, *, repair: bool = False,
             problems.append(f"{pulse_file}: ends in a torn pulse record")
     cameras = []
     for check, records, _ in results:
+        if check.not_started is not None:
+            check.missing = expected
+            check.missing_ranges = _runs(np.arange(expected, dtype=np.int64))
+            status = parts[check.host].get("status")
+            if status == "complete":
+                check.problems.append(f"{session / 'cameras' / check.camera}: {check.not_started}"
+                                      f" in a complete recording: the camera's files are "
+                                      f"missing (copied without them?)")
+            else:
+                notes.append(f"camera {check.camera!r} never started ({check.not_started}): "
+                             f"the recorder of part {check.host!r} ({status}) stopped before it "
+                             f"opened the camera's stream; no frames")
         pix = [r.trigger_index for r in records
                if r.trigger_index >= 0 and r.status != "host-overflow"]
         tis = np.unique(np.array(pix, dtype=np.int64))
@@ -327,6 +363,15 @@ def _repair(session: Path, parts: dict[str, dict], results) -> list[str]:
                 scan.path.unlink()
                 done.append(f"{scan.path}: removed (no whole chunk header)")
         folder = session / "cameras" / check.camera
+        if not (folder / "camera.json").is_file():
+            info = rebuild_camera_info(check.camera, scans)
+            if info is None:
+                continue
+            atomic_write_bytes(folder / "camera.json",
+                               json.dumps(info.to_dict(), indent=2).encode())
+            done.append(f"{folder / 'camera.json'}: rebuilt from the chunks ({info.pixel_format}"
+                        f" {info.image_size[0]}x{info.image_size[1]}; serial, driver and "
+                        f"settings unknown)")
         if (folder / "camera.json").is_file():
             atomic_write_bytes(folder / "index.bin", b"".join(r.pack_index() for r in records))
             done.append(f"{folder / 'index.bin'}: rebuilt from the chunks ({len(records)} "
@@ -343,6 +388,23 @@ def _repair(session: Path, parts: dict[str, dict], results) -> list[str]:
             done.append(f"part {host!r}: marked 'recovered'")
             done += _recovered_diagnostics(session, host, m)
     return done
+
+
+def rebuild_camera_info(camera: str, scans: list[ChunkScan]) -> CameraInfo | None:
+    """A camera description from what the chunks say: pixel format and host from the first
+    chunk header, image size and codec from its first frame record (``None`` when no chunk
+    has both, or they disagree with each other)."""
+    for scan in scans:
+        recs = [r for r in scan.records + scan.corrupt_payloads if r.width and r.height]
+        if scan.header is None or not recs:
+            continue
+        fmt, rec = scan.header["pixel_format"], recs[0]
+        if fmt not in PIXEL_FORMATS or PIXEL_FORMATS[fmt] != (np.dtype(rec.dtype).type,
+                                                              rec.channels):
+            return None
+        return CameraInfo(camera, (rec.width, rec.height), fmt, rec.codec,
+                          host=scan.header["host"])
+    return None
 
 
 def _recovered_diagnostics(session: Path, host: str, manifest: dict) -> list[str]:

@@ -15,6 +15,7 @@ import datetime as _dt
 import errno
 import hashlib
 import json
+import math
 import os
 import re
 import shutil
@@ -32,7 +33,7 @@ import numpy as np
 
 from rig.drivers.base import PIXEL_FORMATS
 from rig.errors import ConfigError, FileFormatError, ShapeError
-from rig.fileio import atomic_write_text
+from rig.fileio import atomic_path, atomic_write_text
 
 SESSION_FORMAT = "studio-session/1"
 CAMERA_FORMAT = "studio-session-camera/1"
@@ -558,6 +559,12 @@ def part_dir(session: Path, host: str) -> Path:
     return Path(session) / "parts" / host
 
 
+def _copy_atomic(src: Path, dst: Path) -> None:
+    """Copy ``src`` to ``dst`` so that a crash leaves either the whole copy or none."""
+    with atomic_path(dst) as tmp:
+        shutil.copyfile(src, tmp)
+
+
 def create_part(session: Path, host: str, cameras: Sequence[str], *, take: str | None,
                 subject: str | None, rig_cameras: Sequence[str] | None,
                 studio_config: Path | None = None, calibration: Path | None = None,
@@ -586,12 +593,12 @@ def create_part(session: Path, host: str, cameras: Sequence[str], *, take: str |
     cal = None
     if calibration is not None:
         calibration = Path(calibration)
-        shutil.copyfile(calibration, pdir / "calibration.yaml")
+        _copy_atomic(calibration, pdir / "calibration.yaml")
         cal = {"file": "calibration.yaml", "source": str(calibration.resolve()),
                "sha256": sha256_file(calibration)}
     config_copy = None
     if studio_config is not None:
-        shutil.copyfile(studio_config, pdir / "studio.yaml")
+        _copy_atomic(Path(studio_config), pdir / "studio.yaml")
         config_copy = {"file": "studio.yaml", "source": str(Path(studio_config).resolve())}
     manifest = {
         "format": SESSION_FORMAT, "host": host, "status": "recording",
@@ -760,6 +767,25 @@ class SessionWriter:
 # --------------------------------------------------------------------------------- reader
 
 
+def chunk_files(folder: Path) -> list[Path]:
+    """The ``chunk-NNNNNN.sfr`` files of a camera folder, by name."""
+    return sorted(p for p in Path(folder).glob("chunk-*.sfr") if p.name[6:12].isdigit())
+
+
+def never_started(folder: Path) -> str | None:
+    """Why the camera of ``folder`` (``cameras/<camera>/``) never started, or ``None`` when it
+    has a stream. A camera never started when the recorder stopped (or was killed) before it
+    wrote the camera's ``camera.json``: the folder is missing, or holds no description and no
+    chunk file (the description is written before the index and every chunk). A folder with
+    chunks but no description is not this case: ``verify --repair`` rebuilds it."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return "no camera folder"
+    if (folder / "camera.json").is_file() or chunk_files(folder):
+        return None
+    return "no camera.json"
+
+
 def read_json(path: Path) -> Any:
     try:
         return json.loads(Path(path).read_text(encoding="utf-8"))
@@ -803,21 +829,43 @@ def check_part_manifest(path: Path, m: Any) -> dict[str, Any]:
                                                   for n in names):
             raise FileFormatError(path, "expected a list of camera names (letters, digits, '.', "
                                         f"'_', '-'), got {names!r}", field=key)
-    cal = m.get("calibration")
-    if cal and cal.get("file") is not None and (
-            not isinstance(cal["file"], str) or not _NAME_RE.match(cal["file"])):
-        raise FileFormatError(path, f"expected a file name inside the part folder, got "
-                                    f"{cal['file']!r}", field="calibration.file")
+    for key in ("calibration", "studio_config"):
+        name = (m.get(key) or {}).get("file")
+        if name is not None and (not isinstance(name, str) or not _NAME_RE.match(name)):
+            raise FileFormatError(path, f"expected a file name inside the part folder, got "
+                                        f"{name!r}", field=f"{key}.file")
+    rate = (m.get("trigger") or {}).get("rate_hz")
+    if rate is not None and (isinstance(rate, bool) or not isinstance(rate, int | float)
+                             or not math.isfinite(rate) or rate <= 0):
+        raise FileFormatError(path, f"expected a trigger rate in Hz > 0 or null, got {rate!r}",
+                              field="trigger.rate_hz")
     return m
 
 
+def parts_without_manifest(session: Path) -> list[str]:
+    """Hosts whose ``parts/<host>/`` folder has no ``manifest.json``: their recorder was stopped
+    between creating the folder and writing the manifest, before any camera folder existed,
+    so nothing of theirs was recorded."""
+    parts = Path(session) / "parts"
+    if not parts.is_dir():
+        return []
+    return sorted(p.name for p in parts.iterdir()
+                  if p.is_dir() and not (p / "manifest.json").is_file())
+
+
 def read_parts(session: Path) -> dict[str, dict[str, Any]]:
-    """Manifests of every host part, by host name (sorted)."""
+    """Manifests of every host part, by host name (sorted). Part folders without a manifest
+    (:func:`parts_without_manifest`) hold nothing and are left out."""
     session = Path(session)
     if not session.is_dir():
         raise FileFormatError(session, "session folder not found")
     files = sorted((session / "parts").glob("*/manifest.json"))
     if not files:
+        empty = parts_without_manifest(session)
+        if empty:
+            raise FileFormatError(session, f"nothing was recorded: parts/{empty[0]}/ has no "
+                                           f"manifest.json (the recorder was stopped before it "
+                                           f"started recording)")
         raise FileFormatError(session, "not a session folder: no parts/<host>/manifest.json")
     parts = {}
     for f in files:
@@ -871,18 +919,34 @@ class Session:
         if len(takes) > 1:
             raise FileFormatError(self.path, f"the host parts disagree on take/subject: "
                                              f"{sorted(takes, key=str)}")
-        self.cameras: list[str] = merged_camera_order(self.parts, self.path)
-        """Camera names in rig order."""
+        self.cameras: list[str] = []
+        """Camera names in rig order: every camera of the parts that has a stream."""
+        self.not_started: dict[str, str] = {}
+        """Cameras the parts list that never started, with the reason (:func:`never_started`):
+        they have no frames and are not in :attr:`cameras`."""
         self._streams: dict[str, _Stream] = {}
         self._fds: dict[tuple[str, int], int] = {}
         self._lock = threading.Lock()
-        for cam in self.cameras:
+        for cam in merged_camera_order(self.parts, self.path):
+            reason = never_started(self.path / "cameras" / cam)
+            if reason is not None:
+                self.not_started[cam] = reason
+                continue
             self._streams[cam] = self._load_stream(cam)
+            self.cameras.append(cam)
 
     def _load_stream(self, cam: str) -> _Stream:
         folder = self.path / "cameras" / cam
+        if not (folder / "camera.json").is_file():
+            n = len(chunk_files(folder))
+            raise FileFormatError(folder / "camera.json", f"file not found, but the folder holds "
+                                  f"{n} chunk file(s); run `studio session verify --repair` to "
+                                  f"rebuild it from them", camera=cam)
         info = CameraInfo.from_dict(read_json(folder / "camera.json"), folder / "camera.json")
-        rows = read_index(folder / "index.bin")
+        if not (folder / "index.bin").exists() and not chunk_files(folder):
+            rows = np.zeros(0, INDEX_DTYPE)  # stopped before the stream opened its index
+        else:
+            rows = read_index(folder / "index.bin")
         bad = ~index_rows_valid(rows)
         if bad.any():
             raise FileFormatError(folder / "index.bin", f"{int(bad.sum())} index records are "
@@ -929,6 +993,9 @@ class Session:
         try:
             return self._streams[camera]
         except KeyError:
+            if camera in self.not_started:
+                raise ConfigError(f"{self.path}: camera {camera!r} never started "
+                                  f"({self.not_started[camera]}): it has no frames") from None
             raise ConfigError(f"{self.path}: no camera {camera!r} (cameras: "
                               f"{', '.join(self.cameras)})") from None
 

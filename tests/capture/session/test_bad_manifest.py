@@ -46,10 +46,17 @@ def _edit(session: Path, change) -> Path:
     (lambda m: m.update(cameras=["../../etc"]), "cameras"),
     (lambda m: m.update(rig_cameras=["cam00", "/abs"]), "rig_cameras"),
     (lambda m: m.update(calibration={"file": "../../calibration.yaml"}), "calibration.file"),
+    (lambda m: m.update(studio_config={"file": "/etc/passwd"}), "studio_config.file"),
+    (lambda m: m["trigger"].update(rate_hz="x"), "trigger.rate_hz"),
+    (lambda m: m["trigger"].update(rate_hz=[50]), "trigger.rate_hz"),
+    (lambda m: m["trigger"].update(rate_hz=0), "trigger.rate_hz"),
+    (lambda m: m.update(status="recording", trigger={"rate_hz": True}), "trigger.rate_hz"),
 ])
-def test_mistyped_fields_are_one_error_line(session, capsys, change, field):
+def test_mistyped_fields_are_one_error_line(session, capsys, change, field, tmp_path):
     path = _edit(session, change)
-    for command in (["session", "verify", str(session)], ["session", "info", str(session)]):
+    for command in (["session", "verify", str(session)], ["session", "info", str(session)],
+                    ["session", "verify", "--repair", str(session)],
+                    ["session", "export", str(session), "--images", str(tmp_path / "png")]):
         one_line_error(capsys, main(command), str(path), repr(field))
     with pytest.raises(FileFormatError, match=repr(field)):
         open_session(session)
