@@ -568,14 +568,17 @@ class Recorder:
         self.pulse_logger = None
         streams: list[ChunkStreamWriter] = []
         try:
-            for cam, info in zip(self.cameras, infos):
+            # every camera's folder and camera.json (atomic) right after the manifest, before
+            # the rings are allocated and touched (seconds for 14 cameras): a recorder killed
+            # during start-up leaves described, empty streams, not cameras without a folder
+            for info in infos:
+                streams.append(ChunkStreamWriter(self.session / "cameras" / info.name, info,
+                                                 chunk_bytes=cfg.chunk_bytes,
+                                                 fsync_interval_s=cfg.fsync_interval_s,
+                                                 budget=budget))
+            for cam, info, stream in zip(self.cameras, infos, streams):
                 ring = FrameRing(self._ring_slots(info), info.frame_shape, info.dtype,
                                  name=cam.name)
-                stream = ChunkStreamWriter(self.session / "cameras" / cam.name, info,
-                                            chunk_bytes=cfg.chunk_bytes,
-                                            fsync_interval_s=cfg.fsync_interval_s,
-                                            budget=budget)
-                streams.append(stream)
                 mode = self.sync_modes[cam.name]
                 if mode == "free-run":
                     matcher = HostTimeMatcher(cam.name, table, offset,
