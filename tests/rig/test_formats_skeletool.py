@@ -51,7 +51,8 @@ def test_order_is_kept(tmp_path, rig14_underscore):
 
 
 def test_layout_and_units(rig14):
-    text = dumps_skeletool(rig14)
+    # the extended form; the standard form: tests/rig/test_formats_skeletool_standard.py
+    text = dumps_skeletool(rig14, extended=True)
     lines = text.splitlines()
     assert lines[0] == HEADER
     assert [ln.split()[0] for ln in lines[1:9]] == [
@@ -109,9 +110,15 @@ def test_unknown_lines_are_kept(tmp_path):
                                          "  radial      0\n  skeletool   2 3\nname          1"))
     rig = read_skeletool(path)
     assert rig[0].extra["skeletool_extra"] == {"skeletool": "2 3"}
-    write_skeletool(rig, tmp_path / "again.calibration")
+    write_skeletool(rig, tmp_path / "again.calibration", extended=True)
     assert "  skeletool   2 3\n" in (tmp_path / "again.calibration").read_text()
     assert "skeletool_extra" not in read_skeletool(tmp_path / "again.calibration")[1].extra
+    # the standard form holds only its six keys: the line lives in the side file
+    write_skeletool(rig, tmp_path / "standard.calibration")
+    assert "skeletool   2 3" not in (tmp_path / "standard.calibration").read_text()
+    back = read_skeletool(tmp_path / "standard.calibration")
+    assert back[0].extra["skeletool_extra"] == {"skeletool": "2 3"}
+    assert "skeletool_extra" not in back[1].extra
 
 
 @pytest.mark.parametrize("name", ["cam 0", ""])
