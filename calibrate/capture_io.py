@@ -1,4 +1,4 @@
-"""Finding the images of a calibration capture: an image folder or a recorded session.
+"""Finding the images of a calibration capture: an image folder, a recorded session or videos.
 
 A capture folder holds ``CAPTURE/<camera>/<frame>.png|jpg``: the camera folders are the
 sub-folders that directly hold images (others, such as ``ground_truth/``, are ignored); the same
@@ -15,12 +15,19 @@ order is the session's rig order, or that of the file given. Frames reach the de
 balanced site by site and used at full resolution without interpolation (a black-and-white
 board is then the same grey on every site; :func:`to_gray` says why and gives the measurement),
 or on request through OpenCV's bilinear demosaicing to grey.
+
+Videos (``CAPTURE/<camera>.mp4``, any container PyAV reads, and an optional caliscope
+``timestamps.csv`` saying which frames belong together) are opened through
+:class:`rig.formats.frames.VideoSource`, the suite's one video reader; their frames are not
+listed one by one but decoded in order, once, by :func:`calibrate.video.detect_video`. Frame
+names are the frame indices (or sync indices) as ``000026``.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -57,10 +64,14 @@ class Capture:
     images: dict[tuple[str, str], Path | SessionFrame]
     """(camera, frame) -> image path or session frame, for the images that exist."""
     kind: str = "images"
-    """``images`` (a folder of image files) or ``session`` (a recorded session)."""
+    """``images`` (a folder of image files), ``session`` (a recorded session) or ``video``
+    (video files)."""
     image_sizes: dict[str, tuple[int, int]] = field(default_factory=dict)
     """camera -> (width, height) where the capture says so without reading an image (a
-    session's stream descriptions)."""
+    session's stream descriptions, a video's stream)."""
+    source: Any = None
+    """``video``: the open :class:`rig.formats.frames.VideoSource` (``images`` is empty: the
+    frames are decoded in order, not addressed one by one). Close it when done."""
 
     def path(self, camera: str, frame: str) -> Path | SessionFrame | None:
         return self.images.get((camera, frame))
@@ -73,10 +84,28 @@ def is_session(path: str | Path) -> bool:
 
 
 def open_capture(root: str | Path, camera_order: list[str] | None = None) -> Capture:
-    """A session (:func:`find_session_capture`) or an image folder (:func:`find_capture`)."""
+    """A session (:func:`find_session_capture`), videos (:func:`find_video_capture`) or an
+    image folder (:func:`find_capture`)."""
+    from rig.formats.frames import is_video
+
     if is_session(root):
         return find_session_capture(root, camera_order)
+    if is_video(root):
+        return find_video_capture(root, camera_order)
     return find_capture(root, camera_order)
+
+
+def find_video_capture(root: str | Path, camera_order: list[str] | None = None) -> Capture:
+    """Open a video file or a folder of ``<camera>.mp4`` videos (with its ``timestamps.csv``,
+    if any). Raises FileFormatError naming the file for an unreadable video, a missing camera
+    or a bad timestamps file."""
+    from rig.formats.frames import VideoSource
+
+    src = VideoSource(root, camera_order)
+    frames = [f"{int(i):06d}" for i in src.frames()]
+    return Capture(root=Path(root), cameras=list(src.cameras), frames=frames, images={},
+                   kind="video", image_sizes={c: src.image_size(c) for c in src.cameras},
+                   source=src)
 
 
 def find_session_capture(root: str | Path, camera_order: list[str] | None = None) -> Capture:

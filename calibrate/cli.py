@@ -12,7 +12,7 @@ from rig.errors import ConfigError
 
 
 def calibrate(
-    capture: Annotated[Path, typer.Argument(help="Capture folder CAPTURE/<camera>/<frame>.png|jpg, or a recorded session.")],
+    capture: Annotated[Path, typer.Argument(help="Capture folder CAPTURE/<camera>/<frame>.png|jpg, a recorded session, or videos CAPTURE/<camera>.mp4 (with an optional timestamps.csv).")],
     board: Annotated[Path, typer.Option("--board", help="board.yaml describing the board.")],
     output: Annotated[Path, typer.Option("-o", "--output", help="calibration.yaml to write.")],
     report: Annotated[Path | None, typer.Option("--report", help="Write an HTML report here.")] = None,
@@ -23,6 +23,7 @@ def calibrate(
     cameras: Annotated[Path | None, typer.Option("--cameras", help="A calibration or studio file whose camera order to use.")] = None,
     bayer: Annotated[str, typer.Option("--bayer", help="Session Bayer frames: white-balance (default: each site scaled to neutral, no interpolation) or demosaic.")] = "white-balance",
     workers: Annotated[int, typer.Option("--workers", help="Detection processes (0 = all cores).")] = 0,
+    min_motion: Annotated[float, typer.Option("--min-motion", help="Videos: skip frame sets where no camera's image changed by this many grey levels (32 px block mean); 0 = every frame.")] = 4.0,
     truth: Annotated[Path | None, typer.Option("--truth", help="True calibration (simulated captures): print the accuracy against it.")] = None,
     force: Annotated[bool, typer.Option("--force", help="Overwrite existing outputs.")] = False,
 ) -> None:
@@ -32,6 +33,7 @@ def calibrate(
     from calibrate.detect import DetectionConfig
     from calibrate.pipeline import LENS_MODELS, CalibrationConfig, calibrate_capture
     from calibrate.quality import assess
+    from calibrate.video import FrameSampling
     from rig.boards import read_board
     from rig.formats.registry import FORMATS, read_rig, write_rig
     from rig.formats.studio import write_calibration
@@ -52,8 +54,11 @@ def calibrate(
             raise ConfigError(f"{p} already exists; pass --force to overwrite")
     b = read_board(board)
     order = read_rig(cameras).names if cameras else None
+    if not min_motion >= 0:
+        raise ConfigError(f"--min-motion must be 0 or more grey levels, got {min_motion}")
     cfg = CalibrationConfig(model=model, floor_frame=floor_frame,
-                            detection=DetectionConfig(refine=refine, bayer=bayer))
+                            detection=DetectionConfig(refine=refine, bayer=bayer),
+                            sampling=FrameSampling(min_motion=min_motion))
     t0 = time.perf_counter()
     result = calibrate_capture(capture, b, cfg, camera_order=order, workers=workers or None)
     t_solve = time.perf_counter() - t0
@@ -81,6 +86,8 @@ def calibrate(
         typer.echo(f"report: {report}")
     for w in result.warnings:
         typer.echo(f"warning: {w}", err=True)
+    for note in result.notes:
+        typer.echo(note)
     ho = quality.held_out
     typer.echo(
         f"calibrated {len(rig)} cameras in {t_solve:.1f} s: verdict {quality.verdict.upper()}; "

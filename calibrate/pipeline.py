@@ -6,6 +6,7 @@
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -15,6 +16,7 @@ from calibrate.bundle import BundleAdjuster, BundleConfig, BundleResult, BundleS
 from calibrate.capture_io import open_capture
 from calibrate.detect import Detection, DetectionConfig, detect_capture
 from calibrate.init import init_extrinsics, init_intrinsics
+from calibrate.video import FrameSampling
 from rig.boards import Board
 from rig.camera import Camera
 from rig.errors import StudioError
@@ -42,6 +44,8 @@ class CalibrationConfig:
     its centre). ``None``: world = the first camera."""
     bundle: BundleConfig = field(default_factory=BundleConfig)
     detection: DetectionConfig = field(default_factory=DetectionConfig)
+    sampling: FrameSampling = field(default_factory=FrameSampling)
+    """Video captures: which frames are searched for the board (still ones are skipped)."""
     min_views_per_camera: int = 4
 
 
@@ -60,6 +64,8 @@ class CalibrationResult:
     tree_edges: list[tuple[int, int, int]]
     warnings: list[str] = field(default_factory=list)
     board: Board | None = None
+    notes: list[str] = field(default_factory=list)
+    """What the input stage did, for people (video: how many frame sets were searched)."""
 
 
 def _T_from_rt(rt: np.ndarray) -> np.ndarray:
@@ -164,16 +170,33 @@ def calibrate_detections(detections: list[Detection], board: Board, cameras: lis
 def calibrate_capture(capture: str | Path, board: Board, config: CalibrationConfig | None = None,
                       camera_order: list[str] | None = None, workers: int | None = None,
                       progress: bool = True) -> CalibrationResult:
-    """Detect the board in every image of a capture folder or every frame of a recorded
-    session (:func:`calibrate.capture_io.open_capture`) and calibrate."""
+    """Detect the board in every image of a capture folder, every frame of a recorded
+    session, or the moving frames of videos (:func:`calibrate.capture_io.open_capture`,
+    :mod:`calibrate.video`) and calibrate."""
     cfg = config or CalibrationConfig()
     cap = open_capture(capture, camera_order)
-    items = [(p, c, f) for (c, f), p in cap.images.items()]
-    detections, warnings, sizes = detect_capture(items, board, cfg.detection, workers, progress)
+    notes: list[str] = []
+    if cap.kind == "video":
+        from calibrate.video import detect_video
+
+        try:
+            vd = detect_video(cap.source, board, cfg.detection, cfg.sampling,
+                              workers or max(1, os.cpu_count() or 1), progress)
+        finally:
+            cap.source.close()
+        detections, warnings, sizes = vd.detections, vd.warnings, vd.image_sizes
+        searched = f"{vd.detected_sets} of {vd.frame_sets} frame sets"
+        notes.append(f"video, {len(cap.cameras)} cameras: board searched in {searched} (in the "
+                     f"others nothing moved by min_motion {cfg.sampling.min_motion:g})")
+        n_items, what = vd.detected_sets * len(cap.cameras), f"frames ({searched} searched)"
+    else:
+        items = [(p, c, f) for (c, f), p in cap.images.items()]
+        detections, warnings, sizes = detect_capture(items, board, cfg.detection, workers,
+                                                     progress)
+        n_items, what = len(items), "frames" if cap.kind == "session" else "images"
     if not detections:
-        what = "frames" if cap.kind == "session" else "images"
         raise NoDetectionsError(
-            f"{capture}: the board was not detected in any of {len(items)} {what}. Expected "
+            f"{capture}: the board was not detected in any of {n_items} {what}. Expected "
             f"{board.describe()}. Check the board description (type, dictionary, square and "
             f"marker sizes, squares across x down; a white-on-black print needs inverted: "
             f"true).")
@@ -184,4 +207,5 @@ def calibrate_capture(capture: str | Path, board: Board, config: CalibrationConf
         raise StudioError(f"camera(s) {', '.join(missing_size)}: no readable image")
     res = calibrate_detections(detections, board, cap.cameras, sizes, cfg)
     res.warnings = warnings + res.warnings
+    res.notes = notes + res.notes
     return res

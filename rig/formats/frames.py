@@ -6,7 +6,9 @@
   .open_session`, imported only when a session is opened);
 - video files (any container PyAV reads: ``.mp4``, ``.mov``, ``.mkv``, ``.avi``, ...): one file
   is one camera named after the file's stem, and ``CAPTURE/<camera>.mp4`` files side by side are
-  the cameras of a capture; frame ``i`` is the i-th decoded frame.
+  the cameras of a capture; frame ``i`` is the i-th decoded frame of every camera, unless the
+  folder holds a ``timestamps.csv`` (:func:`read_sync_timestamps`, caliscope's file): then frame
+  ``s`` is sync index ``s``, the frames of the cameras that belong together.
 
 All give camera names, frame indices and RGB images (H, W, 3) uint8; Mono8 recordings are
 repeated to three channels and Bayer recordings demosaiced.
@@ -14,6 +16,7 @@ repeated to three channels and Bayer recordings demosaiced.
 
 from __future__ import annotations
 
+import csv
 import re
 from pathlib import Path
 from typing import Protocol
@@ -170,10 +173,118 @@ class SessionSource:
         self._session.close()
 
 
+TIMESTAMPS_FILE = "timestamps.csv"
+"""The synchronisation file of a folder of videos (caliscope's ``timestamps.csv``)."""
+_TRAILING_NUMBER = re.compile(r"(\d+)$")
+
+
+def _camera_of_id(cam_id: str, cameras: list[str]) -> str | None:
+    """The camera a timestamps file's ``cam_id`` names: the camera of that name, else the one
+    camera whose name ends in that number (``0`` -> ``cam_0`` or ``port_0``)."""
+    if cam_id in cameras:
+        return cam_id
+    if not cam_id.isdigit():
+        return None
+    hits = [c for c in cameras if (m := _TRAILING_NUMBER.search(c)) and int(m.group(1)) == int(cam_id)]
+    return hits[0] if len(hits) == 1 else None
+
+
+def read_sync_timestamps(path: str | Path, cameras: list[str], counts: dict[str, int]
+                         ) -> dict[str, dict[int, int]]:
+    """Read a ``timestamps.csv`` (caliscope's format): camera -> {sync index: decoded frame
+    position}.
+
+    Columns ``sync_index, cam_id, frame_index`` (others, such as ``frame_time``, are ignored),
+    one row per frame of a camera; the frames of the cameras sharing a ``sync_index`` belong
+    together (a camera without a row for a sync index dropped that frame). ``cam_id`` names a
+    camera (:func:`_camera_of_id`: its name, or the number its name ends in). ``frame_index``
+    counts the camera's frames from when it started; its video's first frame is the camera's
+    smallest ``frame_index`` in the file (caliscope's convention), so the decoded position is
+    ``frame_index - min(frame_index)``. ``cameras``: the videos' cameras; ``counts``: their frame
+    counts. Raises FileFormatError naming the file (and line) for a missing column, a value that
+    is not an integer, a ``cam_id`` with no video, a camera listed twice in one sync index, a
+    frame past the end of its video, or a video the file does not list.
+    """
+    path = Path(path)
+    try:
+        with path.open(newline="", encoding="utf-8") as f:
+            reader = csv.DictReader(f)
+            header = [h.strip() for h in (reader.fieldnames or [])]
+            missing = [k for k in ("sync_index", "cam_id", "frame_index") if k not in header]
+            if missing:
+                raise FileFormatError(path, f"missing column(s) {', '.join(missing)} (expected "
+                                            "sync_index, cam_id, frame_index, frame_time)")
+            rows = []
+            for line, row in enumerate(reader, start=2):
+                row = {(k or "").strip(): (v or "").strip() for k, v in row.items()}
+                try:
+                    rows.append((line, int(row["sync_index"]), row["cam_id"],
+                                 int(row["frame_index"])))
+                except ValueError:
+                    raise FileFormatError(path, f"line {line}: sync_index and frame_index must be "
+                                                f"integers, got {row['sync_index']!r}, "
+                                                f"{row['frame_index']!r}") from None
+    except (OSError, UnicodeDecodeError, csv.Error) as err:
+        raise FileFormatError(path, f"cannot read the timestamps file ({err})") from None
+    index: dict[str, dict[int, int]] = {}
+    for line, sync, cam_id, frame in rows:
+        camera = _camera_of_id(cam_id, cameras)
+        if camera is None:
+            raise FileFormatError(path, f"line {line}: cam_id {cam_id!r} has no video (videos: "
+                                        f"{', '.join(cameras)}; expected {cam_id}.mp4 or a name "
+                                        f"ending in {cam_id})")
+        frames = index.setdefault(camera, {})
+        if sync in frames:
+            raise FileFormatError(path, f"line {line}: camera {camera!r} is listed twice in sync "
+                                        f"index {sync}")
+        frames[sync] = frame
+    unlisted = [c for c in cameras if c not in index]
+    if unlisted:
+        raise FileFormatError(path, f"no frames of camera(s) {', '.join(unlisted)}: every video "
+                                    f"beside the file needs its rows")
+    out: dict[str, dict[int, int]] = {}
+    for camera, frames in index.items():
+        first = min(frames.values())
+        pos = {s: f - first for s, f in sorted(frames.items())}
+        last = max(pos.values())
+        if last >= counts[camera]:
+            raise FileFormatError(path, f"camera {camera!r}: frame_index {last + first} is past the "
+                                        f"end of its video ({counts[camera]} frames from "
+                                        f"frame_index {first})", camera=camera)
+        out[camera] = pos
+    return out
+
+
+#: 8-bit pixel formats whose first plane is the luma (grey) image
+_LUMA_FORMATS = frozenset({"yuv420p", "yuvj420p", "yuv422p", "yuvj422p", "yuv444p", "yuvj444p",
+                           "yuv440p", "yuvj440p", "yuv411p", "yuv410p", "nv12", "nv21", "gray"})
+#: limited-range luma (16-235) to 0-255, as swscale converts it to grey
+_LIMITED_TO_FULL = np.clip(np.rint((np.arange(256) - 16.0) * 255.0 / 219.0), 0, 255).astype(np.uint8)
+
+
+def _luma(frame) -> np.ndarray:
+    """(H, W) uint8 grey image of a decoded PyAV frame: the luma plane itself where the pixel
+    format has one (expanded from limited range as swscale does: the same bytes, measured; at
+    1280x720 0.1 ms against swscale's 2 ms), else PyAV's conversion to grey."""
+    name = frame.format.name
+    if name not in _LUMA_FORMATS:
+        return np.ascontiguousarray(frame.to_ndarray(format="gray"))
+    plane = frame.planes[0]
+    y = np.frombuffer(plane, np.uint8).reshape(frame.height, plane.line_size)[:, : frame.width]
+    full = name.startswith("yuvj") or name == "gray" or int(frame.color_range or 0) == 2
+    if full:
+        return np.ascontiguousarray(y)
+    return cv2.LUT(np.ascontiguousarray(y), _LIMITED_TO_FULL)
+
+
 class VideoSource:
     """Video files as cameras: one file (camera = its stem) or a folder of them. Frames are
-    decoded with PyAV in order; reading frame i after frame i - 1 costs one decode, other
-    jumps seek to the nearest key frame before i and decode forward."""
+    decoded with PyAV in order; reading frame i after frame i - 1 costs one decode, a jump back
+    reopens the file and decodes forward.
+
+    Frame numbers are decoded positions, or with a ``timestamps.csv`` beside the videos sync
+    indices (:func:`read_sync_timestamps`): ``frames()`` lists them, ``has`` says whether a
+    camera has the frame (a camera may drop one)."""
 
     def __init__(self, path: str | Path, cameras: list[str] | None = None) -> None:
         self.path = Path(path)
@@ -194,47 +305,88 @@ class VideoSource:
         self._open: dict[str, tuple] = {}
         self._counts: dict[str, int] = {}
         self._rates: dict[str, float | None] = {}
+        self._sizes: dict[str, tuple[int, int]] = {}
         for c in names:
-            self._probe(c)
+            self._counts[c], self._rates[c], self._sizes[c] = self._probe(c, files[c])
+        self._sync: dict[str, dict[int, int]] | None = None
+        ts = self.timestamps_path
+        if ts is not None:  # checked against every video of the folder, selected or not
+            counts = {c: self._counts[c] if c in self._counts else self._probe(c, p)[0]
+                      for c, p in files.items()}
+            sync = read_sync_timestamps(ts, sorted(files, key=natural_key), counts)
+            self._sync = {c: sync[c] for c in names}
 
-    def _container(self, camera: str):
+    @property
+    def timestamps_path(self) -> Path | None:
+        """The folder's ``timestamps.csv``, if any (a single video file has none)."""
+        if not self.path.is_dir():
+            return None
+        p = self.path / TIMESTAMPS_FILE
+        return p if p.is_file() else None
+
+    @staticmethod
+    def _open_file(path: Path, camera: str):
         try:
             import av
         except ModuleNotFoundError:
-            raise FileFormatError(self._files[camera], "reading videos needs PyAV (pip "
-                                                       "install av)") from None
+            raise FileFormatError(path, "reading videos needs PyAV (pip install av)") from None
         try:
-            return av.open(str(self._files[camera]))
+            return av.open(str(path))
         except Exception as err:  # noqa: BLE001 - any FFmpeg failure: not a readable video
-            raise FileFormatError(self._files[camera], f"cannot open the video ({err})",
-                                  camera=camera) from None
+            raise FileFormatError(path, f"cannot open the video ({err})", camera=camera) from None
 
-    def _probe(self, camera: str) -> None:
-        with self._container(camera) as c:
+    def _container(self, camera: str):
+        return self._open_file(self._files[camera], camera)
+
+    def _probe(self, camera: str, path: Path) -> tuple[int, float | None, tuple[int, int]]:
+        """(frame count, frame rate or None, (width, height)) of one video."""
+        with self._open_file(path, camera) as c:
             if not c.streams.video:
-                raise FileFormatError(self._files[camera], "the file has no video stream",
-                                      camera=camera)
+                raise FileFormatError(path, "the file has no video stream", camera=camera)
             st = c.streams.video[0]
             n = int(st.frames or 0)
             rate = float(st.average_rate) if st.average_rate else None
+            size = (int(st.codec_context.width), int(st.codec_context.height))
             if n <= 0:  # the container does not say: count by decoding
-                n = sum(1 for _ in c.decode(video=0))
-        self._counts[camera] = n
-        self._rates[camera] = rate
+                try:
+                    n = sum(1 for _ in c.decode(video=0))
+                except Exception as err:  # noqa: BLE001 - a corrupt stream
+                    raise FileFormatError(path, f"cannot decode the video ({err})",
+                                          camera=camera) from None
+        if n <= 0:
+            raise FileFormatError(path, "the video has no frames", camera=camera)
+        return n, rate, size
 
     def frames(self) -> np.ndarray:
+        if self._sync is not None:
+            return np.array(sorted(set().union(*[set(v) for v in self._sync.values()])),
+                            dtype=np.int64)
         return np.arange(max(self._counts.values()), dtype=np.int64)
 
     def has(self, camera: str, frame: int) -> bool:
+        if self._sync is not None:
+            return int(frame) in self._sync[camera]
         return 0 <= int(frame) < self._counts[camera]
 
-    def read_rgb(self, camera: str, frame: int) -> np.ndarray:
+    def image_size(self, camera: str) -> tuple[int, int]:
+        """(width, height) of the camera's frames, as the container describes the stream."""
+        return self._sizes[camera]
+
+    def position(self, camera: str, frame: int) -> int:
+        """The decoded position (0 = the video's first frame) of ``frame``."""
         frame = int(frame)
         if not self.has(camera, frame):
-            raise FileFormatError(self._files[camera], f"no frame {frame} (the video has "
-                                                       f"{self._counts[camera]})", camera=camera)
+            what = (f"the timestamps file {self.timestamps_path} lists no frame {frame} for it"
+                    if self._sync is not None else f"the video has {self._counts[camera]} frames")
+            raise FileFormatError(self._files[camera], f"no frame {frame} ({what})",
+                                  camera=camera)
+        return self._sync[camera][frame] if self._sync is not None else frame
+
+    def _decode(self, camera: str, frame: int):
+        """The PyAV frame of ``frame``, decoding forward from the last frame read."""
+        pos = self.position(camera, frame)
         state = self._open.get(camera)
-        if state is None or state[2] > frame:
+        if state is None or state[2] > pos:
             if state is not None:
                 state[0].close()
             c = self._container(camera)
@@ -243,17 +395,28 @@ class VideoSource:
         try:
             while True:
                 img = next(decoder)
-                if at == frame:
+                if at == pos:
                     break
                 at += 1
         except StopIteration:
-            raise FileFormatError(self._files[camera], f"the video ends before frame {frame}",
+            self._open.pop(camera, None)
+            container.close()
+            raise FileFormatError(self._files[camera], f"the video ends before frame {pos}",
                                   camera=camera) from None
         except Exception as err:  # noqa: BLE001 - a corrupt packet
-            raise FileFormatError(self._files[camera], f"cannot decode frame {frame} ({err})",
+            self._open.pop(camera, None)
+            container.close()
+            raise FileFormatError(self._files[camera], f"cannot decode frame {pos} ({err})",
                                   camera=camera) from None
         self._open[camera] = (container, decoder, at + 1)
-        return np.ascontiguousarray(img.to_ndarray(format="rgb24"))
+        return img
+
+    def read_rgb(self, camera: str, frame: int) -> np.ndarray:
+        return np.ascontiguousarray(self._decode(camera, frame).to_ndarray(format="rgb24"))
+
+    def read_gray(self, camera: str, frame: int) -> np.ndarray:
+        """(H, W) uint8 grey image (the luma, :func:`_luma`)."""
+        return _luma(self._decode(camera, frame))
 
     @property
     def calibration_path(self) -> Path | None:

@@ -1,0 +1,172 @@
+"""Board detection in videos: each frame decoded once, streamed, and subsampled where the board
+barely moves.
+
+The parent process reads the cameras' videos in step through
+:class:`rig.formats.frames.VideoSource` (one decode per frame, in order; no image files on
+disk), frame set by frame set: the frames of one index, or of one sync index where a
+``timestamps.csv`` says which frames belong together. It decides per frame set whether to
+detect (:class:`FrameSampling`) and hands the kept frames, as grey images, to the detection
+processes (:func:`calibrate.detect.detect_board`, OpenCV on one thread each).
+
+Subsampling rule: a frame set is detected when, in at least one of its cameras, the frame
+differs from that camera's frame in the last detected set: the grey image is shrunk 4 times
+(area average), and some 32 x 32 px block of it changed by at least ``min_motion`` grey levels
+on average. The decision is taken for the whole set, so cameras keep seeing the board at the
+same instants (the extrinsics need those shared views). On caliscope's recording a board edge
+pattern shifted by 0.5 px measured 4.3 grey levels and by 1 px 8.5; the default, 4, skips
+frames where the board moved by less than about half a pixel, in every camera. Compression
+noise on a still scene stays near 1. Motion anywhere (a person walking) keeps a frame: the rule
+errs on the side of detecting.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from calibrate.detect import Detection, DetectionConfig, _worker_pool, detect_board
+from rig.boards import Board
+from rig.errors import FileFormatError
+
+
+@dataclass
+class FrameSampling:
+    """Which frames of a video capture are searched for the board."""
+
+    min_motion: float = 4.0
+    """Grey levels (mean absolute change over a block, see the module docstring) below which a
+    frame set counts as still and is skipped; 0 detects in every frame."""
+    shrink: int = 4
+    """The motion test compares images shrunk by this factor (area average)."""
+    block_px: int = 32
+    """Side of the blocks over which the change is averaged, px of the full image."""
+
+
+def motion_image(gray: np.ndarray, sampling: FrameSampling) -> np.ndarray:
+    """(H / shrink, W / shrink) float32 image the motion test compares."""
+    h, w = gray.shape[:2]
+    s = max(1, int(sampling.shrink))
+    return cv2.resize(gray, (max(1, w // s), max(1, h // s)),
+                      interpolation=cv2.INTER_AREA).astype(np.float32)
+
+
+def motion(a: np.ndarray, b: np.ndarray, sampling: FrameSampling) -> float:
+    """The largest block-mean absolute difference (grey levels) of two motion images."""
+    d = cv2.absdiff(a, b)
+    k = max(1, int(sampling.block_px) // max(1, int(sampling.shrink)))
+    h, w = d.shape[:2]
+    blocks = cv2.resize(d, (max(1, w // k), max(1, h // k)), interpolation=cv2.INTER_AREA)
+    return float(blocks.max())
+
+
+@dataclass
+class VideoDetections:
+    detections: list[Detection]
+    warnings: list[str]
+    image_sizes: dict[str, tuple[int, int]]
+    frame_sets: int
+    """Frame sets in the capture."""
+    detected_sets: int
+    """Frame sets the board was searched in (the others were still)."""
+
+
+def _detect_job(args: tuple) -> tuple[str, str, Detection | None, str | None]:
+    gray, camera, frame, board, cfg = args
+    try:
+        return camera, frame, detect_board(gray, board, camera, frame, cfg), None
+    except cv2.error as err:
+        return camera, frame, None, f"camera {camera!r}, frame {frame}: detection failed " \
+                                    f"({err.msg.strip()})"
+
+
+def detect_video(source, board: Board, config: DetectionConfig | None = None,
+                 sampling: FrameSampling | None = None, workers: int = 1,
+                 progress: bool = True) -> VideoDetections:
+    """Detect ``board`` in the frames of a :class:`rig.formats.frames.VideoSource`, streamed
+    and subsampled (module docstring). Frame names are the frame (or sync) indices as
+    ``000026``. A camera whose video stops decoding part-way gets a warning and no further
+    frames; its earlier frames count."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
+
+    cfg = config or DetectionConfig()
+    samp = sampling or FrameSampling()
+    frames = source.frames()
+    last: dict[str, np.ndarray] = {}  # camera -> motion image at the last detected set
+    dead: dict[str, str] = {}  # camera -> the warning that stopped it
+    results: list[tuple] = []
+    sizes: dict[str, tuple[int, int]] = {}  # from the decoded frames
+    kept = 0
+    with Progress("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(),
+                  TimeRemainingColumn(), disable=not progress, transient=True) as bar, \
+            _pool_or_none(workers) as pool:
+        task = bar.add_task("detecting board (video)", total=len(frames))
+        pending: deque = deque()
+        limit = 4 * max(1, workers) * max(1, len(source.cameras))
+        for f in frames.tolist():
+            grays: dict[str, np.ndarray] = {}
+            for c in source.cameras:
+                if c in dead or not source.has(c, f):
+                    continue
+                try:
+                    grays[c] = source.read_gray(c, f)
+                except FileFormatError as err:
+                    dead[c] = f"{err}; the rest of the video is skipped"
+            bar.advance(task)
+            if not grays:
+                continue
+            for c, g in grays.items():
+                sizes.setdefault(c, (g.shape[1], g.shape[0]))
+            small = {c: motion_image(g, samp) for c, g in grays.items()}
+            still = samp.min_motion > 0 and all(
+                c in last and motion(small[c], last[c], samp) < samp.min_motion for c in small)
+            if still:
+                continue
+            kept += 1
+            last.update(small)
+            name = f"{f:06d}"
+            for c, g in grays.items():
+                job = (g, c, name, board, cfg)
+                if pool is None:
+                    results.append(_detect_job(job))
+                    continue
+                pending.append(pool.submit(_detect_job, job))
+                while len(pending) > limit:
+                    results.append(pending.popleft().result())
+        while pending:
+            results.append(pending.popleft().result())
+    warnings = list(dead.values())
+    detections = []
+    for _c, _f, det, warn in results:
+        if warn:
+            warnings.append(warn)
+        if det is not None:
+            detections.append(det)
+    for c in source.cameras:
+        sizes.setdefault(c, tuple(source.image_size(c)))
+    return VideoDetections(detections, warnings, sizes, len(frames), kept)
+
+
+class _pool_or_none:
+    """The detection process pool for ``workers > 1``, else ``None`` (detect in process)."""
+
+    def __init__(self, workers: int) -> None:
+        self.workers = int(workers)
+        self._cm = None
+
+    def __enter__(self):
+        if self.workers <= 1:
+            return None
+        self._cm = _worker_pool(self.workers)
+        pool = self._cm.__enter__()
+        # start the workers before any video is open: a fork context starts them all at the
+        # first submit, and the children then copy no decoder state
+        pool.submit(int).result()
+        return pool
+
+    def __exit__(self, *exc):
+        if self._cm is not None:
+            return self._cm.__exit__(*exc)
+        return False
