@@ -359,7 +359,8 @@ def _repair(session: Path, parts: dict[str, dict], results) -> list[str]:
             if scan.torn_bytes and scan.valid_end >= CHUNK_HEADER_SIZE:
                 os.truncate(scan.path, scan.valid_end)
                 done.append(f"{scan.path}: cut {scan.torn_bytes} torn bytes")
-            elif scan.torn_bytes and scan is scans[-1]:  # died while writing the chunk header
+            elif scan.header is None and scan is scans[-1]:
+                # died while creating the chunk: empty, or a torn header (no record can follow)
                 scan.path.unlink()
                 done.append(f"{scan.path}: removed (no whole chunk header)")
         folder = session / "cameras" / check.camera

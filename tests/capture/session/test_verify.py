@@ -74,6 +74,30 @@ def test_torn_tail_and_index_lag_are_detected_and_repaired(tmp_path):
         np.testing.assert_array_equal(s.read("cam00", 18), imgs[("cam00", 18)])
 
 
+@pytest.mark.parametrize("kept", [0, 1, 100, 159])
+@pytest.mark.parametrize("chunk_no", [0, 1])
+def test_killed_while_creating_a_chunk(tmp_path, kept, chunk_no):
+    """The recorder died between creating a chunk file and finishing its 160-byte header."""
+    imgs = write_session(tmp_path / "s")
+    folder = tmp_path / "s" / "cameras" / "cam00"
+    first = folder / "chunk-000000.sfr"
+    if chunk_no == 0:  # the camera's first chunk: no record was written, none indexed
+        first.write_bytes(first.read_bytes()[:kept])
+        (folder / "index.bin").write_bytes(b"")
+    else:  # a rollover
+        (folder / "chunk-000001.sfr").write_bytes(first.read_bytes()[:kept])
+    r = verify_session(tmp_path / "s")
+    assert any("no valid chunk header" in p for p in r.problems), r.problems
+    fixed = verify_session(tmp_path / "s", repair=True)
+    assert fixed.ok, fixed.problems
+    assert any("removed (no whole chunk header)" in x for x in fixed.repaired)
+    with open_session(tmp_path / "s") as s:
+        want = [] if chunk_no == 0 else list(range(20))
+        assert s.trigger_indices("cam00").tolist() == want
+        if want:
+            np.testing.assert_array_equal(s.read("cam00", 19), imgs[("cam00", 19)])
+
+
 def test_corruption_in_the_middle_resynchronises(tmp_path):
     write_session(tmp_path / "s")
     chunk = tmp_path / "s" / "cameras" / "cam00" / "chunk-000000.sfr"
