@@ -14,9 +14,8 @@ differs from that camera's frame in the last detected set: the grey image is shr
 on average. The decision is taken for the whole set, so cameras keep seeing the board at the
 same instants (the extrinsics need those shared views). On caliscope's recording a board edge
 pattern shifted by 0.5 px measured 4.3 grey levels and by 1 px 8.5; the default, 4, skips
-frames where the board moved by less than about half a pixel, in every camera. Compression
-noise on a still scene stays near 1. Motion anywhere (a person walking) keeps a frame: the rule
-errs on the side of detecting.
+frames where the board moved by less than about half a pixel, in every camera. Motion
+anywhere (a person walking) keeps a frame: the rule errs on the side of detecting.
 """
 
 from __future__ import annotations
