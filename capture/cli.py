@@ -119,6 +119,10 @@ session_app = typer.Typer(help="Recorded sessions: summary, verification, image 
 DirArg = Annotated[Path, typer.Argument(help="Session folder.", show_default=False)]
 
 
+def _or_dash(value) -> str:
+    return "-" if value is None else str(value)
+
+
 @session_app.command("info")
 def info(directory: DirArg) -> None:
     """Print the session's manifest summary and a table of its cameras."""
@@ -159,7 +163,7 @@ def info(directory: DirArg) -> None:
             size = sum(p.stat().st_size for p in (s.path / "cameras" / cam).glob("chunk-*"))
             table.add_row(cam, ci.host, f"{ci.image_size[0]}x{ci.image_size[1]}",
                           ci.pixel_format, ci.codec, str(a["frames"]),
-                          str(a["first_trigger_index"]), str(a["last_trigger_index"]),
+                          _or_dash(a["first_trigger_index"]), _or_dash(a["last_trigger_index"]),
                           str(a["missing"]), str(a["status_counts"].get("incomplete", 0)),
                           f"{size / 1e6:.1f}", ranges_text(a["missing_ranges"], 4) or "-")
         console.print(table)
@@ -208,6 +212,11 @@ def export(
 
     names = [n.strip() for c in (cameras or []) for n in c.split(",") if n.strip()]
     with open_session(directory) as s:
+        crashed = [h for h, m in s.parts.items() if m.get("status") == "recording"]
+        if crashed:
+            typer.echo(f"warning: part {crashed[0]!r} is still marked 'recording' (its recorder "
+                       f"was killed): the indices may lag the chunks; `studio session verify "
+                       f"--repair {directory}` first exports every frame on disk", err=True)
         counts = export_images(s, images, cameras=names or None,
                                frames=parse_frame_range(frames), raw=raw, overwrite=force)
         not_started = list(s.not_started)

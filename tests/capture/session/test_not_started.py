@@ -68,6 +68,8 @@ def test_a_session_killed_during_startup_verifies_repairs_and_exports(tmp_path, 
     assert [p for p in report.problems if "recording" not in p] == [
         f"{path}/cameras/cam02/index.bin: the index is missing"]
     assert sum("never started" in n for n in report.notes) == 2
+    assert main(["session", "export", str(path), "--images", str(tmp_path / "early")]) == 0
+    assert "warning: part 'h' is still marked 'recording'" in capsys.readouterr().err
     assert main(["session", "verify", "--repair", str(path)]) == 0
     out = capsys.readouterr().out
     assert "cam03      h" in out and "never started (no camera folder)" in out
