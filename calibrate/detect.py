@@ -104,6 +104,12 @@ class DetectionConfig:
     """With the cascade: the windows of OpenCV's default search (3, 13, 23) that
     ``aruco_threshold_windows_px`` leaves out, tried last where the board is still incomplete,
     so that the cascade finds every marker OpenCV's default search finds."""
+    aruco_inverted_as_recorded: bool = True
+    """With the cascade, for a white-on-black board (``inverted: true``): where the board is
+    still incomplete after every window, OpenCV's default search with
+    ``detectInvertedMarker`` on the image as recorded (:func:`_find_markers`, step 5), the
+    recipe OpenCV's users apply to such prints: its markers can differ from those of the
+    inverted image."""
     bayer: str = "white-balance"
     """How a recorded session's Bayer frames become grey: ``white-balance`` (each site scaled
     to neutral, full resolution, no interpolation) or ``demosaic`` (OpenCV's bilinear
@@ -222,13 +228,18 @@ def _homography_inliers(board: Board, ids: np.ndarray, uv: np.ndarray, square_px
 _MARKER_DETECTORS: dict = {}
 
 
-def _marker_detector(board: Board, windows: tuple[int, ...]):
+#: OpenCV's default adaptive-threshold windows (``DetectorParameters``: 3 to 23 in steps of 10)
+OPENCV_WINDOWS_PX = (3, 13, 23)
+
+
+def _marker_detector(board: Board, windows: tuple[int, ...], inverted_markers: bool = False):
     """A ``cv2.aruco.ArucoDetector`` for the board's dictionary and adaptive-threshold windows
-    (an arithmetic sequence), one per process."""
-    key = (board.dictionary_name, tuple(windows))
+    (an arithmetic sequence), with ``detectInvertedMarker`` if asked, one per process."""
+    key = (board.dictionary_name, tuple(windows), inverted_markers)
     det = _MARKER_DETECTORS.get(key)
     if det is None:
         params = cv2.aruco.DetectorParameters()
+        params.detectInvertedMarker = bool(inverted_markers)
         params.adaptiveThreshWinSizeMin = int(windows[0])
         params.adaptiveThreshWinSizeMax = int(windows[-1])
         params.adaptiveThreshWinSizeStep = int(windows[1] - windows[0]) if len(windows) > 1 else 10
@@ -286,7 +297,8 @@ def _coarse_markers(gray: np.ndarray, board: Board, window: int) -> tuple[tuple,
 
 def _find_markers(gray: np.ndarray, board: Board, windows: tuple[int, ...], cascade: bool,
                   min_candidates: int, coarse_window: int | None = None,
-                  last_windows: tuple[int, ...] = ()) -> tuple[tuple, np.ndarray]:
+                  last_windows: tuple[int, ...] = (), as_recorded: bool = True
+                  ) -> tuple[tuple, np.ndarray]:
     """ArUco markers ((M,) corner arrays (1, 4, 2), (M,) ids) with the threshold windows,
     as a cascade (``DetectionConfig.aruco_cascade``) or in one search.
 
@@ -296,8 +308,14 @@ def _find_markers(gray: np.ndarray, board: Board, windows: tuple[int, ...], casc
     than ``min_candidates`` outlines, the half-resolution pass with ``coarse_window`` (large
     markers, which the 3 px window misses: the board held close to a 720p webcam), and no
     board when that finds nothing either; (3) the other windows at full resolution; (4)
-    ``last_windows`` (the rest of OpenCV's default search). Full-resolution markers take
-    precedence over half-resolution ones of the same id."""
+    ``last_windows`` (the rest of OpenCV's default search); (5) for a white-on-black board
+    (``gray`` is then the inverted image) and ``as_recorded``, OpenCV's own recipe for such prints: its default
+    search with ``detectInvertedMarker`` on the image as recorded. Adaptive thresholding is
+    not symmetric in polarity (the threshold is the local mean minus a constant), so the two
+    polarities find different markers on low-contrast, compressed views: on caliscope's
+    recording degraded to a third of its contrast and JPEG quality 15, 7 views OpenCV's recipe
+    found (6-8 corners) had fewer than 6 corners from the inverted image alone. Full-resolution
+    markers take precedence over half-resolution ones of the same id."""
     if not cascade or len(windows) == 1 and coarse_window is None and not last_windows:
         corners, ids, _rej = _marker_detector(board, windows).detectMarkers(gray)
         return tuple(corners), np.zeros(0, np.int64) if ids is None else ids.reshape(-1)
@@ -317,27 +335,31 @@ def _find_markers(gray: np.ndarray, board: Board, windows: tuple[int, ...], casc
     def complete(c, i) -> bool:
         return len(i) > 0 and not _missing_markers(board, c, i, size)
 
-    for step in (windows[1:], tuple(last_windows)):
+    steps = [(windows[1:], False), (tuple(last_windows), False)]
+    if board.inverted and as_recorded:  # one window at a time, while still incomplete
+        steps += [((w,), True) for w in OPENCV_WINDOWS_PX]
+    for step, as_recorded in steps:
         both = _merge_markers(corners, ids, *coarse)
         if complete(*both):
             return both
         if step:
-            more, more_ids, _rej = _marker_detector(board, step).detectMarkers(gray)
+            image = 255 - gray if as_recorded else gray
+            more, more_ids, _rej = _marker_detector(board, step, as_recorded).detectMarkers(image)
             corners, ids = _merge_markers(corners, ids, more, more_ids)
     return _merge_markers(corners, ids, *coarse)
 
 
 def _detect_charuco(gray: np.ndarray, board: Board, windows: tuple[int, ...] | None = None,
                     cascade: bool = True, min_candidates: int = 2,
-                    coarse_window: int | None = None, last_windows: tuple[int, ...] = ()
-                    ) -> tuple[np.ndarray, np.ndarray]:
+                    coarse_window: int | None = None, last_windows: tuple[int, ...] = (),
+                    as_recorded: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """(P,) corner ids and (P, 2) OpenCV ChArUco corners. ``windows=None``: OpenCV's own marker
     search per face (its defaults, as OpenCV's users get them); else one marker search for all
     faces (:func:`_find_markers`) and OpenCV's corner interpolation per face."""
     ids_all, uv_all = [], []
     if windows is not None:
         markers, marker_ids = _find_markers(gray, board, tuple(windows), cascade, min_candidates,
-                                            coarse_window, tuple(last_windows))
+                                            coarse_window, tuple(last_windows), as_recorded)
         if len(marker_ids) == 0:
             return np.zeros(0, dtype=np.int64), np.zeros((0, 2))
     for face in range(board.n_faces):
@@ -435,7 +457,8 @@ def detect_board(image: np.ndarray, board: Board, camera: str = "", frame: str =
                                  cascade=cfg.aruco_cascade,
                                  min_candidates=cfg.min_marker_candidates,
                                  coarse_window=cfg.aruco_coarse_window_px,
-                                 last_windows=cfg.aruco_last_windows_px),
+                                 last_windows=cfg.aruco_last_windows_px,
+                                 as_recorded=cfg.aruco_inverted_as_recorded),
               "aprilgrid": _detect_aprilgrid, "chessboard": _detect_chessboard}[board.kind]
     if board.inverted:
         gray = 255 - gray  # a white-on-black print seen as the detectors expect it

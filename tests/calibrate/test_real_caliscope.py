@@ -167,3 +167,35 @@ def test_board_geometry_at_least_as_good_as_the_peer(recording):
     rms_peer, rep_peer = board_geometry(peer_cameras(root), by_sync, frames)
     # measured: 0.94 mm and 0.68 px against the peer's 1.08 mm and 0.74 px
     assert rms_ours <= rms_peer and rep_ours <= rep_peer, (rms_ours, rep_ours, rms_peer, rep_peer)
+
+
+#: webcam footage at its worst: a third of the contrast, JPEG quality 15. On it the inverted
+#: image alone lost 7 of the views OpenCV's recipe (detectInvertedMarker) finds
+LOW_CONTRAST, JPEG_QUALITY = 0.35, 15
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("cam", ["cam_0", "cam_1"])
+def test_degraded_views_opencv_finds_are_found(cam):
+    from calibrate.detect import detect_board
+
+    root = data()
+    board = cv2.aruco.CharucoBoard((4, 5), SQUARE_M, 0.75 * SQUARE_M,
+                                   cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_1000))
+    params = cv2.aruco.DetectorParameters()
+    params.detectInvertedMarker = True
+    det = cv2.aruco.CharucoDetector(board, cv2.aruco.CharucoParameters(), params)
+    lost, theirs, ours = [], 0, 0
+    with av.open(str(root / f"{cam}.mp4")) as f:
+        for i, frame in enumerate(f.decode(video=0)):
+            g = frame.to_ndarray(format="gray").astype(np.float32)
+            g = np.clip(100 + LOW_CONTRAST * (g - 100), 0, 255).astype(np.uint8)
+            g = cv2.imdecode(cv2.imencode(".jpg", g, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])[1],
+                             cv2.IMREAD_GRAYSCALE)
+            _uv, ids, _mc, _mi = det.detectBoard(g)
+            d = detect_board(g, BOARD, cam, str(i))
+            theirs += ids is not None and len(ids) >= MIN_CORNERS
+            ours += d is not None
+            if ids is not None and len(ids) >= MIN_CORNERS and d is None:
+                lost.append(i)
+    assert not lost and ours >= theirs, (lost, ours, theirs)
