@@ -103,7 +103,10 @@ def detect_video(source, board: Board, config: DetectionConfig | None = None,
             _pool_or_none(workers) as pool:
         task = bar.add_task("detecting board (video)", total=len(frames))
         pending: deque = deque()
-        limit = 4 * max(1, workers) * max(1, len(source.cameras))
+        # frames waiting for a worker: enough to keep every worker busy while the next set
+        # decodes, few enough to bound memory (2 sets a worker: 112 1080p frames, 230 MB, at
+        # 14 cameras and 2 workers)
+        limit = 2 * max(1, workers) * max(1, len(source.cameras))
         for f in frames.tolist():
             grays: dict[str, np.ndarray] = {}
             for c in source.cameras:
