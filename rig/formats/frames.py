@@ -6,7 +6,7 @@
   .open_session`, imported only when a session is opened);
 - video files (any container PyAV reads: ``.mp4``, ``.mov``, ``.mkv``, ``.avi``, ...): one file
   is one camera named after the file's stem, and ``CAPTURE/<camera>.mp4`` files side by side are
-  the cameras of a capture; frame ``i`` is the i-th decoded frame of every camera, unless the
+  the cameras of a capture (or ``CAPTURE/<camera>/<name>.mp4``, one video a camera folder); frame ``i`` is the i-th decoded frame of every camera, unless the
   folder holds a ``timestamps.csv`` (:func:`read_sync_timestamps`, caliscope's file): then frame
   ``s`` is sync index ``s``, the frames of the cameras that belong together.
 
@@ -293,6 +293,8 @@ class VideoSource:
         else:
             files = {p.stem: p for p in sorted(self.path.iterdir())
                      if p.is_file() and p.suffix.lower() in VIDEO_SUFFIXES}
+            if not files:
+                files = _camera_folder_videos(self.path)
         if not files:
             raise FileFormatError(self.path, f"no video files ({', '.join(VIDEO_SUFFIXES)})")
         names = list(cameras) if cameras is not None else sorted(files, key=natural_key)
@@ -440,15 +442,40 @@ def is_session(path: str | Path) -> bool:
     return any((Path(path) / "parts").glob("*/manifest.json"))
 
 
+def _videos_in(d: Path) -> list[Path]:
+    return sorted(q for q in d.iterdir() if q.is_file() and q.suffix.lower() in VIDEO_SUFFIXES
+                  and not q.name.startswith("."))
+
+
+def _camera_folder_videos(root: Path) -> dict[str, Path]:
+    """``CAPTURE/<camera>/<video>``: camera folder -> its one video. Raises FileFormatError
+    for a camera folder holding several (one recording a camera; join segments first)."""
+    out = {}
+    for d in sorted(root.iterdir()):
+        if not d.is_dir() or d.name == "ground_truth" or d.name.startswith("."):
+            continue
+        videos = _videos_in(d)
+        if len(videos) > 1:
+            raise FileFormatError(d, f"{len(videos)} videos ({', '.join(v.name for v in videos)}); "
+                                     "a camera folder holds one recording")
+        if videos:
+            out[d.name] = videos[0]
+    return out
+
+
 def is_video(path: str | Path) -> bool:
-    """A video file, or a folder holding video files and no camera image folders."""
+    """A video file, a folder holding video files (``CAPTURE/<camera>.mp4``), or a folder of
+    camera folders each holding a video (``CAPTURE/<camera>/<name>.mp4``), with no camera
+    image folders."""
     p = Path(path)
     if p.is_file():
         return p.suffix.lower() in VIDEO_SUFFIXES
     if not p.is_dir():
         return False
-    return any(q.suffix.lower() in VIDEO_SUFFIXES for q in p.iterdir() if q.is_file()) and \
-        not any(q.is_dir() and _image_files(q) for q in p.iterdir() if q.name != "ground_truth")
+    subs = [q for q in p.iterdir() if q.is_dir() and q.name != "ground_truth"]
+    if any(_image_files(q) for q in subs):
+        return False
+    return bool(_videos_in(p)) or any(_videos_in(q) for q in subs)
 
 
 FrameSourceType = ImageFolderSource | SessionSource | VideoSource

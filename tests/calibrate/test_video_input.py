@@ -162,3 +162,21 @@ def test_bad_video_input_is_one_line_naming_the_file(capture512, tmp_path, capsy
     assert code == 2, err
     assert str(named) in err and "Traceback" not in err
     assert len(err.strip().splitlines()) == 1 and not out.exists()
+
+
+def test_camera_folders_of_one_video_each(capture512, tmp_path, capsys):
+    """``CAPTURE/<camera>/<name>.mp4``: the folder names the camera; two videos in one camera
+    folder are a one-line error naming the folder."""
+    frames = capture_frames(capture512, "cam01")[:2]
+    for cam in ("cam2", "cam10"):
+        (tmp_path / cam).mkdir()
+        write_video(tmp_path / cam / "take.mp4", frames)
+    src = open_frames(tmp_path)
+    assert isinstance(src, VideoSource) and src.cameras == ["cam2", "cam10"]
+    assert list(src.frames()) == [0, 1]
+    src.close()
+    write_video(tmp_path / "cam10" / "take2.mp4", frames)
+    code, _o, err = run(capsys, tmp_path, "--board", capture512 / "board.yaml", "-o",
+                        tmp_path / "calibration.yaml", "--workers", "1")
+    assert code == 2 and str(tmp_path / "cam10") in err and "one recording" in err
+    assert len(err.strip().splitlines()) == 1
