@@ -10,8 +10,9 @@ Kill moments ("stages"): ``spawn`` (a random time after the process started: imp
 the cameras, creating the session), ``manifest`` (just after the part's manifest appeared),
 ``camera-json`` (just after a random camera's ``camera.json`` appeared), ``first-chunk`` (the
 first frames, anchoring) and ``mid-take`` (a random time after a random number of frames).
-The default tier runs each stage once (~20 s); ``-m slow`` runs 40 seeded kills of a
-14-camera recording. ``-s`` prints the counts (docs/reliability.md).
+The default tier runs each stage once (~25 s); ``-m slow`` runs 40 seeded kills of a
+14-camera recording and 12 of 640 x 480 frames (torn records). ``-s`` prints the counts
+(docs/reliability.md).
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ from capture.session.verify import verify_session
 from rig.cli.main import main
 from rig.sim.hardware import decode_test_pattern
 from tests.capture.record.test_crash import REPO, env, studio_cmd
-from tests.capture.simstudio import write_studio_yaml
+from tests.capture.simstudio import IMAGE_SIZE, write_studio_yaml
 from tests.one_line import one_line_error
 
 STAGES = ("spawn", "manifest", "camera-json", "first-chunk", "mid-take")
@@ -60,6 +61,8 @@ class CrashRun:
     frames_on_disk: int = 0
     """Frame records with pixels the chunks held after the kill (verify's scan)."""
     exported: int = 0
+    torn_tails: int = 0
+    """Chunks that ended inside a record (the kill came during its writev)."""
     torn_bytes: int = 0
     """Bytes of torn tails ``verify --repair`` cut."""
     index_lag: int = 0
@@ -80,11 +83,13 @@ def _wait(cond: Callable[[], bool], proc: subprocess.Popen, what: str) -> None:
 
 
 def _record_and_kill(folder: Path, seed: int, stage: str, n_cameras: int,
+                     image_size: tuple[int, int], frames: tuple[int, int],
                      ) -> tuple[Path, float, dict[str, tuple[int, int]]]:
     """Start ``studio record``, kill it at the stage's random moment; the session folder, the
     random delay and the last status line's (acquired, written) per camera."""
     rng = np.random.default_rng(seed)
-    studio = write_studio_yaml(folder / "STUDIO.yaml", n_cameras, rate_hz=RATE_HZ)
+    studio = write_studio_yaml(folder / "STUDIO.yaml", n_cameras, rate_hz=RATE_HZ,
+                               image_size=list(image_size))
     session = folder / "S"
     proc = subprocess.Popen(
         studio_cmd(str(studio), "--session", str(session), "--seconds", "120", "--host", "h1",
@@ -116,7 +121,7 @@ def _record_and_kill(folder: Path, seed: int, stage: str, n_cameras: int,
             _wait(lambda: any(session.glob("cameras/*/chunk-*.sfr")), proc, "chunk file")
             delay = float(rng.uniform(0.0, 0.2))
         else:
-            want = int(rng.integers(20, 300))
+            want = int(rng.integers(*frames))
             _wait(lambda: bool(status()) and min(w for _, w in status().values()) >= want,
                   proc, f"{want} frames written per camera")
             delay = float(rng.uniform(0.0, 1.0))
@@ -129,8 +134,10 @@ def _record_and_kill(folder: Path, seed: int, stage: str, n_cameras: int,
     return session, delay, dict(status())
 
 
-def crash_run(folder: Path, seed: int, stage: str, n_cameras: int, capsys) -> CrashRun:
-    session, delay, last = _record_and_kill(folder, seed, stage, n_cameras)
+def crash_run(folder: Path, seed: int, stage: str, n_cameras: int, capsys, *,
+              image_size: tuple[int, int] = IMAGE_SIZE, frames: tuple[int, int] = (20, 300),
+              ) -> CrashRun:
+    session, delay, last = _record_and_kill(folder, seed, stage, n_cameras, image_size, frames)
     run = CrashRun(seed, stage, round(delay, 4))
     capsys.readouterr()
     if not (session / "parts" / "h1" / "manifest.json").is_file():
@@ -147,6 +154,7 @@ def crash_run(folder: Path, seed: int, stage: str, n_cameras: int, capsys) -> Cr
             continue
         on_disk[c.camera] = c.frames
         assert c.trigger_ranges in ([], [[0, c.frames - 1]]), c  # nothing lost in the middle
+        run.torn_tails += c.torn_bytes > 0
         run.torn_bytes += c.torn_bytes
         run.index_lag += max(0, c.records - c.index_records)
         acquired, written = last.get(c.camera, (0, 0))
@@ -174,34 +182,36 @@ def crash_run(folder: Path, seed: int, stage: str, n_cameras: int, capsys) -> Cr
 
 
 def crash_runs(tmp_path: Path, capsys, plan: list[tuple[int, str]], n_cameras: int,
-               ) -> list[CrashRun]:
+               **kw) -> list[CrashRun]:
     runs = []
     for seed, stage in plan:
         folder = tmp_path / f"run{seed:03d}-{stage}"
         folder.mkdir()
         try:
-            runs.append(crash_run(folder, seed, stage, n_cameras, capsys))
+            runs.append(crash_run(folder, seed, stage, n_cameras, capsys, **kw))
         except AssertionError as err:
             runs.append(CrashRun(seed, stage, -1.0, failures=[f"{type(err).__name__}: {err}"]))
     with capsys.disabled():
-        print(f"\n{summary(runs, n_cameras)}")
+        print(f"\n{summary(runs, n_cameras, kw.get('image_size', IMAGE_SIZE))}")
     failed = [r for r in runs if r.failures]
     assert not failed, "\n".join(f"seed {r.seed} ({r.stage}): {r.failures}" for r in failed)
     return runs
 
 
-def summary(runs: list[CrashRun], n_cameras: int) -> str:
-    lines = [f"crash runs: {len(runs)} ({n_cameras} cameras at {RATE_HZ:g} Hz, ring "
+def summary(runs: list[CrashRun], n_cameras: int, image_size: tuple[int, int]) -> str:
+    lines = [f"crash runs: {len(runs)} ({n_cameras} cameras, {image_size[0]}x{image_size[1]} "
+             f"Mono8 at {RATE_HZ:g} Hz, ring "
              f"{RING_SLOTS} slots), failures {sum(bool(r.failures) for r in runs)}",
              f"{'stage':<12} {'runs':>4} {'nothing':>7} {'not started':>11} {'on disk':>8} "
-             f"{'exported':>8} {'torn B':>7} {'idx lag':>7} {'max unwritten':>13}"]
+             f"{'exported':>8} {'torn tails (bytes)':>18} {'idx lag':>7} {'max unwritten':>13}"]
     for stage in STAGES:
         rs = [r for r in runs if r.stage == stage and not r.failures]
         if rs:
             lines.append(
                 f"{stage:<12} {len(rs):>4} {sum(r.nothing_recorded for r in rs):>7} "
                 f"{sum(r.not_started for r in rs):>11} {sum(r.frames_on_disk for r in rs):>8} "
-                f"{sum(r.exported for r in rs):>8} {sum(r.torn_bytes for r in rs):>7} "
+                f"{sum(r.exported for r in rs):>8} "
+                f"{f'{sum(r.torn_tails for r in rs)} ({sum(r.torn_bytes for r in rs)})':>18} "
                 f"{sum(r.index_lag for r in rs):>7} {max(r.unwritten_max for r in rs):>13}")
     return "\n".join(lines)
 
@@ -216,4 +226,14 @@ def test_killed_at_every_stage_nothing_on_disk_is_lost(tmp_path, capsys):
 def test_killed_at_random_moments_14_cameras(tmp_path, capsys):
     plan = [(100 + i, STAGES[i % len(STAGES)]) for i in range(40)]
     runs = crash_runs(tmp_path, capsys, plan, n_cameras=14)
+    assert all(r.exported == r.frames_on_disk for r in runs)
+
+
+@pytest.mark.slow
+def test_killed_inside_large_writes(tmp_path, capsys):
+    """640 x 480 frames (307 KB records, batches of several MB): kills land inside a record's
+    writev and leave torn tails for the repair to cut."""
+    plan = [(200 + i, ("first-chunk", "mid-take")[i % 2]) for i in range(12)]
+    runs = crash_runs(tmp_path, capsys, plan, n_cameras=4, image_size=(640, 480),
+                      frames=(20, 120))
     assert all(r.exported == r.frames_on_disk for r in runs)
