@@ -30,11 +30,11 @@ previous one, extrapolated with its velocity (``extrapolate``).
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 
+import roma
 import torch
 from torch import Tensor
 
@@ -54,7 +54,8 @@ from deepcap.losses.silhouette import (
     silhouette_loss,
 )
 from rig.errors import ConfigError, ShapeError
-from rig.geometry.torch_ops import CameraTensors, matrix_to_euler_xyz, rays_world
+from rig.geometry.torch_ops import CameraTensors, matrix_to_euler_xyz
+from rig.geometry.torch_triangulation import triangulate
 
 
 @dataclass
@@ -165,7 +166,8 @@ class FramePose:
 def triangulate_landmarks(keypoints: Tensor, confidence: Tensor, cams: CameraTensors,
                           min_confidence: float = MIN_CONFIDENCE, min_views: int = 2
                           ) -> tuple[Tensor, Tensor]:
-    """Confidence-weighted midpoint triangulation of every landmark.
+    """Every landmark triangulated from its confident detections, confidences as weights (the
+    weighted DLT, :func:`rig.geometry.torch_triangulation.triangulate`).
 
     Args:
         keypoints: (C, M, 2) pixels; confidence: (C, M).
@@ -179,18 +181,7 @@ def triangulate_landmarks(keypoints: Tensor, confidence: Tensor, cams: CameraTen
                          f"{tuple(confidence.shape)} and {len(cams)} cameras do not match")
     w = torch.where((confidence >= min_confidence) & torch.isfinite(keypoints).all(-1),
                     confidence, torch.zeros_like(confidence))  # (C, M)
-    o, d = rays_world(torch.nan_to_num(keypoints), cams)  # (C, M, 3) each
-    o, d = o.expand_as(d).transpose(0, 1), d.transpose(0, 1)  # (M, C, 3)
-    eye = torch.eye(3, dtype=d.dtype, device=d.device)
-    P = eye - d.unsqueeze(-1) * d.unsqueeze(-2)  # (M, C, 3, 3)
-    wt = w.transpose(0, 1)[..., None, None]  # (M, C, 1, 1)
-    Wm = (wt * P).sum(1)  # (M, 3, 3)
-    b = (wt * P @ o.unsqueeze(-1)).sum(1)  # (M, 3, 1)
-    n_views = (w > 0).sum(0)
-    ok = n_views >= min_views
-    Wm = torch.where(ok[:, None, None], Wm, eye.expand_as(Wm))
-    X = torch.linalg.solve(Wm, b)[..., 0]
-    return torch.where(ok[:, None], X, torch.full_like(X, math.nan)), n_views
+    return triangulate(keypoints, cams, w, min_views=min_views), (w > 0).sum(0)
 
 
 def is_closed(faces: Tensor) -> bool:
@@ -198,18 +189,6 @@ def is_closed(faces: Tensor) -> bool:
     e = torch.cat([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]).sort(dim=1).values
     _, counts = torch.unique(e.cpu(), dim=0, return_counts=True)
     return bool((counts == 2).all())
-
-
-def kabsch(src: Tensor, dst: Tensor, weights: Tensor) -> tuple[Tensor, Tensor]:
-    """R, t minimising ``sum w |R src + t - dst|^2`` for (P, 3) point sets; R proper."""
-    w = weights / weights.sum().clamp_min(1e-12)
-    cs, cd = (w[:, None] * src).sum(0), (w[:, None] * dst).sum(0)
-    H = ((src - cs) * w[:, None]).T @ (dst - cd)
-    U, _, Vt = torch.linalg.svd(H)
-    s = torch.sign(torch.det(Vt.T @ U.T))
-    D = torch.diag(torch.stack([torch.ones_like(s), torch.ones_like(s), s]))
-    R = Vt.T @ D @ U.T
-    return R, cd - R @ cs
 
 
 class MultiViewTracker:
@@ -258,8 +237,7 @@ class MultiViewTracker:
             raise ConfigError(f"frame {obs.frame}: only {int(ok.sum())} landmarks are seen "
                               f"confidently in {self.cfg.min_views} or more cameras; the tracker "
                               f"needs at least 3 to start")
-        R, t = kabsch(rest[use], X[use], torch.ones(int(use.sum()), dtype=self.dtype,
-                                                        device=self.device))
+        R, t = roma.rigid_points_registration(rest[use], X[use])  # Kabsch, R proper
         return FramePose(obs.frame, torch.zeros(D, dtype=self.dtype, device=self.device),
                          matrix_to_euler_xyz(R), t, stats={"initialised": True})
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import roma
 import torch
 
 from deepcap.evaluate.metrics import pose_metrics
@@ -13,13 +14,13 @@ from deepcap.track.mvbl import (
     FrameObservation,
     MultiViewTracker,
     TrackConfig,
-    kabsch,
     matrix_to_euler_xyz,
     triangulate_landmarks,
 )
 from rig.errors import ConfigError, ShapeError
-from rig.geometry.projection import project, triangulate
+from rig.geometry.projection import project
 from rig.geometry.rotations import euler_xyz_to_matrix
+from rig.geometry.triangulation import triangulate
 from tests.deepcap.synthetic import random_pose
 from tests.deepcap.track.observe import observe
 
@@ -54,13 +55,14 @@ def test_triangulation_checks_shapes(cams64):
 
 
 def test_kabsch_and_euler_recover_a_rigid_motion():
+    """The closed-form start: roma's Kabsch (tests/rig/geometry/test_alignment.py checks it
+    against the numpy home) and the paper's Euler angles of its rotation."""
     rng = np.random.default_rng(1)
     angles = np.array([0.3, -1.1, 2.5])
     R = euler_xyz_to_matrix(angles)
     src = rng.normal(size=(8, 3))
     dst = src @ R.T + np.array([0.1, -2.0, 0.7])
-    R_est, t_est = kabsch(torch.from_numpy(src), torch.from_numpy(dst),
-                          torch.ones(8, dtype=torch.float64))
+    R_est, t_est = roma.rigid_points_registration(torch.from_numpy(src), torch.from_numpy(dst))
     assert np.abs(R_est.numpy() - R).max() < 1e-12
     assert np.abs(t_est.numpy() - [0.1, -2.0, 0.7]).max() < 1e-12
     assert np.abs(matrix_to_euler_xyz(torch.from_numpy(R)).numpy() - angles).max() < 1e-12
