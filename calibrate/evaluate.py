@@ -4,7 +4,8 @@ The estimated rig lives in its own world frame. Fixed points of the capture volu
 into every true camera (true pixels), triangulated with the estimated calibration, and the
 triangulated cloud is aligned rigidly (no scale: the board fixes it) to the true points; the 3D
 RMS after alignment is the headline figure. The same rigid alignment maps the estimated cameras
-into the true frame for the rotation and centre errors.
+into the true frame for the rotation and centre errors. Triangulation and alignment are the
+suite's own (:mod:`rig.geometry.triangulation`, the weighted DLT; :mod:`rig.geometry.alignment`).
 """
 
 from __future__ import annotations
@@ -13,7 +14,9 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from rig.geometry.projection import project, triangulate
+from rig.geometry.alignment import align_points
+from rig.geometry.projection import project
+from rig.geometry.triangulation import triangulate
 from rig.rig import Rig
 
 
@@ -41,15 +44,6 @@ def volume_points(n: int = 2000, radius_m: float = 1.2, z_range_m: tuple[float, 
     return np.stack([r * np.cos(a), r * np.sin(a), rng.uniform(*z_range_m, n)], axis=1)
 
 
-def rigid_align(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """R, t minimising |R A + t - B| (Kabsch) for (P, 3) point sets."""
-    ca, cb = A.mean(0), B.mean(0)
-    U, _s, Vt = np.linalg.svd((A - ca).T @ (B - cb))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-    R = Vt.T @ D @ U.T
-    return R, cb - R @ ca
-
-
 def compare_to_truth(estimated: Rig, truth: Rig, points_world: np.ndarray | None = None) -> CalibrationAccuracy:
     """Score ``estimated`` against ``truth`` (cameras matched by name)."""
     est = [estimated[c.name] for c in truth.cameras]
@@ -60,7 +54,7 @@ def compare_to_truth(estimated: Rig, truth: Rig, points_world: np.ndarray | None
         uv[c][bad] = np.nan
     X_est = triangulate(uv, est)
     ok = np.all(np.isfinite(X_est), axis=1)
-    R, t = rigid_align(X_est[ok], X[ok])
+    R, t, _ = align_points(X_est[ok], X[ok])
     err = np.linalg.norm(X_est[ok] @ R.T + t - X[ok], axis=1)
     centres_est = np.stack([c.center_world for c in est]) @ R.T + t
     centres_true = truth.centers_world()

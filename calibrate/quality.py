@@ -12,11 +12,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from calibrate.bundle import BundleAdjuster, BundleConfig, project_observation
+from calibrate.bundle import BundleAdjuster, BundleConfig, BundleState, project_observation
 from calibrate.pipeline import LENS_MODELS, CalibrationResult
+from rig.camera import Camera
 from rig.errors import StudioError
-from rig.geometry.projection import pixels_to_normalized, undistort_normalized
+from rig.geometry.alignment import align_points
 from rig.geometry.rotations import rodrigues_to_matrix
+from rig.geometry.triangulation import triangulate
 
 
 @dataclass
@@ -98,43 +100,27 @@ def camera_quality(result: CalibrationResult, grid: int = 8) -> list[CameraQuali
     return out
 
 
-def _kabsch(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """R, t minimising |R A + t - B| for (P, 3) point sets."""
-    ca, cb = A.mean(0), B.mean(0)
-    U, _s, Vt = np.linalg.svd((A - ca).T @ (B - cb))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-    R = Vt.T @ D @ U.T
-    return R, cb - R @ ca
+def _state_cameras(state: BundleState, result: CalibrationResult) -> list[Camera]:
+    """The cameras of a bundle state, in its reference camera's frame."""
+    out = []
+    for cam, intr, rt in zip(result.rig, state.intrinsics, state.rt_cam_ref, strict=True):
+        K = np.array([[intr[0], 0.0, intr[2]], [0.0, intr[1], intr[3]], [0.0, 0.0, 1.0]])
+        out.append(Camera(cam.name, cam.image_size, K, intr[4:],
+                          rodrigues_to_matrix(rt[:3]), rt[3:]))
+    return out
 
 
-def _triangulate_frame(result_state, obs_list, obj, f: int):
-    """Triangulate the corners of frame ``f`` seen by >= 2 cameras (linear, undistorted rays)."""
-    per_id: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
+def _triangulate_frame(cams: list[Camera], obs_list, n_points: int, f: int
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """Board corner ids (P,) of frame ``f`` seen by two or more cameras, and their points
+    (P, 3) triangulated (:func:`rig.geometry.triangulation.triangulate`)."""
+    uv = np.full((len(cams), n_points, 2), np.nan)
     for o in obs_list:
-        if o.frame != f:
-            continue
-        intr = result_state.intrinsics[o.camera]
-        K = np.array([[intr[0], 0, intr[2]], [0, intr[1], intr[3]], [0, 0, 1.0]])
-        xy = undistort_normalized(pixels_to_normalized(o.uv, K), intr[4:])
-        R = rodrigues_to_matrix(result_state.rt_cam_ref[o.camera, :3])
-        t = result_state.rt_cam_ref[o.camera, 3:]
-        centre = -R.T @ t
-        for pid, p in zip(o.point_ids, xy):
-            d = R.T @ np.array([p[0], p[1], 1.0])
-            per_id.setdefault(int(pid), []).append((centre, d / np.linalg.norm(d)))
-    ids, pts = [], []
-    for pid, rays in per_id.items():
-        if len(rays) < 2:
-            continue
-        A = np.zeros((3, 3))
-        b = np.zeros(3)
-        for o_, d in rays:
-            M = np.eye(3) - np.outer(d, d)
-            A += M
-            b += M @ o_
-        ids.append(pid)
-        pts.append(np.linalg.solve(A, b))
-    return np.asarray(ids, dtype=np.int64), np.asarray(pts).reshape(-1, 3)
+        if o.frame == f:
+            uv[o.camera, o.point_ids] = o.uv
+    X = triangulate(uv, cams)
+    ids = np.flatnonzero(np.all(np.isfinite(X), axis=1))
+    return ids, X[ids]
 
 
 def held_out_check(result: CalibrationResult) -> HeldOutCheck | None:
@@ -156,20 +142,17 @@ def held_out_check(result: CalibrationResult) -> HeldOutCheck | None:
             sol = BundleAdjuster(obj, train, cfg).solve(result.state_ref).state
         except StudioError:
             continue
-        test_frames = sorted({o.frame for o in test})
-        for f in test_frames:
-            ids, X = _triangulate_frame(sol, test, obj, f)
+        cams = _state_cameras(sol, result)
+        for f in sorted({o.frame for o in test}):
+            ids, X = _triangulate_frame(cams, test, len(obj), f)
             if len(ids) < 6:
                 continue
-            R, t = _kabsch(obj[ids], X)
+            R, t, _ = align_points(obj[ids], X)
             e = np.linalg.norm(obj[ids] @ R.T + t - X, axis=1)
             keep = e < max(10 * np.median(e), 1e-3)
             errs.append(e[keep])
-            # scale: best similarity scale between board and triangulation
-            A = obj[ids][keep] - obj[ids][keep].mean(0)
-            B = X[keep] - X[keep].mean(0)
-            s = np.sum((A @ R.T) * B) / np.sum(A * A)
-            scales.append(s)
+            # scale: the best similarity between the kept board corners and their triangulation
+            scales.append(align_points(obj[ids][keep], X[keep], scale=True)[2])
     if not errs:
         return None
     e = np.concatenate(errs) * 1000.0

@@ -5,11 +5,11 @@ filtering of each camera's tracks across gaps.
 Order of the steps (docs/keypoints.md):
 
 1. detections below ``threshold`` (0.4, paper Eq. 2) count as missing;
-2. with a calibration, per frame: robust triangulation (iteratively reweighted least squares on
-   the rays, Cauchy weights of the pixel residuals); for each camera and limb group (arms, legs,
-   face) the left/right swap is kept when the swapped labels agree with the point triangulated
-   from the *other* views clearly better than the given ones (a ratio and a pixel margin);
-   repeated until nothing changes;
+2. with a calibration, per frame: robust triangulation (the weighted DLT of
+   :mod:`rig.geometry.triangulation`, iteratively reweighted by Cauchy weights of the pixel
+   residuals); for each camera and limb group (arms, legs, face) the left/right swap is kept
+   when the swapped labels agree with the point triangulated from the *other* views clearly
+   better than the given ones (a ratio and a pixel margin); repeated until nothing changes;
 3. each detection's confidence is multiplied by ``1 / (1 + (r / s)^2)``, r = its distance to the
    projection of the point triangulated from the other views, s = ``consistency_scale_frac`` of
    the image size; what drops below the threshold is missing;
@@ -43,7 +43,8 @@ from capture.keypoints.format import (
 )
 from rig.camera import Camera
 from rig.errors import ConfigError
-from rig.geometry.projection import project, rays_world
+from rig.geometry.projection import project
+from rig.geometry.triangulation import dlt_terms, projection_matrices, solve_dlt, undistort_views
 from rig.rig import Rig
 
 
@@ -131,33 +132,17 @@ def _image_scale(cam: Camera) -> float:
     return float(max(cam.image_size))
 
 
-def _rays(uv: np.ndarray, ok: np.ndarray, cams: list[Camera]) -> tuple[np.ndarray, np.ndarray]:
-    """Camera centres (C, 3) and unit ray directions (F, C, M, 3) (zeros where not ok)."""
-    d = np.zeros(uv.shape[:-1] + (3,))
-    for c, cam in enumerate(cams):
-        _, dc = rays_world(np.where(ok[:, c, :, None], uv[:, c], 0.0), cam)
-        d[:, c] = np.where(ok[:, c, :, None], dc, 0.0)
-    return np.stack([cam.center_world for cam in cams]), d
+def _view_terms(uv: np.ndarray, ok: np.ndarray, cams: list[Camera]) -> np.ndarray:
+    """Each view's unweighted DLT term (F, C, M, 4, 4) (:func:`rig.geometry.triangulation.
+    dlt_terms`; zeros where not ok): weighted and summed over the cameras it triangulates, the
+    sum less one view's term triangulates without that view."""
+    uv_u = undistort_views(np.where(ok[..., None], uv, 0.0), cams)
+    return np.where(ok[..., None, None], dlt_terms(uv_u, projection_matrices(cams)), 0.0)
 
 
-def _normal_terms(o: np.ndarray, d: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per view terms of the ray least squares: w (I - d d^T) (F, C, M, 3, 3) and
-    w (I - d d^T) o (F, C, M, 3)."""
-    P = np.eye(3) - d[..., :, None] * d[..., None, :]
-    A = w[..., None, None] * P
-    b = np.einsum("fcmij,cj->fcmi", A, o)
-    return A, b
-
-
-def _solve(A: np.ndarray, b: np.ndarray, views: np.ndarray) -> np.ndarray:
-    """Batched 3x3 solves where at least two views and a well-conditioned system, else NaN."""
-    X = np.full(b.shape, np.nan)
-    tr = np.trace(A, axis1=-2, axis2=-1)
-    with np.errstate(invalid="ignore", over="ignore"):
-        good = (views >= 2) & (np.linalg.det(A) > 1e-9 * np.maximum(tr, 1e-300) ** 3)
-    if good.any():
-        X[good] = np.linalg.solve(A[good], b[good][..., None])[..., 0]
-    return X
+def _solve(terms: np.ndarray, w: np.ndarray, views: np.ndarray) -> np.ndarray:
+    """Points (F, M, 3) of the weighted sum over the cameras of the terms (F, C, M, 4, 4)."""
+    return solve_dlt(np.einsum("fcm,fcmij->fmij", w, terms), views)
 
 
 def _project_all(X: np.ndarray, cams: list[Camera]) -> np.ndarray:
@@ -176,22 +161,21 @@ def _robust_weights(w0: np.ndarray, r: np.ndarray, scale: np.ndarray) -> np.ndar
     return np.where(np.isfinite(r), w0 * wr, w0)
 
 
-def _triangulate_robust(o, d, w0, uv, cams, scale, iterations):
+def _triangulate_robust(terms, w0, uv, cams, scale, iterations):
     """IRLS triangulation. Returns X (F, M, 3), final weights (F, C, M) and the leave-one-out
     points X_loo (F, C, M, 3) (each view's landmark triangulated from the other views)."""
     w = w0.copy()
     views = (w0 > 0).sum(axis=1)
     for it in range(iterations + 1):
-        A, b = _normal_terms(o, d, w)
-        X = _solve(A.sum(axis=1), b.sum(axis=1), views)
+        X = _solve(terms, w, views)
         if it == iterations:
             break
         r = np.linalg.norm(_project_all(X, cams) - uv, axis=-1)
         # graduated scale: start wide so that a swapped minority does not capture the start
         w = _robust_weights(w0, r, scale * max(1.0, 4.0 / 2 ** it))
-    A_tot, b_tot = A.sum(axis=1), b.sum(axis=1)
+    A = w[..., None, None] * terms  # (F, C, M, 4, 4)
     loo_views = views[:, None] - (w0 > 0)
-    X_loo = _solve(A_tot[:, None] - A, b_tot[:, None] - b, loo_views)
+    X_loo = solve_dlt(A.sum(axis=1)[:, None] - A, loo_views)
     return X, w, X_loo
 
 
@@ -249,9 +233,9 @@ def _multiview_chunk(uv, conf, cams, cfg: FilterConfig, report: FilterReport, na
     s = cfg.consistency_scale_frac * scale
     source = np.where(conf >= cfg.threshold, SOURCE_DETECTED, SOURCE_MISSING).astype(np.uint8)
     ok = conf >= cfg.threshold
-    o, d = _rays(uv, ok, cams)
+    terms = _view_terms(uv, ok, cams)
     w0 = np.where(ok, conf, 0.0)
-    X, w, X_loo = _triangulate_robust(o, d, w0, uv, cams, s, cfg.irls_iterations)
+    X, w, X_loo = _triangulate_robust(terms, w0, uv, cams, s, cfg.irls_iterations)
     # greedy: per frame flip the limb groups of the one camera the other views contradict most,
     # re-triangulate, repeat (flipping all at once lets a swapped minority drag the others)
     active = np.arange(F) if cfg.fix_swaps else np.zeros(0, dtype=int)
@@ -275,14 +259,14 @@ def _multiview_chunk(uv, conf, cams, cfg: FilterConfig, report: FilterReport, na
             mask[active[sel], cam[sel]] = True
             for g in groups:
                 report.swaps[g] = report.swaps.get(g, 0) + int(sel.sum())
-                for arr in (uv, conf, ok, d, w0, source):
+                for arr in (uv, conf, ok, terms, w0, source):
                     _permute(arr, mask, LIMB_GROUPS[g])
             for c in cam[sel]:
                 report.swaps_per_camera[names[c]] = report.swaps_per_camera.get(names[c], 0) + 1
         active = active[changed]
         if active.size:
             X[active], w[active], X_loo[active] = _triangulate_robust(
-                o, d[active], w0[active], uv[active], cams, s, cfg.irls_iterations)
+                terms[active], w0[active], uv[active], cams, s, cfg.irls_iterations)
     if cfg.downweight:
         p_loo = _project_all(X_loo, cams)
         r = np.linalg.norm(uv - p_loo, axis=-1)
@@ -295,8 +279,7 @@ def _multiview_chunk(uv, conf, cams, cfg: FilterConfig, report: FilterReport, na
         source[dropped] = SOURCE_MISSING
     if cfg.fill_gaps:
         views = ok.sum(axis=1)
-        A, b = _normal_terms(o, d, np.where(ok, conf, 0.0))
-        X = _solve(A.sum(axis=1), b.sum(axis=1), views)
+        X = _solve(terms, np.where(ok, conf, 0.0), views)
         X[views < cfg.fill_min_views] = np.nan
         p = _project_all(X, cams)
         W = np.array([c.width for c in cams])[None, :, None]

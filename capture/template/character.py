@@ -130,7 +130,8 @@ def triangulate_landmarks(rig: Rig, keypoints: Keypoints2D, *, min_confidence: f
     Raises:
         StudioError: a landmark seen by fewer than two cameras (names it and its cameras).
     """
-    from rig.geometry.projection import project, triangulate
+    from rig.geometry.projection import project
+    from rig.geometry.triangulation import triangulate
 
     index = {name: i for i, name in enumerate(keypoints.cameras)}
     missing = [c.name for c in rig if c.name not in index]

@@ -178,35 +178,3 @@ def undistort_pixels(uv: np.ndarray, camera: Camera) -> np.ndarray:
     camera.require_opencv("undistort_pixels")
     xy = undistort_normalized(pixels_to_normalized(uv, camera.K), camera.dist)
     return normalized_to_pixels(xy, camera.K)
-
-
-def triangulate(uv: np.ndarray, cameras: list[Camera], weights: np.ndarray | None = None) -> np.ndarray:
-    """Linear least-squares triangulation (midpoint of rays, minimising the point-to-ray distance).
-
-    Args:
-        uv: (C, P, 2) pixels of P points in C cameras; NaN marks a missing observation.
-        cameras: C cameras.
-        weights: optional (C, P) non-negative weights.
-    Returns:
-        (P, 3) world points (NaN where fewer than two rays).
-    """
-    uv = np.asarray(uv, dtype=np.float64)
-    check_shape(uv, (len(cameras), None, 2), "uv")
-    P = uv.shape[1]
-    A = np.zeros((P, 3, 3))
-    b = np.zeros((P, 3))
-    count = np.zeros(P)
-    for c, cam in enumerate(cameras):
-        ok = np.all(np.isfinite(uv[c]), axis=-1)
-        if not ok.any():
-            continue
-        o, d = rays_world(np.where(ok[:, None], uv[c], 0.0), cam)
-        w = ok.astype(float) if weights is None else ok * np.asarray(weights)[c]
-        M = np.eye(3) - d[:, :, None] * d[:, None, :]  # (P, 3, 3)
-        A += w[:, None, None] * M
-        b += w[:, None] * (M @ o[0])
-        count += ok
-    X = np.full((P, 3), np.nan)
-    good = count >= 2
-    X[good] = np.linalg.solve(A[good], b[good][..., None])[..., 0]
-    return X

@@ -18,7 +18,12 @@ error ``E(X) = sum_c w_c |pi(P_c X~) - (u_c, v_c)|^2``, the maximum-likelihood p
 pixel noise of variance ``1 / w_c``. A step is kept only where it does not raise E (beyond
 round-off, :data:`COST_RTOL`); views that would see the point behind them drop out of that step.
 Gauss-Newton converges linearly where residuals remain: with 1 px noise in a studio each step
-gains about three digits, so 3-4 steps reach float64 round-off from the DLT's start.
+gains about three digits, so 3-4 steps reach float64 round-off from the DLT's start. It is the
+better estimate for pixel noise, not necessarily for calibration error (the DLT's residual of a
+view is its pixel error times the point's depth there, the refinement's the pixel error alone):
+triangulating exact pixels with estimated calibrations (``calibrate.evaluate.compare_to_truth``
+on the 9 rigs of the calibration tests), 5 steps changed the volume RMS error by -6 % to +88 %
+against the DLT's (worse on 5). The suite's callers use the DLT alone.
 
 **Distortion**: pixels are first undistorted (:func:`undistort_views`: the pixel the pinhole
 camera with the same K would see), so both steps work in pinhole pixels; for the suite's lenses

@@ -24,7 +24,7 @@ CV2_CONVERGED_NORM_TOL = 1e-12
 #: cv2.undistortPoints with its default criteria runs 5 fixed-point steps, no convergence test:
 #: on the studio's mild lenses that leaves up to 6e-8 (measured; ~1e-4 px) at the corners.
 CV2_DEFAULT_NORM_TOL = 1e-6
-#: Triangulated / ray-projected ground-truth points: pure float64 linear algebra over 3.6 m.
+#: Ray-projected ground-truth points: pure float64 linear algebra over 3.6 m.
 POINT_TOL_M = 1e-9
 
 #: A strong lens using all 14 coefficients (tilt included); each one moves corner pixels.
@@ -93,8 +93,6 @@ def test_project_bad_shapes():
         P.project(np.zeros((5, 2)), cam)
     with pytest.raises(ShapeError, match="uv"):
         P.unproject(np.zeros((5, 3)), cam)
-    with pytest.raises(ShapeError, match="uv"):
-        P.triangulate(np.zeros((3, 5, 2)), [cam, cam])
 
 
 def test_skew_enters_projection():
@@ -163,7 +161,7 @@ def test_undistort_pixels_is_pinhole_projection():
                                rtol=0, atol=ROUND_TRIP_PX_TOL)
 
 
-# --- rays and triangulation ----------------------------------------------------------------------
+# --- rays ------------------------------------------------------------------------------------
 def _volume_points(rng, n):
     """Points inside the simulated capture volume (z up, floor at 0)."""
     return rng.uniform([-0.8, -0.8, 0.1], [0.8, 0.8, 1.9], (n, 3))
@@ -180,21 +178,6 @@ def test_rays_world_pass_through_points(studio):
         depth = np.sum((X - o) * d, axis=-1)
         assert (depth > 0).all()
         np.testing.assert_allclose(o + depth[:, None] * d, X, rtol=0, atol=POINT_TOL_M)
-
-
-def test_triangulate_recovers_points(studio):
-    rng = np.random.default_rng(5)
-    X = _volume_points(rng, 40)
-    uv = np.stack([P.project(X, cam) for cam in studio])  # (C, P, 2)
-    cams = list(studio)
-    np.testing.assert_allclose(P.triangulate(uv, cams), X, rtol=0, atol=POINT_TOL_M)
-    # missing observations (NaN) and weights; fewer than two rays gives NaN
-    uv[2:, 0] = np.nan
-    uv[1:, 1] = np.nan
-    weights = rng.uniform(0.5, 2.0, uv.shape[:2])
-    Xt = P.triangulate(uv, cams, weights)
-    np.testing.assert_allclose(Xt[np.r_[0, 2:40]], X[np.r_[0, 2:40]], rtol=0, atol=POINT_TOL_M)
-    assert np.isnan(Xt[1]).all()
 
 
 # --- the camera's derived models ------------------------------------------------------------

@@ -13,8 +13,10 @@ import pytest
 
 from rig.boards import Board
 from rig.camera import Camera
-from rig.geometry.projection import triangulate, unproject
+from rig.geometry.alignment import align_points
+from rig.geometry.projection import unproject
 from rig.geometry.rotations import matrix_to_rodrigues
+from rig.geometry.triangulation import triangulate
 from rig.sim.boards import (
     BoardLighting,
     BoardRenderConfig,
@@ -355,14 +357,6 @@ def test_back_print_of_double_sided_board(rig14):
     assert ids_front is None or len(ids_front) == 0
 
 
-def _similarity_scale(X_model: np.ndarray, X_measured: np.ndarray) -> float:
-    """Scale of the best similarity X_measured ~ s R X_model + t (Umeyama)."""
-    A, B = X_model - X_model.mean(0), X_measured - X_measured.mean(0)
-    U, S, Vt = np.linalg.svd(B.T @ A)
-    d = np.sign(np.linalg.det(U @ Vt))
-    return float((S[0] + S[1] + d * S[2]) / (A ** 2).sum())
-
-
 # A renderer scale error (field notes: a truncated texture size gave 400 ppm) shows up here; the
 # detector's own error (~0.025 px at 4x4 sub-samples) leaves 1-35 ppm per pose (measured over 4
 # poses: 15, -1, 35, 1 ppm), so the mean of two poses stays within 50 ppm.
@@ -390,7 +384,8 @@ def test_triangulated_square_size_matches_board(rig14):
             assert len(err) == board.n_corners
             uv.append(out.corners_px + err)
         X = triangulate(np.stack(uv), cams)
-        errors_ppm.append(1e6 * (_similarity_scale(board.corner_points(), X) - 1.0))
+        # the scale of the best similarity X ~ s R X_board + t (Umeyama)
+        errors_ppm.append(1e6 * (align_points(board.corner_points(), X, scale=True)[2] - 1.0))
     assert abs(np.mean(errors_ppm)) < SCALE_TOL_PPM, errors_ppm
     assert np.all(np.abs(errors_ppm) < 2 * SCALE_TOL_PPM), errors_ppm
 
