@@ -22,6 +22,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from rig.errors import ShapeError, check_shape
+from rig.geometry.alignment import align_points
 
 EVAL_JOINTS: tuple[str, ...] = (
     "head", "neck", "r_shoulder", "r_elbow", "r_wrist", "l_shoulder", "l_elbow", "l_wrist",
@@ -42,20 +43,10 @@ def joint_indices(joint_names: Sequence[str], names: Sequence[str] = EVAL_JOINTS
 
 
 def procrustes_align(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
-    """``pred`` (..., P, 3) similarity-aligned (rotation, translation, scale) onto ``gt``."""
-    mp, mg = pred.mean(-2, keepdims=True), gt.mean(-2, keepdims=True)
-    X, Y = pred - mp, gt - mg
-    H = np.swapaxes(X, -1, -2) @ Y  # (..., 3, 3)
-    U, S, Vt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(np.swapaxes(Vt, -1, -2) @ np.swapaxes(U, -1, -2)))
-    D = np.zeros(H.shape)
-    D[..., 0, 0] = 1.0
-    D[..., 1, 1] = 1.0
-    D[..., 2, 2] = d
-    R = np.swapaxes(Vt, -1, -2) @ D @ np.swapaxes(U, -1, -2)  # (..., 3, 3)
-    scale = (S * np.diagonal(D, axis1=-2, axis2=-1)).sum(-1) / np.maximum(
-        (X * X).sum((-1, -2)), 1e-18)
-    return scale[..., None, None] * X @ np.swapaxes(R, -1, -2) + mg
+    """``pred`` (..., P, 3) similarity-aligned (rotation, translation, scale; no reflection)
+    onto ``gt`` (:func:`rig.geometry.alignment.align_points`)."""
+    R, t, s = align_points(pred, gt, scale=True)
+    return s[..., None, None] * pred @ np.swapaxes(R, -1, -2) + t[..., None, :]
 
 
 def pose_metrics(pred_joints: np.ndarray, gt_joints: np.ndarray, joint_names: Sequence[str],

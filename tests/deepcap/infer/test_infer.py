@@ -123,10 +123,6 @@ def test_bad_sources_give_one_line(trained, train_session, tmp_path, capsys):
 
 def test_eval_scores_against_the_truth_like_independent_code(result, train_session, tmp_path,
                                                            capsys):
-    from scipy.spatial.transform import Rotation
-
-    from deepcap.evaluate.metrics import EVAL_JOINTS, procrustes_align
-
     truth = train_session / "ground_truth"
     assert main(["eval", str(result), "--truth", str(truth), "--pose-every", "1",
                  "--iou-every", "3", "-o", str(tmp_path / "t")]) == 0
@@ -134,17 +130,9 @@ def test_eval_scores_against_the_truth_like_independent_code(result, train_sessi
     row = json.loads((tmp_path / "t" / "metrics.json").read_text())["results"][0]
     with np.load(result / "result.npz") as z, np.load(truth / "motion.npz") as g:
         pj, gj = z["joints"], g["joints"][z["frames"]]
-        names = load_yaml(result / "result.yaml")["joints"]
     assert np.isclose(row["GLE_mm"], 1e3 * np.linalg.norm(pj[:, 0] - gj[:, 0], axis=1).mean())
-    idx = [names.index(n) for n in EVAL_JOINTS]
-    for f in range(len(pj)):  # the Procrustes alignment equals scipy's Kabsch rotation + scale
-        # (scipy.spatial.procrustes would allow a reflection; the metric does not)
-        P = pj[f, idx] - pj[f, idx].mean(0)
-        G = gj[f, idx] - gj[f, idx].mean(0)
-        R, _ = Rotation.align_vectors(G, P)
-        RP = R.apply(P)
-        expected = (RP * G).sum() / (P * P).sum() * RP + gj[f, idx].mean(0)
-        assert np.allclose(procrustes_align(pj[f, idx], gj[f, idx]), expected, atol=1e-9)
+    # the metrics themselves against scipy's Kabsch and a brute-force loop:
+    # tests/deepcap/evaluate/test_metrics.py
     # AMVIoU against OpenCV's rasteriser (which fills up to a pixel more along edges)
     cal = read_calibration(truth / "calibration.yaml")
     with np.load(result / "result.npz") as z, np.load(truth / "motion.npz") as g:
