@@ -20,6 +20,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import roma
 import torch
 from torch import Tensor
 
@@ -30,50 +31,29 @@ from rig.geometry.torch_ops import euler_xyz_to_matrix
 
 
 # --- quaternions -----------------------------------------------------------------------------
+# roma computes them (its XYZW layout); these wrappers keep this layer's q_wxyz
+# (docs/conventions.md) in one place.
 def matrix_to_quaternion(R: Tensor) -> Tensor:
     """Rotation matrices (..., 3, 3) -> unit quaternions (..., 4) ``q_wxyz``.
 
-    Shepperd's method: of the four algebraically equal formulas the one with the largest pivot
-    (``1 + tr``, ``1 + 2 R_ii - tr``) is used, so it is exact and differentiable at every angle,
-    180 degrees included. The sign is that of the chosen pivot's component (positive).
+    ``roma.rotmat_to_unitquat``: Markley's variant of Shepperd's method, the formula with the
+    largest pivot (``1 + tr``, ``1 + 2 R_ii - tr``), so it is exact and differentiable at every
+    angle, 180 degrees included. The sign is that of the chosen pivot's component (positive).
     """
     check_tensor(R, (..., 3, 3), "R")
-    m = R
-    tr = m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2]
-    cand = torch.stack([
-        torch.stack([1.0 + tr, m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0],
-                     m[..., 1, 0] - m[..., 0, 1]], dim=-1),
-        torch.stack([m[..., 2, 1] - m[..., 1, 2], 1.0 + 2 * m[..., 0, 0] - tr,
-                     m[..., 0, 1] + m[..., 1, 0], m[..., 0, 2] + m[..., 2, 0]], dim=-1),
-        torch.stack([m[..., 0, 2] - m[..., 2, 0], m[..., 0, 1] + m[..., 1, 0],
-                     1.0 + 2 * m[..., 1, 1] - tr, m[..., 1, 2] + m[..., 2, 1]], dim=-1),
-        torch.stack([m[..., 1, 0] - m[..., 0, 1], m[..., 0, 2] + m[..., 2, 0],
-                     m[..., 1, 2] + m[..., 2, 1], 1.0 + 2 * m[..., 2, 2] - tr], dim=-1),
-    ], dim=-2)  # (..., 4, 4): row k is 4 |q_k| q (sign of q_k positive)
-    best = torch.stack([tr, m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]], dim=-1).argmax(-1)
-    q = torch.take_along_dim(cand, best[..., None, None], dim=-2)[..., 0, :]
-    return q / torch.linalg.vector_norm(q, dim=-1, keepdim=True)
+    return roma.quat_xyzw_to_wxyz(roma.rotmat_to_unitquat(R))
 
 
 def quaternion_to_matrix(q: Tensor) -> Tensor:
     """Unit quaternions (..., 4) ``q_wxyz`` -> rotation matrices (..., 3, 3)."""
     check_tensor(q, (..., 4), "q")
-    w, x, y, z = q.unbind(-1)
-    return torch.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    ], dim=-1).unflatten(-1, (3, 3))
+    return roma.unitquat_to_rotmat(roma.quat_wxyz_to_xyzw(q))
 
 
 def quaternion_multiply(a: Tensor, b: Tensor) -> Tensor:
     """Hamilton products (..., 4) of ``q_wxyz`` quaternions (broadcasting)."""
-    aw, ax, ay, az = a.unbind(-1)
-    bw, bx, by, bz = b.unbind(-1)
-    return torch.stack([aw * bw - ax * bx - ay * by - az * bz,
-                        aw * bx + ax * bw + ay * bz - az * by,
-                        aw * by - ax * bz + ay * bw + az * bx,
-                        aw * bz + ax * by - ay * bx + az * bw], dim=-1)
+    return roma.quat_xyzw_to_wxyz(roma.quat_product(roma.quat_wxyz_to_xyzw(a),
+                                                    roma.quat_wxyz_to_xyzw(b)))
 
 
 def rigid_to_dual_quaternion(T: Tensor) -> Tensor:
