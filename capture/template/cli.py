@@ -30,6 +30,7 @@ from capture.template.inputs import prepare_inputs
 from capture.template.reconstruct import SparseConfig
 from capture.template.refine import RefineConfig
 from rig.errors import ConfigError, FileFormatError, StudioError
+from rig.names import check_plain_name
 
 MIN_MASK_IOU = 0.85
 """A camera whose mask overlaps the hull's re-projection less than this disagrees with the
@@ -329,6 +330,7 @@ def template(
     """
     from rich.console import Console
 
+    check_plain_name(name, "--name: the subject name")  # before any work, as write_subject
     if vertices < 500:
         raise ConfigError(f"--vertices must be at least 500, got {vertices}")
     if graph_nodes < 4 or graph_nodes >= vertices:
