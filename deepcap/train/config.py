@@ -119,12 +119,19 @@ class TrainConfig:
     front_only: bool | None = None
     """Rasterise front faces only for the silhouette boundary (exact for a closed template);
     None: when the template is closed."""
+    init_pose: Literal["rest", "fit"] = "rest"
+    """PoseNet's starting joint angles: ``rest``, the rest pose; ``fit``, the mean of the
+    multi-view landmark fit over up to 16 training frames (``deepcap/train/init.py``; measured
+    in docs/training.md: better articulation, worse keypoints in a short CPU run)."""
 
     def __post_init__(self) -> None:
         for name in ("validation_every", "checkpoint_every", "log_every", "image_every",
                      "keep_checkpoints", "validation_samples"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"training config: {name} must be >= 1")
+        if self.init_pose not in ("fit", "rest"):
+            raise ConfigError(f"training config: init_pose must be fit or rest, got "
+                              f"{self.init_pose!r}")
         if not 0 <= self.validation_fraction < 1:
             raise ConfigError("training config: validation_fraction must be in [0, 1)")
         if self.workers < 0:

@@ -46,7 +46,7 @@ from deepcap.train.checkpoint import (
     save_checkpoint,
 )
 from deepcap.train.config import TrainConfig
-from deepcap.train.init import initial_root_rotation
+from deepcap.train.init import initial_pose_bias
 from deepcap.train.objectives import (
     defnet_objective,
     deformed_prediction,
@@ -300,9 +300,11 @@ def train(job: TrainJob, on_step: Callable[[int, int, Phase, dict], None] | None
         from deepcap.networks.model import _load_weights
 
         _load_weights(wpath, posenet)
-    else:  # a fresh run: PoseNet's root rotation starts at the data's upright orientation
-        alpha0 = initial_root_rotation(model, reader, train_ids)
-        posenet.set_output_bias(alpha=alpha0)
+    else:  # a fresh run: PoseNet starts at the data's average pose, upright in the cameras
+        theta0, alpha0 = initial_pose_bias(model, reader, train_ids, fit_iterations=(
+            200 if cfg.init_pose == "fit" else 0))
+        posenet.set_output_bias(theta=theta0 if cfg.init_pose == "fit" else None,
+                                alpha=alpha0)
 
     logs = _Logs(logdir, next_step) if dist.main else None
     t0 = time.perf_counter()
