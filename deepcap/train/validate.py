@@ -11,7 +11,8 @@ monocular result). Reported:
   the multi-view aligned translation, as the paper's IoU uses the true one: it scores the shape,
   not the monocular depth;
 - against a truth (``motion.npz`` with ``frames`` and ``joints``, when the user passes one):
-  GLE, MPJPE after Procrustes, 3DPCK and AUC (``deepcap.evaluate.metrics.pose_metrics``).
+  GLE, MPJPE after Procrustes, 3DPCK and AUC (``deepcap.evaluate.metrics.pose_metrics``),
+  after rescaling the bones to the true lengths as ``studio eval`` does (paper Sec. 5).
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ import numpy as np
 import torch
 
 from deepcap.data.loader import DatasetReader, StudioTrainingDataset
+from deepcap.evaluate.bones import rescale_bones
 from deepcap.evaluate.metrics import pose_metrics
 from deepcap.evaluate.silhouettes import crop_coverage, crop_masks, iou_summary
 from deepcap.layers.character_model import CharacterModel
@@ -124,8 +126,9 @@ def validate(model: CharacterModel, posenet: PoseNet, defnet: DefNet | None,
         pos = {int(f): i for i, f in enumerate(truth["frames"])}
         keep = [i for i, f in enumerate(F) if int(f) in pos]
         if keep:
-            m = pose_metrics(J[keep], truth["joints"][[pos[int(F[i])] for i in keep]],
-                             model.character.skeleton.joint_names)
+            gt = truth["joints"][[pos[int(F[i])] for i in keep]]
+            names = model.character.skeleton.joint_names
+            m = pose_metrics(rescale_bones(J[keep], gt, names), gt, names)  # as studio eval
             metrics.update({k: m[k] for k in ("GLE_mm", "MPJPE_mm", "3DPCK", "AUC")})
     return ValidationResult(metrics, overlay, {"frames": F, "cameras": cam_arr, "joints": J})
 
