@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import threading
 import time
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -45,8 +45,8 @@ from rig.drivers.base import (
     Frame,
     FrameIdUnwrapper,
     FrameStatus,
-    OpenCloseContext,
 )
+from rig.drivers.streaming import StreamingCamera, int_tuple
 from rig.errors import ConfigError
 
 INSTALL_HINT = ("Aravis is not installed: run `STUDIO_ARAVIS=1 bash scripts/install_system_deps.sh`"
@@ -161,26 +161,27 @@ def _find(devices: list[dict[str, str]], device: str) -> dict[str, str] | None:
     return None
 
 
-class AravisCamera(OpenCloseContext):
+class AravisCamera(StreamingCamera):
     """A GigE Vision / USB3 Vision camera through Aravis; see the module docstring.
 
     ``device``: the Aravis device id (``Basler-21234567``, ``Aravis-Fake-GV01``), the serial
     number, the IP address or the MAC. ``options``: the fields of :class:`AravisOptions`.
+    Start, read and the counters are :class:`~rig.drivers.streaming.StreamingCamera`'s; this
+    class holds the Aravis calls.
     """
 
+    options_type = AravisOptions
+    driver_label = "Aravis"
+    option_converters = {"interfaces": tuple, "region": int_tuple}
+    counter_names = ("frames_delivered", "frames_incomplete", "frames_unidentified",
+                     "frames_skipped", "frames_undelivered")
+    frames_survive_link_loss = True
+    link_lost_advice = "control of the camera was lost; call open(), configure() and start()"
+
     def __init__(self, name: str, device: str, **options: Any) -> None:
-        valid = {f.name for f in fields(AravisOptions)}
-        unknown = sorted(set(options) - valid)
-        if unknown:
-            raise ConfigError(f"camera {name!r}: unknown Aravis options {unknown}; valid: "
-                              f"{sorted(valid)}")
-        if "interfaces" in options and options["interfaces"] is not None:
-            options["interfaces"] = tuple(options["interfaces"])
-        if "region" in options and options["region"] is not None:
-            options["region"] = tuple(int(v) for v in options["region"])
-        self._name = name
-        self.device = device
-        self.options = AravisOptions(**options)
+        # until open() asks the camera: 16-bit GigE ids, 0 skipped and marking "no leader"
+        self._bits, self._skips_zero, self._zero_marks_unknown = 16, True, True
+        super().__init__(name, device, options)
         self._aravis: Any = None
         self._glib: Any = None
         self._cam: Any = None
@@ -190,27 +191,13 @@ class AravisCamera(OpenCloseContext):
         self._acquiring = False
         self._settings = CameraSettings(trigger_source="free-run", trigger_line=None,
                                         frame_rate_hz=1.0)
-        self._image_size = (0, 0)
         self._pixel_format = ""
-        self._bits, self._skips_zero, self._zero_marks_unknown = 16, True, True
-        self._ids = FrameIdUnwrapper(16, True, device=name)
-        self._counts = {"frames_delivered": 0, "frames_incomplete": 0,
-                        "frames_unidentified": 0, "frames_skipped": 0, "frames_undelivered": 0}
         self._unidentified_since = 0
 
     # ------------------------------------------------------------------------- properties
     @property
-    def name(self) -> str:
-        return self._name
-
-    @property
     def serial(self) -> str | None:
         return self._info.get("serial") or None
-
-    @property
-    def image_size(self) -> tuple[int, int]:
-        """(width, height) pixels of the current region (after ``open``)."""
-        return self._image_size
 
     @property
     def pixel_format(self) -> str:
@@ -229,18 +216,9 @@ class AravisCamera(OpenCloseContext):
         return self._cam is not None and not self._lost.is_set()
 
     @property
-    def settings(self) -> CameraSettings:
-        """The settings as the device reports them after ``configure`` (rounded values)."""
-        return self._settings
-
-    @property
     def aravis_camera(self) -> Any:
         """The underlying ``Aravis.Camera`` (``None`` when closed), for vendor features."""
         return self._cam
-
-
-    def __repr__(self) -> str:
-        return f"AravisCamera({self._name!r}, {self.device!r})"
 
     # ------------------------------------------------------------------------- helpers
     def _call(self, what: str, fn, *args):
@@ -251,13 +229,6 @@ class AravisCamera(OpenCloseContext):
         except self._glib.Error as err:
             cls = DeviceDisconnected if self._lost.is_set() else DeviceError
             raise cls(self._name, f"{what} failed: {err.message}") from err
-
-    def _require_open(self, what: str) -> None:
-        if self._cam is None:
-            raise DeviceError(self._name, f"{what} needs an open camera; call open() first")
-        if self._lost.is_set():
-            raise DeviceDisconnected(self._name, f"{what}: control of the camera was lost; "
-                                                 "call open(), configure() and start()")
 
     def _on_control_lost(self, *_args) -> None:  # Aravis heartbeat thread
         self._lost.set()
@@ -288,7 +259,7 @@ class AravisCamera(OpenCloseContext):
                                           "program controlling the camera?)") from err
         self._lost.clear()
         self._cam, self._info = cam, info
-        self._counts = dict.fromkeys(self._counts, 0)
+        self._reset_counters()
         cam.get_device().connect("control-lost", self._on_control_lost)
         self._frame_id_mode()
         if opts.region is not None:
@@ -387,11 +358,21 @@ class AravisCamera(OpenCloseContext):
         if source != "Software" and cam.is_feature_available("TriggerActivation"):
             self._set_enum("TriggerActivation", self.options.trigger_activation)
 
-    def start(self) -> None:
-        """A fresh stream with ``n_buffers`` queued buffers, then AcquisitionStart."""
-        self._require_open("start()")
-        if self._acquiring:
-            return
+    # ------------------------------------------------------------------------- loop hooks
+    def _is_open(self) -> bool:
+        return self._cam is not None
+
+    def _link_lost(self) -> bool:
+        return self._lost.is_set()
+
+    def _active_stream(self) -> Any:
+        return self._stream
+
+    def _is_streaming(self) -> bool:
+        return self._acquiring
+
+    def _open_stream(self) -> None:
+        """A fresh stream with ``n_buffers`` queued buffers (AcquisitionStart follows)."""
         aravis, cam, opts = self._aravis, self._cam, self.options
         self._read_format()
         if self._pixel_format not in PIXEL_FORMATS:
@@ -419,10 +400,10 @@ class AravisCamera(OpenCloseContext):
             self._clear_ids(buf)
             stream.push_buffer(buf)
         self._stream = stream
-        self._ids.reset()
         self._unidentified_since = 0
-        self._counts = dict.fromkeys(self._counts, 0)
-        self._call("starting the acquisition", cam.start_acquisition)
+
+    def _begin_streaming(self) -> None:
+        self._call("starting the acquisition", self._cam.start_acquisition)
         self._acquiring = True
 
     def _clear_ids(self, buf) -> None:
@@ -430,14 +411,7 @@ class AravisCamera(OpenCloseContext):
             buf.set_frame_id(0)
             buf.set_timestamp(0)
 
-    def read(self, timeout_s: float) -> Frame | None:
-        """The next frame, ``None`` if none arrives within ``timeout_s``."""
-        if self._cam is None:
-            raise DeviceError(self._name, "read() needs an open camera; call open() first")
-        stream = self._stream
-        if stream is None:
-            raise DeviceError(self._name, "read() before start()")
-        deadline = time.monotonic() + timeout_s
+    def _wait_for_buffer(self, stream, deadline: float):
         while True:
             if self._lost.is_set():
                 buf = stream.try_pop_buffer()  # frames already on the host come first
@@ -449,20 +423,12 @@ class AravisCamera(OpenCloseContext):
                 left_us = max(0, round((deadline - time.monotonic()) * 1e6))
                 # wake up at least every 0.2 s to notice a lost control channel
                 buf = stream.timeout_pop_buffer(min(left_us, 200_000))
-            if buf is None:
-                if time.monotonic() >= deadline:
-                    return None
-                continue
-            host_ns = time.monotonic_ns()
-            try:
-                frame = self._to_frame(buf, host_ns)
-            finally:
-                self._clear_ids(buf)
-                stream.push_buffer(buf)
-            if frame is not None:
-                return frame
-            if time.monotonic() >= deadline and not self._lost.is_set():
-                return None
+            if buf is not None or time.monotonic() >= deadline:
+                return buf
+
+    def _requeue(self, stream, buf) -> None:
+        self._clear_ids(buf)
+        stream.push_buffer(buf)
 
     def _to_frame(self, buf, host_ns: int) -> Frame | None:
         nick = buf.get_status().value_nick
@@ -477,21 +443,13 @@ class AravisCamera(OpenCloseContext):
             return None
         step = self._ids.update(frame_id)
         image, status = self._image(buf, status)
-        self._counts["frames_delivered"] += 1
-        self._counts["frames_skipped"] += step.skipped
-        if status is not FrameStatus.OK:
-            self._counts["frames_incomplete"] += 1
-        extra: dict[str, Any] = {"frames_skipped": step.skipped,
-                                 "host_realtime_ns": int(buf.get_system_timestamp()),
+        extra: dict[str, Any] = {"host_realtime_ns": int(buf.get_system_timestamp()),
                                  "aravis_status": nick}
         if self._unidentified_since:
             extra["frames_unidentified"] = self._unidentified_since
             self._unidentified_since = 0
-        if step.backwards or step.repeated:
-            extra["frame_id_backwards" if step.backwards else "frame_id_repeated"] = True
-        return Frame(image=image, camera=self._name, device_frame_id=frame_id,
-                     device_timestamp_ns=int(buf.get_timestamp()), host_monotonic_ns=host_ns,
-                     status=status, extra=extra)
+        return self._frame(frame_id, step, image, int(buf.get_timestamp()), host_ns, status,
+                           **extra)
 
     def _image(self, buf, status: FrameStatus) -> tuple[np.ndarray, FrameStatus]:
         """(H, W) or (H, W, 3) pixels of ``buf``; zeros with SIZE_MISMATCH if they do not fit."""
@@ -552,7 +510,7 @@ class AravisCamera(OpenCloseContext):
         ``frames_unidentified`` (leader lost, not delivered), ``frames_skipped`` (frame-id
         gaps), ``frames_undelivered``) since the last ``start``, plus the counters of that
         start's Aravis stream (:data:`STREAM_INFOS`, those the stream type has)."""
-        out = dict(self._counts)
+        out = super().stats()
         stream = self._stream
         if stream is not None:
             names = {stream.get_info_name(i) for i in range(stream.get_n_infos())}

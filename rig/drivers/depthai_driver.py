@@ -32,7 +32,7 @@ from __future__ import annotations
 import datetime
 import math
 import time
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
@@ -44,10 +44,8 @@ from rig.drivers.base import (
     DeviceError,
     DeviceNotFound,
     Frame,
-    FrameIdUnwrapper,
-    FrameStatus,
-    OpenCloseContext,
 )
+from rig.drivers.streaming import StreamingCamera, int_tuple
 from rig.errors import ConfigError
 
 INSTALL_HINT = "depthai is not installed: run `pip install \"depthai>=3.0\"`"
@@ -133,56 +131,39 @@ def apply_initial_control(control, settings: CameraSettings, options: DepthAIOpt
         control.setExternalTrigger(1, 0)  # one frame per rising edge, none discarded
 
 
-class DepthAICamera(OpenCloseContext):
+class DepthAICamera(StreamingCamera):
     """One OAK camera socket (or a host-side replay); see the module docstring.
 
     ``device``: device id (MxId), IP address, USB name, or ``replay:<video file>``.
-    ``options``: the fields of :class:`DepthAIOptions`.
+    ``options``: the fields of :class:`DepthAIOptions`. Start, read and the counters are
+    :class:`~rig.drivers.streaming.StreamingCamera`'s; this class holds the depthai calls.
     """
 
     frame_id_bits = 64
     frame_id_skips_zero = False
+    options_type = DepthAIOptions
+    driver_label = "DepthAI"
+    option_converters = {"image_size": int_tuple}
 
     def __init__(self, name: str, device: str, **options: Any) -> None:
-        valid = {f.name for f in fields(DepthAIOptions)}
-        unknown = sorted(set(options) - valid)
-        if unknown:
-            raise ConfigError(f"camera {name!r}: unknown DepthAI options {unknown}; valid: "
-                              f"{sorted(valid)}")
-        if options.get("image_size") is not None:
-            options["image_size"] = tuple(int(v) for v in options["image_size"])
         if device.startswith(REPLAY_PREFIX) and options.get("replay_video") is None:
             options["replay_video"] = device[len(REPLAY_PREFIX):]
-        self._name = name
-        self.device = device
-        self.options = DepthAIOptions(**options)
+        super().__init__(name, device, options)
         self._dai: Any = None
         self._device: Any = None
         self._pipeline: Any = None
         self._queue: Any = None
         self._opened = False
         self._finished = False
-        self._settings = CameraSettings(trigger_source="free-run", trigger_line=None,
-                                        frame_rate_hz=30.0)
         self._configured = False
         self._image_size = self.options.image_size or (0, 0)
-        self._ids = FrameIdUnwrapper(64, False, device=name)
-        self._counts = {"frames_delivered": 0, "frames_skipped": 0}
         self._serial: str | None = None
 
     # ------------------------------------------------------------------------- properties
     @property
-    def name(self) -> str:
-        return self._name
-
-    @property
     def serial(self) -> str | None:
         """The device id (MxId) once open."""
         return self._serial
-
-    @property
-    def image_size(self) -> tuple[int, int]:
-        return self._image_size
 
     @property
     def pixel_format(self) -> str:
@@ -204,17 +185,9 @@ class DepthAICamera(OpenCloseContext):
         return self.is_replay or (self._device is not None and not self._device.isClosed())
 
     @property
-    def settings(self) -> CameraSettings:
-        return self._settings
-
-    @property
     def dai_device(self) -> Any:
         """The ``dai.Device`` (``None`` for replays and when closed)."""
         return self._device
-
-
-    def __repr__(self) -> str:
-        return f"DepthAICamera({self._name!r}, {self.device!r})"
 
     # ------------------------------------------------------------------------- life cycle
     def open(self) -> None:
@@ -270,11 +243,18 @@ class DepthAICamera(OpenCloseContext):
             frame_rate_hz=rate)
         self._configured = True
 
-    def start(self) -> None:
+    # ------------------------------------------------------------------------- loop hooks
+    def _is_open(self) -> bool:
+        return self._opened
+
+    def _active_stream(self) -> Any:
+        return self._queue
+
+    def _is_streaming(self) -> bool:
+        return self._pipeline is not None
+
+    def _open_stream(self) -> None:
         """Build the pipeline (Camera node, or ReplayVideo on the host) and start it."""
-        self._require_open("start()")
-        if self._pipeline is not None:
-            return
         if not self._configured:
             self.configure(self._settings)
         dai, s, opts = self._dai, self._settings, self.options
@@ -304,8 +284,6 @@ class DepthAICamera(OpenCloseContext):
         except RuntimeError as err:
             raise DeviceError(self._name, f"starting the pipeline failed: {err}") from err
         self._pipeline, self._queue, self._finished = pipeline, queue, False
-        self._ids.reset()
-        self._counts = dict.fromkeys(self._counts, 0)
 
     def _set_sync_role(self) -> None:
         role, _, _ = sync_plan(self._settings, self.options)
@@ -317,15 +295,12 @@ class DepthAICamera(OpenCloseContext):
             raise DeviceError(self._name, f"cannot make the device FSYNC {role.lower()}: "
                                           f"{message} (does this model have an FSYNC line?)")
 
-    def read(self, timeout_s: float) -> Frame | None:
-        """The next frame from the host queue, ``None`` after ``timeout_s``."""
-        self._require_open("read()")
-        if self._queue is None:
-            raise DeviceError(self._name, "read() before start()")
+    def _wait_for_buffer(self, queue, deadline: float):
+        """The next message of the host queue."""
         if self._finished:
             return None
         try:
-            msg = self._queue.get(datetime.timedelta(seconds=max(0.0, timeout_s)))
+            msg = queue.get(datetime.timedelta(seconds=max(0.0, deadline - time.monotonic())))
         except (RuntimeError, self._dai.MessageQueue.QueueException) as err:
             if self.is_replay:  # no link to lose: the replay ended and closed its queue
                 self._finished = True
@@ -337,8 +312,7 @@ class DepthAICamera(OpenCloseContext):
             if self._device is not None and self._device.isClosed():
                 raise DeviceDisconnected(self._name, "the device closed (link lost); call "
                                                      "open(), configure() and start()")
-            return None
-        return self._to_frame(msg, time.monotonic_ns())
+        return msg
 
     def _to_frame(self, msg, host_ns: int) -> Frame:
         dai = self._dai
@@ -350,18 +324,12 @@ class DepthAICamera(OpenCloseContext):
         self._image_size = (int(msg.getWidth()), int(msg.getHeight()))
         start = dai.CameraExposureOffset.START
         extra: dict[str, Any] = {
-            "frames_skipped": step.skipped,
             "host_timestamp_ns": _ns(msg.getTimestamp(start)),
             "exposure_us": _ns(msg.getExposureTime()) / 1000.0,
             "sensitivity_iso": int(msg.getSensitivity()),
             "instance_num": int(msg.getInstanceNum())}
-        if step.backwards or step.repeated:
-            extra["frame_id_backwards" if step.backwards else "frame_id_repeated"] = True
-        self._counts["frames_delivered"] += 1
-        self._counts["frames_skipped"] += step.skipped
-        return Frame(image=np.ascontiguousarray(image), camera=self._name,
-                     device_frame_id=seq, device_timestamp_ns=_ns(msg.getTimestampDevice(start)),
-                     host_monotonic_ns=host_ns, status=FrameStatus.OK, extra=extra)
+        return self._frame(seq, step, np.ascontiguousarray(image),
+                           _ns(msg.getTimestampDevice(start)), host_ns, **extra)
 
     def trigger_software(self) -> None:
         raise DeviceError(self._name, "DepthAI video streams have no software trigger")
@@ -385,11 +353,3 @@ class DepthAICamera(OpenCloseContext):
                 device.close()
             except RuntimeError:
                 pass  # already lost
-
-    def _require_open(self, what: str) -> None:
-        if not self._opened:
-            raise DeviceError(self._name, f"{what} needs an open camera; call open() first")
-
-    def stats(self) -> dict[str, int]:
-        """``frames_delivered`` and ``frames_skipped`` (sequence gaps) since ``start()``."""
-        return dict(self._counts)

@@ -32,7 +32,7 @@ import errno
 import os
 import select
 import time
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -45,10 +45,9 @@ from rig.drivers.base import (
     DeviceError,
     DeviceNotFound,
     Frame,
-    FrameIdUnwrapper,
     FrameStatus,
-    OpenCloseContext,
 )
+from rig.drivers.streaming import StreamingCamera, int_tuple
 from rig.errors import ConfigError
 
 INSTALL_HINT = ("linuxpy is not installed: run `pip install linuxpy` (the optional `v4l2` extra; "
@@ -110,57 +109,41 @@ def _fourcc_str(code: int) -> str:
     return "".join(chr(code >> (8 * i) & 0xFF) for i in range(4))
 
 
-class V4L2Camera(OpenCloseContext):
+class V4L2Camera(StreamingCamera):
     """A V4L2 capture device through linuxpy's MMAP streaming; see the module docstring.
 
     ``device``: ``/dev/videoN`` or a stable ``/dev/v4l/by-id/...`` path (which names the serial).
-    ``options``: the fields of :class:`V4L2Options`.
+    ``options``: the fields of :class:`V4L2Options`. Start, read and the counters are
+    :class:`~rig.drivers.streaming.StreamingCamera`'s; this class holds the V4L2 calls.
     """
 
     frame_id_bits = 32
     frame_id_skips_zero = False
+    options_type = V4L2Options
+    driver_label = "V4L2"
+    option_converters = {"image_size": int_tuple}
+    counter_names = ("frames_delivered", "frames_incomplete", "frames_skipped")
+    link_lost_advice = "the device is gone; call open()"
 
     def __init__(self, name: str, device: str, **options: Any) -> None:
-        valid = {f.name for f in fields(V4L2Options)}
-        unknown = sorted(set(options) - valid)
-        if unknown:
-            raise ConfigError(f"camera {name!r}: unknown V4L2 options {unknown}; valid: "
-                              f"{sorted(valid)}")
-        if options.get("image_size") is not None:
-            options["image_size"] = tuple(int(v) for v in options["image_size"])
-        self._name = name
-        self.device = device
-        self.options = V4L2Options(**options)
+        super().__init__(name, device, options)
         self._v4l2: Any = None
         self._dev: Any = None
         self._capture: Any = None
         self._connected = False
-        self._settings = CameraSettings(trigger_source="free-run", trigger_line=None,
-                                        frame_rate_hz=30.0)
-        self._image_size = (0, 0)
         self._fourcc = ""
         self._sizeimage = 0
         self._bytes_per_line = 0
         self._card = ""
         self._bus_info = ""
-        self._ids = FrameIdUnwrapper(32, False, device=name)
-        self._counts = {"frames_delivered": 0, "frames_incomplete": 0, "frames_skipped": 0}
 
     # ------------------------------------------------------------------------- properties
-    @property
-    def name(self) -> str:
-        return self._name
-
     @property
     def serial(self) -> str | None:
         """The by-id name when opened through ``/dev/v4l/by-id``, else the bus position."""
         if "/by-id/" in self.device:
             return Path(self.device).name
         return self._bus_info or None
-
-    @property
-    def image_size(self) -> tuple[int, int]:
-        return self._image_size
 
     @property
     def pixel_format(self) -> str:
@@ -176,18 +159,9 @@ class V4L2Camera(OpenCloseContext):
         return self._dev is not None and self._connected
 
     @property
-    def settings(self) -> CameraSettings:
-        """Settings as read back from the device after ``configure``."""
-        return self._settings
-
-    @property
     def linuxpy_device(self) -> Any:
         """The underlying ``linuxpy.video.device.Device`` (``None`` when closed)."""
         return self._dev
-
-
-    def __repr__(self) -> str:
-        return f"V4L2Camera({self._name!r}, {self.device!r})"
 
     # ------------------------------------------------------------------------- helpers
     def _call(self, what: str, fn, *args):
@@ -204,11 +178,15 @@ class V4L2Camera(OpenCloseContext):
                                       "gone?); re-plug it, then open(), configure() and start()")
         return DeviceError(self._name, f"{what} failed: {err}")
 
-    def _require_open(self, what: str) -> None:
-        if self._dev is None:
-            raise DeviceError(self._name, f"{what} needs an open camera; call open() first")
-        if not self._connected:
-            raise DeviceDisconnected(self._name, f"{what}: the device is gone; call open()")
+    # ------------------------------------------------------------------------- loop hooks
+    def _is_open(self) -> bool:
+        return self._dev is not None
+
+    def _link_lost(self) -> bool:
+        return not self._connected
+
+    def _active_stream(self) -> Any:
+        return self._capture
 
     # ------------------------------------------------------------------------- life cycle
     def open(self) -> None:
@@ -320,25 +298,15 @@ class V4L2Camera(OpenCloseContext):
     def _get_control(self, cid: int) -> int:
         return int(self._call("G_CTRL", self._v4l2.get_control, self._dev, cid))
 
-    def start(self) -> None:
+    def _open_stream(self) -> None:
         """REQBUFS + mmap + QBUF of ``n_buffers`` buffers, then STREAMON (linuxpy's MemoryMap)."""
-        self._require_open("start()")
-        if self._capture is not None:
-            return
         capture = self._v4l2.VideoCapture(self._dev, size=self.options.n_buffers)
         self._call("starting the stream", capture.open)
         self._capture = capture
         self._read_format()
-        self._ids.reset()
-        self._counts = dict.fromkeys(self._counts, 0)
 
-    def read(self, timeout_s: float) -> Frame | None:
-        """The next frame (select + DQBUF + copy + QBUF), ``None`` after ``timeout_s``."""
-        self._require_open("read()")
-        capture = self._capture
-        if capture is None:
-            raise DeviceError(self._name, "read() before start()")
-        deadline = time.monotonic() + timeout_s
+    def _wait_for_buffer(self, capture, deadline: float):
+        """select + DQBUF + copy + QBUF (linuxpy's ``raw_read``)."""
         while True:
             left = deadline - time.monotonic()
             if left <= 0:
@@ -347,13 +315,11 @@ class V4L2Camera(OpenCloseContext):
             if not ready:
                 return None
             try:
-                frame = capture.buffer.raw_read()
+                return capture.buffer.raw_read()
             except BlockingIOError:  # woken up without a frame: wait again
                 time.sleep(min(0.001, max(0.0, deadline - time.monotonic())))
-                continue
             except OSError as err:
                 raise self._error("DQBUF", err) from err
-            return self._to_frame(frame, time.monotonic_ns())
 
     def _to_frame(self, frame, host_ns: int) -> Frame:
         buff = frame.buff
@@ -362,25 +328,16 @@ class V4L2Camera(OpenCloseContext):
         flags = int(buff.flags)
         status = FrameStatus.INCOMPLETE if flags & BUF_FLAG_ERROR else FrameStatus.OK
         image, status = self._image(frame.data, status)
-        self._counts["frames_delivered"] += 1
-        self._counts["frames_skipped"] += step.skipped
-        if status is not FrameStatus.OK:
-            self._counts["frames_incomplete"] += 1
         clock = {TIMESTAMP_MONOTONIC: "monotonic", TIMESTAMP_COPY: "copy"}.get(
             flags & TIMESTAMP_MASK, "unknown")
         source = ("start-of-exposure" if flags & TSTAMP_SRC_MASK == TSTAMP_SRC_SOE
                   else "end-of-frame")
-        extra: dict[str, Any] = {"frames_skipped": step.skipped, "timestamp_clock": clock,
-                                 "timestamp_source": source, "v4l2_flags": flags,
-                                 "buffer_index": int(buff.index)}
-        if step.backwards or step.repeated:
-            extra["frame_id_backwards" if step.backwards else "frame_id_repeated"] = True
         ts_ns = int(buff.timestamp.secs) * 1_000_000_000 + int(buff.timestamp.usecs) * 1000
-        if clock == "monotonic":  # the host clock: the recorder matches free-running frames by it
-            extra["host_timestamp_ns"] = ts_ns
-        return Frame(image=image, camera=self._name, device_frame_id=seq,
-                     device_timestamp_ns=ts_ns, host_monotonic_ns=host_ns, status=status,
-                     extra=extra)
+        # the host clock: the recorder matches free-running frames by it
+        host_clock = {"host_timestamp_ns": ts_ns} if clock == "monotonic" else {}
+        return self._frame(seq, step, image, ts_ns, host_ns, status, timestamp_clock=clock,
+                           timestamp_source=source, v4l2_flags=flags,
+                           buffer_index=int(buff.index), **host_clock)
 
     def _image(self, data, status: FrameStatus) -> tuple[np.ndarray, FrameStatus]:
         w, h = self._image_size
@@ -447,8 +404,3 @@ class V4L2Camera(OpenCloseContext):
                 dev.close()
             except OSError:
                 pass  # closing a node whose device is gone
-
-    def stats(self) -> dict[str, int]:
-        """``frames_delivered``, ``frames_incomplete`` (any status but OK) and
-        ``frames_skipped`` (sequence gaps) since the last ``start()``."""
-        return dict(self._counts)
