@@ -1,6 +1,8 @@
 """The synchronized recorder: cameras armed first, the trigger box started last, one
-acquisition thread and one writer thread per camera, a shared compression pool, and a pulse
-logger that feeds the trigger box's pulse records to the trigger-index matchers.
+acquisition thread (:mod:`capture.record.acquisition`) and one writer thread
+(:mod:`capture.record.writer`) per camera, a shared compression pool, and a pulse logger
+(:mod:`capture.record.pulse_logger`) that feeds the trigger box's pulse records to the
+trigger-index matchers.
 
 Each camera is synchronized one of three ways, by its ``CameraSettings.trigger_source``:
 ``line`` (wired to the trigger box: hardware-synchronized), ``software`` (only with the host
@@ -31,9 +33,11 @@ from pathlib import Path
 from typing import Any, Literal
 
 from capture.record import diagnostics
+from capture.record.acquisition import AcquisitionThread
 from capture.record.chunkwriter import ChunkStreamWriter
 from capture.record.freerun import HostTimeMatcher, OffsetTracker
 from capture.record.matching import AnchorCoordinator, CameraMatcher, PulseTable
+from capture.record.pulse_logger import PulseLogger, box_host_offset_ns
 from capture.record.ringbuffer import FrameRing
 from capture.record.softtrigger import HostTrigger
 from capture.record.status import CameraStatus, RecorderStatus
@@ -42,7 +46,6 @@ from rig.drivers.base import (
     PIXEL_FORMATS,
     CameraDriver,
     CameraSettings,
-    DeviceDisconnected,
     DeviceError,
     FrameIdUnwrapper,
     TriggerBox,
@@ -145,204 +148,6 @@ class RecordResult:
     """The human-readable report (parts/<host>/diagnostics.txt)."""
     problems: list[str] = field(default_factory=list)
     """What went wrong while finishing (e.g. diagnostics not writable on a full disk)."""
-
-
-# ------------------------------------------------------------------------------- threads
-
-
-class AcquisitionThread(threading.Thread):
-    """Reads one camera into its ring; reconnects after a disconnect, logging both."""
-
-    def __init__(self, camera: CameraDriver, ring: FrameRing, settings: CameraSettings, *,
-                 read_timeout_s: float, reconnect_interval_s: float,
-                 max_consecutive_errors: int = 20) -> None:
-        super().__init__(name=f"acquire {camera.name}", daemon=True)
-        self.camera = camera
-        self.ring = ring
-        self.settings = settings
-        self.read_timeout_s = read_timeout_s
-        self.reconnect_interval_s = reconnect_interval_s
-        self.max_consecutive_errors = max_consecutive_errors
-        self.stop_acquiring = threading.Event()
-        self.segment = 0
-        self.frames = 0
-        self.disconnects = 0
-        self.reconnects = 0
-        self.errors = 0
-        self.connected = True
-        self.failed: str | None = None
-        self.exception: BaseException | None = None
-
-    def _read(self, timeout_s: float):
-        """The next frame and the ring slot it was written into (``None``: it was not). A
-        driver with ``read_into`` fills the next free slot in place; no copy, no allocation."""
-        read_into = getattr(self.camera, "read_into", None)
-        slot = self.ring.reserve() if read_into is not None else None
-        if slot is None:
-            return self.camera.read(timeout_s), None
-        frame = read_into(self.ring.slots[slot], timeout_s)
-        filled = frame is not None and self.ring.holds(frame.image, slot)
-        return frame, (slot if filled else None)
-
-    def run(self) -> None:
-        try:
-            consecutive = 0
-            while not self.stop_acquiring.is_set():
-                try:
-                    frame, slot = self._read(self.read_timeout_s)
-                    consecutive = 0
-                except DeviceDisconnected as err:
-                    self._disconnected(err)
-                    continue
-                except DeviceError as err:
-                    consecutive += 1
-                    self.errors += 1
-                    self.ring.put_event("error", self.segment, host_ns=time.monotonic_ns(),
-                                        message=str(err))
-                    if consecutive >= self.max_consecutive_errors:
-                        self.failed = f"{consecutive} errors in a row, last: {err}"
-                        self.ring.put_event("failed", self.segment, host_ns=time.monotonic_ns(),
-                                            message=self.failed)
-                        return
-                    self.stop_acquiring.wait(self.read_timeout_s)
-                    continue
-                if frame is not None:
-                    self.frames += 1
-                    self.ring.put_frame(frame, self.segment, in_slot=slot)
-            self._drain()
-        except BaseException as err:  # noqa: BLE001 - reported by the recorder
-            self.exception = err
-        finally:
-            self.ring.close()
-
-    def _drain(self) -> None:
-        """Stop the camera, then take the frames it still holds."""
-        with contextlib.suppress(DeviceError):
-            self.camera.stop()
-        deadline = time.monotonic() + 1.0
-        while time.monotonic() < deadline:
-            try:
-                frame, slot = self._read(0.02)
-            except DeviceError:
-                return
-            if frame is None:
-                return
-            self.frames += 1
-            self.ring.put_frame(frame, self.segment, in_slot=slot)
-
-    def _disconnected(self, err: DeviceDisconnected) -> None:
-        lost_ns = time.monotonic_ns()
-        self.disconnects += 1
-        self.connected = False
-        self.ring.put_event("disconnect", self.segment, host_ns=lost_ns, message=str(err))
-        attempts = 0
-        while not self.stop_acquiring.is_set():
-            if self.camera.is_connected:  # the driver reconnected by itself
-                break
-            attempts += 1
-            try:
-                self.camera.open()
-                self.camera.configure(self.settings)
-                self.camera.start()
-                break
-            except DeviceDisconnected:
-                pass
-            except DeviceError:
-                if self.camera.is_connected:
-                    break
-            self.stop_acquiring.wait(self.reconnect_interval_s)
-        else:
-            return
-        now = time.monotonic_ns()
-        self.segment += 1
-        self.reconnects += 1
-        self.connected = True
-        self.ring.put_event("reconnect", self.segment, host_ns=now,
-                            outage_s=round((now - lost_ns) / 1e9, 4), attempts=attempts)
-
-
-class PulseLogger(threading.Thread):
-    """Polls the trigger box's pulse records into the pulse table and ``pulses.bin``."""
-
-    def __init__(self, box: TriggerBox, table: PulseTable, log: PulseLogWriter, *,
-                 on_fatal: Callable[[str, Exception], None], poll_s: float = 0.004,
-                 offset: OffsetTracker | None = None,
-                 call_tables: dict[str, PulseTable] | None = None) -> None:
-        super().__init__(name="pulse logger", daemon=True)
-        self.box = box
-        self.offset = offset
-        """Re-measures the box-to-host clock offset (for free-running cameras)."""
-        self.call_tables = call_tables or {}
-        """Software-triggered cameras: their own trigger calls (HostTrigger.trigger_calls)."""
-        self._calls_seen = dict.fromkeys(self.call_tables, 0)
-        self.table = table
-        self.log = log
-        self.on_fatal = on_fatal
-        self.poll_s = poll_s
-        self.next_index = 0
-        self.error: Exception | None = None
-        self._halt = threading.Event()
-        self._lock = threading.Lock()
-        self._last_sync = time.monotonic()
-
-    def run(self) -> None:
-        while not self._halt.is_set() and self.error is None:
-            self.poll()
-            self._halt.wait(self.poll_s)
-
-    def poll(self) -> None:
-        with self._lock:
-            if self.error is not None:
-                return
-            try:
-                new = self.box.pulse_timestamps(self.next_index)
-            except DeviceError as err:
-                self.error = err
-                self.on_fatal("trigger-box-lost", err)
-                return
-            if self.offset is not None:
-                self.offset.update()
-            for cam, table in self.call_tables.items():
-                calls = self.box.trigger_calls(cam, self._calls_seen[cam])
-                if calls:
-                    table.extend(calls)
-                    self._calls_seen[cam] += len(calls)
-            if not new:
-                return
-            self.table.extend(new)
-            self.next_index = new[-1][0] + 1
-            try:
-                self.log.append(new)
-                if time.monotonic() - self._last_sync >= 1.0:
-                    self.log.sync()
-                    self._last_sync = time.monotonic()
-            except OSError as err:
-                self.error = err
-                self.on_fatal("disk-full" if err.errno in DISK_FULL_ERRNOS else "write-error",
-                              err)
-
-    def stop(self) -> None:
-        self._halt.set()
-        self.join(timeout=5.0)
-
-
-def box_host_offset_ns(box: TriggerBox) -> float | None:
-    """Box clock minus host monotonic clock (ns), from the fastest of 5 ``clock_ns()`` round
-    trips; ``None`` when the box has no clock request."""
-    clock = getattr(box, "clock_ns", None)
-    if not callable(clock):
-        return None
-    best: tuple[int, float] | None = None
-    try:
-        for _ in range(5):
-            h0 = time.monotonic_ns()
-            b = clock()
-            h1 = time.monotonic_ns()
-            if best is None or h1 - h0 < best[0]:
-                best = (h1 - h0, b - (h0 + h1) / 2)
-    except DeviceError:
-        return None
-    return None if best is None else best[1]
 
 
 # ------------------------------------------------------------------------------ recorder
