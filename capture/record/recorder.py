@@ -4,6 +4,12 @@ acquisition thread (:mod:`capture.record.acquisition`) and one writer thread
 (:mod:`capture.record.pulse_logger`) that feeds the trigger box's pulse records to the
 trigger-index matchers.
 
+A take is three steps of :class:`Recorder`: ``_start_take`` (the part, every camera's stream,
+ring, writer and acquisition thread, the box last), ``_wait_for_end`` (until the frames, the
+time, a stop request, Ctrl-C, a fatal error or a dead thread) and ``_finish`` (the box
+stopped, frames in flight drained, threads joined, the diagnostics report and the manifest's
+final state).
+
 Each camera is synchronized one of three ways, by its ``CameraSettings.trigger_source``:
 ``line`` (wired to the trigger box: hardware-synchronized), ``software`` (only with the host
 software trigger, :class:`~capture.record.softtrigger.HostTrigger`, in a rig without a box) or
@@ -148,6 +154,27 @@ class RecordResult:
     """The human-readable report (parts/<host>/diagnostics.txt)."""
     problems: list[str] = field(default_factory=list)
     """What went wrong while finishing (e.g. diagnostics not writable on a full disk)."""
+
+
+@dataclass
+class _Take:
+    """What a take's start-up hands to its wait and its shutdown."""
+
+    manifest: dict[str, Any]
+    """The part's manifest (status ``recording``), updated when the take ends."""
+    sync: dict[str, Any]
+    """:meth:`Recorder.synchronization`."""
+    table: PulseTable
+    """The box's pulses as the pulse logger received them."""
+    pool: ThreadPoolExecutor | None
+    """The shared compression pool (``None``: no compression)."""
+    pulse_log: PulseLogWriter
+    """``pulses.bin``."""
+    box_offset_ns: float | None
+    """Box clock minus host clock at the start (``None``: the box has no clock request)."""
+    t_start: float
+    """``time.monotonic()`` just before the box started."""
+    started_utc: str
 
 
 # ------------------------------------------------------------------------------ recorder
@@ -345,6 +372,14 @@ class Recorder:
             signal.signal(signal.SIGINT, old_int)
 
     def _record(self, frames, seconds, stop, on_status, offset) -> RecordResult:
+        take = self._start_take(frames, seconds, offset)
+        state, reason = self._wait_for_end(take, frames, seconds, stop, on_status)
+        return self._finish(take, frames, state, reason, offset)
+
+    # ------------------------------------------------------------------------ start-up
+    def _create_part(self, frames, seconds) -> tuple[dict, list[CameraInfo], dict[str, Any]]:
+        """This host's part of the session (manifest ``recording``): (manifest, the cameras'
+        descriptions, :meth:`synchronization`)."""
         cfg = self.config
         infos = [self._camera_info(c) for c in self.cameras]
         sync = self.synchronization()
@@ -358,6 +393,27 @@ class Recorder:
                      "pulse_file": "pulses.bin", "synchronization": sync["summary"],
                      "hardware_synchronized": sync["hardware_synchronized"],
                      "camera_sync": sync["cameras"]})
+        return manifest, infos, sync
+
+    def _matcher(self, camera: str, table: PulseTable, coordinator: AnchorCoordinator,
+                 offset: OffsetTracker | None) -> CameraMatcher | HostTimeMatcher:
+        """How the camera's frames get their trigger indices, by its sync mode."""
+        cfg = self.config
+        mode = self.sync_modes[camera]
+        if mode == "free-run":
+            return HostTimeMatcher(camera, table, offset, tolerance=cfg.free_run_tolerance)
+        if mode == "software":  # against its own trigger calls (host clock)
+            return HostTimeMatcher(camera, self._call_tables[camera], lambda: 0.0,
+                                   tolerance=cfg.software_tolerance, rule="preceding")
+        return CameraMatcher(camera, table, coordinator, tolerance=cfg.match_tolerance,
+                             anchor_frames=cfg.anchor_frames, stopping=self._stopping)
+
+    def _start_take(self, frames, seconds, offset) -> _Take:
+        """Create the part, then per camera its stream, ring, writer and acquisition thread,
+        and the pulse logger; arm the cameras, start the threads, and the box (the sync
+        master) last. A failure on the way leaves the part marked ``failed``."""
+        cfg = self.config
+        manifest, infos, sync = self._create_part(frames, seconds)
         budget = DiskBudget(cfg.disk_budget_bytes) if cfg.disk_budget_bytes else None
         table = PulseTable(self.rate_hz)
         # a software-triggered camera is matched against its own trigger calls (softtrigger.py)
@@ -384,19 +440,7 @@ class Recorder:
             for cam, info, stream in zip(self.cameras, infos, streams):
                 ring = FrameRing(self._ring_slots(info), info.frame_shape, info.dtype,
                                  name=cam.name)
-                mode = self.sync_modes[cam.name]
-                if mode == "free-run":
-                    matcher = HostTimeMatcher(cam.name, table, offset,
-                                              tolerance=cfg.free_run_tolerance)
-                elif mode == "software":  # against its own trigger calls (host clock)
-                    matcher = HostTimeMatcher(cam.name, self._call_tables[cam.name],
-                                              lambda: 0.0, tolerance=cfg.software_tolerance,
-                                              rule="preceding")
-                else:
-                    matcher = CameraMatcher(cam.name, table, coordinator,
-                                            tolerance=cfg.match_tolerance,
-                                            anchor_frames=cfg.anchor_frames,
-                                            stopping=self._stopping)
+                matcher = self._matcher(cam.name, table, coordinator, offset)
                 self.rings[cam.name] = ring
                 self.writers[cam.name] = CameraWriter(
                     ring, stream, matcher, FrameIdUnwrapper.for_camera(cam), pool=pool,
@@ -423,60 +467,62 @@ class Recorder:
         except BaseException as err:
             self._abort_setup(manifest, streams, pool, err)
             raise
-        state, reason = "complete", None
+        return _Take(manifest=manifest, sync=sync, table=table, pool=pool, pulse_log=pulse_log,
+                     box_offset_ns=box_offset, t_start=t_start, started_utc=started_utc)
+
+    # ------------------------------------------------------------------------ the take
+    def _wait_for_end(self, take: _Take, frames, seconds, stop,
+                      on_status) -> tuple[str, str | None]:
+        """Wait (calling ``on_status`` every ``status_interval_s``) until ``frames`` pulses,
+        ``seconds``, ``stop``, Ctrl-C, a fatal error or a dead thread; the recording's state
+        and stop reason."""
         try:
             next_status = 0.0
             while True:
                 if self._fatal is not None:
-                    state, reason = self._fatal
-                    break
-                if frames is not None and table.last_index >= frames - 1:
-                    break
-                if seconds is not None and time.monotonic() - t_start >= seconds:
-                    break
+                    return self._fatal
+                if frames is not None and take.table.last_index >= frames - 1:
+                    return "complete", None
+                if seconds is not None and time.monotonic() - take.t_start >= seconds:
+                    return "complete", None
                 if stop is not None and stop.is_set():
-                    state, reason = "interrupted", "stopped on request"
-                    break
+                    return "interrupted", "stopped on request"
                 if self._interrupted.is_set():
-                    state, reason = "interrupted", "Ctrl-C"
-                    break
+                    return "interrupted", "Ctrl-C"
                 dead = [n for n, a in self.acquirers.items() if a.exception is not None]
                 dead += [n for n, w in self.writers.items() if w.exception is not None]
                 if dead:
-                    state, reason = "failed", f"internal error in cameras {sorted(set(dead))}"
-                    break
+                    return "failed", f"internal error in cameras {sorted(set(dead))}"
                 if on_status is not None and time.monotonic() >= next_status:
                     on_status(self.status())
-                    next_status = time.monotonic() + cfg.status_interval_s
+                    next_status = time.monotonic() + self.config.status_interval_s
                 time.sleep(0.005)
         except KeyboardInterrupt:
-            state, reason = "interrupted", "Ctrl-C"
-        problems = self._shutdown(frames, table, pool, pulse_log)
+            return "interrupted", "Ctrl-C"
+
+    # ------------------------------------------------------------------------ shutdown
+    def _finish(self, take: _Take, frames, state: str, reason: str | None,
+                offset: OffsetTracker | None) -> RecordResult:
+        """Stop everything (:meth:`_shutdown`), write the diagnostics report and close the
+        manifest with the final state; what could not be written is in ``problems``."""
+        problems = self._shutdown(frames, take.table, take.pool, take.pulse_log)
         if state == "complete" and self._fatal is not None:
             state, reason = self._fatal
         stopped_utc = utc_now()
+        table = take.table
         n_expected = table.last_index + 1 if frames is None else min(frames,
                                                                       table.last_index + 1)
-        runtime = {name: {"ring": self.rings[name].stats(),
-                          "writer": self.writers[name].stats(),
-                          "acquisition": {"frames": a.frames, "disconnects": a.disconnects,
-                                          "reconnects": a.reconnects, "errors": a.errors,
-                                          "failed": a.failed},
-                          "events": self.writers[name].events,
-                          "anchors": self.writers[name].matcher.anchors,
-                          "clock_rate_ppm": round(
-                              self.writers[name].matcher.device_rate_ppm, 3)}
-                   for name, a in self.acquirers.items()}
         report = diagnostics.build_report(
             self.session, host=self.host, cameras=[c.name for c in self.cameras],
-            n_expected=n_expected, rate_hz=self.rate_hz, box_offset_ns=box_offset,
-            runtime=runtime, state=state, reason=reason, started_utc=started_utc,
-            stopped_utc=stopped_utc, duration_s=round(time.monotonic() - t_start, 3),
+            n_expected=n_expected, rate_hz=self.rate_hz, box_offset_ns=take.box_offset_ns,
+            runtime=self._runtime_counts(), state=state, reason=reason,
+            started_utc=take.started_utc, stopped_utc=stopped_utc,
+            duration_s=round(time.monotonic() - take.t_start, 3),
             box={"name": self.box.name, "serial": self.box.serial,
                  "pulses": table.total if table.total is not None else len(table),
                  "records_received": len(table),
                  "records_lost": getattr(self.box, "lost_records", None)},
-            sync={**sync, "software_trigger": self.box.stats() if self.software_trigger
+            sync={**take.sync, "software_trigger": self.box.stats() if self.software_trigger
                   else None,
                   "box_offset_measurements": None if offset is None else offset.samples})
         text = diagnostics.report_text(report)
@@ -484,6 +530,7 @@ class Recorder:
             diagnostics.write_report(part_dir(self.session, self.host), report, text)
         except OSError as err:
             problems.append(f"could not write the diagnostics report: {err}")
+        manifest = take.manifest
         manifest.update(status=state, stop_reason=reason, stop_time_utc=stopped_utc,
                         pulses=report["trigger"]["pulses"], frames_expected=n_expected)
         try:
@@ -491,6 +538,19 @@ class Recorder:
         except OSError as err:
             problems.append(f"could not update the manifest: {err}")
         return RecordResult(self.session, self.host, state, reason, report, text, problems)
+
+    def _runtime_counts(self) -> dict[str, dict[str, Any]]:
+        """Per camera, what its ring, writer, acquisition thread and matcher counted (the
+        diagnostics report's ``runtime``)."""
+        return {name: {"ring": self.rings[name].stats(),
+                       "writer": self.writers[name].stats(),
+                       "acquisition": {"frames": a.frames, "disconnects": a.disconnects,
+                                       "reconnects": a.reconnects, "errors": a.errors,
+                                       "failed": a.failed},
+                       "events": self.writers[name].events,
+                       "anchors": self.writers[name].matcher.anchors,
+                       "clock_rate_ppm": round(self.writers[name].matcher.device_rate_ppm, 3)}
+                for name, a in self.acquirers.items()}
 
     def _abort_setup(self, manifest: dict, streams: list[ChunkStreamWriter], pool,
                      err: BaseException) -> None:
