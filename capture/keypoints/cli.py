@@ -152,7 +152,9 @@ def keypoints(
         if detector == "openpose-json":
             from capture.keypoints.openpose_json import read_openpose_folder
 
-            raw = read_openpose_folder(json_dir, model=openpose_model, cameras=cameras)
+            # with a calibration, several people in a file: the subject is the one the views
+            # agree on (capture.keypoints.association)
+            raw = read_openpose_folder(json_dir, model=openpose_model, cameras=cameras, rig=rig)
         else:
             from capture.keypoints.mediapipe_detector import MediapipeConfig, mediapipe_keypoints
 

@@ -20,7 +20,7 @@ import json
 import re
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
@@ -28,7 +28,11 @@ from capture.keypoints.format import N_LANDMARKS, Keypoints, apply_mapping
 from rig.errors import ConfigError, FileFormatError
 from rig.fileio import atomic_write_text
 from rig.formats.frames import natural_key
+from rig.rig import Rig
 from rig.skeleton import STUDIO_LANDMARK_BODY25_INDEX
+
+if TYPE_CHECKING:
+    from capture.keypoints.association import AssociationConfig
 
 OpenPoseModel = Literal["BODY_25", "BODY_25B"]
 N_OPENPOSE_POINTS = 25
@@ -70,12 +74,12 @@ def frame_number(path: Path) -> int:
     return int(runs[-1])
 
 
-def read_openpose_file(path: str | Path, model: str = "BODY_25"
-                       ) -> tuple[np.ndarray, np.ndarray]:
-    """One OpenPose JSON file -> studio landmarks of its most confident person.
+def read_openpose_people(path: str | Path, model: str = "BODY_25"
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """One OpenPose JSON file -> studio landmarks of every person in it, in the file's order.
 
     Returns:
-        uv (M, 2) pixels (NaN where missing) and confidence (M,); all missing when the file has
+        uv (K, M, 2) pixels (NaN where missing) and confidence (K, M); K = 0 when the file has
         no people.
     """
     path = Path(path)
@@ -89,9 +93,8 @@ def read_openpose_file(path: str | Path, model: str = "BODY_25"
     people = data.get("people") if isinstance(data, dict) else None
     if not isinstance(people, list):
         raise FileFormatError(path, "expected an object with a 'people' list", field="people")
-    best_uv = np.full((N_LANDMARKS, 2), np.nan)
-    best_conf = np.zeros(N_LANDMARKS)
-    best_score = -1.0
+    all_uv = np.full((len(people), N_LANDMARKS, 2), np.nan)
+    all_conf = np.zeros((len(people), N_LANDMARKS))
     for k, person in enumerate(people):
         flat = person.get("pose_keypoints_2d") if isinstance(person, dict) else None
         if not isinstance(flat, list) or len(flat) != 3 * N_OPENPOSE_POINTS:
@@ -106,10 +109,29 @@ def read_openpose_file(path: str | Path, model: str = "BODY_25"
                                   field="pose_keypoints_2d") from None
         conf = np.where(np.isfinite(pts[:, 2]), pts[:, 2], 0.0)
         xy = np.where((conf > 0)[:, None], pts[:, :2], np.nan)
-        uv, c = apply_mapping(xy, conf, table)
-        if c.sum() > best_score:
-            best_score, best_uv, best_conf = float(c.sum()), uv, c
-    return best_uv, best_conf
+        all_uv[k], all_conf[k] = apply_mapping(xy, conf, table)
+    return all_uv, all_conf
+
+
+def most_confident(confidence: np.ndarray) -> int:
+    """Index of the person (K, M) with the highest summed confidence (the first of equals);
+    -1 when there is nobody."""
+    return int(np.argmax(confidence.sum(axis=1))) if len(confidence) else -1
+
+
+def read_openpose_file(path: str | Path, model: str = "BODY_25"
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """One OpenPose JSON file -> studio landmarks of its most confident person.
+
+    Returns:
+        uv (M, 2) pixels (NaN where missing) and confidence (M,); all missing when the file has
+        no people.
+    """
+    uv, conf = read_openpose_people(path, model)
+    k = most_confident(conf)
+    if k < 0:
+        return np.full((N_LANDMARKS, 2), np.nan), np.zeros(N_LANDMARKS)
+    return uv[k], conf[k]
 
 
 def _camera_dirs(folder: Path) -> dict[str, Path]:
@@ -123,9 +145,14 @@ def _camera_dirs(folder: Path) -> dict[str, Path]:
     return dirs
 
 
+PersonRule = Literal["auto", "most-confident", "associate"]
+
+
 def read_openpose_folder(folder: str | Path, *, model: str = "BODY_25",
                          cameras: Sequence[str] | None = None,
-                         frames: Sequence[int] | None = None) -> Keypoints:
+                         frames: Sequence[int] | None = None, rig: Rig | None = None,
+                         person: PersonRule = "auto",
+                         association: AssociationConfig | None = None) -> Keypoints:
     """OpenPose JSON output of every camera -> :class:`Keypoints`.
 
     Args:
@@ -133,8 +160,19 @@ def read_openpose_folder(folder: str | Path, *, model: str = "BODY_25",
         model: ``BODY_25`` or ``BODY_25B`` (the file does not say which).
         cameras: camera order (the calibration's); default: the folders, cam2 before cam10.
         frames: the trigger indices to fill; default: every frame any camera has.
+        rig: the calibration of these images; needed to choose the subject among several people
+            (:mod:`capture.keypoints.association`).
+        person: which person of a file is the subject. ``most-confident``: the highest summed
+            confidence; ``associate``: agreement across views and in time (needs ``rig``);
+            ``auto``: ``associate`` when ``rig`` is given and some file holds several people,
+            else ``most-confident`` (so a single-person folder reads as it always did).
     """
     folder = Path(folder)
+    if person not in ("auto", "most-confident", "associate"):
+        raise ConfigError(f"person must be auto, most-confident or associate, got {person!r}")
+    if person == "associate" and rig is None:
+        raise ConfigError("choosing the subject by agreement across views needs the calibration "
+                          "(pass --calibration)")
     if not folder.is_dir():
         raise FileFormatError(folder, "OpenPose JSON folder not found")
     dirs = _camera_dirs(folder)
@@ -158,17 +196,43 @@ def read_openpose_folder(folder: str | Path, *, model: str = "BODY_25",
     all_frames = (np.asarray(sorted(frames), dtype=np.int64) if frames is not None else
                   np.array(sorted(set().union(*[set(v) for v in files.values()])), dtype=np.int64))
     F, C = len(all_frames), len(names)
-    uv = np.full((F, C, N_LANDMARKS, 2), np.nan)
-    conf = np.zeros((F, C, N_LANDMARKS))
     row = {int(f): i for i, f in enumerate(all_frames)}
+    empty = (np.zeros((0, N_LANDMARKS, 2)), np.zeros((0, N_LANDMARKS)))
+    people = [[empty] * C for _ in range(F)]
     for c, name in enumerate(names):
         for f, p in files[name].items():
             if f in row:
-                uv[row[f], c], conf[row[f], c] = read_openpose_file(p, model)
+                people[row[f]][c] = read_openpose_people(p, model)
+    several = any(len(people[i][c][1]) > 1 for i in range(F) for c in range(C))
+    rule = person if person != "auto" else ("associate" if rig is not None and several
+                                            else "most-confident")
     key = model.upper().replace("-", "_")
+    info = {"detector": {"name": "openpose-json", "model": key, "folder": str(folder),
+                         "person": rule}}
+    if rule == "associate":
+        from capture.keypoints.association import associate_subject
+
+        missing_cams = [n for n in names if n not in rig.names]
+        if missing_cams:
+            raise ConfigError(f"camera(s) {', '.join(missing_cams)} of {folder} are not in the "
+                              f"calibration (cameras: {', '.join(rig.names)})")
+        choice, report = associate_subject([[pc[0] for pc in pf] for pf in people],
+                                           [[pc[1] for pc in pf] for pf in people],
+                                           [rig[n] for n in names], all_frames, association,
+                                           names)
+        info["detector"]["association"] = report.to_dict()
+    else:
+        choice = np.array([[most_confident(people[i][c][1]) for c in range(C)]
+                           for i in range(F)], dtype=np.int64).reshape(F, C)
+    uv = np.full((F, C, N_LANDMARKS, 2), np.nan)
+    conf = np.zeros((F, C, N_LANDMARKS))
+    for i in range(F):
+        for c in range(C):
+            k = choice[i, c]
+            if k >= 0:
+                uv[i, c], conf[i, c] = people[i][c][0][k], people[i][c][1][k]
     return Keypoints(names, all_frames, uv, conf, f"openpose-{key.lower().replace('_', '')}",
-                     info={"detector": {"name": "openpose-json", "model": key,
-                                        "folder": str(folder)}})
+                     info=info)
 
 
 def studio_to_body25(uv: np.ndarray, confidence: np.ndarray) -> np.ndarray:

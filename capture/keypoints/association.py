@@ -1,0 +1,270 @@
+"""Choosing the subject among several detected people, by agreement across views and in time.
+
+An OpenPose file holds every person the detector found in one image. Taking the most confident
+one picks a bystander wherever the bystander is seen better than the subject. Here the subject is
+the person whose detections in the different cameras triangulate to one body, followed from frame
+to frame (the idea of Pose2Sim's person association; written from the description, not the code).
+
+Per frame (docs/keypoints.md, "Subject selection"), with ``R`` the subject's landmarks (M, 3) of
+the last frame they were found in:
+
+1. **Assign to a 3D pose** (:func:`assign_views`): project a pose X into every camera; in each
+   view take the candidate whose confident landmarks lie closest to the projection (median pixel
+   distance over the landmarks both have), if that median is below ``gate_frac`` of the
+   projected body's size there (diagonal of its landmark box); triangulate X again from the
+   assigned views (:func:`rig.geometry.triangulation.triangulate`, confidences as weights) and
+   repeat until the assignment stops changing.
+2. **Follow**: with ``R`` known, assign to ``R``; when at least ``min_views`` views agree the
+   frame is done and ``R`` becomes the new pose.
+3. **Search** (first frame, or too few views agreed): every pair of candidates in two cameras is
+   triangulated and grown into a pose by step 1 (pairs already inside a pose are skipped). With
+   ``R`` known, only poses whose centre lies within ``track_radius_m`` (plus
+   ``track_speed_m_per_frame`` per frame since ``R`` was seen) of ``R``'s centre are the
+   subject; at the start, any. Of those the one seen in most views wins, then the one nearest
+   ``R`` (at the start: nearest the world origin, the centre of the capture volume).
+4. **Nothing found**: every view of the frame is left empty and ``R`` stays. A person that
+   agrees with the subject's place in one view only cannot be told from a bystander passing in
+   front of or behind the subject.
+
+Steps 2 and 3 both require the new pose's centre to lie within the track radius of ``R``'s, so
+views that overlap the subject's old place in the image but triangulate to someone else do not
+carry the track away. A view none of whose people agrees is left empty: an unassigned detection
+is more likely a bystander than the subject.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from rig.camera import Camera
+from rig.geometry.projection import project
+from rig.geometry.triangulation import triangulate
+
+
+@dataclass
+class AssociationConfig:
+    """Settings of :func:`associate_subject`."""
+
+    min_confidence: float = 0.4
+    """Landmarks below this confidence take no part in the association (the 0.4 threshold)."""
+    min_landmarks: int = 4
+    """A person needs this many confident landmarks to be a candidate."""
+    min_common_landmarks: int = 3
+    """Landmarks a candidate and a projected pose must share to be compared."""
+    gate_frac: float = 0.2
+    """A candidate agrees with a pose when the median pixel distance of its landmarks to the
+    pose's projection is below this fraction of the projected body's size (its landmark box
+    diagonal): about 0.35 m on a person, far less than the space between two people."""
+    min_views: int = 2
+    """Views that must agree on a pose."""
+    iterations: int = 4
+    """Rounds of (assign views, triangulate) at most."""
+    track_radius_m: float = 0.5
+    """A pose found by the search continues the subject when its centre lies this close to the
+    subject's last centre..."""
+    track_speed_m_per_frame: float = 0.05
+    """...plus this much per frame since the subject was last found (2.5 m/s at 50 Hz)."""
+
+
+@dataclass
+class AssociationReport:
+    """What the association did, counted over (frame, camera) views."""
+
+    views_with_several_people: int = 0
+    not_most_confident: int = 0
+    """Views where the chosen person is not the most confident one."""
+    left_empty: int = 0
+    """Views with people of whom none agreed with the subject."""
+    searches: int = 0
+    """Frames where the subject was searched for (step 3)."""
+    frames_without_subject: int = 0
+    per_camera_not_most_confident: dict[str, int] = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _project(X: np.ndarray, cam: Camera) -> np.ndarray:
+    """(M, 3) -> (M, 2) pixels, NaN where X is NaN or behind the camera."""
+    out = np.full(X.shape[:-1] + (2,), np.nan)
+    ok = np.all(np.isfinite(X), axis=-1)
+    if ok.any():
+        Xc = X[ok] @ cam.R_cam_world.T + cam.t_cam_world
+        front = Xc[:, 2] > 0
+        p = np.full((int(ok.sum()), 2), np.nan)
+        if front.any():
+            p[front] = project(X[ok][front], cam)
+        out[ok] = p
+    return out
+
+
+def _distances(cand_uv: np.ndarray, cand_ok: np.ndarray, p: np.ndarray,
+               min_common: int) -> np.ndarray:
+    """(K,) median pixel distance of each candidate (K, M, 2) to the projection p (M, 2)."""
+    common = cand_ok & np.all(np.isfinite(p), axis=-1)[None]
+    d = np.linalg.norm(cand_uv - p[None], axis=-1)
+    out = np.full(len(cand_uv), np.inf)
+    for k in range(len(cand_uv)):
+        if common[k].sum() >= min_common:
+            out[k] = float(np.median(d[k][common[k]]))
+    return out
+
+
+def _size(p: np.ndarray) -> float:
+    ok = np.all(np.isfinite(p), axis=-1)
+    if ok.sum() < 2:
+        return 0.0
+    return float(np.linalg.norm(p[ok].max(axis=0) - p[ok].min(axis=0)))
+
+
+def _triangulate_assigned(people_uv, people_w, cams, assign) -> np.ndarray:
+    views = [c for c, k in enumerate(assign) if k >= 0]
+    uv = np.stack([people_uv[c][assign[c]] for c in views])  # (V, M, 2)
+    w = np.stack([people_w[c][assign[c]] for c in views])  # (V, M)
+    return triangulate(uv, [cams[c] for c in views], w)
+
+
+def assign_views(X: np.ndarray, people_uv: Sequence[np.ndarray], people_w: Sequence[np.ndarray],
+                 cams: Sequence[Camera], cfg: AssociationConfig
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Step 1 of the module doc from the pose X (M, 3).
+
+    Args:
+        people_uv: per camera (K_c, M, 2) candidates' pixels; people_w: (K_c, M) their
+            confidences, 0 where a landmark takes no part.
+    Returns:
+        the assignment (C,) (candidate index per camera, -1 none) and the pose triangulated from
+        it (M, 3) (``X`` itself when fewer than two views agree).
+    """
+    C = len(cams)
+    assign = np.full(C, -1)
+    for _ in range(cfg.iterations):
+        new = np.full(C, -1)
+        for c in range(C):
+            if len(people_uv[c]) == 0:
+                continue
+            p = _project(X, cams[c])
+            d = _distances(people_uv[c], people_w[c] > 0, p, cfg.min_common_landmarks)
+            k = int(np.argmin(d))
+            if d[k] < cfg.gate_frac * _size(p):
+                new[c] = k
+        if np.array_equal(new, assign):
+            break
+        assign = new
+        if (assign >= 0).sum() < 2:
+            break
+        X_new = _triangulate_assigned(people_uv, people_w, cams, assign)
+        X = np.where(np.all(np.isfinite(X_new), axis=-1, keepdims=True), X_new, X)
+    return assign, X
+
+
+def _centre(X: np.ndarray) -> np.ndarray:
+    ok = np.all(np.isfinite(X), axis=-1)
+    return X[ok].mean(axis=0) if ok.any() else np.full(3, np.nan)
+
+
+def _search(people_uv, people_w, cams, cfg) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Step 3's poses: (assignment (C,), pose (M, 3)) grown from every pair of candidates."""
+    C = len(cams)
+    found: list[tuple[np.ndarray, np.ndarray]] = []
+    used = [set() for _ in range(C)]
+    for c in range(C):
+        for d in range(c + 1, C):
+            for i in range(len(people_uv[c])):
+                for j in range(len(people_uv[d])):
+                    if i in used[c] and j in used[d]:
+                        continue
+                    seed = np.full(C, -1)
+                    seed[c], seed[d] = i, j
+                    X0 = _triangulate_assigned(people_uv, people_w, cams, seed)
+                    if np.all(np.isfinite(X0), axis=-1).sum() < cfg.min_common_landmarks:
+                        continue
+                    assign, X = assign_views(X0, people_uv, people_w, cams, cfg)
+                    if (assign >= 0).sum() < cfg.min_views:
+                        continue
+                    if any(np.array_equal(assign, a) for a, _ in found):
+                        continue
+                    found.append((assign, X))
+                    for e, k in enumerate(assign):
+                        if k >= 0:
+                            used[e].add(int(k))
+    return found
+
+
+def associate_subject(people_uv: Sequence[Sequence[np.ndarray]],
+                      people_conf: Sequence[Sequence[np.ndarray]], cams: Sequence[Camera],
+                      frames: np.ndarray, cfg: AssociationConfig | None = None,
+                      names: Sequence[str] | None = None
+                      ) -> tuple[np.ndarray, AssociationReport]:
+    """The subject's candidate in every frame and camera (module doc).
+
+    Args:
+        people_uv: ``people_uv[f][c]`` (K, M, 2) pixels of the K people detected in camera c at
+            frame f (NaN where missing); people_conf: ``[f][c]`` (K, M) their confidences.
+        cams: the C cameras (calibrated for these images).
+        frames: (F,) trigger indices (the time between frames widens the track radius).
+        names: camera names for the report.
+    Returns:
+        (F, C) index of the chosen person (-1: none) and the :class:`AssociationReport`.
+    """
+    cfg = cfg or AssociationConfig()
+    cams = list(cams)
+    names = list(names) if names is not None else [str(i) for i in range(len(cams))]
+    F, C = len(people_uv), len(cams)
+    choice = np.full((F, C), -1)
+    report = AssociationReport()
+    R: np.ndarray | None = None
+    last_seen = 0
+    for f in range(F):
+        uv_f, w_f = [], []
+        for c in range(C):
+            u = np.asarray(people_uv[f][c], dtype=np.float64)  # (K, M, 2)
+            w = np.asarray(people_conf[f][c], dtype=np.float64)  # (K, M)
+            w = np.where((w >= cfg.min_confidence) & np.all(np.isfinite(u), axis=-1), w, 0.0)
+            keep = (w > 0).sum(axis=1) >= cfg.min_landmarks
+            # people with too few confident landmarks take no part; idx maps back to the file
+            idx = np.flatnonzero(keep)
+            uv_f.append((u[idx], idx))
+            w_f.append(w[idx])
+        cand_uv = [u for u, _ in uv_f]
+        assign = np.full(C, -1)
+        accepted = False
+        ref = _centre(R) if R is not None else np.zeros(3)
+        radius = np.inf
+        if R is not None:
+            radius = cfg.track_radius_m + cfg.track_speed_m_per_frame * (int(frames[f])
+                                                                         - last_seen)
+            a, X = assign_views(R, cand_uv, w_f, cams, cfg)
+            # views that overlap the subject's old place in the image may still triangulate
+            # to someone else: the pose must also stay where the subject can have moved
+            if ((a >= 0).sum() >= cfg.min_views
+                    and np.linalg.norm(_centre(X) - ref) <= radius):
+                assign, R, last_seen, accepted = a, X, int(frames[f]), True
+        if not accepted:
+            report.searches += 1
+            poses = [(a, X) for a, X in _search(cand_uv, w_f, cams, cfg)
+                     if np.linalg.norm(_centre(X) - ref) <= radius]
+            if poses:
+                a, X = min(poses, key=lambda p: (-(p[0] >= 0).sum(),
+                                                 float(np.linalg.norm(_centre(p[1]) - ref))))
+                assign, R, last_seen = a, X, int(frames[f])
+        if (assign < 0).all():
+            report.frames_without_subject += 1
+        for c in range(C):
+            n_people = len(people_conf[f][c])
+            if n_people > 1:
+                report.views_with_several_people += 1
+            k = int(uv_f[c][1][assign[c]]) if assign[c] >= 0 else -1
+            choice[f, c] = k
+            if n_people > 0 and k < 0 and len(cand_uv[c]) > 0:
+                report.left_empty += 1
+            if k >= 0 and n_people > 1:
+                sums = np.asarray(people_conf[f][c]).sum(axis=1)
+                if k != int(np.argmax(sums)):
+                    report.not_most_confident += 1
+                    report.per_camera_not_most_confident[names[c]] = \
+                        report.per_camera_not_most_confident.get(names[c], 0) + 1
+    return choice, report
