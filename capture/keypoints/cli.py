@@ -66,6 +66,10 @@ def keypoints(
                                                   "DIR/<camera>/*.json.")] = None,
     openpose_model: Annotated[str, typer.Option("--openpose-model", help="BODY_25 or BODY_25B "
                                                 "(the JSON does not say).")] = "BODY_25",
+    person: Annotated[str, typer.Option("--person", help="openpose-json: the subject among "
+                                        "several people: auto (associate with a calibration), "
+                                        "associate (agreement across views and in time) or "
+                                        "most-confident.")] = "auto",
     calibration: Annotated[Path | None, typer.Option("--calibration", help="calibration.yaml "
                                                      "for the multi-view filters (default: the "
                                                      "session's copy).")] = None,
@@ -154,7 +158,8 @@ def keypoints(
 
             # with a calibration, several people in a file: the subject is the one the views
             # agree on (capture.keypoints.association)
-            raw = read_openpose_folder(json_dir, model=openpose_model, cameras=cameras, rig=rig)
+            raw = read_openpose_folder(json_dir, model=openpose_model, cameras=cameras, rig=rig,
+                                       person=person)
         else:
             from capture.keypoints.mediapipe_detector import MediapipeConfig, mediapipe_keypoints
 

@@ -3,9 +3,10 @@
 Layout read: ``DIR/<camera>/*.json`` or ``DIR/<camera>_json/*.json`` (Pose2Sim); the frame is
 the last run of digits in the file name (``000012_keypoints.json``,
 ``video_000000000012_keypoints.json``). Each file holds ``people``, each with
-``pose_keypoints_2d`` = [x0, y0, c0, x1, ...] for 25 points; a point with c = 0 is missing. When a
-file holds several people, the one with the highest summed confidence is taken (the studio has
-one subject). Pixel coordinates are OpenPose's: the centre of the top-left pixel is (0, 0), as
+``pose_keypoints_2d`` = [x0, y0, c0, x1, ...] for 25 points; a point with c = 0 is missing. When
+files hold several people and a calibration is given, the subject is the person the views agree
+on, followed in time (:mod:`capture.keypoints.association`); without a calibration, or when no
+file holds more than one person, the one with the highest summed confidence is taken. Pixel coordinates are OpenPose's: the centre of the top-left pixel is (0, 0), as
 in the suite.
 
 Models (docs/keypoints.md, field notes Sec. 3): ``BODY_25`` maps one to one (0-18, 19, 22);

@@ -223,3 +223,14 @@ def test_cli_chooses_the_subject(sim_session, tmp_path, capsys) -> None:
     assert total > 0 and good == total
     err = np.linalg.norm(raw.uv - truth.uv, axis=-1)[raw.confident()]
     assert np.median(err) < 3 * NOISE_PX
+    # the old rule on request takes the bystanders; an unknown rule is a one-line error
+    rc = main(["keypoints", str(sim_session), "-o", str(tmp_path / "kp.npz"), "--raw", str(out),
+               "--detector", "openpose-json", "--json", str(tmp_path / "json"), "--force",
+               "--calibration", str(sim_session / "ground_truth" / "calibration.yaml"),
+               "--person", "most-confident"])
+    assert rc == 0, capsys.readouterr().err
+    assert _chosen_is_subject(read_keypoints(out), people, subject_at, atol=1e-3)[0] < total
+    rc = main(["keypoints", str(sim_session), "-o", str(tmp_path / "kp.npz"), "--force",
+               "--detector", "openpose-json", "--json", str(tmp_path / "json"),
+               "--person", "tallest"])
+    assert rc == 2 and "person must be" in capsys.readouterr().err
