@@ -21,6 +21,7 @@ from typing import Any
 from rig.errors import FileFormatError
 from rig.fileio import atomic_write_text
 from rig.formats.yamlio import dump_yaml, load_yaml
+from rig.names import name_problem
 
 FORMAT = "studio-config/1"
 CAMERA_DRIVERS = ("simulated", "aravis", "v4l2", "depthai")
@@ -90,6 +91,10 @@ def read_studio_config(path: str | Path) -> StudioConfig:
             if c.get(key) is None:
                 raise FileFormatError(path, "missing required field", camera=str(c.get("name", f"#{i}")),
                                       field=key)
+        problem = name_problem(str(c["name"]))
+        if problem is not None:
+            raise FileFormatError(path, f"camera name {str(c['name'])!r} cannot be used as a "
+                                        f"folder name: {problem}", camera=f"#{i}", field="name")
         if c["driver"] not in CAMERA_DRIVERS:
             raise FileFormatError(path, f"unknown driver {c['driver']!r}; expected one of "
                                         f"{', '.join(CAMERA_DRIVERS)}", camera=str(c["name"]),

@@ -32,6 +32,7 @@ from rig.camera import Camera
 from rig.errors import ConfigError, FileFormatError
 from rig.fileio import atomic_dir, atomic_path, atomic_write_text
 from rig.formats.yamlio import dump_yaml, load_yaml
+from rig.names import name_problem
 from rig.rig import Rig
 
 DATASET_FORMAT = "studio-dataset/1"
@@ -318,7 +319,10 @@ def check_subject(folder: Path) -> dict:
         raise FileFormatError(ypath, "expected format 'studio-subject/1'", field="format")
     files = d.get("files") if isinstance(d.get("files"), dict) else {}
     for key, name in files.items():
-        if not (folder / str(name)).is_file():
+        if (problem := name_problem(name)) is not None:  # not a file outside the folder
+            raise FileFormatError(ypath, f"expected a file name inside the folder, got "
+                                         f"{name!r} ({problem})", field=f"files.{key}")
+        if not (folder / name).is_file():
             raise FileFormatError(ypath, f"file {name!r} is missing", field=f"files.{key}")
     return d
 

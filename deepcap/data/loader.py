@@ -37,6 +37,7 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 from rig.errors import ConfigError, FileFormatError
 from rig.formats.arrays import ArraySpec, read_npy, read_npz
 from rig.formats.yamlio import load_yaml
+from rig.names import name_problem
 
 DATASET_FORMAT = "studio-dataset/1"
 
@@ -141,6 +142,9 @@ class DatasetReader:
                 raise FileFormatError(mpath, "missing key (docs/dataset-format.md lists the "
                                              "manifest)", field=key)
         self.camera_names: list[str] = _names(mpath, m.get("cameras"), "cameras")
+        for name in self.camera_names:  # a camera's views become OUT/<camera>/ elsewhere
+            if (problem := name_problem(name)) is not None:
+                raise FileFormatError(mpath, f"camera name {name!r}: {problem}", field="cameras")
         if m.get("landmarks") is not None:
             _names(mpath, m["landmarks"], "landmarks")
         self.fields: dict = _fields(mpath, m.get("fields"))

@@ -18,6 +18,8 @@ backbone starts from torchvision's random initialisation (seeded by the caller).
 
 from __future__ import annotations
 
+import pickle
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -109,8 +111,17 @@ def load_state_file(path: Path) -> dict[str, torch.Tensor]:
 
             return load_file(str(path))
         state = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as err:
+        # torch's message is many lines and suggests weights_only=False: never do that here
+        named = re.search(r"GLOBAL (\S+)", str(err))
+        raise FileFormatError(path, "refused: the file holds pickled Python objects"
+                                    + (f" ({named.group(1)})" if named else "")
+                                    + ", not only tensors, and the suite never unpickles; save "
+                                      "the state dict as safetensors, or with torch.save of "
+                                      "tensors only") from None
     except Exception as err:  # noqa: BLE001 - any reader failure is a bad file
-        raise FileFormatError(path, f"cannot read weights ({type(err).__name__}: {err})"
+        first = (str(err).strip().splitlines() or [""])[0]
+        raise FileFormatError(path, f"cannot read weights ({type(err).__name__}: {first})"
                               ) from None
     if isinstance(state, dict) and "state_dict" in state and isinstance(state["state_dict"], dict):
         state = state["state_dict"]

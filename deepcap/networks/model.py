@@ -28,6 +28,7 @@ from deepcap.networks.backbone import NetworkConfig
 from deepcap.networks.regressors import DefNet, PoseNet
 from rig.errors import ConfigError, FileFormatError
 from rig.formats.yamlio import load_yaml
+from rig.names import name_problem
 
 MODEL_FORMAT = "studio-model/1"
 
@@ -102,6 +103,15 @@ def _network_config(d: dict, where: Path) -> NetworkConfig:
         raise FileFormatError(where, f"network description incomplete ({err})") from None
 
 
+def _inside(mpath: Path, name: object, field: str) -> None:
+    """The manifest's file and folder names stay inside the model folder (a copied or
+    downloaded model.yaml must not point ``studio infer`` or ``finetune`` elsewhere)."""
+    problem = name_problem(name)
+    if problem is not None:
+        raise FileFormatError(mpath, f"expected a name inside the model folder, got {name!r} "
+                                     f"({problem})", field=field)
+
+
 @dataclass
 class SubjectModel:
     """A trained model read from its folder."""
@@ -140,6 +150,15 @@ def load_model(folder: str | Path, device: torch.device | str = "cpu") -> Subjec
         _ = subj["topology_sha256"], subj["name"]
     except (KeyError, TypeError, ValueError) as err:
         raise FileFormatError(mpath, f"missing or malformed field ({err})") from None
+    for key, value in (("subject", subj), ("networks", nets)):
+        if not isinstance(value, dict):
+            raise FileFormatError(mpath, "expected a mapping", field=key)
+    _inside(mpath, subj.get("folder"), "subject.folder")
+    for key in ("posenet", "defnet") if nets.get("defnet") else ("posenet",):
+        if not isinstance(nets.get(key), dict):
+            raise FileFormatError(mpath, "expected a mapping (file, backbone, ...)",
+                                  field=f"networks.{key}")
+        _inside(mpath, nets[key].get("file"), f"networks.{key}.file")
     posenet = PoseNet(n_dofs, _network_config(nets["posenet"], mpath))
     _load_weights(folder / nets["posenet"]["file"], posenet)
     defnet = None

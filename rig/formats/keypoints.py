@@ -28,6 +28,7 @@ import numpy as np
 from rig.errors import ConfigError, FileFormatError, ShapeError
 from rig.fileio import atomic_path
 from rig.formats.arrays import ArraySpec, read_npz
+from rig.names import check_plain_name
 from rig.skeleton import STUDIO_LANDMARKS
 
 KEYPOINTS_FORMAT = "studio-keypoints/1"
@@ -98,6 +99,8 @@ class Keypoints:
             raise ConfigError("keypoint frames must be strictly increasing trigger indices")
         if len(set(self.cameras)) != C:
             raise ConfigError(f"camera names repeat: {self.cameras}")
+        for name in self.cameras:  # OpenPose export and the keying write <folder>/<camera>/
+            check_plain_name(name, "camera name")
         # one representation of "missing": NaN uv and confidence 0
         missing = (~np.all(np.isfinite(self.uv), axis=-1) | ~np.isfinite(self.confidence)
                    | (self.confidence <= 0))

@@ -30,6 +30,7 @@ from rig.errors import FileFormatError, StudioError
 from rig.fileio import atomic_dir, atomic_path
 from rig.formats.frames import natural_key
 from rig.formats.studio import camera_from_dict
+from rig.names import name_problem
 from rig.rig import Rig, WorldFrame
 
 SUFFIX = ".cameramodel"
@@ -127,9 +128,10 @@ def write_mrcal(rig: Rig, path: str | Path, *, overwrite: bool = True) -> None:
     path = Path(path)
     models = [camera_to_cameramodel(cam) for cam in rig]
     for cam in rig:
-        if not cam.name or "/" in cam.name or "\\" in cam.name or cam.name.startswith("."):
+        if name_problem(cam.name) is not None or cam.name.startswith("."):
             raise StudioError(f"camera {cam.name!r}: the name must be usable in a file name "
-                              f"(no '/', not starting with '.')")
+                              f"(no '/', '\\', NUL or control characters, not starting with "
+                              f"'.')")
     if path.suffix == SUFFIX:
         if len(rig) != 1:
             raise StudioError(f"{path}: one .cameramodel file holds one camera, the rig has "

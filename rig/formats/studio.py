@@ -17,6 +17,7 @@ from rig.errors import FileFormatError
 from rig.fileio import atomic_write_text
 from rig.formats.yamlio import dump_yaml, flow, load_yaml
 from rig.geometry.rotations import is_rotation
+from rig.names import name_problem
 from rig.rig import Rig, TriggerConfig, WorldFrame
 
 FORMAT = "studio-calibration/1"
@@ -149,6 +150,10 @@ def rig_from_dict(data: Any, path: Path | None = None) -> Rig:
     if not isinstance(cams, list) or not cams:
         raise chk.fail("cameras", "expected a non-empty list of cameras (in the rig's order)")
     cameras = [camera_from_dict(c, path, i) for i, c in enumerate(cams)]
+    for i, cam in enumerate(cameras):  # the commands write OUT/<camera>/: it stays inside OUT
+        if (problem := name_problem(cam.name)) is not None:
+            raise FileFormatError(path, f"camera name {cam.name!r} cannot be used as a folder "
+                                        f"name: {problem}", camera=f"#{i}", field="name")
     names = [c.name for c in cameras]
     for n in names:
         if names.count(n) > 1:

@@ -37,6 +37,7 @@ from rig.formats.arrays import read_npz
 from rig.formats.yamlio import dump_yaml, flow, load_yaml
 from rig.mesh.graph import EmbeddedGraph
 from rig.mesh.rigidity import RigidityTable
+from rig.names import name_problem
 
 FORMAT = "studio-subject/1"
 SKELETON_FORMAT_PREFIX = "studio-skeleton/"
@@ -172,8 +173,8 @@ def validate_subject(subject: Subject, paths: Mapping[str, Path] | None = None) 
     paths = paths or {k: Path(v) for k, v in {**DEFAULT_FILES, "subject": "subject.yaml"}.items()}
     fail = _Fail(paths)
     s, g = subject, subject.graph
-    if not isinstance(s.name, str) or not s.name:
-        raise fail("subject", "name", "expected a non-empty string")
+    if (problem := name_problem(s.name)) is not None:  # shown in one-line messages, and
+        raise fail("subject", "name", f"got {s.name!r}: {problem}")  # folders are named by it
     if s.source not in SOURCES:
         raise fail("subject", "source", f"expected one of {list(SOURCES)}, got {s.source!r}")
     # template
