@@ -82,7 +82,26 @@ class FilterConfig:
     """Try left/right swaps of the limb groups per camera and keep what the other views agree
     with."""
     downweight: bool = True
-    """Scale confidences by agreement with the other views."""
+    """Judge each detection by its agreement with the other views (``mismatch``)."""
+    mismatch: Literal["residual", "cauchy"] = "residual"
+    """``residual``: a detection is missing when its distance to the other views' point, less
+    its camera's constant offset, exceeds ``residual_sigmas`` times the detector's noise
+    (estimated per landmark from the same residuals); confidences are kept. ``cauchy``: every
+    confidence is multiplied by ``1 / (1 + (r / s)^2)`` and what falls below the threshold is
+    missing (drops far more of a detector whose confidences sit near 0.65 than of one near 1)."""
+    residual_sigmas: float = 5.0
+    """Residual test: the bound in noise standard deviations (per coordinate). For Gaussian
+    noise the residual's length exceeds 5 sigma with probability exp(-12.5) = 4e-6."""
+    residual_floor_frac: float = 0.005
+    """Residual test: the bound is at least this fraction of the image's larger side (5 px at
+    1024 px), so that a near-noiseless detector does not reject sub-pixel disagreements."""
+    camera_offset_rounds: int = 8
+    """Rounds of (the camera whose median residual vector is largest takes it as its constant
+    offset; triangulate again without it) at most. A miscalibrated camera shifts all its points
+    alike; that is reported (``FilterReport.camera_offsets_px``), not taken for detection
+    errors (0: off)."""
+    camera_offset_min_px: float = 0.5
+    """The offset rounds stop when no camera's median residual is this large."""
     fill_gaps: bool = True
     """Fill missing detections by reprojecting the triangulated landmark."""
     consistency_scale_frac: float = 0.03
@@ -116,6 +135,15 @@ class FilterReport:
     """Swapped (frame, camera) groups per limb group."""
     swaps_per_camera: dict[str, int] = field(default_factory=dict)
     downweighted_to_missing: int = 0
+    """Detections the other views contradicted (made missing)."""
+    downweighted_per_camera: dict[str, int] = field(default_factory=dict)
+    camera_offsets_px: dict[str, list[float]] = field(default_factory=dict)
+    """Per camera the constant (du, dv) by which its detections sit off the other views' points
+    (the first chunk's estimate): a calibration error, which the refinement from the subject
+    fixes; the residual test and the fills allow for it."""
+    noise_px: list[float] = field(default_factory=list)
+    """Per landmark the detector's estimated noise (standard deviation per coordinate) of the
+    residual test (first chunk)."""
     temporal_outliers: int = 0
     reprojected: int = 0
     interpolated: int = 0
@@ -267,21 +295,61 @@ def _multiview_chunk(uv, conf, cams, cfg: FilterConfig, report: FilterReport, na
         if active.size:
             X[active], w[active], X_loo[active] = _triangulate_robust(
                 terms[active], w0[active], uv[active], cams, s, cfg.irls_iterations)
+    offset = np.zeros((C, 2))
+    if cfg.downweight and cfg.mismatch == "residual" and cfg.camera_offset_rounds > 0:
+        # greedy, as the swaps: a miscalibrated camera also shifts the other views' points
+        # (through its rays), so only the most contradicted camera's offset moves per round
+        for _ in range(cfg.camera_offset_rounds):
+            res = uv - offset[None, :, None] - _project_all(X_loo, cams)  # (F, C, M, 2)
+            med = np.zeros((C, 2))
+            for c in range(C):
+                use = ok[:, c] & np.all(np.isfinite(res[:, c]), axis=-1)
+                if use.sum() >= 10:
+                    med[c] = np.median(res[:, c][use], axis=0)
+            worst = int(np.argmax(np.linalg.norm(med, axis=1)))
+            if np.linalg.norm(med[worst]) < cfg.camera_offset_min_px:
+                break
+            offset[worst] += med[worst]
+            uv_c = uv - offset[None, :, None]
+            terms = _view_terms(uv_c, ok, cams)
+            X, w, X_loo = _triangulate_robust(terms, w0, uv_c, cams, s, cfg.irls_iterations)
+        if not report.camera_offsets_px:
+            report.camera_offsets_px = {n: [round(float(v), 2) for v in offset[c]]
+                                        for c, n in enumerate(names)}
     if cfg.downweight:
         p_loo = _project_all(X_loo, cams)
-        r = np.linalg.norm(uv - p_loo, axis=-1)
-        factor = np.where(np.isfinite(r), 1.0 / (1.0 + (r / s[None, :, None]) ** 2), 1.0)
-        new_conf = np.where(ok, conf * factor, conf)
-        dropped = ok & (new_conf < cfg.threshold)
+        r = np.linalg.norm(uv - offset[None, :, None] - p_loo, axis=-1)
+        if cfg.mismatch == "residual":
+            # |r| of 2D Gaussian noise (sigma per coordinate) is Rayleigh: median 1.1774 sigma
+            judged = ok & np.isfinite(r)
+            sigma = np.array([np.median(r[..., m][judged[..., m]]) / np.sqrt(2 * np.log(2))
+                              if judged[..., m].sum() >= 10 else np.nan for m in range(M)])
+            if np.isfinite(sigma).any():
+                sigma = np.where(np.isfinite(sigma), sigma, np.nanmedian(sigma))
+                bound = np.maximum(cfg.residual_sigmas * sigma[None, None, :],
+                                   cfg.residual_floor_frac * scale[None, :, None])
+                dropped = judged & (r > bound)
+                if not report.noise_px:
+                    report.noise_px = [round(float(v), 3) for v in sigma]
+            else:
+                dropped = np.zeros_like(ok)
+        else:
+            factor = np.where(np.isfinite(r), 1.0 / (1.0 + (r / s[None, :, None]) ** 2), 1.0)
+            new_conf = np.where(ok, conf * factor, conf)
+            dropped = ok & (new_conf < cfg.threshold)
+            conf[:] = new_conf
         report.downweighted_to_missing += int(dropped.sum())
-        conf[:] = new_conf
+        for c, n in enumerate(names):
+            report.downweighted_per_camera[n] = (report.downweighted_per_camera.get(n, 0)
+                                                 + int(dropped[:, c].sum()))
         ok = ok & ~dropped
         source[dropped] = SOURCE_MISSING
     if cfg.fill_gaps:
         views = ok.sum(axis=1)
         X = _solve(terms, np.where(ok, conf, 0.0), views)
         X[views < cfg.fill_min_views] = np.nan
-        p = _project_all(X, cams)
+        # a camera's constant offset is its calibration's: the detector would see it there too
+        p = _project_all(X, cams) + offset[None, :, None]
         W = np.array([c.width for c in cams])[None, :, None]
         H = np.array([c.height for c in cams])[None, :, None]
         inside = (np.all(np.isfinite(p), axis=-1) & (p[..., 0] >= -0.5) & (p[..., 1] >= -0.5)
