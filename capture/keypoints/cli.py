@@ -42,6 +42,12 @@ def _summary(console, raw, filtered, report, truth: Path | None) -> None:
                       str(int((src[:, c] == SOURCE_REPROJECTED).sum())) if src is not None else "-",
                       str(int((src[:, c] == SOURCE_INTERPOLATED).sum())) if src is not None else "-")
     console.print(table)
+    offsets = {n: o for n, o in report.camera_offsets_px.items() if np.hypot(*o) >= 3.0}
+    if offsets:
+        console.print("cameras whose detections sit off the other views' points by a constant "
+                      "(a calibration error; refine the calibration from the subject): "
+                      + ", ".join(f"{n} ({o[0]:+.1f}, {o[1]:+.1f}) px"
+                                  for n, o in offsets.items()))
     if truth is not None:
         from capture.keypoints.truth import compare_to_truth
 

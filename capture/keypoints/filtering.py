@@ -10,11 +10,16 @@ Order of the steps (docs/keypoints.md):
    residuals); for each camera and limb group (arms, legs, face) the left/right swap is kept
    when the swapped labels agree with the point triangulated from the *other* views clearly
    better than the given ones (a ratio and a pixel margin); repeated until nothing changes;
-3. each detection's confidence is multiplied by ``1 / (1 + (r / s)^2)``, r = its distance to the
-   projection of the point triangulated from the other views, s = ``consistency_scale_frac`` of
-   the image size; what drops below the threshold is missing;
+3. each camera's constant offset (the median vector from the other views' points to its
+   detections; a miscalibrated camera) is found greedily and reported, then a detection is
+   missing when its distance r to the projection of the point triangulated from the other views,
+   less that offset, exceeds ``residual_sigmas`` times the detector's noise (estimated per
+   landmark from the same residuals); confidences are kept (``mismatch='residual'``). The older
+   rule (``mismatch='cauchy'``) multiplies each confidence by ``1 / (1 + (r / s)^2)``, s =
+   ``consistency_scale_frac`` of the image size, and drops what falls below the threshold;
 4. missing detections whose landmark is triangulated from at least ``fill_min_views`` confident
-   views are filled with its projection (``SOURCE_REPROJECTED``, confidence ``fill_confidence``);
+   views are filled with its projection plus the camera's offset (``SOURCE_REPROJECTED``,
+   confidence ``fill_confidence``);
 5. per camera and landmark: gaps up to ``max_gap_frames`` are interpolated linearly
    (``SOURCE_INTERPOLATED``), then every run of consecutive samples is filtered with a zero-phase
    filter (Savitzky-Golay, or Butterworth forward-backward); longer gaps split runs.
@@ -96,8 +101,8 @@ class FilterConfig:
     """Residual test: the bound is at least this fraction of the image's larger side (5 px at
     1024 px), so that a near-noiseless detector does not reject sub-pixel disagreements."""
     camera_offset_rounds: int = 8
-    """Rounds of (the camera whose median residual vector is largest takes it as its constant
-    offset; triangulate again without it) at most. A miscalibrated camera shifts all its points
+    """Rounds of (of the cameras with the largest median residual vectors, the one whose taking
+    it as its constant offset lowers the median residual most does; triangulate again) at most. A miscalibrated camera shifts all its points
     alike; that is reported (``FilterReport.camera_offsets_px``), not taken for detection
     errors (0: off)."""
     camera_offset_min_px: float = 0.5
@@ -254,6 +259,57 @@ def _permute(arr: np.ndarray, mask: np.ndarray, pairs) -> None:
         arr[:, :, b][mask] = tmp
 
 
+def _loo_residuals(uv, offset, X_loo, cams) -> np.ndarray:
+    """(F, C, M, 2) detections less their camera's offset minus the other views' points."""
+    return uv - offset[None, :, None] - _project_all(X_loo, cams)
+
+
+def _camera_offsets(uv, ok, w0, cams, s, cfg: FilterConfig, terms, X, w, X_loo):
+    """Each camera's constant pixel offset (C, 2), found greedily, and the robust triangulation
+    (terms, X, w, X_loo) of the detections without it.
+
+    An offset is only defined up to what a common motion of the points explains (with few
+    cameras a miscalibrated camera's error also shows in the views opposite it), so per round
+    the (at most 3) cameras with the largest median residual vectors each try taking it as their
+    offset, and the one that lowers the median residual over all views most keeps it; the rounds
+    stop when none lowers it.
+    """
+    C = len(cams)
+    offset = np.zeros((C, 2))
+
+    def cost(res):
+        r = np.linalg.norm(res, axis=-1)
+        use = ok & np.isfinite(r)
+        return float(np.median(r[use])) if use.any() else 0.0
+
+    res = _loo_residuals(uv, offset, X_loo, cams)
+    best_cost = cost(res)
+    for _ in range(cfg.camera_offset_rounds):
+        med = np.zeros((C, 2))
+        for c in range(C):
+            use = ok[:, c] & np.all(np.isfinite(res[:, c]), axis=-1)
+            if use.sum() >= 10:
+                med[c] = np.median(res[:, c][use], axis=0)
+        size = np.linalg.norm(med, axis=1)
+        trial = None
+        for c in np.argsort(-size)[:3]:
+            if size[c] < cfg.camera_offset_min_px:
+                break
+            off = offset.copy()
+            off[c] += med[c]
+            uv_c = uv - off[None, :, None]
+            t = _view_terms(uv_c, ok, cams)
+            tri = _triangulate_robust(t, w0, uv_c, cams, s, cfg.irls_iterations)
+            r = _loo_residuals(uv, off, tri[2], cams)
+            e = cost(r)
+            if e < best_cost and (trial is None or e < trial[0]):
+                trial = (e, off, t, tri, r)
+        if trial is None:
+            break
+        best_cost, offset, terms, (X, w, X_loo), res = trial
+    return offset, terms, X, w, X_loo
+
+
 def _multiview_chunk(uv, conf, cams, cfg: FilterConfig, report: FilterReport, names):
     """Steps 2-4 on a chunk of frames; modifies uv, conf and returns the source flags."""
     F, C, M = conf.shape
@@ -297,22 +353,8 @@ def _multiview_chunk(uv, conf, cams, cfg: FilterConfig, report: FilterReport, na
                 terms[active], w0[active], uv[active], cams, s, cfg.irls_iterations)
     offset = np.zeros((C, 2))
     if cfg.downweight and cfg.mismatch == "residual" and cfg.camera_offset_rounds > 0:
-        # greedy, as the swaps: a miscalibrated camera also shifts the other views' points
-        # (through its rays), so only the most contradicted camera's offset moves per round
-        for _ in range(cfg.camera_offset_rounds):
-            res = uv - offset[None, :, None] - _project_all(X_loo, cams)  # (F, C, M, 2)
-            med = np.zeros((C, 2))
-            for c in range(C):
-                use = ok[:, c] & np.all(np.isfinite(res[:, c]), axis=-1)
-                if use.sum() >= 10:
-                    med[c] = np.median(res[:, c][use], axis=0)
-            worst = int(np.argmax(np.linalg.norm(med, axis=1)))
-            if np.linalg.norm(med[worst]) < cfg.camera_offset_min_px:
-                break
-            offset[worst] += med[worst]
-            uv_c = uv - offset[None, :, None]
-            terms = _view_terms(uv_c, ok, cams)
-            X, w, X_loo = _triangulate_robust(terms, w0, uv_c, cams, s, cfg.irls_iterations)
+        offset, terms, X, w, X_loo = _camera_offsets(uv, ok, w0, cams, s, cfg, terms, X, w,
+                                                     X_loo)
         if not report.camera_offsets_px:
             report.camera_offsets_px = {n: [round(float(v), 2) for v in offset[c]]
                                         for c, n in enumerate(names)}

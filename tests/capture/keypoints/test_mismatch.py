@@ -107,3 +107,26 @@ def test_miscalibrated_camera_reported_not_rejected(four_cameras) -> None:
     # the old rule takes the offset for detection errors
     _, rep_c = filter_keypoints(shifted, rig, FilterConfig(temporal="none", mismatch="cauchy"))
     assert rep_c.downweighted_per_camera["cam01"] > 10 * n1
+
+
+def test_cli_reports_a_miscalibrated_camera(sim_session, tmp_path, capsys) -> None:
+    """The true detections against a calibration whose cam01 looks 30 px off (its principal
+    point moved): the offset is printed and recorded, opposite to the move."""
+    from capture.keypoints.format import read_keypoints
+    from rig.cli.main import main
+    from rig.formats.studio import read_calibration, write_calibration
+
+    rig = read_calibration(sim_session / "ground_truth" / "calibration.yaml")
+    rig.cameras[1].K[0, 2] += 24.0
+    rig.cameras[1].K[1, 2] -= 18.0
+    cal = tmp_path / "off.yaml"
+    write_calibration(rig, cal)
+    out = tmp_path / "kp.npz"
+    rc = main(["keypoints", str(sim_session), "-o", str(out), "--detector", "truth",
+               "--calibration", str(cal)])
+    printed = capsys.readouterr().out
+    assert rc == 0
+    assert "cam01 (-24.0, +18.0) px" in printed.replace("\n", " ")
+    report = read_keypoints(out).info["filter"]["report"]
+    np.testing.assert_allclose(report["camera_offsets_px"]["cam01"], -OFFSET_PX, atol=0.5)
+    assert report["downweighted_per_camera"]["cam01"] == 0
