@@ -14,8 +14,9 @@ the last frame they were found in:
    projected body's size there (diagonal of its landmark box); triangulate X again from the
    assigned views (:func:`rig.geometry.triangulation.triangulate`, confidences as weights) and
    repeat until the assignment stops changing.
-2. **Follow**: with ``R`` known, assign to ``R``; when at least ``min_views`` views agree the
-   frame is done and ``R`` becomes the new pose.
+2. **Follow**: with ``R`` known, assign to ``R``; when at least ``min_views`` views agree and
+   the new pose's centre lies within the track radius (step 3) of ``R``'s, the frame is done
+   and ``R`` becomes the new pose.
 3. **Search** (first frame, or too few views agreed): every pair of candidates in two cameras is
    triangulated and grown into a pose by step 1 (pairs already inside a pose are skipped). With
    ``R`` known, only poses whose centre lies within ``track_radius_m`` (plus
