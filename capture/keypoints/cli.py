@@ -24,7 +24,8 @@ def _console():
     return console if console.is_terminal else Console(width=160)
 
 
-def _summary(console, raw, filtered, report, truth: Path | None) -> None:
+def _summary(console, raw, filtered, report, truth: Path | None,
+             image_px: dict[str, int] | None = None) -> None:
     from rich.table import Table
 
     from capture.keypoints.format import SOURCE_INTERPOLATED, SOURCE_REPROJECTED
@@ -42,7 +43,11 @@ def _summary(console, raw, filtered, report, truth: Path | None) -> None:
                       str(int((src[:, c] == SOURCE_REPROJECTED).sum())) if src is not None else "-",
                       str(int((src[:, c] == SOURCE_INTERPOLATED).sum())) if src is not None else "-")
     console.print(table)
-    offsets = {n: o for n, o in report.camera_offsets_px.items() if np.hypot(*o) >= 3.0}
+    # below 1 % of the image an offset may be the detector's own (its landmarks sit off the
+    # joints by a view-dependent amount: up to 5 px for BlazePose at 1024 px, docs/keypoints.md)
+    sizes = image_px or {}
+    offsets = {n: o for n, o in report.camera_offsets_px.items()
+               if np.hypot(*o) >= 0.01 * sizes.get(n, 0)}
     if offsets:
         console.print("cameras whose detections sit off the other views' points by a constant "
                       "(a calibration error; refine the calibration from the subject): "
@@ -182,5 +187,7 @@ def keypoints(
     if raw_output is not None:
         write_keypoints(raw_output, raw)
     write_keypoints(output, filtered)
-    _summary(console, raw, filtered, report, truth)
+    image_px = ({n: max(c.image_size) for n, c in zip(rig.names, rig.cameras)}
+                if rig is not None else None)
+    _summary(console, raw, filtered, report, truth, image_px)
     console.print(f"wrote {output}")
