@@ -366,6 +366,10 @@ def _multiview_chunk(uv, conf, cams, cfg: FilterConfig, report: FilterReport, na
             judged = ok & np.isfinite(r)
             sigma = np.array([np.median(r[..., m][judged[..., m]]) / np.sqrt(2 * np.log(2))
                               if judged[..., m].sum() >= 10 else np.nan for m in range(M)])
+            # landmarks with too few samples (a single frame, few cameras) take the pooled one
+            pooled = (np.median(r[judged]) / np.sqrt(2 * np.log(2)) if judged.sum() >= 10
+                      else np.nan)
+            sigma = np.where(np.isfinite(sigma), sigma, pooled)
             if np.isfinite(sigma).any():
                 sigma = np.where(np.isfinite(sigma), sigma, np.nanmedian(sigma))
                 bound = np.maximum(cfg.residual_sigmas * sigma[None, None, :],

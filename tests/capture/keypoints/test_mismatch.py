@@ -130,3 +130,13 @@ def test_cli_reports_a_miscalibrated_camera(sim_session, tmp_path, capsys) -> No
     report = read_keypoints(out).info["filter"]["report"]
     np.testing.assert_allclose(report["camera_offsets_px"]["cam01"], -OFFSET_PX, atol=0.5)
     assert report["downweighted_per_camera"]["cam01"] == 0
+
+
+def test_single_frame_still_judged(four_cameras) -> None:
+    """One frame of 4 cameras (the T-pose set's case): too few samples per landmark for its own
+    noise estimate, so the pooled one judges it; the jumps still go."""
+    rig, _, uv = four_cameras
+    raw, jump = _detections(rig, uv[:1], 4, outlier_rate=0.05)
+    out, rep = filter_keypoints(raw, rig, FilterConfig(temporal="none", fill_gaps=False))
+    assert jump.any() and rep.downweighted_to_missing >= jump.sum() - 1
+    assert (out.confident() & jump).sum() <= 1
