@@ -13,7 +13,10 @@ the last frame they were found in:
    distance over the landmarks both have), if that median is below ``gate_frac`` of the
    projected body's size there (diagonal of its landmark box); triangulate X again from the
    assigned views (:func:`rig.geometry.triangulation.triangulate`, confidences as weights) and
-   repeat until the assignment stops changing.
+   repeat until the assignment stops changing. From the second round the pose is the agreeing
+   views' own, and a view agrees only if also within ``tight_factor`` times their median
+   distance (or ``tight_floor_frac`` of the body's size): a bystander who overlaps the subject
+   in one image lies much further from the triangulated pose than the subject's detections do.
 2. **Follow**: with ``R`` known, assign to ``R``; when at least ``min_views`` views agree and
    the new pose's centre lies within the track radius (step 3) of ``R``'s, the frame is done
    and ``R`` becomes the new pose.
@@ -59,6 +62,11 @@ class AssociationConfig:
     """A candidate agrees with a pose when the median pixel distance of its landmarks to the
     pose's projection is below this fraction of the projected body's size (its landmark box
     diagonal): about 0.35 m on a person, far less than the space between two people."""
+    tight_factor: float = 4.0
+    """Once the pose is triangulated from the agreeing views, a view agrees only if its median
+    distance is below this many times theirs (median over the views)..."""
+    tight_floor_frac: float = 0.05
+    """...or below this fraction of the body's size there (detector noise of a few pixels)."""
     min_views: int = 2
     """Views that must agree on a pose."""
     iterations: int = 4
@@ -142,16 +150,26 @@ def assign_views(X: np.ndarray, people_uv: Sequence[np.ndarray], people_w: Seque
     """
     C = len(cams)
     assign = np.full(C, -1)
-    for _ in range(cfg.iterations):
-        new = np.full(C, -1)
+    for it in range(cfg.iterations):
+        best = np.full(C, -1)
+        dist, size = np.full(C, np.inf), np.zeros(C)
         for c in range(C):
             if len(people_uv[c]) == 0:
                 continue
             p = _project(X, cams[c])
             d = _distances(people_uv[c], people_w[c] > 0, p, cfg.min_common_landmarks)
-            k = int(np.argmin(d))
-            if d[k] < cfg.gate_frac * _size(p):
-                new[c] = k
+            best[c] = int(np.argmin(d))
+            dist[c], size[c] = d[best[c]], _size(p)
+        gate = cfg.gate_frac * size
+        if it > 0 and np.isfinite(dist).any():
+            # X is now triangulated from the agreeing views: a view much further from it than
+            # they are holds someone who merely overlaps the subject in that image
+            agree = dist < gate
+            if agree.sum() >= 2:
+                tight = np.maximum(cfg.tight_factor * np.median(dist[agree]),
+                                   cfg.tight_floor_frac * size)
+                gate = np.minimum(gate, tight)
+        new = np.where(dist < gate, best, -1)
         if np.array_equal(new, assign):
             break
         assign = new

@@ -178,6 +178,8 @@ def test_subject_followed_through_frames_without_it(tmp_path) -> None:
     good, total = _chosen_is_subject(kp, people, subject_at)
     assert good == total
     assert not kp.confident()[40:45].any()  # the bystander is not taken while the subject is away
+    # nor in single views that missed the subject where the bystander overlaps its place
+    assert not kp.confident()[subject_at < 0].any()
     old = read_openpose_folder(tmp_path, cameras=rig.names)
     good_old, _ = _chosen_is_subject(old, people, subject_at)
     assert good_old < 0.5 * total
