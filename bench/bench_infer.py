@@ -135,7 +135,7 @@ def main(out_dir: str | Path = "bench/results", quick: bool = False,
         x_all = torch.from_numpy(np.stack(imgs)).permute(0, 3, 1, 2).float() / 255
         peer = []
         with torch.no_grad():
-            for _ in range(1 if quick else 3):
+            for _ in range(2 if quick else 5):
                 t0 = time.perf_counter()
                 for s in range(0, len(x_all), batch):
                     x = x_all[s:s + batch]

@@ -93,6 +93,29 @@ def run_one(module: str, out_dir: Path, quick: bool, timeout_s: float | None) ->
     return run
 
 
+def keep_earlier(summary: Path, runs: list[BenchRun], known: set[str]) -> list[BenchRun]:
+    """``runs`` plus the rows of an earlier ``summary.json`` for the modules this invocation
+    did not run (``--only``), so the table always holds every module's latest figures; a row
+    kept from before says so in its status."""
+    done = {r.module for r in runs if not r.status.startswith("skipped")}
+    try:
+        old = json.loads(summary.read_text()).get("runs", [])
+    except (OSError, json.JSONDecodeError, AttributeError):
+        old = []
+    keep = []
+    for row in old:
+        if not isinstance(row, dict) or row.get("module") in done or row.get("module") not in known:
+            continue
+        if str(row.get("status", "")).startswith("skipped"):
+            continue
+        status = str(row.get("status", ""))
+        keep.append(BenchRun(row["module"], status if "earlier" in status else
+                             f"{status} (earlier run)", float(row.get("seconds", 0.0)),
+                             list(row.get("files", [])), dict(row.get("summary", {}))))
+    fresh = [r for r in runs if r.module in done or r.module not in {k.module for k in keep}]
+    return sorted(fresh + keep, key=lambda r: r.module)
+
+
 def machine() -> dict:
     """What the figures were measured on."""
     import os
@@ -171,6 +194,7 @@ def main(argv: list[str] | None = None) -> int:
         for name in r.files:
             collected[name] = json.loads((out_dir / name).read_text())
     info = machine()
+    runs = keep_earlier(out_dir / "summary.json", runs, {m for m, _ in discover()})
     atomic_write_text(out_dir / "summary.json", json.dumps(
         {"machine": info, "quick": args.quick, "runs": [r.__dict__ for r in runs],
          "results": collected}, indent=2) + "\n")

@@ -66,3 +66,24 @@ def test_each_run_collects_only_what_it_wrote(tmp_path, monkeypatch):
     assert b.summary == {"bench_y figure": 2}
     md = ra.summary_markdown([a, b], {"cpu": "test cpu", "cpus": 2, "python": "3.12"}, True)
     assert "| bench_y | ok |" in md and "bench_y figure | 2 |" in md and "test cpu" in md
+
+
+def test_a_partial_run_keeps_the_other_modules_rows(tmp_path):
+    """``--only`` reruns some modules; the table keeps the others' latest rows, marked."""
+    import json
+
+    from bench.run_all import keep_earlier
+
+    summary = tmp_path / "summary.json"
+    summary.write_text(json.dumps({"runs": [
+        {"module": "bench_a", "status": "ok", "seconds": 3.0, "files": ["a.json"],
+         "summary": {"a": 1}},
+        {"module": "bench_b", "status": "ok", "seconds": 4.0, "files": ["b.json"],
+         "summary": {"b": 2}},
+        {"module": "bench_gone", "status": "ok", "seconds": 1.0, "files": [], "summary": {}}]}))
+    fresh = [BenchRun("bench_b", "ok", 5.0, ["b.json"], {"b": 3})]
+    rows = keep_earlier(summary, fresh, {"bench_a", "bench_b"})
+    assert [r.module for r in rows] == ["bench_a", "bench_b"]
+    assert rows[0].status == "ok (earlier run)" and rows[0].summary == {"a": 1}
+    assert rows[1].summary == {"b": 3}  # the new run wins
+    assert keep_earlier(tmp_path / "missing.json", fresh, {"bench_b"}) == fresh
