@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from capture.keypoints.mediapipe_detector import mediapipe_available
-from rig.cli.demo import _available, demo_steps
+from rig.cli.demo import _available, demo_steps, write_train_settings
 from tests.capture.keypoints.simsession import small_session
 from tests.rig.truth_audit import AuditedRun, run_audited, run_python, run_studio
 
@@ -216,6 +216,8 @@ def test_demo_quick_reads_no_truth(tmp_path):
     the previous ones' outputs: none but the ``sim`` commands touches ``ground_truth/`` except
     through ``--truth``."""
     steps = demo_steps(tmp_path / "demo", 14, True, 0, _available())
+    (tmp_path / "demo").mkdir()
+    write_train_settings(tmp_path / "demo", True)  # as `studio demo` does before its steps
     bad = []
     for argv in steps:
         r = run_studio(argv)
