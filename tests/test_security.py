@@ -282,7 +282,7 @@ def pipeline(sim_session, tmp_path_factory) -> dict:
         runs[name] = watch.findings
 
     run("keypoints", "keypoints", session, "-o", root / "kp.npz", "--detector", "truth",
-        "--noise-px", "1")
+        "--truth", gt / "landmarks2d.npz", "--noise-px", "1")
     run("dataset", "dataset", session, "-o", root / "dataset", "--keypoints", root / "kp.npz",
         "--masks", gt / "masks", "--subject", gt / "subject",
         "--calibration", gt / "calibration.yaml", "--input-size", "32", "--dt-size", "32",

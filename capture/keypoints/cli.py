@@ -159,7 +159,10 @@ def keypoints(
 
         noise = TruthNoise(noise_px=noise_px, swap_rate=swap_rate, dropout_rate=dropout_rate,
                            outlier_rate=outlier_rate)
-        raw = truth_detector(source, noise, rng=np.random.default_rng(seed))
+        if truth is None:  # the simulator's truth is read only where the user names it
+            raise ConfigError("--detector truth needs --truth SESSION/ground_truth/"
+                              "landmarks2d.npz (the simulated session's true landmarks)")
+        raw = truth_detector(truth, noise, rng=np.random.default_rng(seed))
     else:
         cameras = frames_src.cameras
         if rig is not None:

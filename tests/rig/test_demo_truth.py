@@ -70,11 +70,12 @@ def test_truth_option_allows_only_its_own_path(tmp_path):
 
 
 def test_a_stage_that_reads_the_truth_is_caught(tmp_path_factory, tmp_path):
-    """The truth detector reads the session's true landmarks: the audit reports it (this is a
-    real command, so the checks below can fail)."""
+    """The library's truth detector, called on a session, reads its true landmarks: the audit
+    reports it (real code reading the truth, so the checks below can fail; the command itself
+    now takes the truth only through --truth)."""
     session = small_session(tmp_path_factory)
-    r = run_studio(["keypoints", str(session), "--detector", "truth", "-o",
-                    str(tmp_path / "kp.npz")])
+    r = run_python("from capture.keypoints.truth import truth_detector; "
+                   f"truth_detector({str(session)!r})")
     assert r.returncode == 0, r.stderr
     assert str(session / "ground_truth" / "landmarks2d.npz") in r.truth_reads()
 

@@ -123,6 +123,7 @@ def test_cli_reports_a_miscalibrated_camera(sim_session, tmp_path, capsys) -> No
     write_calibration(rig, cal)
     out = tmp_path / "kp.npz"
     rc = main(["keypoints", str(sim_session), "-o", str(out), "--detector", "truth",
+               "--truth", str(sim_session / "ground_truth" / "landmarks2d.npz"),
                "--calibration", str(cal)])
     printed = capsys.readouterr().out
     assert rc == 0

@@ -65,11 +65,12 @@ def test_cli_truth_with_injected_errors_improves(sim_session, tmp_path, capsys) 
     after = compare_to_truth(read_keypoints(out), sim_session)
     assert after.overall_detection_rate > before.overall_detection_rate
     assert after.median_all_px < before.median_all_px
-    # without --truth nothing is compared
+    # the truth detector reads the simulator's truth only where --truth names it
     rc = main(["keypoints", str(sim_session), "-o", str(out), "--detector", "truth", "--force"])
-    assert rc == 0 and "against" not in capsys.readouterr().out
+    assert rc == 2 and "needs --truth" in capsys.readouterr().err
     # a second run refuses to overwrite
-    rc = main(["keypoints", str(sim_session), "-o", str(out), "--detector", "truth"])
+    rc = main(["keypoints", str(sim_session), "-o", str(out), "--detector", "truth", "--truth",
+               str(sim_session / "ground_truth" / "landmarks2d.npz")])
     assert rc == 2 and "--force" in capsys.readouterr().err
 
 
@@ -118,6 +119,7 @@ def test_cli_refuses_a_calibration_of_another_resolution(sim_session, tmp_path, 
     write_calibration(doubled, cal)
     out = tmp_path / "kp.npz"
     rc = main(["keypoints", str(sim_session), "-o", str(out), "--detector", "truth",
+               "--truth", str(sim_session / "ground_truth" / "landmarks2d.npz"),
                "--calibration", str(cal)])
     err = capsys.readouterr().err
     assert rc == 2 and "cam00" in err and "256x256" in err and "512x512" in err
