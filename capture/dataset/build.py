@@ -32,6 +32,7 @@ from rig.camera import Camera
 from rig.errors import ConfigError, FileFormatError
 from rig.fileio import atomic_dir, atomic_path, atomic_write_text
 from rig.formats.yamlio import dump_yaml, load_yaml
+from rig.geometry.crops import crop_camera, crop_padded
 from rig.names import name_problem
 from rig.rig import Rig
 
@@ -119,24 +120,6 @@ def input_box(mask: np.ndarray, uv: np.ndarray, margin_frac: float) -> tuple[int
     x0 = int(np.floor((centre2[0] + 1 - side) / 2))
     y0 = int(np.floor((centre2[1] + 1 - side) / 2))
     return x0, y0, side
-
-
-def crop_padded(image: np.ndarray, x0: int, y0: int, side: int) -> np.ndarray:
-    """The (side, side, ...) window of ``image`` at (x0, y0); outside the image: zeros."""
-    h, w = image.shape[:2]
-    out = np.zeros((side, side) + image.shape[2:], image.dtype)
-    sx0, sy0, sx1, sy1 = max(x0, 0), max(y0, 0), min(x0 + side, w), min(y0 + side, h)
-    if sx1 > sx0 and sy1 > sy0:
-        out[sy0 - y0:sy1 - y0, sx0 - x0:sx1 - x0] = image[sy0:sy1, sx0:sx1]
-    return out
-
-
-def crop_camera(cam: Camera, x0: float, y0: float, side: float, size: int) -> Camera:
-    """The camera of the ``size x size`` image resized (like ``cv2.resize``) from the square
-    window of ``side`` image pixels at (x0, y0)."""
-    out = cam.cropped(x0, y0, int(round(side)), int(round(side))).scaled(size / side)
-    out.image_size = (size, size)
-    return out
 
 
 @dataclass
