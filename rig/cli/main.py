@@ -55,7 +55,12 @@ def die(message: str, code: int = EXIT_USER_ERROR) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    app = build_app()
+    return run_app(build_app(), argv)
+
+
+def run_app(app: typer.Typer, argv: list[str] | None = None) -> int:
+    """Run a Typer app the suite's way: a ``StudioError`` is one ``error:`` line and exit code
+    2 (a traceback with ``STUDIO_DEBUG=1``), Ctrl-C exit code 130."""
     try:
         app(args=argv, standalone_mode=True)
     except SystemExit as exit_:
