@@ -509,11 +509,14 @@ def test_studio_lossless_cameras_deliver_every_frame(studio_run):
 @pytest.mark.skipif(_netns_skip_reason() is not None, reason=_netns_skip_reason() or "")
 def test_studio_packet_loss_gap_accounting(studio_run):
     lossless = _cams(studio_run, "lossless")[0]
-    # packets per frame: leader + data packets + trailer, from the stream geometry; a lossless
-    # stream's packet count agrees (loosely: frames cut short by AcquisitionStop add packets)
-    n_pk = lossless["packets_per_frame"]
-    measured = lossless["stats"]["n_received_packets"] / lossless["stats"]["n_completed_buffers"]
-    assert n_pk >= 3 and abs(measured / n_pk - 1) < 0.1, (n_pk, measured)
+    # packets per frame: leader + data packets + trailer, from the stream geometry. Every packet
+    # a lossless stream received went into a completed buffer, into a frame cut short (a failure)
+    # or was ignored (frames after the reader stopped find no buffer: underruns)
+    n_pk, st = lossless["packets_per_frame"], lossless["stats"]
+    used = st["n_received_packets"] - st["n_ignored_packets"]
+    assert n_pk >= 3, n_pk
+    assert n_pk * st["n_completed_buffers"] <= used <= n_pk * (
+        st["n_completed_buffers"] + st["n_failures"]), (n_pk, st)
     for res in _cams(studio_run, "lossy"):
         acc, stats = _accounting(res), res["stats"]
         p = res["spec"]["loss_per_mille"] / 1000.0
