@@ -328,13 +328,17 @@ def _record(frame, size: tuple[int, int]) -> list:
 
 def _scenario_free_run(spec: dict, procs: dict) -> dict:
     """Every camera free-runs; each is read by its own thread (as the recorder does). A
-    camera with ``read_delay_s`` reads slowly (stream under-runs); one with ``kill_after_s``
-    loses its fake process (SIGKILL) and must report DeviceDisconnected."""
+    camera with ``read_delay_s`` reads slowly (stream under-runs); one with
+    ``kill_after_frames`` loses its fake process (SIGKILL) once it has delivered that many
+    frames (start-up of 14 streams on 2 loaded cores takes a varying time) and must report
+    DeviceDisconnected."""
     cams = spec["cameras"]
     t_open = time.monotonic()
     drivers = _open_all(cams)
     results: dict[str, dict] = {}
     t_start = time.monotonic()
+    streamed = threading.Event()  # the camera to be killed has delivered its frames
+    killed_at: list[float] = []
 
     def reader(cam, c):
         res = results[c["name"]] = {"frames": [], "disconnect_s": None, "error": None}
@@ -345,15 +349,17 @@ def _scenario_free_run(spec: dict, procs: dict) -> dict:
             ids = FrameIdUnwrapper(16, True)
             span = 0
             while time.monotonic() < end and (span < spec["min_frames_sent"]
-                                              or c.get("kill_after_s") is not None):
+                                              or c.get("kill_after_frames") is not None):
                 try:
                     frame = cam.read(0.5)
                 except DeviceDisconnected:
-                    res["disconnect_s"] = time.monotonic() - t_start - c["kill_after_s"]
+                    res["disconnect_s"] = time.monotonic() - killed_at[0]
                     res["connected_after"] = cam.is_connected
                     break
                 if frame is not None:
                     res["frames"].append(_record(frame, cam.image_size))
+                    if len(res["frames"]) >= c.get("kill_after_frames", float("inf")):
+                        streamed.set()
                     span = ids.update(frame.device_frame_id).frame_id - res["frames"][0][0] + 1
                     time.sleep(c.get("read_delay_s", 0.0))
             res["stats_before_stop"] = cam.stats()
@@ -376,8 +382,9 @@ def _scenario_free_run(spec: dict, procs: dict) -> dict:
     for t in threads:
         t.start()
     for c in cams:
-        if c.get("kill_after_s") is not None:
-            time.sleep(max(0.0, t_start + c["kill_after_s"] - time.monotonic()))
+        if c.get("kill_after_frames") is not None:
+            streamed.wait(spec["max_duration_s"])
+            killed_at.append(time.monotonic())
             procs[c["serial"]].kill()
     for t in threads:
         t.join()
@@ -422,7 +429,7 @@ def _scenario_software_trigger(spec: dict, procs: dict) -> dict:
 SCENARIOS = {"free_run": _scenario_free_run, "software_trigger": _scenario_software_trigger}
 
 #: The 14-camera studio run: (loss per mille, role). Roles: lossless, lossy, slow reader
-#: (2 buffers, 40 ms per frame at 50 fps: the stream under-runs), killed after 1 s.
+#: (2 buffers, 40 ms per frame at 50 fps: the stream under-runs), killed after 10 frames.
 STUDIO = ([(0, "lossless")] * 9 + [(10, "lossy"), (50, "lossy"), (200, "lossy")]
           + [(0, "slow"), (0, "killed")])
 FRAME_RATE_HZ = 50.0
@@ -440,7 +447,7 @@ def _studio_spec() -> dict:
         if role == "slow":
             c |= {"n_buffers": 2, "read_delay_s": 0.04}
         if role == "killed":
-            c |= {"kill_after_s": 1.0}
+            c |= {"kill_after_frames": 10}
         cams.append(c)
     return {"scenario": "free_run", "cameras": cams, "frame_rate_hz": FRAME_RATE_HZ,
             "min_frames_sent": MIN_FRAMES_SENT, "max_duration_s": 15.0}
@@ -566,7 +573,7 @@ def test_studio_disconnect_is_reported(studio_run):
     assert res["disconnect_s"] is not None, "DeviceDisconnected never came"
     # Aravis declares control lost after its GVCP heartbeat retries, about 6 s here
     assert res["disconnect_s"] < 11.0 and res["connected_after"] is False
-    assert len(res["frames"]) >= 5  # it streamed before the kill (start-up varies with load)
+    assert len(res["frames"]) >= 10  # it streamed before the kill
     assert all(f[6] == 1 for f in res["frames"])
     # the other cameras were not disturbed by the loss of one
     assert all(r["disconnect_s"] is None for r in studio_run["cameras"].values()
