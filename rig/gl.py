@@ -1,5 +1,5 @@
-"""The one way the suite opens a headless OpenGL context (EGL), for the simulator's renderer and
-the template's depth renderer alike.
+"""The one way the suite opens a headless OpenGL context (EGL), for the suite's renderer
+(:mod:`rig.render`: the simulator's frames and the template's depth passes alike).
 
 Mesa's software driver (llvmpipe, the usual EGL on a machine without a GPU driver) loads the
 system's ``libLLVM``. Triton's ``libtriton.so``, which torch imports with ``torch._dynamo``

@@ -526,25 +526,24 @@ def labels_from_images(vertices: np.ndarray, faces: np.ndarray, cameras: list,
     """
     import cv2
 
-    from capture.template.hull import UndistortedView
-    from capture.template.refine import DepthRasterizer
+    from capture.template.hull import UndistortedView, depth_maps
     from rig.mesh.ops import vertex_normals
 
     views = [UndistortedView(c) for c in cameras]
     n = vertex_normals(vertices, faces)
     votes = np.zeros((len(vertices), n_labels))
-    with DepthRasterizer() as raster:
-        for view, img in zip(views, label_images, strict=True):
-            dmap = cv2.erode(raster.render(view, vertices, faces), np.ones((3, 3), np.uint8))
-            canvas = view.warp(np.asarray(img, dtype=np.float32), cv2.INTER_NEAREST, -1.0)
-            uv, z = view.project(vertices)
-            ok = view.inside(uv)
-            ij = np.rint(np.where(ok[:, None], uv, 0)).astype(np.int64)
-            ok &= z <= dmap[ij[:, 1], ij[:, 0]] + 0.005
-            lab = canvas[ij[:, 1], ij[:, 0]].astype(np.int64)
-            ok &= (lab >= 0) & (lab < n_labels)
-            to_cam = view.camera.center_world - vertices
-            to_cam /= np.linalg.norm(to_cam, axis=1, keepdims=True)
-            w = np.clip(np.einsum("ij,ij->i", n, to_cam), 0, 1) ** 2
-            np.add.at(votes, (np.nonzero(ok)[0], lab[ok]), w[ok])
+    for view, img, depth in zip(views, label_images, depth_maps(views, vertices, faces),
+                                strict=True):
+        dmap = cv2.erode(depth, np.ones((3, 3), np.uint8))
+        canvas = view.warp(np.asarray(img, dtype=np.float32), cv2.INTER_NEAREST, -1.0)
+        uv, z = view.project(vertices)
+        ok = view.inside(uv)
+        ij = np.rint(np.where(ok[:, None], uv, 0)).astype(np.int64)
+        ok &= z <= dmap[ij[:, 1], ij[:, 0]] + 0.005
+        lab = canvas[ij[:, 1], ij[:, 0]].astype(np.int64)
+        ok &= (lab >= 0) & (lab < n_labels)
+        to_cam = view.camera.center_world - vertices
+        to_cam /= np.linalg.norm(to_cam, axis=1, keepdims=True)
+        w = np.clip(np.einsum("ij,ij->i", n, to_cam), 0, 1) ** 2
+        np.add.at(votes, (np.nonzero(ok)[0], lab[ok]), w[ok])
     return np.argmax(votes, axis=1).astype(np.int64)

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from capture.template.hull import UndistortedView
+from capture.template.hull import UndistortedView, depth_maps
 from rig.camera import Camera
 from rig.errors import StudioError
 from rig.mesh.ops import closedness, decimate, face_areas, largest_component, vertex_normals
@@ -142,12 +142,9 @@ def vertex_colors(vertices: np.ndarray, faces: np.ndarray, cameras: list[Camera]
                   images: list[np.ndarray], *, views: list[UndistortedView] | None = None,
                   depth: list[np.ndarray] | None = None) -> np.ndarray:
     """``(N, 3)`` uint8 colours: the cos^2-weighted mean over the cameras that see each vertex."""
-    from capture.template.refine import DepthRasterizer
-
     views = views or [UndistortedView(c) for c in cameras]
     if depth is None:
-        with DepthRasterizer() as raster:
-            depth = [raster.render(view, vertices, faces) for view in views]
+        depth = depth_maps(views, vertices, faces)
     n = vertex_normals(vertices, faces)
     acc = np.zeros((len(vertices), 3))
     wsum = np.zeros(len(vertices))
@@ -202,8 +199,6 @@ def bake_texture(vertices: np.ndarray, faces: np.ndarray, cameras: list[Camera],
     """UV-unwrap the mesh (xatlas) and bake a texture from the best-facing unoccluded views."""
     import xatlas
 
-    from capture.template.refine import DepthRasterizer
-
     vertices = np.asarray(vertices, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64)
     atlas = xatlas.Atlas()
@@ -220,8 +215,7 @@ def bake_texture(vertices: np.ndarray, faces: np.ndarray, cameras: list[Camera],
     uv = np.asarray(uv, dtype=np.float64)
     face_uv = np.asarray(face_uv, dtype=np.int64).reshape(-1, 3)
     views = [UndistortedView(c) for c in cameras]
-    with DepthRasterizer() as raster:
-        depth = [raster.render(view, vertices, faces) for view in views]
+    depth = depth_maps(views, vertices, faces)
     vcol = vertex_colors(vertices, faces, cameras, images, views=views, depth=depth)
     weights = _face_visibility(views, depth, vertices, faces)  # (C, T)
     # texel -> face, rasterised in UV space (pixel centres at integers, v up)

@@ -21,6 +21,7 @@ Shapes: C cameras, N vertices, T triangles.
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -151,6 +152,22 @@ class UndistortedView:
 def _mrcal_k(camera: Camera) -> np.ndarray:
     fx, fy, cx, cy = (float(v) for v in camera.mrcal_intrinsics[:4])
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
+def depth_maps(views: Sequence[UndistortedView], vertices: np.ndarray, faces: np.ndarray
+               ) -> list[np.ndarray]:
+    """Camera z ``(H', W')`` float32 of the mesh ``vertices (N, 3)``, ``faces (T, 3)`` at each
+    pixel centre of every view's canvas, ``inf`` where empty.
+
+    One GL context for all views, the mesh uploaded once
+    (:meth:`rig.render.pinhole.PinholeRenderer.camera_depth`).
+    """
+    from rig.render import Mesh, PinholeRenderer
+
+    mesh = [Mesh(vertices, faces)]
+    with PinholeRenderer() as renderer:
+        return [renderer.camera_depth(view.K, view.camera.T_cam_world, view.size, mesh,
+                                      cache_keys=["mesh"]) for view in views]
 
 
 class SilhouetteField:
@@ -380,21 +397,18 @@ def check_silhouettes(cameras: list[Camera], masks: list[np.ndarray], vertices: 
     mask: a camera whose mask is much larger than the projection (low IoU) disagrees with the
     other cameras (a wrong mask, another frame, or a miscalibrated camera).
     """
-    from capture.template.refine import DepthRasterizer
-
+    views = [UndistortedView(cam) for cam in cameras]
     out = []
-    with DepthRasterizer() as raster:
-        for cam, mask in zip(cameras, masks, strict=True):
-            view = UndistortedView(cam)
-            # compared on the distortion-free canvas (the mask resampled onto it, nearest):
-            # the pixels there are within a few per cent of the camera's own in area
-            proj = np.isfinite(raster.render(view, vertices, faces)) & view.valid
-            m = np.asarray(mask, dtype=bool)
-            mc = view.warp(m.astype(np.uint8), cv2.INTER_NEAREST) > 0
-            inter = np.logical_and(proj, mc).sum()
-            union = np.logical_or(proj, mc).sum()
-            border = int(m[0].sum() + m[-1].sum() + m[:, 0].sum() + m[:, -1].sum())
-            out.append(SilhouetteCheck(cam.name, float(inter / max(union, 1)), border))
+    for view, depth, mask in zip(views, depth_maps(views, vertices, faces), masks, strict=True):
+        # compared on the distortion-free canvas (the mask resampled onto it, nearest):
+        # the pixels there are within a few per cent of the camera's own in area
+        proj = np.isfinite(depth) & view.valid
+        m = np.asarray(mask, dtype=bool)
+        mc = view.warp(m.astype(np.uint8), cv2.INTER_NEAREST) > 0
+        inter = np.logical_and(proj, mc).sum()
+        union = np.logical_or(proj, mc).sum()
+        border = int(m[0].sum() + m[-1].sum() + m[:, 0].sum() + m[:, -1].sum())
+        out.append(SilhouetteCheck(view.camera.name, float(inter / max(union, 1)), border))
     return out
 
 

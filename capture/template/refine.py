@@ -41,7 +41,7 @@ from scipy import sparse
 from scipy.sparse.linalg import splu
 from scipy.spatial import cKDTree
 
-from capture.template.hull import UndistortedView, sample_bilinear32
+from capture.template.hull import UndistortedView, depth_maps, sample_bilinear32
 from rig.camera import Camera
 from rig.mesh.ops import vertex_normals
 
@@ -128,8 +128,7 @@ class ImageStack:
 
     def depth_maps(self, vertices: np.ndarray, faces: np.ndarray) -> list[np.ndarray]:
         """Rendered camera depth ``(H', W')`` of the mesh on each canvas (inf where empty)."""
-        with DepthRasterizer() as raster:
-            return [raster.render(view, vertices, faces) for view in self.views]
+        return depth_maps(self.views, vertices, faces)
 
     def visibility(self, vertices: np.ndarray, normals: np.ndarray, faces: np.ndarray,
                    max_angle_deg: float, tol_m: float = 0.006) -> np.ndarray:
@@ -149,89 +148,6 @@ class ImageStack:
             to_cam /= np.linalg.norm(to_cam, axis=1, keepdims=True)
             cos = np.einsum("ij,ij->i", normals, to_cam)
             out[c] = np.where(ok & (cos > cos_max), cos, 0.0)
-        return out
-
-
-_DEPTH_VS = """
-#version 330
-uniform mat4 u_clip_from_world;
-uniform vec4 u_z_from_world;
-in vec3 in_pos;
-out float v_z;
-void main() {
-    gl_Position = u_clip_from_world * vec4(in_pos, 1.0);
-    v_z = dot(u_z_from_world, vec4(in_pos, 1.0));
-}
-"""
-_DEPTH_FS = """
-#version 330
-in float v_z;
-out float f_z;
-void main() { f_z = v_z; }
-"""
-
-
-class DepthRasterizer:
-    """Headless OpenGL (EGL) depth rendering of a mesh into pinhole canvases.
-
-    Returns the camera z of the nearest surface per pixel centre, ``inf`` where empty. One
-    context per instance; use as a context manager.
-    """
-
-    def __init__(self, near_m: float = 0.05, far_m: float = 100.0) -> None:
-        import moderngl
-
-        from rig.gl import standalone_context
-
-        self.ctx = standalone_context(330)
-        self.ctx.enable(moderngl.DEPTH_TEST)
-        self.prog = self.ctx.program(vertex_shader=_DEPTH_VS, fragment_shader=_DEPTH_FS)
-        self.near_m, self.far_m = near_m, far_m
-        self._fbo = None
-        self._size = None
-        self._mesh_key = None
-        self._vao = None
-
-    def __enter__(self) -> DepthRasterizer:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.ctx.release()
-
-    def _framebuffer(self, size: tuple[int, int]):
-        if self._size != size:
-            if self._fbo is not None:
-                self._fbo.release()
-            self._fbo = self.ctx.framebuffer(
-                color_attachments=[self.ctx.renderbuffer(size, components=1, dtype="f4")],
-                depth_attachment=self.ctx.depth_renderbuffer(size))
-            self._size = size
-        return self._fbo
-
-    def render(self, view: UndistortedView, vertices: np.ndarray, faces: np.ndarray
-               ) -> np.ndarray:
-        """Depth image ``(H', W')`` float32 of the mesh seen through ``view``'s canvas."""
-        from rig.sim.render import opencv_clip_from_camera
-
-        key = (id(vertices), vertices.shape, id(faces))
-        if self._mesh_key != key:
-            vbo = self.ctx.buffer(np.ascontiguousarray(vertices, dtype=np.float32).tobytes())
-            ibo = self.ctx.buffer(np.ascontiguousarray(faces, dtype=np.uint32).tobytes())
-            self._vao = self.ctx.vertex_array(self.prog, [(vbo, "3f", "in_pos")], ibo)
-            self._mesh_key = key
-        fbo = self._framebuffer(view.size)
-        fbo.use()
-        fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
-        T = np.eye(4)
-        T[:3, :3], T[:3, 3] = view.R, view.t
-        clip = opencv_clip_from_camera(view.K, view.size, self.near_m, self.far_m) @ T
-        self.prog["u_clip_from_world"].write(clip.astype(np.float32).T.tobytes())
-        self.prog["u_z_from_world"].write(T[2].astype(np.float32).tobytes())
-        self._vao.render()
-        w, h = view.size
-        out = np.empty((h, w), dtype=np.float32)
-        fbo.read_into(out, components=1, dtype="f4")
-        out[out <= 0] = np.inf
         return out
 
 

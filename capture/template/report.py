@@ -187,7 +187,7 @@ def render_report(subject, vertex_colors: np.ndarray, *, size: tuple[int, int] =
     from matplotlib.collections import LineCollection
 
     from rig.geometry.projection import project
-    from rig.sim.render import Renderer
+    from rig.render import Renderer
 
     v, f = subject.vertices, subject.faces
     lo, hi = v.min(axis=0), v.max(axis=0)

@@ -169,7 +169,7 @@ def landmark_surface_depth(landmarks: np.ndarray, vertices: np.ndarray) -> np.nd
 
 
 def _render_camera(job: _CameraJob):
-    from rig.sim.render import Mesh, Renderer, landmark_visibility
+    from rig.render import Mesh, Renderer, landmark_visibility
     from rig.sim.studio_scene import render_empty_studio, render_studio_frame
 
     cam = job.camera

@@ -29,7 +29,7 @@ import numpy as np
 
 from rig.camera import Camera
 from rig.errors import ConfigError, check_shape
-from rig.sim.render import (
+from rig.render import (
     Draw,
     Mesh,
     Renderer,

@@ -16,8 +16,9 @@ import trimesh
 from rig.camera import Camera
 from rig.errors import ConfigError, ShapeError
 from rig.geometry.projection import project, rays_world, unproject, world_to_camera
-from rig.sim.render import (
+from rig.render import (
     Mesh,
+    PinholeRenderer,
     Renderer,
     landmark_visibility,
     opencv_clip_from_camera,
@@ -227,6 +228,26 @@ def test_undistorted_odd_supersample_is_exact_against_raycasting(renderer3):
     assert np.sum(both & ~same) <= 3  # a centre on an edge shared by two faces, likewise
     assert np.max(np.abs(res.depth[same] - z[same])) < DEPTH_EXACT_M
     assert np.all(np.isinf(res.depth[~res.mask])) and np.all(res.face_id[~res.mask] == -1)
+
+
+def test_camera_depth_pass_is_exact_against_raycasting(renderer1):
+    """The depth-only pass into a pinhole canvas (the template's visibility and silhouettes):
+    at every pixel centre the nearest surface's camera z, inf where the ray misses."""
+    cam = _undistorted(_rig_camera(5))
+    mesh = _scene()
+    with PinholeRenderer() as r:
+        depth = r.camera_depth(cam.K, cam.T_cam_world, cam.image_size,
+                               [Mesh(mesh.vertices, mesh.faces)])
+    mask, z, _ = raycast(cam, mesh.vertices, mesh.faces)
+    assert depth.shape == (cam.height, cam.width) and depth.dtype == np.float32
+    hit = np.isfinite(depth)
+    assert np.sum(hit != mask) <= 3  # ties at centres exactly on an edge, as above
+    err = np.abs(depth[hit & mask] - z[hit & mask])
+    assert np.sum(err >= DEPTH_EXACT_M) <= 3  # a centre on an occluding edge, likewise
+    # the same z as the shaded pass's geometry layer of the lens renderer
+    res = renderer1.render_mesh(cam, mesh.vertices, mesh.faces)
+    np.testing.assert_array_equal(np.isfinite(depth), res.mask)
+    np.testing.assert_allclose(depth[res.mask], res.depth[res.mask], atol=DEPTH_EXACT_M)
 
 
 @pytest.mark.parametrize("supersample", [1, 3])
