@@ -34,7 +34,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
-from rig.errors import ConfigError, FileFormatError
+from rig.errors import ConfigError, FileFormatError, ShapeError
 from rig.formats.arrays import ArraySpec, read_npy, read_npz
 from rig.formats.yamlio import load_yaml
 from rig.names import name_problem
@@ -260,29 +260,37 @@ def crop_affine_of(crop: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def frame_views(reader: DatasetReader, frame_row: int, dt_dtype: torch.dtype = torch.float32,
-                with_dt: bool = True) -> dict[str, torch.Tensor]:
+                with_dt: bool = True, cameras: np.ndarray | None = None
+                ) -> dict[str, torch.Tensor]:
     """The multi-view supervision of one frame (row ``frame_row`` of ``reader.frames``), float32:
     ``keypoints`` (C, M, 2) full-image pixels (0 where missing), ``confidence`` (C, M) (0 where
     missing or the camera has no sample), ``dt`` (C, D, D) (``dt_dtype``: float16 keeps the
     stored values and halves the copy), ``dt_scale`` and ``dt_offset`` (C, 2) with
     ``u_dt = dt_scale * u + dt_offset``, ``dt_K`` (C, 3, 3), ``views`` (C,) bool.
     ``with_dt=False`` leaves out the distance images (``dt``), the bulk of the bytes (PoseNet's
-    losses need only the keypoints).
+    losses need only the keypoints). ``cameras`` (C,) bool, if given, keeps only those cameras'
+    views (the others read as missing: the camera-count ablation of the paper's Table 3).
 
     A frame's samples are consecutive rows of one shard (docs/dataset-format.md), so each field
     is one slice of its memory map."""
     r = reader
     C, M, D = len(r.camera_names), len(r.manifest.get("landmarks") or range(21)), r.dt_size
-    views = r.table[frame_row] >= 0
-    cams = np.flatnonzero(views)
-    samples = r.table[frame_row, cams]
+    present = r.table[frame_row] >= 0
+    samples = r.table[frame_row, present]
     shard = int(r.index[samples[0], 2])
     rows = r.index[samples, 3]
     lo, hi = int(rows.min()), int(rows.max()) + 1
     if np.any(r.index[samples, 2] != shard) or hi - lo != len(rows):
         raise FileFormatError(r.path, f"frame {int(r.frames[frame_row])}: its samples are not "
                                       f"consecutive rows of one shard")
-    pick = rows - lo
+    views = present
+    if cameras is not None:
+        if np.shape(cameras) != (C,):
+            raise ShapeError(f"cameras must be a ({C},) bool mask, got shape "
+                             f"{np.shape(cameras)}")
+        views = present & np.asarray(cameras, bool)
+    cams = np.flatnonzero(views)
+    pick = r.index[r.table[frame_row, cams], 3] - lo
 
     def field(name: str) -> np.ndarray:
         return np.asarray(r._array(shard, name)[lo:hi])[pick]
@@ -426,8 +434,11 @@ class StudioTrainingDataset(Dataset):
 
     def __init__(self, path: str | Path, augment: AugmentConfig | None = None, *, seed: int = 0,
                  multiview: bool = True, dt_dtype: torch.dtype = torch.float32,
-                 defer_augmentation: bool = False, with_dt: bool = True) -> None:
+                 defer_augmentation: bool = False, with_dt: bool = True,
+                 cameras: np.ndarray | None = None) -> None:
         self.reader = DatasetReader(path)
+        self.cameras = None if cameras is None else np.asarray(cameras, bool)
+        """(C,) bool: only these cameras' views supervise (:func:`frame_views`); None: all."""
         self.with_dt = with_dt
         """Include every view's distance image (``dt``) in multi-view samples."""
         self.defer_augmentation = defer_augmentation
@@ -473,7 +484,7 @@ class StudioTrainingDataset(Dataset):
                "augment": torch.from_numpy(factors.astype(np.float32))}
         if self.multiview:
             out.update(frame_views(r, int(np.searchsorted(r.frames, frame)), self.dt_dtype,
-                                   self.with_dt))
+                                   self.with_dt, self.cameras))
         return out
 
 

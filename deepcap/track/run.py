@@ -75,9 +75,11 @@ def cameras_from_dataset(reader: DatasetReader, dtype: torch.dtype, device: str
                          torch.as_tensor(np.asarray(c["image_size"], np.int64), device=device))
 
 
-def observation(reader: DatasetReader, row: int) -> FrameObservation:
-    """The tracker's evidence of frame row ``row`` of ``reader.frames``."""
-    v = frame_views(reader, row)
+def observation(reader: DatasetReader, row: int, cameras: np.ndarray | None = None
+                ) -> FrameObservation:
+    """The tracker's evidence of frame row ``row`` of ``reader.frames`` (only the cameras of
+    the (C,) bool mask ``cameras`` if given)."""
+    v = frame_views(reader, row, cameras=cameras)
     return FrameObservation(int(reader.frames[row]), v["keypoints"], v["confidence"], v["dt"],
                             v["dt_scale"], v["dt_offset"])
 

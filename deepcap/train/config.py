@@ -102,6 +102,13 @@ class TrainConfig:
     validation_camera: str | None = None
     """Hold out this camera instead: it is never an input during training (its views still
     supervise other inputs' losses) and validation runs on it."""
+    train_cameras: list[str] | None = None
+    """Only these cameras' views supervise the losses and are network inputs (less
+    ``validation_camera``): the camera-count ablation of the paper's Table 3 (Sec. 5). None:
+    every camera."""
+    frame_fraction: float = 1.0
+    """Train on the first this fraction of the training frames (at least one frame): the
+    frame-count ablation of Table 3, read as a shorter recording of the same session."""
     validation_every: int = 1000
     """Steps between validation passes (and at the end of every phase: each PoseNet stage and
     DefNet)."""
@@ -136,6 +143,12 @@ class TrainConfig:
             raise ConfigError("training config: validation_fraction must be in [0, 1)")
         if self.workers < 0:
             raise ConfigError("training config: workers must be >= 0")
+        if not 0 < self.frame_fraction <= 1:
+            raise ConfigError("training config: frame_fraction must be in (0, 1]")
+        if self.train_cameras is not None and (
+                not self.train_cameras or len(set(self.train_cameras)) != len(self.train_cameras)):
+            raise ConfigError("training config: train_cameras must list one or more distinct "
+                              "camera names")
         for i, st in enumerate(self.posenet.stages):
             if st.iterations < 0 or st.learning_rate <= 0:
                 raise ConfigError(f"training config: posenet.stages[{i}] needs iterations >= 0 "
@@ -231,6 +244,8 @@ def _value(hint: Any, value: Any, where: str) -> Any:
             return None
         raise ConfigError(f"{where}: may not be empty")
     target = args[0] if args else hint
+    if typing.get_origin(target) is list:  # an optional list
+        return _value(target, value, where)
     if target is float and isinstance(value, (int, float)) and not isinstance(value, bool):
         return float(value)
     if target is int and isinstance(value, int) and not isinstance(value, bool):

@@ -17,7 +17,10 @@ at the training set's own average pose, fitted by the multi-view tracker (no tru
 
 Per frame, the world root rotation ``R_root`` comes from the tracker's closed-form start
 (triangulated torso landmarks, Kabsch-aligned rest torso), refined by the landmark fit with the
-angles when those are wanted. The paper does not describe its initialisation.
+angles when those are wanted. Where no frame is seen by two training cameras (the one-camera
+training of the paper's Table 3), nothing can be triangulated and ``R_root`` is the identity:
+the template's own orientation, upright on the calibrated floor and facing as in the T-pose
+photos it was built from. The paper does not describe its initialisation.
 """
 
 from __future__ import annotations
@@ -41,11 +44,12 @@ def initial_root_rotation(model: CharacterModel, reader: DatasetReader, samples:
 
 
 def initial_pose_bias(model: CharacterModel, reader: DatasetReader, samples: np.ndarray,
-                      max_frames: int = 16, fit_iterations: int = 200
-                      ) -> tuple[torch.Tensor, torch.Tensor]:
+                      max_frames: int = 16, fit_iterations: int = 200,
+                      cameras: np.ndarray | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """(theta (D,), alpha (3,)): the mean joint angles and the mean camera-relative root
     rotation (Euler angles) over up to ``max_frames`` training frames (module docstring).
-    ``fit_iterations = 0`` skips the landmark fit: theta is then the rest pose (0)."""
+    ``fit_iterations = 0`` skips the landmark fit: theta is then the rest pose (0). ``cameras``
+    (C,) bool: only those cameras' keypoints are evidence (None: all)."""
     tracker = MultiViewTracker(model.character, model.cams, TrackConfig(
         min_confidence=model.min_confidence))
     frames_of = reader.index[samples, 0]
@@ -54,8 +58,16 @@ def initial_pose_bias(model: CharacterModel, reader: DatasetReader, samples: np.
                   .astype(int)]
     row_of = {int(f): i for i, f in enumerate(reader.frames)}
     Rs, thetas = [], []
+    views = reader.table[[row_of[int(f)] for f in pick]] >= 0  # (F, C)
+    if cameras is not None:
+        views &= np.asarray(cameras, bool)
+    if not (views.sum(1) >= 2).any():  # one camera: nothing to triangulate (module docstring)
+        R_root = torch.eye(3, dtype=model.cams.R_cam_world.dtype,
+                           device=model.cams.R_cam_world.device)
+        Rs = [model.cams.R_cam_world[int(c)] @ R_root for c in np.unique(reader.index[samples, 1])]
+        pick = pick[:0]
     for f in pick:
-        obs = observation(reader, row_of[int(f)])
+        obs = observation(reader, row_of[int(f)], cameras)
         try:
             pose = tracker.initial_pose(obs)
         except StudioError:

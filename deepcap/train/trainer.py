@@ -144,23 +144,47 @@ def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else ""
 
 
+def camera_mask(reader: DatasetReader, cfg: TrainConfig) -> np.ndarray | None:
+    """(C,) bool: the cameras of ``cfg.train_cameras`` (None: every camera)."""
+    if cfg.train_cameras is None:
+        return None
+    unknown = [c for c in cfg.train_cameras if c not in reader.camera_names]
+    if unknown:
+        raise ConfigError(f"train_cameras: {', '.join(unknown)} not a camera of the dataset "
+                          f"({', '.join(reader.camera_names)})")
+    return np.isin(np.asarray(reader.camera_names), cfg.train_cameras)
+
+
 def split_samples(reader: DatasetReader, cfg: TrainConfig) -> tuple[np.ndarray, np.ndarray]:
     """Training and held-out sample numbers: the last ``validation_fraction`` of the frames, or
-    every sample of ``validation_camera``."""
+    every sample of ``validation_camera``, are held out. Of the rest, training keeps the
+    samples of ``train_cameras`` and the first ``frame_fraction`` of the frames (Table 3's
+    ablations)."""
     ids = np.arange(len(reader))
+    frame, camera = reader.index[:, 0], reader.index[:, 1]
     if cfg.validation_camera is not None:
         if cfg.validation_camera not in reader.camera_names:
             raise ConfigError(f"validation_camera {cfg.validation_camera!r} is not a camera of "
                               f"the dataset ({', '.join(reader.camera_names)})")
-        c = reader.camera_names.index(cfg.validation_camera)
-        held = reader.index[:, 1] == c
-        return ids[~held], ids[held]
-    if cfg.validation_fraction <= 0 or len(reader.frames) < 2:
-        return ids, ids[:0]
-    n_val = max(1, int(round(cfg.validation_fraction * len(reader.frames))))
-    first_val = reader.frames[-n_val]
-    held = reader.index[:, 0] >= first_val
-    return ids[~held], ids[held]
+        held = camera == reader.camera_names.index(cfg.validation_camera)
+    elif cfg.validation_fraction <= 0 or len(reader.frames) < 2:
+        held = np.zeros(len(ids), bool)
+    else:
+        n_val = max(1, int(round(cfg.validation_fraction * len(reader.frames))))
+        held = frame >= reader.frames[-n_val]
+    train = ~held
+    use = camera_mask(reader, cfg)
+    if use is not None:
+        train &= use[camera]
+    if cfg.frame_fraction < 1 and train.any():
+        kept = np.unique(frame[train])
+        n = max(1, int(round(cfg.frame_fraction * len(kept))))
+        train &= frame <= kept[n - 1]
+    if not train.any():
+        raise ConfigError(f"{reader.path}: no training samples left after holding out the "
+                          f"validation set (train_cameras {cfg.train_cameras}, validation_camera "
+                          f"{cfg.validation_camera})")
+    return ids[train], ids[held]
 
 
 def _settings(job: TrainJob, reader: DatasetReader, record: dict) -> dict:
@@ -245,6 +269,7 @@ def train(job: TrainJob, on_step: Callable[[int, int, Phase, dict], None] | None
     front_only = cfg.front_only if cfg.front_only is not None else is_closed(character.faces)
     record = subject_record(character, subject)
     train_ids, val_ids = split_samples(reader, cfg)
+    supervising = camera_mask(reader, cfg)
     phases = make_phases(cfg, job.stage)
     uneven = sorted({f"{p.network} {p.batch_size}" for p in phases if p.batch_size % dist.world})
     if uneven:  # before any step: the paper's 90 / 50 split over 3 processes fails at DefNet
@@ -302,7 +327,7 @@ def train(job: TrainJob, on_step: Callable[[int, int, Phase, dict], None] | None
         _load_weights(wpath, posenet)
     else:  # a fresh run: PoseNet starts at the data's average pose, upright in the cameras
         theta0, alpha0 = initial_pose_bias(model, reader, train_ids, fit_iterations=(
-            200 if cfg.init_pose == "fit" else 0))
+            200 if cfg.init_pose == "fit" else 0), cameras=supervising)
         posenet.set_output_bias(theta=theta0 if cfg.init_pose == "fit" else None,
                                 alpha=alpha0)
 
@@ -317,7 +342,7 @@ def train(job: TrainJob, on_step: Callable[[int, int, Phase, dict], None] | None
                 continue
             stopped = _run_phase(job, dist, device, phase, max(phase.start, next_step), model,
                                  nets, optims, front_only, train_ids, val_ids, truth, settings,
-                                 logs, total, last_val, on_step)
+                                 logs, total, last_val, on_step, supervising)
             next_step = phase.stop
             if stopped:
                 break
@@ -405,7 +430,8 @@ def step_objective(model: CharacterModel, posenet: torch.nn.Module, net: torch.n
 def _run_phase(job: TrainJob, dist: Dist, device: torch.device, phase: Phase, first: int,
                model: CharacterModel, nets: dict, optims: dict, front_only: bool,
                train_ids: np.ndarray, val_ids: np.ndarray, truth: dict | None, settings: dict,
-               logs: _Logs | None, total: int, last_val: dict, on_step) -> bool:
+               logs: _Logs | None, total: int, last_val: dict, on_step,
+               supervising: np.ndarray | None = None) -> bool:
     """Steps ``first .. phase.stop - 1``; True when ``job.stop_after`` stopped the run."""
     cfg = job.config
     posenet, defnet = nets["posenet"], nets["defnet"]
@@ -429,7 +455,8 @@ def _run_phase(job: TrainJob, dist: Dist, device: torch.device, phase: Phase, fi
     dataset = StudioTrainingDataset(
         job.dataset, cfg.augment, seed=cfg.seed, multiview=True,
         with_dt=phase.network == "defnet", defer_augmentation=True,
-        dt_dtype=torch.float16 if device.type == "cuda" else torch.float32)
+        dt_dtype=torch.float16 if device.type == "cuda" else torch.float32,
+        cameras=supervising)
     plan = BatchPlan(train_ids, phase.batch_size, cfg.seed, phase.index, dist.rank, dist.world)
     loader = DataLoader(dataset, batch_sampler=PlanSampler(plan, first - phase.start,
                                                            phase.iterations),
