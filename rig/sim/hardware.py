@@ -5,11 +5,11 @@ output of a :class:`~rig.sim.usb_triggerbox.SimTriggerBoxDevice` (line trigger),
 ``trigger_software()`` or to its own clock (free-run); each camera has its own device clock
 (offset + drift) and raw frame-id counter (GigE 16-bit skipping 0, or 32-bit). Images come from a
 ``render(trigger_index)`` callback; the default test pattern encodes the trigger index so tests
-can check which pulse a frame belongs to (:func:`decode_test_pattern`).
+can check which pulse a frame belongs to (:mod:`rig.sim.index_pattern`).
 
-Faults follow a seeded :class:`FaultPlan`; every decision is a pure function of the plan and the
-trigger index, so the same plan gives the same faults however the threads are scheduled. Every
-trigger the camera saw while acquiring (or while disconnected) is logged in
+Faults follow a seeded :class:`~rig.sim.faults.FaultPlan`; every decision is a pure function of
+the plan and the trigger index, so the same plan gives the same faults however the threads are
+scheduled. Every trigger the camera saw while acquiring (or while disconnected) is logged in
 ``SimulatedCamera.log`` as ground truth.
 
 Disconnects: at the planned trigger the link drops for ``disconnect_duration_s``. Frames not yet
@@ -31,13 +31,12 @@ images, or the test pattern).
 from __future__ import annotations
 
 import collections
-import enum
 import functools
 import threading
 import time
 import weakref
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from types import TracebackType
 from typing import Self
 
@@ -56,182 +55,19 @@ from rig.drivers.base import (
 from rig.drivers.triggerbox_usb import UsbTriggerBox
 from rig.errors import ConfigError, ShapeError
 from rig.rig import Rig
+from rig.sim.faults import Fate, FaultPlan, SimFrameRecord, TriggerFaults
+from rig.sim.index_pattern import (
+    decode_test_pattern,
+    pattern_background,
+    render_test_pattern,
+    write_test_code,
+)
 from rig.sim.usb_triggerbox import (
     SimTriggerBoxConfig,
     SimTriggerBoxDevice,
     SimUsbBackend,
     TriggerPulse,
 )
-
-CODE_BITS = 32
-
-# --------------------------------------------------------------------------- test pattern
-
-
-def _code_cell(image_size: tuple[int, int]) -> int:
-    w, h = image_size
-    cell = min(w // CODE_BITS, h // 8, 8)
-    if cell < 1:
-        raise ConfigError(f"the test pattern needs images of at least {CODE_BITS} x 8 pixels, "
-                          f"got {w} x {h}")
-    return cell
-
-
-@functools.lru_cache(maxsize=64)
-def _background(image_size: tuple[int, int], pixel_format: str, camera_index: int) -> np.ndarray:
-    dtype, channels = PIXEL_FORMATS[pixel_format]
-    w, h = image_size
-    ramp = (np.arange(w, dtype=np.uint32)[None, :] + 2 * np.arange(h, dtype=np.uint32)[:, None]
-            + 37 * camera_index) % 256 // 2 + 32  # mid-grey gradient, (H, W)
-    img = (ramp * (257 if dtype == np.uint16 else 1)).astype(dtype)
-    if channels == 3:
-        img = np.stack([img, img[:, ::-1], img[::-1, :]], axis=-1)
-    img.setflags(write=False)
-    return img
-
-
-def render_test_pattern(trigger_index: int, image_size: tuple[int, int],
-                        pixel_format: str = "Mono8", camera_index: int = 0) -> np.ndarray:
-    """A (H, W) or (H, W, 3) image whose top band encodes ``trigger_index`` in 32 bit cells.
-
-    Bit ``j`` (least significant first) is the ``cell x cell`` square at column ``j * cell`` of
-    the top rows: full scale for 1, zero for 0. The rest is a per-camera gradient.
-    """
-    if not 0 <= trigger_index < 2**CODE_BITS:
-        raise ConfigError(f"trigger index {trigger_index} does not fit the test pattern's "
-                          f"{CODE_BITS} bits")
-    img = _background(image_size, pixel_format, camera_index).copy()
-    write_test_code(img, trigger_index)
-    return img
-
-
-def write_test_code(image: np.ndarray, trigger_index: int) -> None:
-    """Write the code band of :func:`render_test_pattern` for ``trigger_index`` into
-    ``image`` ((H, W) or (H, W, 3)) in place; the rest of the image is left as it is."""
-    h, w = image.shape[:2]
-    cell = _code_cell((w, h))
-    bits = (int(trigger_index) >> _BIT_SHIFTS) & 1  # (32,) least significant first
-    cells = image[:cell, :CODE_BITS * cell].reshape(cell, CODE_BITS, cell, *image.shape[2:])
-    cells[...] = (bits * np.iinfo(image.dtype).max).astype(image.dtype).reshape(
-        1, CODE_BITS, 1, *([1] * (image.ndim - 2)))
-
-
-_BIT_SHIFTS = np.arange(CODE_BITS)
-
-
-def decode_test_pattern(image: np.ndarray) -> int:
-    """The trigger index :func:`render_test_pattern` wrote into ``image`` ((H, W) or (H, W, 3))."""
-    h, w = image.shape[:2]
-    cell = _code_cell((w, h))
-    half = np.iinfo(image.dtype).max / 2.0
-    value = 0
-    for j in range(CODE_BITS):
-        if image[:cell, j * cell:(j + 1) * cell].mean() > half:
-            value |= 1 << j
-    return value
-
-
-# ------------------------------------------------------------------------------ fault plan
-
-
-@dataclass(frozen=True)
-class TriggerFaults:
-    """What the fault plan does to one trigger."""
-
-    disconnect: bool = False
-    missed: bool = False
-    dropped: bool = False
-    late_s: float = 0.0
-    incomplete: bool = False
-    incomplete_row_fraction: float = 0.0
-    """Where the band of missing rows starts, as a fraction of the image height below the
-    top quarter (the test-pattern code stays readable)."""
-
-
-@dataclass
-class FaultPlan:
-    """Faults of one simulated camera, keyed by trigger index. ``seed`` fixes the random ones."""
-
-    seed: int = 0
-    """Seed of the random faults: the same seed gives the same fault pattern."""
-    drop_probability: float = 0.0
-    """Chance that a captured frame is lost on the way to the host (its frame id is used up,
-    so the drop is a visible gap in device frame ids)."""
-    drop_trigger_indices: tuple[int, ...] = ()
-    missed_trigger_indices: tuple[int, ...] = ()
-    """Triggers the camera does not see at all: no frame and no frame id (only the device
-    timestamps show the hole)."""
-    late_probability: float = 0.0
-    """Chance that a frame reaches the host ``late_delay_s`` late (frames stay in order, so the
-    frames behind it queue up)."""
-    late_trigger_indices: tuple[int, ...] = ()
-    late_delay_s: float = 0.05
-    incomplete_probability: float = 0.0
-    """Chance of a frame with missing packets: status INCOMPLETE, a band of zero rows."""
-    incomplete_trigger_indices: tuple[int, ...] = ()
-    disconnect_at_trigger: int | None = None
-    """The link drops at this trigger (the first time the camera sees it while acquiring)."""
-    disconnect_duration_s: float = 0.5
-    """How long the link stays down."""
-    reset_frame_ids_on_reconnect: bool = True
-    """Whether the frame-id counter restarts at ``frame_id_start`` after a disconnect."""
-    clock_drift_ppm: float = 0.0
-    """Device clock error: device ns = (1 + drift * 1e-6) * true ns (+ offset)."""
-    _blocks: dict[int, np.ndarray] = field(default_factory=dict, init=False, repr=False,
-                                           compare=False)
-
-    _BLOCK = 1024
-
-    def _uniforms(self, trigger_index: int) -> np.ndarray:
-        b, k = divmod(trigger_index, self._BLOCK)
-        block = self._blocks.get(b)
-        if block is None:
-            # one generator per block of triggers: decisions do not depend on draw order
-            block = np.random.default_rng([self.seed, b]).random((self._BLOCK, 4))
-            if len(self._blocks) > 8:
-                self._blocks.clear()
-            self._blocks[b] = block
-        return block[k]
-
-    def decisions(self, trigger_index: int) -> TriggerFaults:
-        """The faults planned for ``trigger_index`` (pure: same plan, same answer)."""
-        i = int(trigger_index)
-        u_drop, u_late, u_incomplete, u_row = self._uniforms(i)
-        late = i in self.late_trigger_indices or u_late < self.late_probability
-        incomplete = (i in self.incomplete_trigger_indices
-                      or u_incomplete < self.incomplete_probability)
-        return TriggerFaults(
-            disconnect=i == self.disconnect_at_trigger,
-            missed=i in self.missed_trigger_indices,
-            dropped=i in self.drop_trigger_indices or u_drop < self.drop_probability,
-            late_s=self.late_delay_s if late else 0.0,
-            incomplete=incomplete, incomplete_row_fraction=float(u_row) if incomplete else 0.0)
-
-
-class Fate(enum.StrEnum):
-    """What happened to one trigger at one camera (ground truth)."""
-
-    DELIVERED = "delivered"
-    DROPPED = "dropped"                 # captured, id used, lost in transfer
-    MISSED = "missed"                   # trigger not seen: no frame, no id
-    OVERFLOW = "overflow"               # captured, id used, device buffer full
-    DISCONNECTED = "disconnected"       # link down (or not re-opened yet): no frame, no id
-    LOST_IN_DISCONNECT = "lost-in-disconnect"  # captured, still on the device when the link fell
-
-
-@dataclass
-class SimFrameRecord:
-    """Ground truth for one trigger seen by one camera."""
-
-    trigger_index: int
-    trigger_host_ns: int
-    """True (host monotonic) time of the trigger edge."""
-    fate: Fate
-    device_frame_id: int | None = None
-    device_timestamp_ns: int | None = None
-    status: FrameStatus | None = None
-    delivery_host_ns: int | None = None
-    """When the frame reaches the host (DELIVERED only)."""
 
 
 @dataclass(frozen=True)
@@ -618,7 +454,7 @@ class SimulatedCamera(OpenCloseContext):
     def _pattern_into(self, out: np.ndarray, trigger_index: int) -> None:
         """Write the test pattern of ``trigger_index`` into ``out``: in full the first time
         (or after an incomplete frame zeroed rows of it), else only the code band."""
-        background = _background(self.image_size, self.pixel_format, self.camera_index)
+        background = pattern_background(self.image_size, self.pixel_format, self.camera_index)
         filled = self._filled_of(out)
         addr = out.__array_interface__["data"][0]
         if filled.get(addr) != id(background):
@@ -638,7 +474,7 @@ class SimulatedCamera(OpenCloseContext):
 
     def _pooled_pattern(self, trigger_index: int) -> tuple[np.ndarray, int]:
         """(a pool buffer holding the test pattern of ``trigger_index``, its pool slot)."""
-        background = _background(self.image_size, self.pixel_format, self.camera_index)
+        background = pattern_background(self.image_size, self.pixel_format, self.camera_index)
         if not self._pool or self._pool[0].shape != background.shape or (
                 self._pool[0].dtype != background.dtype):  # first frame or a new format
             self._pool = [background.copy() for _ in range(self.config.image_pool)]
@@ -785,3 +621,10 @@ def make_simulated_studio_hardware(
             fault_plan=plan, auto_reconnect=auto_reconnect, camera_index=i))
     return SimulatedStudioHardware(rig, box, backend, UsbTriggerBox(box_cfg.serial, backend),
                                    cameras)
+
+
+# the fault plan and the test pattern are part of the simulated camera's surface (the recorder's
+# simulated driver, its tests and benchmarks import them from here)
+__all__ = ["Fate", "FaultPlan", "SimCameraConfig", "SimFrameRecord", "SimulatedCamera",
+           "SimulatedStudioHardware", "TriggerFaults", "decode_test_pattern",
+           "make_simulated_studio_hardware", "render_test_pattern", "write_test_code"]

@@ -7,7 +7,8 @@ from pathlib import Path
 import numpy as np
 
 from rig.formats.yamlio import dump_yaml
-from rig.sim.hardware import Fate, make_simulated_studio_hardware
+from rig.sim.faults import Fate
+from rig.sim.hardware import make_simulated_studio_hardware
 from rig.sim.studio_rig import StudioRigConfig, make_studio_rig
 
 #: High trigger rate and small images keep the recording tests short.

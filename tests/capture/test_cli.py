@@ -9,7 +9,7 @@ import pytest
 
 from rig.cli.main import main
 from rig.formats.session import open_session
-from rig.sim.hardware import decode_test_pattern
+from rig.sim.index_pattern import decode_test_pattern
 from tests.capture.simstudio import write_studio_yaml
 
 

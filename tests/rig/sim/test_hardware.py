@@ -26,15 +26,9 @@ from rig.drivers.base import (
     wrap_frame_id,
 )
 from rig.errors import ConfigError, ShapeError
-from rig.sim.hardware import (
-    Fate,
-    FaultPlan,
-    SimCameraConfig,
-    SimulatedCamera,
-    decode_test_pattern,
-    make_simulated_studio_hardware,
-    render_test_pattern,
-)
+from rig.sim.faults import Fate, FaultPlan
+from rig.sim.hardware import SimCameraConfig, SimulatedCamera, make_simulated_studio_hardware
+from rig.sim.index_pattern import decode_test_pattern, render_test_pattern
 from rig.sim.studio_rig import StudioRigConfig, make_studio_rig
 from rig.sim.usb_triggerbox import SimTriggerBoxConfig, SimTriggerBoxDevice
 
