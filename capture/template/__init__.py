@@ -2,7 +2,10 @@
 
 - :mod:`capture.template.reconstruct` photo set, input checks, sparse COLMAP points
 - :mod:`capture.template.hull`        distance-based visual hull, silhouette checks
-- :mod:`capture.template.refine`      limb and hem priors, photo-consistency, sparse points
+- :mod:`capture.template.surface_refinement` the hull moved towards the true surface, using:
+- :mod:`capture.template.limb_prior`  round cross-sections of limbs seen side-on
+- :mod:`capture.template.hem_closing` the unseen underside of a skirt closed at its hem
+- :mod:`capture.template.photo_consistency` patch NCC along the normals, visibility
 - :mod:`capture.template.cleanup`     remeshing, closedness, texture and vertex colours
 - :mod:`capture.template.character`   skeleton fitting, skinning, labels
 - :mod:`capture.template.skeletool_io` the DeepCap / DynaCap datasets' Skeletool files

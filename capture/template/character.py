@@ -219,10 +219,10 @@ a 2 m person; slabs beyond the tips hold no vertices and are skipped)."""
 
 def limb_axes(landmarks: np.ndarray) -> list:
     """The limbs whose hull cross-sections keep uncarved corners in a T-pose, for
-    :func:`capture.template.refine.limb_prior`: both arms (shoulder to wrist keypoint, round;
+    :func:`capture.template.limb_prior.limb_prior`: both arms (shoulder to wrist keypoint, round;
     a horizontal ring sees them side-on), both hands (from the wrist keypoint along the
     forearm, flat: ellipses) and both legs (hip to ankle keypoint, ellipses)."""
-    from capture.template.refine import LimbAxis
+    from capture.template.limb_prior import LimbAxis
 
     L = {name: landmarks[i] for i, name in enumerate(LANDMARKS)}
     out = []

@@ -24,7 +24,14 @@ import numpy as np
 from capture.template.hull import UndistortedView, depth_maps
 from rig.camera import Camera
 from rig.errors import StudioError
-from rig.mesh.ops import closedness, decimate, face_areas, largest_component, vertex_normals
+from rig.mesh.ops import (
+    closedness,
+    decimate,
+    face_areas,
+    largest_component,
+    mesh_laplacian,
+    vertex_normals,
+)
 
 
 @dataclass
@@ -95,7 +102,6 @@ def fit_to_surface(vertices: np.ndarray, faces: np.ndarray, fine_vertices: np.nd
     from scipy import sparse
     from scipy.sparse.linalg import splu
 
-    from capture.template.refine import mesh_laplacian
     from capture.template.report import signed_distance
 
     v = np.asarray(vertices, dtype=np.float64)

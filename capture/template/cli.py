@@ -10,7 +10,8 @@ benchmark); :func:`template` is the thin command. Steps (docs/character-builder.
 3. visual hull (:mod:`capture.template.hull`), its re-projection checked against every mask;
 4. sparse COLMAP points with the rig's poses fixed (:func:`~capture.template.reconstruct.
    sparse_points`);
-5. refinement (:mod:`capture.template.refine`): limbs, hems, photo-consistency, sparse points;
+5. refinement (:mod:`capture.template.surface_refinement`): limbs, hems, photo-consistency,
+   sparse points;
 6. remeshing to the target vertex count and texture (:mod:`capture.template.cleanup`);
 7. skeleton, skinning, embedded graph, rigidity; the subject folder; the report picture.
 """
@@ -28,7 +29,7 @@ import typer
 from capture.template.hull import HullConfig
 from capture.template.inputs import prepare_inputs
 from capture.template.reconstruct import SparseConfig
-from capture.template.refine import RefineConfig
+from capture.template.surface_refinement import RefineConfig
 from rig.errors import ConfigError, FileFormatError, StudioError
 from rig.names import check_plain_name
 
@@ -174,7 +175,14 @@ def build_template(tpose_dir: str | Path, calibration: str | Path, out_dir: str 
     Raises:
         StudioError: bad input, with the camera and the problem named.
     """
-    from capture.template import character, cleanup, hull, reconstruct, refine
+    from capture.template import (
+        character,
+        cleanup,
+        hull,
+        photo_consistency,
+        reconstruct,
+        surface_refinement,
+    )
     from rig.formats.studio import read_calibration
     from rig.formats.subject import Subject, write_subject
     from rig.mesh.graph import (
@@ -234,10 +242,10 @@ def build_template(tpose_dir: str | Path, calibration: str | Path, out_dir: str 
         sp = reconstruct.sparse_points(photos, cfg.sparse)
         sparse_pts, n_sparse = sp.points, len(sp.points)
         lap("colmap")
-    stack = refine.ImageStack(photos.cameras, photos.images)
-    verts, rstats = refine.refine_surface(hull_res.vertices, hull_res.faces, stack,
-                                          sparse_pts, character.limb_axes(landmarks),
-                                          cfg.refine, field=hull_res.field)
+    stack = photo_consistency.ImageStack(photos.cameras, photos.images)
+    verts, rstats = surface_refinement.refine_surface(
+        hull_res.vertices, hull_res.faces, stack, sparse_pts, character.limb_axes(landmarks),
+        cfg.refine, field=hull_res.field)
     lap("refine")
     v, f, method = cleanup.remesh(verts, hull_res.faces, cfg.n_vertices)
     if cfg.fit_remeshed:

@@ -75,6 +75,15 @@ def edge_graph(vertices: np.ndarray, faces: np.ndarray, *, hops: bool = False) -
     return (a + a.T).tocsr()
 
 
+def mesh_laplacian(n_vertices: int, faces: np.ndarray) -> sparse.csr_matrix:
+    """Uniform graph Laplacian ``(N, N)`` of the mesh edges: degree minus adjacency (each edge
+    once, whatever its length)."""
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    a = sparse.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n_vertices,) * 2)
+    a = ((a + a.T) > 0).astype(np.float64).tocsr()
+    return (sparse.diags(np.asarray(a.sum(axis=1)).ravel()) - a).tocsr()
+
+
 def connected_components(n_vertices: int, faces: np.ndarray) -> tuple[int, np.ndarray]:
     """Connected components through shared face vertices: ``(count, labels (N,))``.
 

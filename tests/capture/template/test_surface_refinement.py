@@ -5,14 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from capture.template.hem_closing import rim_height
 from capture.template.hull import UndistortedView
-from capture.template.refine import (
-    LimbAxis,
-    _project_patches,
-    limb_prior,
-    mean_curvature,
-    rim_height,
-)
+from capture.template.limb_prior import LimbAxis, limb_prior
+from capture.template.photo_consistency import _project_patches, mean_curvature
 from rig.mesh.ops import vertex_normals
 
 MAX_CURVATURE_ERROR = 0.03
