@@ -20,7 +20,7 @@ import pytest
 
 from rig.camera import Camera
 from rig.cli.main import main
-from rig.cli.report import markdown_html
+from rig.cli.report_html import markdown_html
 from rig.formats.keypoints import N_LANDMARKS, Keypoints, write_keypoints
 from rig.formats.session import SessionWriter, part_dir
 from rig.formats.studio import write_calibration
