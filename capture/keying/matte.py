@@ -376,34 +376,18 @@ def solve_matte(lin: np.ndarray, bg: np.ndarray, d: np.ndarray, weights: np.ndar
 
     Whole-image steps run on the box; per-pixel steps only on the uncertain band (and its
     3x3 neighbours), which is what makes it fast. :mod:`capture.keying.torch_key` computes
-    the same on whole images.
+    the same on whole images. The steps: the local shadow factor of the background
+    (:func:`_shadow_factor`), the coarse key's boundary peeled where it agrees with the
+    background (:func:`_peel`), per-pixel terms on the band (:func:`_band_terms`), unmixing
+    (:func:`_unmix`) and the dark, bounce-lit surfaces that are not a mix (:func:`_bounce_lit`).
     """
     cfg = config
     h, w = d.shape
     gain, floor2 = np.float32(noise[0]), np.float32(noise[1] ** 2)
     coarse = d > cfg.chroma_key
-    # local shadow factor s: least-squares scale of the background colour at sure background
-    bg_core = ~dilate(coarse, cfg.core_erode_px) & (d < cfg.chroma_bg)
-    ratio = _rows_dot(lin, bg) / (_rows_dot(bg, bg) + np.float32(1e-12))
-    s, s_w = normalized_convolution(ratio, bg_core, cfg.shadow_sigma_px)
-    s = np.where(s_w > 1e-3, s, np.float32(1.0))
-    flat_lin, flat_bg, flat_s = lin.reshape(-1, 3), bg.reshape(-1, 3), s.reshape(-1)
-    flat_wt = weights.reshape(-1, 3)
-
-    def resid_at(idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        sb = flat_s[idx, None] * flat_bg[idx]
-        return flat_lin[idx] - sb, sb
-
-    # peel the coarse boundary where the measured channel agrees with the background: the
-    # chroma of those pixels is off only through demosaicing from the other side
-    outer = np.flatnonzero(coarse & ~erode(coarse, cfg.peel_px))
-    r, sb = resid_at(outer)
-    z2 = np.sum(np.where(flat_wt[outer] >= 1.0, r * r / (gain * sb + floor2), 0.0), axis=-1)
-    agrees = np.zeros(h * w, bool)
-    agrees[outer] = z2 < np.float32(cfg.peel_sigma ** 2)
-    agrees = agrees.reshape(h, w)
-    for _ in range(cfg.peel_px):
-        coarse = coarse & ~(coarse & ~erode(coarse, 1) & agrees)
+    s, bg_core = _shadow_factor(lin, bg, d, coarse, cfg)
+    res = _Residuals(lin, bg, s, weights, gain, floor2)
+    coarse = _peel(coarse, res, cfg)
     fg_core = erode(coarse, cfg.core_erode_px) & (d > cfg.chroma_fg)
     band = dilate(coarse, cfg.band_px) & ~erode(coarse, cfg.band_px) & ~fg_core \
         & ~(bg_core & ~coarse)
@@ -411,22 +395,104 @@ def solve_matte(lin: np.ndarray, bg: np.ndarray, d: np.ndarray, weights: np.ndar
     alpha[fg_core] = 1.0
     if not band.any():
         return alpha
-    # local foreground colour F (spill included): the nearest sure foreground
+    terms = _band_terms(lin, res, band, fg_core, cfg)
+    bi = np.flatnonzero(band)
+    a, c, c_out = _unmix(terms, bi, d, res, cfg)
+    a = np.where(_bounce_lit(terms, bi, a, c, c_out, res, cfg), np.float32(1.0), a)
+    alpha.reshape(-1)[bi] = a
+    return alpha
+
+
+class _Residuals:
+    """The measured colour less the shadowed background, ``p - s b``, at flat pixel indices,
+    and the noise model's variance terms (``gain``, ``floor2``)."""
+
+    def __init__(self, lin: np.ndarray, bg: np.ndarray, s: np.ndarray, weights: np.ndarray,
+                 gain: np.float32, floor2: np.float32) -> None:
+        self.shape = s.shape
+        self.lin, self.bg = lin.reshape(-1, 3), bg.reshape(-1, 3)
+        self.s, self.weights = s.reshape(-1), weights.reshape(-1, 3)
+        self.gain, self.floor2 = gain, floor2
+
+    def at(self, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(p - s b, s b)``, each (n, 3), at the flat indices ``idx`` (n,)."""
+        sb = self.s[idx, None] * self.bg[idx]
+        return self.lin[idx] - sb, sb
+
+    def background_z2(self, idx: np.ndarray, r: np.ndarray, sb: np.ndarray) -> np.ndarray:
+        """(n,) squared noise-normalised distance of the measured channels to the background."""
+        return np.sum(np.where(self.weights[idx] >= 1.0,
+                               r * r / (self.gain * sb + self.floor2), 0.0), axis=-1)
+
+
+def _shadow_factor(lin: np.ndarray, bg: np.ndarray, d: np.ndarray, coarse: np.ndarray,
+                   cfg: KeyConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The local shadow factor s (H, W): the least-squares scale of the background colour at
+    sure background (``bg_core``, returned too), smoothly filled in between (1 far from it)."""
+    bg_core = ~dilate(coarse, cfg.core_erode_px) & (d < cfg.chroma_bg)
+    ratio = _rows_dot(lin, bg) / (_rows_dot(bg, bg) + np.float32(1e-12))
+    s, s_w = normalized_convolution(ratio, bg_core, cfg.shadow_sigma_px)
+    return np.where(s_w > 1e-3, s, np.float32(1.0)), bg_core
+
+
+def _peel(coarse: np.ndarray, res: _Residuals, cfg: KeyConfig) -> np.ndarray:
+    """The coarse key with its boundary peeled (up to ``peel_px``) where the measured channel
+    agrees with the background: the chroma of those pixels is off only through demosaicing
+    from the other side."""
+    h, w = res.shape
+    outer = np.flatnonzero(coarse & ~erode(coarse, cfg.peel_px))
+    r, sb = res.at(outer)
+    agrees = np.zeros(h * w, bool)
+    agrees[outer] = res.background_z2(outer, r, sb) < np.float32(cfg.peel_sigma ** 2)
+    agrees = agrees.reshape(h, w)
+    for _ in range(cfg.peel_px):
+        coarse = coarse & ~(coarse & ~erode(coarse, 1) & agrees)
+    return coarse
+
+
+@dataclass
+class _BandTerms:
+    """Per-pixel terms on the band and its 3x3 neighbours (flat indices ``near_set``, n)."""
+
+    near_set: np.ndarray
+    r: np.ndarray
+    """(n, 3) measured colour less the shadowed background, ``p - s b``."""
+    sb: np.ndarray
+    """(n, 3) shadowed background ``s b``."""
+    fg_col: np.ndarray
+    """(n, 3) local foreground colour F (spill included): the nearest sure foreground."""
+    has_fg: np.ndarray
+    """(H W,) bool: a sure foreground is near enough to estimate F."""
+
+
+def _band_terms(lin: np.ndarray, res: _Residuals, band: np.ndarray, fg_core: np.ndarray,
+                cfg: KeyConfig) -> _BandTerms:
     f_near, w_near = normalized_convolution(lin, fg_core, cfg.fg_sigma_px)
     f_far, w_far = normalized_convolution(lin, fg_core, cfg.fg_far_sigma_px)
-    # per-pixel terms on the band and its neighbours only
     near_set = np.flatnonzero(dilate(band, 1))
-    r, sb = resid_at(near_set)
+    r, sb = res.at(near_set)
     near = w_near.reshape(-1)[near_set] > 0.02
     fg_col = np.where(near[:, None], f_near.reshape(-1, 3)[near_set],
                       f_far.reshape(-1, 3)[near_set])
-    # weighted least squares for a in  p - s b = a (F - s b), per channel, over 3x3
-    contrast = fg_col - sb
-    wt = flat_wt[near_set] / (gain * (np.abs(fg_col) + sb) * np.float32(0.5) + floor2)
+    has_fg = (w_near.reshape(-1) > 0.02) | (w_far.reshape(-1) > 1e-3)
+    return _BandTerms(near_set, r, sb, fg_col, has_fg)
+
+
+def _unmix(t: _BandTerms, bi: np.ndarray, d: np.ndarray, res: _Residuals, cfg: KeyConfig
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Coverage ``a`` of the band pixels ``bi`` (B,): weighted least squares for a in
+    ``p - s b = a (F - s b)``, per channel, over 3x3; the chroma ramp where there is no
+    foreground colour or contrast; at sharp edges the contrast relative to the strongest
+    neighbour. Also returns the contrast to the background ``c`` and its 3x3 minimum ``c_out``
+    at the band pixels."""
+    h, w = res.shape
+    gain, floor2 = res.gain, res.floor2
+    contrast = t.fg_col - t.sb
+    wt = res.weights[t.near_set] / (gain * (np.abs(t.fg_col) + t.sb) * np.float32(0.5) + floor2)
     img = np.zeros((3, h * w), np.float32)
-    img[0, near_set] = _rows_dot(wt * r, contrast)
-    img[1, near_set] = _rows_dot(wt * contrast, contrast)
-    img[2, near_set] = np.sqrt(_rows_dot(r, r))
+    img[0, t.near_set] = _rows_dot(wt * t.r, contrast)
+    img[1, t.near_set] = _rows_dot(wt * contrast, contrast)
+    img[2, t.near_set] = np.sqrt(_rows_dot(t.r, t.r))
     img = img.reshape(3, h, w)
     num = cv2.filter2D(img[0], cv2.CV_32F, AGGREGATE_KERNEL, borderType=cv2.BORDER_REFLECT_101)
     den = cv2.filter2D(img[1], cv2.CV_32F, AGGREGATE_KERNEL, borderType=cv2.BORDER_REFLECT_101)
@@ -437,39 +503,40 @@ def solve_matte(lin: np.ndarray, bg: np.ndarray, d: np.ndarray, weights: np.ndar
     # take the contrast relative to the strongest neighbour as the coverage.
     c = img[2]
     c_in, c_out = cv2.dilate(c, _square(1)), cv2.erode(c, _square(1))
-    bi = np.flatnonzero(band)
     num, den, c, c_in, c_out = (x.reshape(-1)[bi] for x in (num, den, c, c_in, c_out))
     a = np.clip(num / np.maximum(den, np.float32(1e-12)), 0.0, 1.0)
-    has_fg = (w_near.reshape(-1)[bi] > 0.02) | (w_far.reshape(-1)[bi] > 1e-3)
     ramp = np.clip((d.reshape(-1)[bi] - cfg.chroma_bg) / (cfg.chroma_fg - cfg.chroma_bg),
                    0.0, 1.0)
-    a = np.where(has_fg & (den > np.float32(cfg.min_contrast ** 2)), a, ramp)
+    a = np.where(t.has_fg[bi] & (den > np.float32(cfg.min_contrast ** 2)), a, ramp)
     a_step = np.clip(c / np.maximum(c_in, np.float32(1e-6)), 0.0, 1.0)
     step = (c_out < np.float32(cfg.step_ratio) * c) & (a >= np.float32(cfg.step_min_alpha))
-    a = np.where(step, np.maximum(a, a_step), a)
-    # dark surfaces lit by the screen's bounce light (undersides of arms and hands) are
-    # neither screen nor a mix of the screen with the brighter foreground next to them: the
-    # measured channel leaves the background (``nonbg``, or three of the four neighbours do,
-    # when the measured channel happens to match) and the mixing line through F (``off``)
-    measured = flat_wt[near_set] >= 1.0
-    z2 = np.sum(np.where(measured, r * r / (gain * sb + floor2), 0.0), axis=-1)
+    return np.where(step, np.maximum(a, a_step), a), c, c_out
+
+
+def _bounce_lit(t: _BandTerms, bi: np.ndarray, a: np.ndarray, c: np.ndarray, c_out: np.ndarray,
+                res: _Residuals, cfg: KeyConfig) -> np.ndarray:
+    """(B,) bool: band pixels on dark surfaces lit by the screen's bounce light (undersides of
+    arms and hands), neither screen nor a mix of the screen with the brighter foreground next
+    to them: the measured channel leaves the background (``nonbg``, or three of the four
+    neighbours do, when the measured channel happens to match) and the mixing line through F
+    (``off``). At sharp edges only: on a motion-blur ramp unmixing is right and F merely
+    imprecise."""
+    h, w = res.shape
+    gain, floor2 = res.gain, res.floor2
+    z2 = res.background_z2(t.near_set, t.r, t.sb)
     nonbg = np.zeros(h * w, np.float32)
-    nonbg[near_set] = z2 > np.float32(cfg.peel_sigma ** 2)
+    nonbg[t.near_set] = z2 > np.float32(cfg.peel_sigma ** 2)
     votes = cv2.filter2D(nonbg.reshape(h, w), cv2.CV_32F, CROSS_KERNEL,
                          borderType=cv2.BORDER_REFLECT_101).reshape(-1)[bi]
     pos = np.full(h * w, -1, np.int64)
-    pos[near_set] = np.arange(near_set.size)
+    pos[t.near_set] = np.arange(t.near_set.size)
     j = pos[bi]
     # all three channels here: a single measured channel always fits the line exactly
-    miss = r[j] - a[:, None] * contrast[j]
-    chi2 = np.sum(miss * miss / (gain * (np.abs(fg_col[j]) + sb[j]) * np.float32(0.5) + floor2),
-                  axis=-1)
-    # (at sharp edges only: on a motion-blur ramp unmixing is right and F merely imprecise)
-    off = (chi2 > np.float32(cfg.offline_sigma ** 2)) & ((nonbg[bi] > 0) | (votes >= 3)) \
+    miss = t.r[j] - a[:, None] * (t.fg_col[j] - t.sb[j])
+    chi2 = np.sum(miss * miss / (gain * (np.abs(t.fg_col[j]) + t.sb[j]) * np.float32(0.5)
+                                 + floor2), axis=-1)
+    return (chi2 > np.float32(cfg.offline_sigma ** 2)) & ((nonbg[bi] > 0) | (votes >= 3)) \
         & (c_out < np.float32(cfg.step_ratio) * c)
-    a = np.where(off, np.float32(1.0), a)
-    alpha.reshape(-1)[bi] = a
-    return alpha
 
 
 def clean_mask(alpha: np.ndarray, d: np.ndarray, config: KeyConfig,

@@ -115,71 +115,23 @@ def keypoints(
 ) -> None:
     """Detect the 21 studio landmarks in every camera and frame, fix left/right swaps and
     outliers across views, fill gaps and filter the tracks in time (docs/keypoints.md)."""
-    import os
-
     from capture.keypoints.filtering import FilterConfig, filter_keypoints
     from capture.keypoints.format import write_keypoints
-    from rig.formats.frames import open_frames
-    from rig.formats.studio import read_calibration
 
-    if detector not in DETECTORS:
-        raise ConfigError(f"--detector must be one of {', '.join(DETECTORS)}, got {detector!r}")
-    if detector == "openpose-json" and json_dir is None:
-        raise ConfigError("--detector openpose-json needs --json DIR (OpenPose's --write_json "
-                          "output, one sub-folder per camera)")
-    if temporal not in ("savgol", "butterworth", "none"):
-        raise ConfigError(f"--filter must be savgol, butterworth or none, got {temporal!r}")
-    for p in [output] + ([raw_output] if raw_output else []):
-        if p.exists() and not force:
-            raise ConfigError(f"{p} already exists; pass --force to overwrite")
-    if not source.exists():
-        raise ConfigError(f"{source} not found (expected a session or an image folder)")
-    if truth is not None and not truth.is_file():
-        raise ConfigError(f"--truth {truth} not found (expected the simulator's "
-                          f"ground_truth/landmarks2d.npz)")
+    _check_options(detector, json_dir, temporal, [output] + ([raw_output] if raw_output else []),
+                   force, source, truth)
     console = _console()
     only = [c.strip() for c in cameras_opt.split(",") if c.strip()] if cameras_opt else None
-    frames_src = None if detector == "truth" else open_frames(source, only)
-    cal_path = calibration or (frames_src.calibration_path if frames_src is not None else None)
-    rig = read_calibration(cal_path) if cal_path is not None else None
-    if rig is not None:
-        from rig.formats.frames import check_image_sizes
-
-        src = frames_src or open_frames(source)
-        try:
-            check_image_sizes(src, rig, cal_path)
-        finally:
-            if src is not frames_src:
-                src.close()
+    frames_src, rig = _open_inputs(source, only, calibration, detector)
     if rig is None and not no_multiview:
         console.print("note: no calibration (pass --calibration): multi-view filters skipped")
-
     if detector == "truth":
-        from capture.keypoints.truth import TruthNoise, truth_detector
-
-        noise = TruthNoise(noise_px=noise_px, swap_rate=swap_rate, dropout_rate=dropout_rate,
-                           outlier_rate=outlier_rate)
-        if truth is None:  # the simulator's truth is read only where the user names it
-            raise ConfigError("--detector truth needs --truth SESSION/ground_truth/"
-                              "landmarks2d.npz (the simulated session's true landmarks)")
-        raw = truth_detector(truth, noise, rng=np.random.default_rng(seed))
+        raw = _truth_keypoints(truth, seed, noise_px=noise_px, swap_rate=swap_rate,
+                               dropout_rate=dropout_rate, outlier_rate=outlier_rate)
     else:
-        cameras = frames_src.cameras
-        if rig is not None:
-            cameras = [c for c in rig.names if c in frames_src.cameras] or cameras
-        if detector == "openpose-json":
-            from capture.keypoints.openpose_json import read_openpose_folder
-
-            # with a calibration, several people in a file: the subject is the one the views
-            # agree on (capture.keypoints.association)
-            raw = read_openpose_folder(json_dir, model=openpose_model, cameras=cameras, rig=rig,
-                                       person=person)
-        else:
-            from capture.keypoints.mediapipe_detector import MediapipeConfig, mediapipe_keypoints
-
-            raw = mediapipe_keypoints(source, cameras, frames_src.frames(),
-                                      MediapipeConfig(static_image_mode=static),
-                                      workers=workers or os.cpu_count() or 1)
+        raw = _detect(detector, source, frames_src, rig, json_dir=json_dir,
+                      openpose_model=openpose_model, person=person, static=static,
+                      workers=workers)
     if rig is not None:
         order = [c for c in rig.names if c in raw.cameras]
         raw = raw.subset_cameras(order)
@@ -194,3 +146,77 @@ def keypoints(
                 if rig is not None else None)
     _summary(console, raw, filtered, report, truth, image_px)
     console.print(f"wrote {output}")
+
+
+def _check_options(detector: str, json_dir: Path | None, temporal: str, outputs: list[Path],
+                   force: bool, source: Path, truth: Path | None) -> None:
+    """ConfigError, in one line with the fix, for options that cannot work together."""
+    if detector not in DETECTORS:
+        raise ConfigError(f"--detector must be one of {', '.join(DETECTORS)}, got {detector!r}")
+    if detector == "openpose-json" and json_dir is None:
+        raise ConfigError("--detector openpose-json needs --json DIR (OpenPose's --write_json "
+                          "output, one sub-folder per camera)")
+    if temporal not in ("savgol", "butterworth", "none"):
+        raise ConfigError(f"--filter must be savgol, butterworth or none, got {temporal!r}")
+    for p in outputs:
+        if p.exists() and not force:
+            raise ConfigError(f"{p} already exists; pass --force to overwrite")
+    if not source.exists():
+        raise ConfigError(f"{source} not found (expected a session or an image folder)")
+    if truth is not None and not truth.is_file():
+        raise ConfigError(f"--truth {truth} not found (expected the simulator's "
+                          f"ground_truth/landmarks2d.npz)")
+
+
+def _open_inputs(source: Path, only: list[str] | None, calibration: Path | None, detector: str):
+    """``(frames, rig)``: the frames of ``source`` (``None`` for the truth detector, which reads
+    no image) and the calibration (``--calibration``, else the session's copy; ``None`` without
+    one), its image sizes checked against the frames'."""
+    from rig.formats.frames import check_image_sizes, open_frames
+    from rig.formats.studio import read_calibration
+
+    frames_src = None if detector == "truth" else open_frames(source, only)
+    cal_path = calibration or (frames_src.calibration_path if frames_src is not None else None)
+    rig = read_calibration(cal_path) if cal_path is not None else None
+    if rig is not None:
+        src = frames_src or open_frames(source)
+        try:
+            check_image_sizes(src, rig, cal_path)
+        finally:
+            if src is not frames_src:
+                src.close()
+    return frames_src, rig
+
+
+def _truth_keypoints(truth: Path | None, seed: int, **noise: float):
+    """The simulator's true landmarks with injected errors (:class:`capture.keypoints.truth.
+    TruthNoise` fields in ``noise``, drawn from ``seed``); read only where the user names them."""
+    from capture.keypoints.truth import TruthNoise, truth_detector
+
+    if truth is None:
+        raise ConfigError("--detector truth needs --truth SESSION/ground_truth/"
+                          "landmarks2d.npz (the simulated session's true landmarks)")
+    return truth_detector(truth, TruthNoise(**noise), rng=np.random.default_rng(seed))
+
+
+def _detect(detector: str, source: Path, frames_src, rig, *, json_dir: Path | None,
+            openpose_model: str, person: str, static: bool, workers: int):
+    """Raw 2-D keypoints of every camera (in rig order where there is a calibration) from
+    OpenPose JSON or MediaPipe."""
+    import os
+
+    cameras = frames_src.cameras
+    if rig is not None:
+        cameras = [c for c in rig.names if c in frames_src.cameras] or cameras
+    if detector == "openpose-json":
+        from capture.keypoints.openpose_json import read_openpose_folder
+
+        # with a calibration, several people in a file: the subject is the one the views
+        # agree on (capture.keypoints.association)
+        return read_openpose_folder(json_dir, model=openpose_model, cameras=cameras, rig=rig,
+                                    person=person)
+    from capture.keypoints.mediapipe_detector import MediapipeConfig, mediapipe_keypoints
+
+    return mediapipe_keypoints(source, cameras, frames_src.frames(),
+                               MediapipeConfig(static_image_mode=static),
+                               workers=workers or os.cpu_count() or 1)

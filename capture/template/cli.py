@@ -184,35 +184,16 @@ def build_template(tpose_dir: str | Path, calibration: str | Path, out_dir: str 
         surface_refinement,
     )
     from rig.formats.studio import read_calibration
-    from rig.formats.subject import Subject, write_subject
-    from rig.mesh.graph import (
-        EmbeddedGraphConfig,
-        attach_landmarks,
-        build_embedded_graph,
-        node_skin_weights,
-    )
-    from rig.mesh.rigidity import edge_weights, node_rigidity, vertex_rigidity
+    from rig.formats.subject import write_subject
 
     cfg = config or TemplateConfig()
-    say = log or (lambda _msg: None)
     tpose_dir, out_dir = Path(tpose_dir), Path(out_dir)
     if out_dir.exists() and not overwrite:
         raise ConfigError(f"{out_dir} already exists (use --force to replace it)")
     masks_dir, keypoints = Path(masks_dir), Path(keypoints)
     if not keypoints.is_file():
         raise FileFormatError(keypoints, "no 2-D keypoints file (give --keypoints)")
-    timings: dict[str, float] = {}
-    cpu_timings: dict[str, float] = {}
-    t, c = time.perf_counter(), time.process_time()
-
-    def lap(name: str) -> None:
-        nonlocal t, c
-        now, cpu = time.perf_counter(), time.process_time()
-        timings[name] = round(now - t, 3)
-        cpu_timings[name] = round(cpu - c, 3)
-        t, c = now, cpu
-        say(f"{name}: {timings[name]:.1f} s")
-
+    lap = _Laps(log)
     rig = read_calibration(calibration)
     photos = reconstruct.load_photo_set(tpose_dir, rig, masks_dir, frame=frame)
     reconstruct.check_masks(photos)
@@ -222,6 +203,63 @@ def build_template(tpose_dir: str | Path, calibration: str | Path, out_dir: str 
         character.check_tpose(landmarks)
     lap("inputs")
     hull_res = hull.visual_hull(photos.cameras, photos.masks, cfg.hull)
+    checks = _check_hull(photos, hull_res, cfg)
+    lap("hull")
+    sparse_pts = None
+    if cfg.use_colmap:
+        sparse_pts = reconstruct.sparse_points(photos, cfg.sparse).points
+        lap("colmap")
+    stack = photo_consistency.ImageStack(photos.cameras, photos.images)
+    verts, rstats = surface_refinement.refine_surface(
+        hull_res.vertices, hull_res.faces, stack, sparse_pts, character.limb_axes(landmarks),
+        cfg.refine, field=hull_res.field)
+    lap("refine")
+    v, f, method = cleanup.remesh(verts, hull_res.faces, cfg.n_vertices)
+    if cfg.fit_remeshed:
+        v = cleanup.fit_to_surface(v, f, verts, hull_res.faces)
+    tex = cleanup.bake_texture(v, f, photos.cameras, photos.images, size_px=cfg.texture_px)
+    lap("remesh+texture")
+    subject, label_source = _rig_subject(cfg, landmarks, v, f, tex, labels, photos, frame)
+    lap("rig")
+    write_subject(subject, out_dir, overwrite=overwrite)
+    report = BuildReport(
+        subject_dir=out_dir, n_vertices=len(v), n_nodes=subject.graph.n_nodes,
+        timings_s=lap.wall_s, silhouette_iou={c.camera: round(c.iou, 4) for c in checks},
+        n_sparse_points=0 if sparse_pts is None else len(sparse_pts),
+        refine={k: (round(x, 3) if isinstance(x, float) else x)
+                for k, x in vars(rstats).items()},
+        remesh_method=method, texture_coverage=round(tex.coverage, 4),
+        labels_source=label_source, cpu_timings_s=lap.cpu_s, masks=str(masks_dir),
+        keypoints=str(keypoints))
+    _write_extras(out_dir, subject, tex.vertex_colors, report, photos if cfg.report else None)
+    lap("write")
+    return report
+
+
+class _Laps:
+    """Wall and CPU seconds per step of the build, each step timed from the end of the last;
+    ``log`` (``callable(str)``) gets one line per step."""
+
+    def __init__(self, log=None) -> None:
+        self.say = log or (lambda _msg: None)
+        self.wall_s: dict[str, float] = {}
+        self.cpu_s: dict[str, float] = {}
+        self._t, self._c = time.perf_counter(), time.process_time()
+
+    def __call__(self, name: str) -> None:
+        now, cpu = time.perf_counter(), time.process_time()
+        self.wall_s[name] = round(now - self._t, 3)
+        self.cpu_s[name] = round(cpu - self._c, 3)
+        self._t, self._c = now, cpu
+        self.say(f"{name}: {self.wall_s[name]:.1f} s")
+
+
+def _check_hull(photos, hull_res, cfg: TemplateConfig) -> list:
+    """The hull's re-projection against every mask (:func:`capture.template.hull.
+    check_silhouettes`); StudioError naming the cameras where the subject touches the image
+    border, the hull is not covered by enough views, or a mask disagrees with the others."""
+    from capture.template import hull
+
     checks = hull.check_silhouettes(photos.cameras, photos.masks, hull_res.vertices,
                                     hull_res.faces)
     cut = [c.camera for c in checks if c.border_px > 0]
@@ -235,23 +273,24 @@ def build_template(tpose_dir: str | Path, calibration: str | Path, out_dir: str 
             "the masks disagree with each other: " + ", ".join(
                 f"{c.camera} (mask vs hull overlap {c.iou:.2f})" for c in bad)
             + f" (expected >= {MIN_MASK_IOU}); check those cameras' masks, frames and calibration")
-    lap("hull")
-    sparse_pts = None
-    n_sparse = 0
-    if cfg.use_colmap:
-        sp = reconstruct.sparse_points(photos, cfg.sparse)
-        sparse_pts, n_sparse = sp.points, len(sp.points)
-        lap("colmap")
-    stack = photo_consistency.ImageStack(photos.cameras, photos.images)
-    verts, rstats = surface_refinement.refine_surface(
-        hull_res.vertices, hull_res.faces, stack, sparse_pts, character.limb_axes(landmarks),
-        cfg.refine, field=hull_res.field)
-    lap("refine")
-    v, f, method = cleanup.remesh(verts, hull_res.faces, cfg.n_vertices)
-    if cfg.fit_remeshed:
-        v = cleanup.fit_to_surface(v, f, verts, hull_res.faces)
-    tex = cleanup.bake_texture(v, f, photos.cameras, photos.images, size_px=cfg.texture_px)
-    lap("remesh+texture")
+    return checks
+
+
+def _rig_subject(cfg: TemplateConfig, landmarks, v: np.ndarray, f: np.ndarray, tex, labels,
+                 photos, frame: int):
+    """The rigged subject of the template mesh ``v (N, 3)``, ``f (T, 3)`` with its texture:
+    skeleton, skinning (loose clothing by its labels), embedded graph and rigidity. Returns
+    ``(Subject, where the labels came from)``."""
+    from capture.template import character
+    from rig.formats.subject import Subject
+    from rig.mesh.graph import (
+        EmbeddedGraphConfig,
+        attach_landmarks,
+        build_embedded_graph,
+        node_skin_weights,
+    )
+    from rig.mesh.rigidity import edge_weights, node_rigidity, vertex_rigidity
+
     skeleton = character.fit_skeleton(landmarks, v, f, check_pose=False)
     vertex_labels, table, label_source = _labels(labels, v, f, photos, frame)
     loose = np.isin(vertex_labels, [i for i, n in enumerate(table.names)
@@ -269,19 +308,7 @@ def build_template(tpose_dir: str | Path, calibration: str | Path, out_dir: str 
         source="reconstructed",
         frame_description="subject frame: the T-pose as reconstructed in the calibration's "
                           "world frame (metres, z up, feet on the floor z = 0)")
-    lap("rig")
-    write_subject(subject, out_dir, overwrite=overwrite)
-    report = BuildReport(
-        subject_dir=out_dir, n_vertices=len(v), n_nodes=graph.n_nodes, timings_s=timings,
-        silhouette_iou={c.camera: round(c.iou, 4) for c in checks}, n_sparse_points=n_sparse,
-        refine={k: (round(x, 3) if isinstance(x, float) else x)
-                for k, x in vars(rstats).items()},
-        remesh_method=method, texture_coverage=round(tex.coverage, 4),
-        labels_source=label_source, cpu_timings_s=cpu_timings, masks=str(masks_dir),
-        keypoints=str(keypoints))
-    _write_extras(out_dir, subject, tex.vertex_colors, report, photos if cfg.report else None)
-    lap("write")
-    return report
+    return subject, label_source
 
 
 def _write_extras(out_dir: Path, subject, vertex_colors: np.ndarray, report: BuildReport,
