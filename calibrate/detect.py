@@ -1,10 +1,10 @@
 """Board detection with sub-pixel corners and a per-corner uncertainty.
 
 - ChArUco: ``cv2.aruco.CharucoDetector`` finds markers and interpolates the chessboard corners;
-  then every corner is refined by point symmetry (:mod:`calibrate.refine`) in a window that is
-  a disc on the board (an ellipse in the image, from a homography of the face's corners) as
-  large as the corner's symmetric zone allows: 0.016 px per axis (robust) against OpenCV's
-  0.08 on the simulated ring, 0.022 px RMS against 0.15.
+  then every corner is refined by point symmetry (:mod:`calibrate.corner_refinement`) in a
+  window that is a disc on the board (an ellipse in the image, from a homography of the face's
+  corners) as large as the corner's symmetric zone allows: 0.016 px per axis (robust) against
+  OpenCV's 0.08 on the simulated ring, 0.022 px RMS against 0.15.
 - AprilTag grids: pupil-apriltags; its corners sit +0.5 px off OpenCV's convention (pixel centre
   at integer coordinates) and are shifted here, at the boundary.
 - Chessboards: ``cv2.checkChessboard`` first (an image without the board costs 20 ms, not the
@@ -33,7 +33,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from calibrate.refine import SymmetryRefineConfig, refine_corners_symmetry
+from calibrate.corner_refinement import SymmetryRefineConfig, refine_corners_symmetry
 from rig.boards import Board
 
 

@@ -15,7 +15,7 @@ import numpy as np
 from calibrate.bundle import BundleAdjuster, BundleConfig, BundleResult, BundleState, Observation
 from calibrate.capture_io import open_capture
 from calibrate.detect import Detection, DetectionConfig, detect_capture
-from calibrate.init import init_extrinsics, init_intrinsics
+from calibrate.initial_estimate import init_extrinsics, init_intrinsics
 from calibrate.video import FrameSampling
 from rig.boards import Board
 from rig.camera import Camera

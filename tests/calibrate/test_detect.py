@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
+from calibrate.corner_refinement import refine_corners_symmetry
 from calibrate.detect import (
     DetectionConfig,
     detect_board,
@@ -15,7 +16,6 @@ from calibrate.detect import (
     local_affine,
     read_gray_image,
 )
-from calibrate.refine import refine_corners_symmetry
 from rig.boards import Board
 from rig.camera import Camera
 from rig.sim.boards import BoardLighting, camera_rays, facing_rotation, render_board

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from calibrate.refine import SymmetryRefineConfig, refine_corners_symmetry
+from calibrate.corner_refinement import SymmetryRefineConfig, refine_corners_symmetry
 
 #: noise-free analytic corners: exact at whole and half pixels, elsewhere bilinear sampling
 #: leaves up to ~0.009 px (measured; edges along the pixel axes are the worst case)

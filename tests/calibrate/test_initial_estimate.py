@@ -6,7 +6,12 @@ from __future__ import annotations
 import pytest
 
 from calibrate.evaluate import compare_to_truth
-from calibrate.init import CalibrationGraphError, camera_graph, init_extrinsics, init_intrinsics
+from calibrate.initial_estimate import (
+    CalibrationGraphError,
+    camera_graph,
+    init_extrinsics,
+    init_intrinsics,
+)
 from calibrate.pipeline import detections_to_observations
 from rig.errors import StudioError
 from tests.calibrate.test_bundle import BOARD, solve, synthetic_capture
