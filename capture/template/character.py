@@ -527,7 +527,7 @@ def labels_from_images(vertices: np.ndarray, faces: np.ndarray, cameras: list,
     import cv2
 
     from capture.template.hull import UndistortedView, depth_maps
-    from rig.mesh.ops import vertex_normals
+    from rig.mesh.triangle_mesh import vertex_normals
 
     views = [UndistortedView(c) for c in cameras]
     n = vertex_normals(vertices, faces)

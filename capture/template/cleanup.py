@@ -4,7 +4,7 @@ Remeshing: isotropic remeshing (Botsch & Kobbelt 2004, ``gpytoolbox.remesh_botsc
 collapse, flip, tangential relaxation, projected back onto the input) at the edge length that
 gives the target vertex count, which is what the paper's Meshmixer step provides (roughly uniform
 triangles for the graph and the skinning). It needs a manifold input (the refined hull is); where
-it fails, quadric decimation (``rig.mesh.ops.decimate``) with the largest piece kept is the
+it fails, quadric decimation (``rig.mesh.triangle_mesh.decimate``) with the largest piece kept is the
 fallback. The result is checked for closedness either way.
 
 Texture: an xatlas UV atlas; every texel is rasterised in UV space to its 3-D point and blended
@@ -24,7 +24,7 @@ import numpy as np
 from capture.template.hull import UndistortedView, depth_maps
 from rig.camera import Camera
 from rig.errors import StudioError
-from rig.mesh.ops import (
+from rig.mesh.triangle_mesh import (
     closedness,
     decimate,
     face_areas,

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import sparse
 
-from rig.mesh.ops import mesh_laplacian
+from rig.mesh.triangle_mesh import mesh_laplacian
 
 
 def rim_height(field, rim: np.ndarray, centre: np.ndarray, *, inset_m: float = 0.006,

@@ -22,7 +22,7 @@ from scipy import sparse
 
 from capture.template.hull import UndistortedView, depth_maps, sample_bilinear32
 from rig.camera import Camera
-from rig.mesh.ops import mesh_laplacian
+from rig.mesh.triangle_mesh import mesh_laplacian
 
 if TYPE_CHECKING:  # the config's home imports this module
     from capture.template.surface_refinement import RefineConfig

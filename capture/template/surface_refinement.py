@@ -43,7 +43,7 @@ from scipy.spatial import cKDTree
 from capture.template.hem_closing import close_hems
 from capture.template.limb_prior import LimbAxis, limb_prior
 from capture.template.photo_consistency import ImageStack, mean_curvature, photo_offsets
-from rig.mesh.ops import mesh_laplacian, vertex_normals
+from rig.mesh.triangle_mesh import mesh_laplacian, vertex_normals
 
 
 @dataclass

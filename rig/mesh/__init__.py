@@ -1,8 +1,10 @@
 """Mesh utilities, the embedded deformation graph and ARAP rigidity.
 
-- :mod:`rig.mesh.ops`       edges, components, closedness, decimation, surface distances, normals
-- :mod:`rig.mesh.graph`     the embedded deformation graph (DeepCap Sec. 3.1, 3.3, 4)
-- :mod:`rig.mesh.rigidity`  per-vertex rigidity from clothing labels, node and ARAP edge weights
+- :mod:`rig.mesh.triangle_mesh`  edges, components, closedness, graph Laplacian, decimation,
+  surface distances, normals
+- :mod:`rig.mesh.graph`          the embedded deformation graph (DeepCap Sec. 3.1, 3.3, 4)
+- :mod:`rig.mesh.rigidity`       per-vertex rigidity from clothing labels, node and ARAP edge
+  weights
 """
 
 from rig.mesh.graph import (
@@ -12,7 +14,14 @@ from rig.mesh.graph import (
     build_embedded_graph,
     node_skin_weights,
 )
-from rig.mesh.ops import (
+from rig.mesh.rigidity import (
+    DEFAULT_RIGIDITY,
+    RigidityTable,
+    edge_weights,
+    node_rigidity,
+    vertex_rigidity,
+)
+from rig.mesh.triangle_mesh import (
     Closedness,
     DistanceSolver,
     UniformityStats,
@@ -24,13 +33,6 @@ from rig.mesh.ops import (
     mesh_edges,
     uniformity_stats,
     vertex_normals,
-)
-from rig.mesh.rigidity import (
-    DEFAULT_RIGIDITY,
-    RigidityTable,
-    edge_weights,
-    node_rigidity,
-    vertex_rigidity,
 )
 
 __all__ = [

@@ -13,7 +13,7 @@ Construction (paper Sec. 4 plus docs/implementation-notes.md Sec. 2):
    ``min_radius_edges`` mean template edge lengths (or hops);
 5. ``w_ik = exp(-0.5 (d_ik / r_k)^2)`` for ``d_ik <= r_k``, else 0, normalised per vertex;
    ``d`` is the surface distance from node ``k`` to vertex ``i`` (see
-   :class:`rig.mesh.ops.DistanceSolver`: heat-method geodesics, about 1 % median error, by
+   :class:`rig.mesh.triangle_mesh.DistanceSolver`: heat-method geodesics, about 1 % median error, by
    default). A vertex that no node reaches takes
    its nearest node (by the same distance, else Euclidean) with weight 1;
 6. each vertex keeps at most ``max_nodes_per_vertex`` nodes (the largest weights, renormalised).
@@ -34,7 +34,7 @@ from scipy.sparse import csgraph
 from scipy.spatial import cKDTree
 
 from rig.errors import ConfigError, ShapeError, check_shape
-from rig.mesh.ops import DistanceSolver, decimate, edge_lengths, mesh_edges
+from rig.mesh.triangle_mesh import DistanceSolver, decimate, edge_lengths, mesh_edges
 
 
 @dataclass

@@ -7,7 +7,7 @@ import pytest
 
 from capture.template.report import chamfer
 from rig.formats.subject import read_subject
-from rig.mesh.ops import closedness
+from rig.mesh.triangle_mesh import closedness
 
 # 8 cameras at 512 px (3.5 mm pixels at the subject, too few views for the photo step on most
 # of the skirt), 2500 vertices: measured 4.1 mm mean / 16.6 mm p95 and joints 4.3 mm median,

@@ -16,7 +16,7 @@ from capture.template.report import chamfer, surface_distance
 from rig.errors import StudioError
 from rig.formats.studio import read_calibration
 from rig.formats.subject import read_subject
-from rig.mesh.ops import closedness
+from rig.mesh.triangle_mesh import closedness
 
 # the hull is an outer bound: near the truth where silhouettes touch, far in concavities, under
 # the skirt and across horizontal arms (8 ring cameras); the median measures the first kind

@@ -9,7 +9,7 @@ from capture.template.hem_closing import rim_height
 from capture.template.hull import UndistortedView
 from capture.template.limb_prior import LimbAxis, limb_prior
 from capture.template.photo_consistency import _project_patches, mean_curvature
-from rig.mesh.ops import vertex_normals
+from rig.mesh.triangle_mesh import vertex_normals
 
 MAX_CURVATURE_ERROR = 0.03
 """Relative error of the umbrella estimate on a subdivided icosphere (its vertices lie on the

@@ -16,7 +16,6 @@ from rig.mesh.graph import (
     build_embedded_graph,
     node_skin_weights,
 )
-from rig.mesh.ops import closedness, edge_lengths, mesh_edges
 from rig.mesh.rigidity import (
     DEFAULT_RIGIDITY,
     RigidityTable,
@@ -24,6 +23,7 @@ from rig.mesh.rigidity import (
     node_rigidity,
     vertex_rigidity,
 )
+from rig.mesh.triangle_mesh import closedness, edge_lengths, mesh_edges
 
 EXACT_TOL = 1e-12
 """Same formula, same distances, different code: only float rounding differs."""
@@ -249,7 +249,7 @@ def test_config_is_validated():
 
 def test_decimated_graph_of_capsule_is_closed():
     # the node adjacency is the decimated mesh: check that mesh itself on the capsule
-    from rig.mesh.ops import decimate
+    from rig.mesh.triangle_mesh import decimate
     v, f = capsule()
     dv, df = decimate(v, f, 150)
     assert closedness(df).is_closed

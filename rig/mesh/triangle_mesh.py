@@ -1,4 +1,5 @@
-"""Triangle-mesh utilities: edges, components, closedness, decimation, distances, normals, stats.
+"""Triangle-mesh utilities: edges, components, closedness, graph Laplacian, decimation, distances,
+normals, stats.
 
 Meshes are plain arrays: ``vertices (N, 3)`` float metres and ``faces (T, 3)`` int vertex indices,
 counter-clockwise seen from outside. Nothing here reorders the vertices of its input unless it says

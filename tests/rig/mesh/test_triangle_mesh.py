@@ -10,7 +10,7 @@ import pytest
 import trimesh
 
 from rig.errors import ConfigError, ShapeError
-from rig.mesh.ops import (
+from rig.mesh.triangle_mesh import (
     DistanceSolver,
     closedness,
     connected_components,
