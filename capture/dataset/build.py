@@ -3,7 +3,7 @@
 Per camera and frame (a *sample*): the 256 x 256 input crop around the person (a square box
 around the mask and the confident keypoints, background removed with the mask), its mask crop,
 the 350 x 350 distance-transform crop of the mask with its crop parameters
-(:func:`capture.keying.distance.distance_transform_crop`), the 21 keypoints and confidences in
+(:func:`rig.geometry.distance_crops.distance_transform_crop`), the 21 keypoints and confidences in
 full-image pixels, and the intrinsics of both crops' cameras (``Camera.cropped(...).scaled(...)``;
 rotation, translation and distortion stay the camera's, in ``cameras.npz``).
 
@@ -33,6 +33,7 @@ from rig.errors import ConfigError, FileFormatError
 from rig.fileio import atomic_dir, atomic_path, atomic_write_text
 from rig.formats.yamlio import dump_yaml, load_yaml
 from rig.geometry.crops import crop_camera, crop_padded
+from rig.geometry.distance_crops import distance_transform_crop
 from rig.names import name_problem
 from rig.rig import Rig
 
@@ -53,7 +54,7 @@ class DatasetConfig:
     dt_margin_frac: float = 0.15
     """Margin of the DT crop (the paper's "conservative margin"), fraction of the mask box."""
     dt_mode: str = "boundary"
-    """DT flavour of capture.keying.distance: boundary (|signed|), signed or outside."""
+    """DT flavour of rig.geometry.distance_crops: boundary (|signed|), signed or outside."""
     confidence_threshold: float = CONFIDENCE_THRESHOLD
     """Keypoints below this confidence count as missing (paper Eq. 2)."""
     min_keypoints: int = 1
@@ -80,7 +81,7 @@ def field_specs(cfg: DatasetConfig) -> dict[str, FieldSpec]:
         "input_K": FieldSpec((3, 3), "float64", "intrinsics of the input crop's camera"),
         "dt": FieldSpec((D, D), "float16", "distance-transform crop of the mask, crop pixels"),
         "dt_crop": FieldSpec((5,), "float64", "DT crop [x0, y0, scale_x, scale_y, size] "
-                             "(capture.keying.distance.CropParams.to_array)"),
+                             "(rig.geometry.distance_crops.CropParams.to_array)"),
         "dt_K": FieldSpec((3, 3), "float64", "intrinsics of the DT crop's camera"),
         "keypoints": FieldSpec((M, 2), "float32", "21 landmarks, full-image pixels, NaN missing"),
         "confidence": FieldSpec((M,), "float32", "keypoint confidences, 0 where missing"),
@@ -90,15 +91,6 @@ def field_specs(cfg: DatasetConfig) -> dict[str, FieldSpec]:
 
 
 # ------------------------------------------------------------------------------ one sample
-
-
-def _distance_transform_crop():
-    try:
-        from capture.keying.distance import distance_transform_crop
-    except ModuleNotFoundError as err:
-        raise ConfigError(f"the dataset builder needs capture.keying.distance (green-screen "
-                          f"keying) for the distance-transform crops: {err}") from None
-    return distance_transform_crop
 
 
 def input_box(mask: np.ndarray, uv: np.ndarray, margin_frac: float) -> tuple[int, int, int]:
@@ -150,8 +142,8 @@ def make_sample(image: np.ndarray, mask: np.ndarray, uv: np.ndarray, confidence:
                    interpolation=interp) >= 0.5
     img[~m] = 0
     in_cam = crop_camera(cam, x0, y0, side, S)
-    dt, crop = _distance_transform_crop()(mask, margin_frac=cfg.dt_margin_frac,
-                                          size=cfg.dt_size_px, mode=cfg.dt_mode)
+    dt, crop = distance_transform_crop(mask, margin_frac=cfg.dt_margin_frac,
+                                       size=cfg.dt_size_px, mode=cfg.dt_mode)
     window = crop.window_px[0]
     dt_cam = crop_camera(cam, crop.x0, crop.y0, window, cfg.dt_size_px)
     kp = np.where(ok[:, None], uv, np.nan).astype(np.float32)
@@ -375,7 +367,6 @@ def build_dataset(source: str | Path, rig: Rig, keypoints: Keypoints, masks: str
     cfg = config or DatasetConfig()
     t0 = time.perf_counter()
     source, masks, subject, out_dir = Path(source), Path(masks), Path(subject), Path(out_dir)
-    _distance_transform_crop()  # fail before any work when keying is missing
     if not masks.is_dir():
         raise FileFormatError(masks, "masks folder not found (expected MASKS/<camera>/"
                                      "<frame:06d>.png from `studio key`)")

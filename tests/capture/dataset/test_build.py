@@ -10,20 +10,15 @@ import cv2
 import numpy as np
 import pytest
 
+from capture.dataset import build as build_mod
+from capture.dataset.build import DatasetConfig, build_dataset
 from capture.keypoints.format import Keypoints, read_keypoints
 from rig.cli.main import main
 from rig.errors import ConfigError, FileFormatError
 from rig.formats.studio import read_calibration
 from rig.formats.yamlio import load_yaml
+from rig.geometry import distance_crops as distance
 from rig.geometry.projection import project
-
-distance = pytest.importorskip(
-    "capture.keying.distance",
-    reason="capture.keying.distance (green-screen keying) is not in this checkout; the dataset "
-           "builder takes its distance-transform crops from there")
-
-from capture.dataset import build as build_mod  # noqa: E402
-from capture.dataset.build import DatasetConfig, build_dataset  # noqa: E402
 
 CFG = DatasetConfig(frames_per_shard=2)
 # resampling a 0/255 mask by area averaging and thresholding at 1/2 differs from nearest

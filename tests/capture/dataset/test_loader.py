@@ -11,15 +11,9 @@ import numpy as np
 import pytest
 import torch
 
-pytest.importorskip(
-    "capture.keying.distance",
-    reason="capture.keying.distance (green-screen keying) is not in this checkout; the dataset "
-           "builder takes its distance-transform crops from there")
-
-from capture.dataset.build import DatasetConfig, build_dataset  # noqa: E402
-from capture.keying.distance import CropParams  # noqa: E402
-from capture.keypoints.format import read_keypoints  # noqa: E402
-from deepcap.data.loader import (  # noqa: E402
+from capture.dataset.build import DatasetConfig, build_dataset
+from capture.keypoints.format import read_keypoints
+from deepcap.data.loader import (
     AugmentConfig,
     DatasetReader,
     RandomViewSampler,
@@ -28,8 +22,9 @@ from deepcap.data.loader import (  # noqa: E402
     augment_foreground,
     make_loader,
 )
-from rig.errors import ConfigError  # noqa: E402
-from rig.formats.studio import read_calibration  # noqa: E402
+from rig.errors import ConfigError
+from rig.formats.studio import read_calibration
+from rig.geometry.distance_crops import CropParams
 
 NONE = AugmentConfig(0.0, 0.0, 0.0, 0.0)
 

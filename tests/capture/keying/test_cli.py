@@ -10,8 +10,8 @@ import cv2
 import numpy as np
 import pytest
 
-from capture.keying.distance import DT_SIZE, CropParams
 from rig.cli.main import main
+from rig.geometry.distance_crops import DT_SIZE, CropParams
 from tests.capture.keying.conftest import iou, read_mask
 from tests.capture.keying.test_matte import MIN_IOU
 

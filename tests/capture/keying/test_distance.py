@@ -6,7 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from capture.keying.distance import (
+from rig.errors import ConfigError, ShapeError
+from rig.geometry.distance_crops import (
     DT_SIZE,
     CropParams,
     crop_for_mask,
@@ -15,7 +16,6 @@ from capture.keying.distance import (
     sample_crop,
     signed_distance,
 )
-from rig.errors import ConfigError, ShapeError
 
 # OpenCV's DIST_MASK_PRECISE is exact Euclidean; float32 output
 EXACT_PX = 1e-4
