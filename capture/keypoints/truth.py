@@ -2,8 +2,8 @@
 (seeded noise, gross outliers, low-confidence dropouts, left/right swaps) to exercise the filters,
 and the comparison of any keypoints against that truth.
 
-Truth: ``SESSION/ground_truth/landmarks2d.npz`` (rig/sim/session.py): ``uv`` (F, C, M, 2) and
-``visible`` (F, C, M). Occluded or out-of-image landmarks are reported missing (confidence 0).
+Truth: ``SESSION/ground_truth/landmarks2d.npz`` (rig/sim/synthetic_session.py): ``uv``
+(F, C, M, 2) and ``visible`` (F, C, M). Occluded or out-of-image landmarks are reported missing (confidence 0).
 """
 
 from __future__ import annotations

@@ -123,7 +123,7 @@ def sim_session(
 
     The default output is a session in the recorder's format (``studio session info OUT``);
     ``--format images`` writes OUT/<camera>/<frame:06d>.png instead."""
-    from rig.sim.session import SimSessionConfig, simulate_session
+    from rig.sim.synthetic_session import SimSessionConfig, simulate_session
 
     _check_cameras(cameras)
     if frames < 1:
@@ -155,7 +155,7 @@ def sim_tpose(
     rig: RigOpt = None,
 ) -> None:
     """Render the multi-view T-pose photo set for template reconstruction, with the true mesh."""
-    from rig.sim.session import SimSessionConfig, simulate_session
+    from rig.sim.synthetic_session import SimSessionConfig, simulate_session
 
     _check_cameras(cameras)
     _check_new_output(out, force)

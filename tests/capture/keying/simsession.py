@@ -6,8 +6,8 @@ from __future__ import annotations
 from dataclasses import replace
 from pathlib import Path
 
-from rig.sim.session import SimSessionConfig, simulate_session
 from rig.sim.subject.subject import SimSubjectConfig
+from rig.sim.synthetic_session import SimSessionConfig, simulate_session
 
 #: 3 cameras x 6 frames at 384 px with raw Bayer frames too: the subject is about 300 px tall;
 #: the dance motion holds the arms away from the body (detached hands in some views)

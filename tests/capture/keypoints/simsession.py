@@ -8,8 +8,8 @@ import multiprocessing as mp
 import os
 from pathlib import Path
 
-from rig.sim.session import SimSessionConfig, simulate_session
 from rig.sim.subject.subject import SimSubjectConfig
+from rig.sim.synthetic_session import SimSessionConfig, simulate_session
 
 #: 4 cameras x 6 frames at 256 px: the subject is about 200 px tall, enough for MediaPipe
 SMALL = SimSessionConfig(n_cameras=4, n_frames=6, motion="walk", image_size=(256, 256),

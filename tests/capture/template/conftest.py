@@ -15,8 +15,8 @@ SMALL_PX = 512
 
 
 def simulate_tpose(out: Path, n_cameras: int, px: int, *, seed: int = 0) -> Path:
-    from rig.sim.session import SimSessionConfig, simulate_session
     from rig.sim.subject.subject import SimSubjectConfig
+    from rig.sim.synthetic_session import SimSessionConfig, simulate_session
 
     cfg = SimSessionConfig(n_cameras=n_cameras, n_frames=1, image_size=(px, px), tpose_set=True,
                            subject=SimSubjectConfig(n_vertices=4000, texture_size_px=1024))

@@ -6,9 +6,9 @@ from __future__ import annotations
 import numpy as np
 
 from rig.formats.studio import read_calibration, write_calibration
-from rig.sim.session import SimSessionConfig, simulate_session
 from rig.sim.studio_rig import StudioRigConfig, make_studio_rig
 from rig.sim.subject.subject import SimSubjectConfig
+from rig.sim.synthetic_session import SimSessionConfig, simulate_session
 
 
 def test_a_session_renders_with_the_given_rig(tmp_path):

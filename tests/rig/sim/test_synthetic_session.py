@@ -13,8 +13,8 @@ from rig.cli.main import main
 from rig.formats.studio import read_calibration
 from rig.formats.subject import read_subject
 from rig.geometry.projection import project, world_to_camera
-from rig.sim.session import SimSessionConfig, simulate_session
 from rig.sim.subject.subject import SimSubjectConfig
+from rig.sim.synthetic_session import SimSessionConfig, simulate_session
 
 SMALL = SimSessionConfig(n_cameras=3, n_frames=3, motion="walk", image_size=(256, 256),
                          subject=SimSubjectConfig(n_vertices=3000, texture_size_px=256),
