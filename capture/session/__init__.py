@@ -1,5 +1,7 @@
-"""Session folders: the on-disk format (docs/session-format.md), its reader and writer,
-verification and export. Other stages read recordings through :func:`open_session`."""
+"""``studio session``: verification and repair (:mod:`capture.session.verify`) and export
+(:mod:`capture.session.export`) of session folders. The format, its reader and writer are
+:mod:`rig.formats.session` (docs/session-format.md); the names below are re-exported from there
+for the keying command."""
 
 from rig.formats.session import (
     CameraInfo,
