@@ -31,6 +31,7 @@ from capture.keypoints.format import CONFIDENCE_THRESHOLD, LANDMARK_NAMES, N_LAN
 from rig.camera import Camera
 from rig.errors import ConfigError, FileFormatError
 from rig.fileio import atomic_dir, atomic_path, atomic_write_text
+from rig.formats.arrays import ArraySpec, read_npy
 from rig.formats.yamlio import dump_yaml, load_yaml
 from rig.geometry.crops import crop_camera, crop_padded
 from rig.geometry.distance_crops import distance_transform_crop
@@ -478,8 +479,8 @@ def _finish(out_dir: Path, rig: Rig, cameras: list[str], jobs: list[ShardJob],
         name = shard_name(job.index)
         if s["samples"]:
             d = out_dir / "shards" / name
-            f = np.load(d / "frame.npy")
-            c = np.load(d / "camera.npy")
+            f = read_npy(d / "frame.npy", ArraySpec((None,), kind="iu"), name="frame")
+            c = read_npy(d / "camera.npy", ArraySpec(f.shape, kind="iu"), name="camera")
             index_parts.append(np.stack([f, c, np.full_like(f, job.index),
                                          np.arange(len(f), dtype=np.int64)], axis=1))
         shards.append({"name": name, "frames": s["frames"], "samples": s["samples"]})

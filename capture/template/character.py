@@ -84,14 +84,14 @@ def read_keypoints(path: str | Path, *, frame: int = 0) -> Keypoints2D:
     """Read ``keypoints.npz`` (``cameras (C,)``, ``frames (F,)``, ``uv (F, C, 21, 2)``,
     ``confidence (F, C, 21)``) or the simulator's ``landmarks2d.npz`` (``visible`` instead of
     ``confidence``). ``frame`` is the frame index (a value of ``frames``)."""
+    from rig.formats.arrays import ArraySpec, read_npz
+
     path = Path(path)
-    try:
-        data = dict(np.load(path, allow_pickle=False))
-    except (OSError, ValueError) as err:
-        raise FileFormatError(path, f"cannot read keypoints: {err}") from None
-    for key in ("cameras", "uv"):
-        if key not in data:
-            raise FileFormatError(path, "missing array", field=key)
+    data = read_npz(path, {"cameras": ArraySpec((None,)), "uv": ArraySpec(kind="f")},
+                    {"confidence": ArraySpec(kind="f"), "visible": ArraySpec(kind="b"),
+                     "frames": ArraySpec((None,), kind="iu")},
+                    expected="keypoints.npz (`studio keypoints`) or the simulator's "
+                             "landmarks2d.npz")
     conf = data.get("confidence")
     if conf is None:
         if "visible" not in data:

@@ -107,14 +107,14 @@ def _labels(labels: Path | None, vertices: np.ndarray, faces: np.ndarray, photos
         lab = transfer_labels(vertices, src.vertices, src.vertex_labels)
         return lab.astype(np.int64), src.rigidity_table, f"nearest point of {labels}"
     if labels.suffix == ".npz":
-        try:
-            d = dict(np.load(labels, allow_pickle=False))
-        except (OSError, ValueError) as err:
-            raise FileFormatError(labels, f"cannot read: {err}") from None
-        for key in ("points", "labels", "names"):
-            if key not in d:
-                raise FileFormatError(labels, "missing array (points (P, 3), labels (P,), "
-                                              "names (L,), optional rigidity (L,))", field=key)
+        from rig.formats.arrays import ArraySpec, read_npz
+
+        d = read_npz(labels, {"points": ArraySpec((None, 3), kind="f"),
+                              "labels": ArraySpec((None,), kind="iu"),
+                              "names": ArraySpec((None,), kind="US")},
+                     {"rigidity": ArraySpec((None,), kind="fiu")},
+                     expected="painted clothing labels: points (P, 3), labels (P,), names (L,), "
+                              "optional rigidity (L,)")
         names = tuple(str(n) for n in d["names"])
         rig_vals = d.get("rigidity")
         table = (RigidityTable(names, tuple(float(r) for r in rig_vals)) if rig_vals is not None

@@ -313,7 +313,8 @@ z = 0, origin at the pattern's top-left corner, x along columns, y along rows, z
 - `board_poses.yaml`: per frame `R_world_board` (3x3), `t_world_board` (3), `floor` (the board
   lies face up on the floor, its face centre at the world origin: {floor}), `cameras` (those
   that see every corner of one face well) and the `lighting` used.
-- `corners.npz` (`numpy.load(path, allow_pickle=False)`), C cameras, F frames, P corners:
+- `corners.npz` (`rig.formats.arrays.read_npz`, or `numpy.load(path, allow_pickle=False)`), C
+  cameras, F frames, P corners:
   - `camera_names` (C,), `frames` (F,), `corner_ids` (P,),
   - `board_points` (P, 3): `Board.corner_points()`, board frame, metres,
   - `corner_faces` (P,): 0 front, 1 back print (double-sided boards),

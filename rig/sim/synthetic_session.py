@@ -48,7 +48,7 @@ joints, M = 21 landmarks (OpenPose order, docs/conventions.md), N template verti
   embedded graph, rigidity. Its frame is the rest pose; posing it with `motion.npz` through the
   skeleton (docs/skeleton.md) and dual-quaternion skinning reproduces the vertices up to the
   skirt's secondary motion, which is in `garment_offsets`.
-- `motion.npz` (`numpy.load(path, allow_pickle=False)`):
+- `motion.npz` (`rig.formats.arrays.read_npz`, or `numpy.load(path, allow_pickle=False)`):
   `frames` (F,) trigger indices; `fps` (); `theta` (F, 27); `root_rotation` (F, 3) Euler
   (R = Rz Ry Rx); `root_translation` (F, 3); `joints` (F, J, 3); `landmarks` (F, M, 3);
   `vertices` (F, N, 3) float32; `garment_offsets` (F, N, 3) float32, world frame.

@@ -91,3 +91,25 @@ def test_rigidity_from_transferred_labels(subjects):
     head = built.vertices[:, 2] > built.vertices[:, 2].max() - 0.1
     assert np.mean(np.isin(built.vertex_labels[head],
                            [built.rigidity_table.index(n) for n in ("face", "hair", "skin")])) > 0.9
+
+
+def test_painted_label_points(tmp_path):
+    """``--labels points.npz``: every vertex takes the label of the nearest painted point; a
+    file without an array names the file and the array, through the suite's npz reader."""
+    from capture.template.cli import _labels
+    from rig.errors import FileFormatError
+
+    vertices = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, 0.0, 1.9]])
+    faces = np.array([[0, 1, 2]])
+    good = tmp_path / "points.npz"
+    np.savez(good, points=np.array([[0.0, 0.0, 0.1], [0.0, 0.0, 2.0]]),
+             labels=np.array([0, 1]), names=np.array(["skin", "skirt"]),
+             rigidity=np.array([1.0, 0.2]))
+    lab, table, source = _labels(good, vertices, faces, None, 0)
+    assert lab.tolist() == [0, 0, 1] and table.names == ("skin", "skirt")
+    assert "painted points" in source
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, points=np.zeros((2, 3)), labels=np.array([0, 1]))
+    with pytest.raises(FileFormatError) as err:
+        _labels(bad, vertices, faces, None, 0)
+    assert "bad.npz" in str(err.value) and "names" in str(err.value)
