@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from calibrate.bundle import BundleAdjuster, BundleConfig, BundleState, project_observation
+from calibrate.bundle import BundleAdjuster, BundleConfig, BundleState
 from calibrate.pipeline import LENS_MODELS, CalibrationResult
 from rig.camera import Camera
 from rig.errors import StudioError
@@ -288,11 +288,5 @@ def assess(result: CalibrationResult, *, uncertainty: bool = True, held_out: boo
     return rep
 
 
-def project_all(result: CalibrationResult) -> list[np.ndarray]:
-    """Reprojections of every observation with the final state (for plots)."""
-    obj = result.board.corner_points()
-    return [project_observation(result.state_ref, obj, o) for o in result.observations]
-
-
 __all__ = ["CameraQuality", "HeldOutCheck", "QualityReport", "assess", "camera_quality",
-           "held_out_check", "mrcal_uncertainty", "project_all", "LENS_MODELS"]
+           "held_out_check", "mrcal_uncertainty", "LENS_MODELS"]

@@ -48,12 +48,6 @@ def build_app() -> typer.Typer:
     return app
 
 
-def die(message: str, code: int = EXIT_USER_ERROR) -> None:
-    """Print ``error: message`` on stderr and exit (CLI code only)."""
-    print(f"error: {message}", file=sys.stderr)
-    raise SystemExit(code)
-
-
 def main(argv: list[str] | None = None) -> int:
     return run_app(build_app(), argv)
 

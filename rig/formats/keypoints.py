@@ -141,14 +141,6 @@ class Keypoints:
                          None if self.source is None else self.source.copy(), dict(self.info))
 
 
-def empty_keypoints(cameras: Sequence[str], frames: Sequence[int], detector: str) -> Keypoints:
-    """All-missing keypoints for ``cameras`` x ``frames``."""
-    F, C = len(frames), len(cameras)
-    return Keypoints(list(cameras), np.asarray(frames, dtype=np.int64),
-                     np.full((F, C, N_LANDMARKS, 2), np.nan), np.zeros((F, C, N_LANDMARKS)),
-                     detector)
-
-
 def apply_mapping(points: np.ndarray, confidence: np.ndarray,
                   table: Sequence[tuple[int, ...]]) -> tuple[np.ndarray, np.ndarray]:
     """Map another skeleton's points onto the 21 studio landmarks.

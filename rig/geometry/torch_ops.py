@@ -372,23 +372,6 @@ def projection_matrices(cams: CameraTensors) -> Tensor:
     return torch.cat([top, bottom], dim=-2)
 
 
-def pixel_rays_paper(uv: Tensor, cams: CameraTensors,
-                     iterations: int = UNDISTORT_ITERATIONS) -> Tensor:
-    """The paper's Eq. 3, literally: ``d = normalize((E^-1 p~)_xyz - o)``, ``p~ = (u, v, 1, 1)``.
-
-    Args:
-        uv: (..., C, N, 2) distorted pixels; they are undistorted first (Eq. 3 is pinhole).
-    Returns:
-        (..., C, N, 3) unit world directions, equal to :func:`rays_world`'s.
-    """
-    p = undistort_pixels(uv, cams, iterations)  # (..., C, N, 2)
-    p_h = torch.cat([p, torch.ones_like(p)], dim=-1)  # (u, v, 1, 1)
-    E_inv = torch.linalg.inv(projection_matrices(cams)).unsqueeze(-3)  # (*S, 1, 4, 4)
-    q = (E_inv * p_h.unsqueeze(-2)).sum(-1)  # (..., C, N, 4)
-    d = q[..., :3] - camera_centers(cams).unsqueeze(-2)
-    return d / torch.linalg.vector_norm(d, dim=-1, keepdim=True)
-
-
 # --- rotations -------------------------------------------------------------------------------
 def matrix_to_euler_xyz(R: Tensor) -> Tensor:
     """Euler angles (a, b, g) with ``R = Rz(g) Ry(b) Rx(a)`` of rotations (..., 3, 3) -> (..., 3)

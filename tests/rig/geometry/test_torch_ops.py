@@ -32,6 +32,19 @@ F32_CENTER_TOL_M = 2e-6
 # (measured 1.2e-5 rad, i.e. 0.017 px at f = 1400); rays_world avoids the inverse.
 F32_PAPER_RAY_TOL = 1e-4
 
+
+def _pixel_rays_paper(uv: torch.Tensor, cams: T.CameraTensors) -> torch.Tensor:
+    """The paper's Eq. 3, literally, as an independent reference for :func:`rig.geometry.
+    torch_ops.rays_world`: ``d = normalize((E^-1 p~)_xyz - o)``, ``p~ = (u, v, 1, 1)``, after
+    undistorting the pixels (Eq. 3 is pinhole). uv (..., C, N, 2) -> (..., C, N, 3)."""
+    p = T.undistort_pixels(uv, cams)  # (..., C, N, 2)
+    p_h = torch.cat([p, torch.ones_like(p)], dim=-1)  # (u, v, 1, 1)
+    E_inv = torch.linalg.inv(T.projection_matrices(cams)).unsqueeze(-3)  # (*S, 1, 4, 4)
+    q = (E_inv * p_h.unsqueeze(-2)).sum(-1)  # (..., C, N, 4)
+    d = q[..., :3] - T.camera_centers(cams).unsqueeze(-2)
+    return d / torch.linalg.vector_norm(d, dim=-1, keepdim=True)
+
+
 #: A strong lens using all 14 coefficients (tilt included) and skew in K.
 FULL_DIST = np.array([-0.2, 0.05, 1e-3, -5e-4, -0.01, 0.02, -0.01, 0.003,
                       1e-3, -2e-4, 5e-4, 1e-4, 0.02, -0.015])
@@ -426,12 +439,12 @@ class TestRays:
         d_np = _np_per_camera(lambda x, c: P.rays_world(x, c)[1], cameras, uv)
         _, d = T.rays_world(torch.as_tensor(uv, dtype=torch.float32), c32)
         np.testing.assert_allclose(d.double().numpy(), d_np, rtol=0, atol=F32_TOL)
-        paper = T.pixel_rays_paper(torch.as_tensor(uv, dtype=torch.float32), c32)
+        paper = _pixel_rays_paper(torch.as_tensor(uv, dtype=torch.float32), c32)
         np.testing.assert_allclose(paper.double().numpy(), d_np, rtol=0, atol=F32_PAPER_RAY_TOL)
 
-    def test_pixel_rays_paper_equals_rays_world(self, cams64):
+    def test_rays_world_equals_the_papers_eq3(self, cams64):
         uv = torch.as_tensor(_in_image_pixels(np.random.default_rng(21), (2, 15, 30)))
-        paper = T.pixel_rays_paper(uv, cams64)
+        paper = _pixel_rays_paper(uv, cams64)
         assert paper.shape == (2, 15, 30, 3)
         torch.testing.assert_close(paper, T.rays_world(uv, cams64)[1], rtol=0, atol=F64_TOL)
 
@@ -445,7 +458,7 @@ class TestRays:
             return o, d
 
         def paper(uv, K, R, t):
-            return T.pixel_rays_paper(uv, T.CameraTensors(K, dist, R, t, size))
+            return _pixel_rays_paper(uv, T.CameraTensors(K, dist, R, t, size))
 
         assert gradcheck(rays, (uv, R, t))
         assert gradcheck(paper, (uv, K, R, t))
@@ -455,7 +468,7 @@ class TestRays:
         uv = torch.as_tensor(_in_image_pixels(np.random.default_rng(23), (15, 5)), device=device)
         o, d = T.rays_world(uv, cams)
         assert o.device.type == d.device.type == device.type
-        torch.testing.assert_close(T.pixel_rays_paper(uv, cams), d, rtol=0, atol=F64_TOL)
+        torch.testing.assert_close(_pixel_rays_paper(uv, cams), d, rtol=0, atol=F64_TOL)
         np.testing.assert_allclose(T.camera_centers(cams).cpu().numpy(),
                                    np.stack([c.center_world for c in cameras]), atol=F64_TOL)
 
