@@ -122,9 +122,18 @@ def signed_distance(mask: np.ndarray) -> np.ndarray:
         return np.full(m.shape, np.inf, np.float32)
     padded = np.pad(m, 1, constant_values=False).astype(np.uint8)
     # distanceTransform: distance of every non-zero pixel to the nearest zero pixel
-    d_bg = cv2.distanceTransform(padded, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
-    d_fg = cv2.distanceTransform(1 - padded, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
+    d_bg = _exact(cv2.distanceTransform(padded, cv2.DIST_L2, cv2.DIST_MASK_PRECISE))[1:-1, 1:-1]
+    d_fg = _exact(cv2.distanceTransform(1 - padded, cv2.DIST_L2, cv2.DIST_MASK_PRECISE))[1:-1, 1:-1]
     return np.where(m, -(d_bg - 0.5), d_fg - 0.5).astype(np.float32)
+
+
+def _exact(d: np.ndarray) -> np.ndarray:
+    """OpenCV's precise distances as the correctly rounded square roots of the integer squared
+    distances they are. Its row pass returns one of two neighbouring floats for the same input
+    from call to call (seen with OpenCV 5.1 on one thread: sqrt(37) as 6.0827622 or 6.0827627,
+    so two runs of ``studio key --dt`` differed); rounding the square to the integer it must be
+    is exact while the float's error stays below 1/2 in the square, up to about 1,400 px."""
+    return np.sqrt(np.rint(d.astype(np.float64) ** 2)).astype(np.float32)
 
 
 def distance_transform(mask: np.ndarray, mode: Mode = "boundary") -> np.ndarray:

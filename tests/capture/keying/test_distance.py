@@ -146,3 +146,19 @@ def test_bad_arguments() -> None:
         crop_for_mask(np.ones((4, 4), bool), margin_frac=-0.1)
     with pytest.raises(ConfigError):
         distance_transform(np.ones((4, 4), bool), mode="inside")  # type: ignore[arg-type]
+
+
+def test_distances_are_the_correctly_rounded_roots_every_time() -> None:
+    """Bit for bit the float32 of sqrt(integer squared distance), on every call: OpenCV's
+    precise transform alone gave one of two neighbouring floats for the same mask from call to
+    call (one thread), so two runs of ``studio key --dt`` differed (tests/test_rerun_equality)."""
+    from scipy import ndimage
+
+    yy, xx = np.mgrid[:100, :100]
+    mask = ((xx - 50) / 25.0) ** 2 + ((yy - 50) / 33.0) ** 2 < 1  # OpenCV alone: 1,682 px a float off
+    pad = np.pad(mask, 1)
+    d_fg = ndimage.distance_transform_edt(~pad)[1:-1, 1:-1]  # float64, exact
+    d_bg = ndimage.distance_transform_edt(pad)[1:-1, 1:-1]
+    want = np.where(mask, -(d_bg.astype(np.float32) - 0.5), d_fg.astype(np.float32) - 0.5)
+    for _ in range(3):
+        np.testing.assert_array_equal(signed_distance(mask), want.astype(np.float32))
