@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import shutil
 import tempfile
 from collections.abc import Iterator
@@ -72,6 +73,39 @@ def atomic_dir(path: str | Path, *, overwrite: bool = False) -> Iterator[Path]:
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+#: what atomic_path and atomic_dir name their temporaries: ``.<name>.<random>.tmp[<suffix>]``
+_TEMPORARY = re.compile(r"^\..+\.\w+\.tmp(\.[^.]+)?$")
+
+
+def is_temporary(name: str) -> bool:
+    """Is ``name`` that of a temporary of :func:`atomic_path` or :func:`atomic_dir`?"""
+    return _TEMPORARY.match(name) is not None
+
+
+def remove_temporaries(folder: str | Path, *, recursive: bool = False) -> int:
+    """Remove the temporaries a killed process left in ``folder`` (and its subfolders with
+    ``recursive``): files and folders written by :func:`atomic_path` or :func:`atomic_dir`
+    that were never renamed. Call it on a job's own output folder when the job starts; returns
+    how many were removed."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return 0
+    removed = 0
+    for root, dirs, names in os.walk(folder):
+        for name in [d for d in dirs if is_temporary(d)]:
+            shutil.rmtree(Path(root) / name, ignore_errors=True)
+            dirs.remove(name)
+            removed += 1
+        for name in names:
+            if is_temporary(name):
+                with contextlib.suppress(FileNotFoundError):
+                    (Path(root) / name).unlink()
+                removed += 1
+        if not recursive:
+            break
+    return removed
 
 
 def read_text(path: str | Path) -> str:

@@ -30,7 +30,7 @@ import numpy as np
 from capture.keypoints.format import CONFIDENCE_THRESHOLD, LANDMARK_NAMES, N_LANDMARKS, Keypoints
 from rig.camera import Camera
 from rig.errors import ConfigError, FileFormatError
-from rig.fileio import atomic_dir, atomic_path, atomic_write_text
+from rig.fileio import atomic_dir, atomic_path, atomic_write_text, remove_temporaries
 from rig.formats.arrays import ArraySpec, read_npy
 from rig.formats.yamlio import dump_yaml, load_yaml
 from rig.geometry.crops import crop_camera, crop_padded
@@ -331,9 +331,8 @@ def _plan(out_dir: Path, fingerprint: dict, overwrite: bool) -> None:
     (out_dir / "shards").mkdir(parents=True, exist_ok=True)
     if not plan.is_file():
         atomic_write_text(plan, json.dumps(fingerprint, indent=1))
-    # temporaries of shards a killed build left behind
-    for tmp in (out_dir / "shards").glob(".shard_*.tmp"):
-        shutil.rmtree(tmp, ignore_errors=True)
+    # what a killed build left half-written: shard folders, the index, the subject's copy
+    remove_temporaries(out_dir, recursive=True)
 
 
 def _completed(out_dir: Path, name: str) -> dict | None:

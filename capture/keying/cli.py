@@ -35,7 +35,7 @@ import numpy as np
 import typer
 
 from rig.errors import ConfigError, FileFormatError, StudioError
-from rig.fileio import atomic_path, atomic_write_text
+from rig.fileio import atomic_path, atomic_write_text, remove_temporaries
 
 EXIT_CORRUPT = 1
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
@@ -364,6 +364,7 @@ def run_key(source: str | Path, out: str | Path, *, workers: int = 1, soft: bool
         raise ConfigError(f"{source}: no camera folders with images (or session cameras) found")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    remove_temporaries(out, recursive=True)  # what a killed run left half-written
     opts = KeyJobOptions(out=str(out), soft=soft, dt=dt, foreground=foreground,
                          estimate=estimate, background=bg_spec, key=kcfg)
     summary = KeySummary(cameras=names)
@@ -377,8 +378,10 @@ def run_key(source: str | Path, out: str | Path, *, workers: int = 1, soft: bool
     total = sum(len(v) for v in todo.values())
     with Progress("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(),
                   TimeElapsedColumn(), disable=not progress) as bar:
-        t_bg = bar.add_task(f"background models ({len(todo)} cameras)", total=len(todo))
-        bg_jobs = [(spec, cam, opts) for cam in todo]
+        # a resumed run reads the models of cameras already done too: key.json lists them all
+        bg_cams = [c for c in names if c in todo or (out / "background" / f"{c}.npz").is_file()]
+        t_bg = bar.add_task(f"background models ({len(bg_cams)} cameras)", total=len(bg_cams))
+        bg_jobs = [(spec, cam, opts) for cam in bg_cams]
         summary.backgrounds = _run_jobs(background_job, bg_jobs, workers,
                                         lambda job, r: bar.advance(t_bg))
         summary.backgrounds.sort(key=lambda b: names.index(b["camera"]))

@@ -50,6 +50,9 @@ def track(
     float64: Annotated[bool, typer.Option("--float64", help="Compute in float64.")] = False,
     threads: Annotated[int, typer.Option("--threads", help="CPU threads of torch (0 = torch's "
                                          "default).")] = 0,
+    checkpoint_every: Annotated[int, typer.Option("--checkpoint-every", help="Frames between "
+                                                  "saves of the partial result (what a rerun "
+                                                  "continues from).")] = 10,
     force: Annotated[bool, typer.Option("--force", help="Replace an existing result.")] = False,
 ) -> None:
     """Track the subject through a training set with the paper's multi-view baseline: per frame,
@@ -70,11 +73,13 @@ def track(
         raise ConfigError("--device cuda: no CUDA device is available (use --device cpu)")
     if threads:
         torch.set_num_threads(threads)
+    if checkpoint_every < 1:
+        raise ConfigError(f"--checkpoint-every must be 1 or more frames, got {checkpoint_every}")
     cfg = TrackConfig(iterations=iterations, first_iterations=first_iterations, deform=deform,
                       silhouette=not no_silhouette)
     job = TrackJob(dataset, output, subject=subject, truth=truth, frames=_frame_range(frames),
                    device=device, dtype=torch.float64 if float64 else torch.float32,
-                   overwrite=force)
+                   checkpoint_every=checkpoint_every, overwrite=force)
     console = Console()
     with Progress(TextColumn("[progress.description]{task.description}"), BarColumn(),
                   MofNCompleteColumn(), TimeElapsedColumn(), TextColumn("{task.fields[info]}"),

@@ -35,7 +35,7 @@ from deepcap.data.loader import DatasetReader, crop_affine_of, frame_views
 from deepcap.evaluate.metrics import pose_metrics, vertex_error_mm
 from deepcap.track.mvbl import FrameObservation, FramePose, MultiViewTracker, TrackConfig
 from rig.errors import ConfigError, FileFormatError
-from rig.fileio import atomic_path, atomic_write_text
+from rig.fileio import atomic_path, atomic_write_text, remove_temporaries
 from rig.formats.arrays import ArraySpec, read_npz
 from rig.formats.yamlio import dump_yaml
 from rig.geometry.torch_ops import CameraTensors
@@ -260,6 +260,7 @@ def run_tracking(job: TrackJob, cfg: TrackConfig | None = None,
                           f"frames {int(reader.frames[0])}..{int(reader.frames[-1])})")
     settings = _settings(job, cfg, subject)
     out.mkdir(parents=True, exist_ok=True)
+    remove_temporaries(out)  # a killed run's half-written checkpoint
     partial, partial_json = out / ".partial.npz", out / ".partial.json"
     done: list[FramePose] = []
     if partial.is_file() and partial_json.is_file():

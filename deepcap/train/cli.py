@@ -81,6 +81,10 @@ def train(
     job = TrainJob(dataset, output, cfg, stage=stage, device=device, resume=resume,  # type: ignore[arg-type]
                    force=force, subject=subject, truth=truth, stop_after=stop_after)
     rank0 = int(os.environ.get("RANK", "0")) == 0
+    if rank0:  # what a killed run left half-written: a checkpoint, a log, the weights
+        from rig.fileio import remove_temporaries
+
+        remove_temporaries(output, recursive=True)
     console = Console(soft_wrap=True)
     if rank0:
         note = (" (the small CPU profile: a smoke-sized model, not the paper's)"
