@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from rig.errors import ConfigError
+from rig.errors import ConfigError, StudioError
 
 
 def calibrate(
@@ -29,14 +29,16 @@ def calibrate(
 ) -> None:
     """Calibrate 11-14 (or any number of) cameras from synchronized board images or a recorded
     session: intrinsics and extrinsics, a quality verdict, and exports for OpenCV, COLMAP,
-    mrcal and Skeletool."""
+    mrcal and Skeletool. An interrupted run continues when run again with the same arguments
+    (the board detections made so far are kept)."""
+    import hashlib
+
+    from calibrate import resume
     from calibrate.detect import DetectionConfig
     from calibrate.pipeline import LENS_MODELS, CalibrationConfig, calibrate_capture
-    from calibrate.quality import assess
     from calibrate.video import FrameSampling
     from rig.boards import read_board
-    from rig.formats.registry import FORMATS, read_rig, write_rig
-    from rig.formats.studio import write_calibration
+    from rig.formats.registry import FORMATS, read_rig
 
     if model not in LENS_MODELS:
         raise ConfigError(f"--model must be one of {', '.join(LENS_MODELS)}, got {model!r}")
@@ -48,20 +50,46 @@ def calibrate(
     for fmt in exports:
         if fmt not in FORMATS or fmt == "studio":
             raise ConfigError(f"--export {fmt!r}: expected one of opencv, colmap, mrcal, skeletool")
+    b = read_board(board)
+    state = resume.state_folder(output)
+    settings = {"capture": str(capture.resolve()), "board": hashlib.sha256(
+                    board.read_bytes()).hexdigest(), "model": model, "floor_frame": floor_frame,
+                "refine": refine, "cameras": str(cameras.resolve()) if cameras else None,
+                "bayer": bayer, "min_motion": min_motion, "export": exports,
+                "report": str(report.resolve()) if report else None}
+    # outputs a killed run with the same settings left are its own: they are replaced
+    interrupted = resume.same_run(state, settings)
     outputs = [output] + ([report] if report else [])
     for p in outputs:
-        if p.exists() and not force:
+        if p.exists() and not (force or interrupted):
             raise ConfigError(f"{p} already exists; pass --force to overwrite")
-    b = read_board(board)
     order = read_rig(cameras).names if cameras else None
     if not min_motion >= 0:
         raise ConfigError(f"--min-motion must be 0 or more grey levels, got {min_motion}")
     cfg = CalibrationConfig(model=model, floor_frame=floor_frame,
                             detection=DetectionConfig(refine=refine, bayer=bayer),
                             sampling=FrameSampling(min_motion=min_motion))
-    t0 = time.perf_counter()
-    result = calibrate_capture(capture, b, cfg, camera_order=order, workers=workers or None)
-    t_solve = time.perf_counter() - t0
+    resume.begin(state, settings)
+    try:
+        t0 = time.perf_counter()
+        result = calibrate_capture(capture, b, cfg, camera_order=order, workers=workers or None,
+                                   cache=resume.DetectionCache(state))
+        t_solve = time.perf_counter() - t0
+        _write_outputs(result, b, output, report, exports, model, refine, force or interrupted,
+                       t_solve, truth)
+    except StudioError:
+        resume.finish(state)  # a failed run ends here: nothing to continue
+        raise
+    resume.finish(state)
+    typer.echo(f"wrote {output}")
+
+
+def _write_outputs(result, b, output: Path, report: Path | None, exports: list[str], model: str,
+                   refine: str, overwrite: bool, t_solve: float, truth: Path | None) -> None:
+    from calibrate.quality import assess
+    from rig.formats.registry import write_rig
+    from rig.formats.studio import write_calibration
+
     quality = assess(result)
     rig = result.rig
     for cam, q in zip(rig.cameras, quality.cameras):
@@ -77,7 +105,7 @@ def calibrate(
     for fmt in exports:
         dest = output.with_name(output.stem + {"opencv": ".opencv.yml", "colmap": "_colmap",
                                                "mrcal": "_mrcal", "skeletool": ".calibration"}[fmt])
-        write_rig(rig, dest, fmt, overwrite=force)
+        write_rig(rig, dest, fmt, overwrite=overwrite)
         typer.echo(f"exported {fmt}: {dest}")
     if report:
         from calibrate.report import write_report
@@ -106,4 +134,3 @@ def calibrate(
                    f"worst camera centre {acc.center_error_max_mm:.2f} mm, worst rotation "
                    f"{acc.rotation_error_max_deg:.3f} deg, worst focal {acc.focal_error_max_pct:.3f} %, "
                    f"worst principal point {acc.principal_point_error_max_px:.2f} px")
-    typer.echo(f"wrote {output}")

@@ -583,9 +583,13 @@ def _worker_pool(workers: int):
 
 
 def detect_capture(items: list[tuple], board: Board, config: DetectionConfig | None = None,
-                   workers: int | None = None, progress: bool = True):
+                   workers: int | None = None, progress: bool = True, cache=None):
     """Detect the board in every (source, camera, frame) with a process pool and a progress
     bar; a source is an image path or a :class:`calibrate.capture_io.SessionFrame`.
+
+    ``cache``: a :class:`calibrate.resume.DetectionCache`; images it holds (same camera, frame
+    and source) are not detected again, and every new result is added to it (resuming an
+    interrupted run; the results are the same, in the same order).
 
     Returns (detections, warnings, image_sizes) where image_sizes maps camera -> (w, h).
     Unreadable images and frames are skipped with a warning each.
@@ -604,20 +608,37 @@ def detect_capture(items: list[tuple], board: Board, config: DetectionConfig | N
     detections: list[Detection] = []
     warnings: list[str] = []
     sizes: dict[str, tuple[int, int]] = {}
-    results = []
+    if cache is not None:
+        from calibrate.resume import source_id
+
+        keys = [(c, f, source_id(p)) for p, c, f in items]
+        done = cache.load()
+    else:
+        keys, done = [(c, f, "") for _p, c, f in items], {}
+    todo = [(j, k) for j, k in zip(jobs, keys) if k not in done]
+    found = dict(done)
+
+    def keep(key, r) -> None:
+        found[key] = r
+        if cache is not None:
+            cache.add(key[2], r)
+
     with Progress("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(),
                   TimeRemainingColumn(), disable=not progress, transient=True) as bar:
-        task = bar.add_task("detecting board", total=len(jobs))
-        if workers == 1:
-            for j in jobs:
-                results.append(_detect_item(j))
+        task = bar.add_task("detecting board", total=len(jobs), completed=len(jobs) - len(todo))
+        if workers == 1 or len(todo) <= 1:
+            for j, k in todo:
+                keep(k, _detect_item(j))
                 bar.advance(task)
         else:
             with _worker_pool(workers) as pool:
-                for r in pool.map(_detect_item, jobs, chunksize=4):
-                    results.append(r)
+                for (_j, k), r in zip(todo, pool.map(_detect_item, [j for j, _ in todo],
+                                                     chunksize=4)):
+                    keep(k, r)
                     bar.advance(task)
-    for camera, _frame, det, warn, size in results:
+        if cache is not None:
+            cache.flush()
+    for camera, _frame, det, warn, size in (found[k] for k in keys):
         if warn:
             warnings.append(warn)
         if size is not None:

@@ -169,10 +169,12 @@ def calibrate_detections(detections: list[Detection], board: Board, cameras: lis
 
 def calibrate_capture(capture: str | Path, board: Board, config: CalibrationConfig | None = None,
                       camera_order: list[str] | None = None, workers: int | None = None,
-                      progress: bool = True) -> CalibrationResult:
+                      progress: bool = True, cache=None) -> CalibrationResult:
     """Detect the board in every image of a capture folder, every frame of a recorded
     session, or the moving frames of videos (:func:`calibrate.capture_io.open_capture`,
-    :mod:`calibrate.video`) and calibrate."""
+    :mod:`calibrate.video`) and calibrate. ``cache``: a
+    :class:`calibrate.resume.DetectionCache` (image folders and sessions; videos are detected
+    afresh), for resuming an interrupted run."""
     cfg = config or CalibrationConfig()
     cap = open_capture(capture, camera_order)
     notes: list[str] = []
@@ -192,7 +194,7 @@ def calibrate_capture(capture: str | Path, board: Board, config: CalibrationConf
     else:
         items = [(p, c, f) for (c, f), p in cap.images.items()]
         detections, warnings, sizes = detect_capture(items, board, cfg.detection, workers,
-                                                     progress)
+                                                     progress, cache=cache)
         n_items, what = len(items), "frames" if cap.kind == "session" else "images"
     if not detections:
         raise NoDetectionsError(
