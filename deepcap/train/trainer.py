@@ -217,6 +217,14 @@ class _Logs:
                 keep = [ln for ln in f.read_text().splitlines()
                         if ln.strip() and json.loads(ln)["step"] < first_step]
                 atomic_write_text(f, "".join(k + "\n" for k in keep))
+        self.validated: dict[str, dict] = {}
+        """Each network's last validation before ``first_step`` (a resumed run's model.yaml
+        reports it as the uninterrupted run's does)."""
+        if self.val.is_file():
+            for ln in self.val.read_text().splitlines():
+                rec = json.loads(ln)
+                self.validated[rec.pop("phase").split("-")[0]] = rec
+                rec.pop("step")
         self.tb = SummaryWriter(str(folder), purge_step=first_step)
         self.fh = open(self.steps, "a", encoding="utf-8")  # noqa: SIM115 - closed in close()
 
@@ -335,7 +343,7 @@ def train(job: TrainJob, on_step: Callable[[int, int, Phase, dict], None] | None
     t0 = time.perf_counter()
     total = phases[-1].stop
     stopped = False
-    last_val: dict[str, dict] = {}
+    last_val: dict[str, dict] = dict(logs.validated) if logs is not None else {}
     try:
         for phase in phases:
             if phase.stop <= next_step:
@@ -458,10 +466,13 @@ def _run_phase(job: TrainJob, dist: Dist, device: torch.device, phase: Phase, fi
         dt_dtype=torch.float16 if device.type == "cuda" else torch.float32,
         cameras=supervising)
     plan = BatchPlan(train_ids, phase.batch_size, cfg.seed, phase.index, dist.rank, dist.world)
+    # its own generator: the loader's worker seed is then not drawn from torch's global one,
+    # which the checkpoints save (a resumed phase drew it after the checkpoint, not before)
     loader = DataLoader(dataset, batch_sampler=PlanSampler(plan, first - phase.start,
                                                            phase.iterations),
                         num_workers=cfg.workers, pin_memory=device.type == "cuda",
-                        multiprocessing_context="spawn" if cfg.workers > 0 else None)
+                        multiprocessing_context="spawn" if cfg.workers > 0 else None,
+                        generator=torch.Generator().manual_seed(cfg.seed + phase.index))
     val_set = StudioTrainingDataset(job.dataset, None, multiview=True, with_dt=False)
     val_samples = evenly(val_ids, cfg.validation_samples)
     names = list(model.character.skeleton.landmark_names)
