@@ -6,7 +6,11 @@ expected); only the CLI turns them into a one-line message and a non-zero exit c
 
 from __future__ import annotations
 
+import errno
 from pathlib import Path
+
+DISK_FULL_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
+"""A full disk, a full quota, a file-size limit (RLIMIT_FSIZE): the same to a writer."""
 
 
 class StudioError(Exception):
@@ -45,6 +49,22 @@ class FileFormatError(StudioError):
 
 class ConfigError(StudioError):
     """A command-line argument or configuration value is invalid."""
+
+
+class DiskFullError(StudioError):
+    """A file could not be written: its disk (or quota, or file-size limit) is full. What was
+    written before is intact (atomic writes); the half-written file was removed."""
+
+    def __init__(self, path: str | Path | None, err: OSError) -> None:
+        self.path = None if path is None else Path(path)
+        where = f"{path}: " if path is not None else ""
+        super().__init__(f"{where}the disk is full ({err.strerror or err}); free some space "
+                         f"or write elsewhere")
+
+
+def is_disk_full(err: BaseException) -> bool:
+    """Is ``err`` an OSError of a full disk (:data:`DISK_FULL_ERRNOS`)?"""
+    return isinstance(err, OSError) and err.errno in DISK_FULL_ERRNOS
 
 
 def check_shape(array, shape: tuple, name: str) -> None:

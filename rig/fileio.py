@@ -10,6 +10,8 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
+from rig.errors import DiskFullError, is_disk_full
+
 
 @contextlib.contextmanager
 def atomic_path(path: str | Path, *, suffix: str | None = None) -> Iterator[Path]:
@@ -36,9 +38,11 @@ def atomic_path(path: str | Path, *, suffix: str | None = None) -> Iterator[Path
         with open(tmp_path, "rb") as fh:
             os.fsync(fh.fileno())
         os.replace(tmp_path, path)
-    except BaseException:
+    except BaseException as err:
         with contextlib.suppress(FileNotFoundError):
             tmp_path.unlink()
+        if is_disk_full(err):
+            raise DiskFullError(path, err) from err  # one line naming the file, not a traceback
         raise
 
 
@@ -70,9 +74,26 @@ def atomic_dir(path: str | Path, *, overwrite: bool = False) -> Iterator[Path]:
         if path.exists():
             shutil.rmtree(path)
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as err:
         shutil.rmtree(tmp, ignore_errors=True)
+        if is_disk_full(err):
+            raise DiskFullError(path, err) from err
         raise
+
+
+def atomic_write_image(path: str | Path, image, params: tuple[int, ...] = ()) -> None:
+    """Encode ``image`` (OpenCV's channel order) in the format of ``path``'s extension and write
+    it atomically. Encoded in memory and written by Python, never by ``cv2.imwrite``: that one
+    ignores a failed flush, and on a full disk reported success for 584 of 600 PNGs it left
+    torn."""
+    import cv2
+
+    from rig.errors import FileFormatError
+
+    ok, buf = cv2.imencode(Path(path).suffix or ".png", image, list(params))
+    if not ok:
+        raise FileFormatError(path, "OpenCV could not encode the image")
+    atomic_write_bytes(path, buf.tobytes())
 
 
 #: what atomic_path and atomic_dir name their temporaries: ``.<name>.<random>.tmp[<suffix>]``

@@ -35,7 +35,7 @@ import numpy as np
 import typer
 
 from rig.errors import ConfigError, FileFormatError, StudioError
-from rig.fileio import atomic_path, atomic_write_text, remove_temporaries
+from rig.fileio import atomic_path, atomic_write_image, atomic_write_text, remove_temporaries
 
 EXIT_CORRUPT = 1
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
@@ -196,11 +196,7 @@ class KeyJobOptions:
 
 
 def _write_png(path: Path, image: np.ndarray) -> None:
-    import cv2
-
-    with atomic_path(path) as tmp:
-        if not cv2.imwrite(str(tmp), image):
-            raise FileFormatError(path, "OpenCV could not write the PNG")
+    atomic_write_image(path, image)
 
 
 def _plates_for(camera: str, src, opts: KeyJobOptions) -> list[np.ndarray]:

@@ -75,6 +75,32 @@ class DiskFullError(StudioError):
     before is kept and valid."""
 
 
+RESERVE_NAME = ".reserve"
+RESERVE_BYTES = 256 * 1024
+"""Disk space held (``parts/<host>/.reserve``) from the start of a take and given back when it
+ends: on a disk the take filled, the diagnostics report (tens of KB for 14 cameras) and the
+manifest's final state (written atomically: two copies for a moment) still fit."""
+
+
+def _reserve(path: Path, size: int) -> None:
+    """Hold ``size`` bytes of disk in ``path`` (best effort: a disk too full for it already
+    fails the take at its first frames)."""
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    except OSError:
+        return
+    try:
+        try:
+            os.posix_fallocate(fd, 0, size)  # blocks, not a sparse file
+        except (OSError, AttributeError):
+            os.write(fd, bytes(size))
+    except OSError:
+        with contextlib.suppress(OSError):
+            os.unlink(path)
+    finally:
+        os.close(fd)
+
+
 @dataclass
 class RecordConfig:
     """How the recorder buffers, compresses and writes."""
@@ -414,6 +440,7 @@ class Recorder:
         master) last. A failure on the way leaves the part marked ``failed``."""
         cfg = self.config
         manifest, infos, sync = self._create_part(frames, seconds)
+        _reserve(self._reserve_path(), RESERVE_BYTES)
         budget = DiskBudget(cfg.disk_budget_bytes) if cfg.disk_budget_bytes else None
         table = PulseTable(self.rate_hz)
         # a software-triggered camera is matched against its own trigger calls (softtrigger.py)
@@ -508,6 +535,8 @@ class Recorder:
         problems = self._shutdown(frames, take.table, take.pool, take.pulse_log)
         if state == "complete" and self._fatal is not None:
             state, reason = self._fatal
+        # room for the report and the manifest's final state, even on a full disk
+        self._reserve_path().unlink(missing_ok=True)
         stopped_utc = utc_now()
         table = take.table
         n_expected = table.last_index + 1 if frames is None else min(frames,
@@ -574,8 +603,12 @@ class Recorder:
             pool.shutdown(wait=False)
         manifest.update(status="failed", stop_reason=f"{type(err).__name__}: {err}",
                         stop_time_utc=utc_now())
+        self._reserve_path().unlink(missing_ok=True)
         with contextlib.suppress(OSError):
             write_part_manifest(self.session, self.host, manifest)
+
+    def _reserve_path(self) -> Path:
+        return part_dir(self.session, self.host) / RESERVE_NAME
 
     def _shutdown(self, frames, table: PulseTable, pool, pulse_log: PulseLogWriter) -> list[str]:
         problems = []

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from rig.errors import ConfigError, FileFormatError
-from rig.fileio import atomic_path
+from rig.errors import ConfigError
+from rig.fileio import atomic_write_image
 from rig.formats.session import Session
 
 
@@ -32,12 +32,8 @@ def parse_frame_range(text: str | None) -> tuple[int | None, int | None]:
 
 
 def _write_png(path: Path, image: np.ndarray) -> None:
-    import cv2
-
     bgr = image[..., ::-1] if image.ndim == 3 else image  # OpenCV writes BGR
-    with atomic_path(path) as tmp:
-        if not cv2.imwrite(str(tmp), np.ascontiguousarray(bgr)):
-            raise FileFormatError(path, "OpenCV could not write the PNG")
+    atomic_write_image(path, np.ascontiguousarray(bgr))
 
 
 def export_images(session: Session, out: str | Path, *, cameras: Sequence[str] | None = None,

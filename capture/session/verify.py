@@ -384,6 +384,8 @@ def _repair(session: Path, parts: dict[str, dict], results) -> list[str]:
             os.truncate(pulse_file, size - size % PULSE_RECORD.size)
             done.append(f"{pulse_file}: cut a torn pulse record")
         if m.get("status") == "recording":
+            # the recorder's disk reserve (capture.record.recorder.RESERVE_NAME): room for this
+            (part_dir(session, host) / ".reserve").unlink(missing_ok=True)
             m.update(status="recovered", recovered_utc=utc_now())
             write_part_manifest(session, host, m)
             done.append(f"part {host!r}: marked 'recovered'")

@@ -14,7 +14,7 @@ from importlib.metadata import entry_points
 
 import typer
 
-from rig.errors import StudioError
+from rig.errors import DiskFullError, StudioError, is_disk_full
 
 EXIT_USER_ERROR = 2
 
@@ -53,8 +53,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def run_app(app: typer.Typer, argv: list[str] | None = None) -> int:
-    """Run a Typer app the suite's way: a ``StudioError`` is one ``error:`` line and exit code
-    2 (a traceback with ``STUDIO_DEBUG=1``), Ctrl-C exit code 130."""
+    """Run a Typer app the suite's way: a ``StudioError`` (or an ``OSError`` of a full disk) is
+    one ``error:`` line and exit code 2 (a traceback with ``STUDIO_DEBUG=1``), Ctrl-C exit code
+    130."""
     try:
         app(args=argv, standalone_mode=True)
     except SystemExit as exit_:
@@ -64,6 +65,13 @@ def run_app(app: typer.Typer, argv: list[str] | None = None) -> int:
         if os.environ.get("STUDIO_DEBUG"):
             raise
         print(f"error: {err}", file=sys.stderr)
+        return EXIT_USER_ERROR
+    except OSError as err:
+        # a full disk is the machine's state, not a bug: one line, wherever it was hit (the
+        # atomic writers name their file themselves, as a DiskFullError)
+        if not is_disk_full(err) or os.environ.get("STUDIO_DEBUG"):
+            raise
+        print(f"error: {DiskFullError(err.filename, err)}", file=sys.stderr)
         return EXIT_USER_ERROR
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
