@@ -89,7 +89,10 @@ class Outcome:
     """What one kill and rerun did."""
 
     killed_at: str
+    kind: str
+    """The change killed at (``open``, ``os.rename``, ...), or ``timed``."""
     visible: int
+    """Visible files the kill left."""
     rerun: str
     redone: int | None
     """Renames (commits) of the rerun beyond those the killed run had not made: the work it did
@@ -252,6 +255,7 @@ def kill_and_rerun(job: Job, ref: tuple[Run, Path], case: Path, *, kill_at: int 
         at = f"{delay_s:.2f} s" + (" (had finished)" if k.returncode == 0 else "")
     problems = left_behind(job, out, ref_out)
     assert not problems, f"studio {job.name} killed at {at} left: {problems}"
+    visible = sum(not hidden(r) for r in files(out))
     finished = (out / job.done).is_file()
     again = run(job.argv(out) + list(job.rerun), root=out)
     refused = (again.returncode == 2 and job.refuses_when_done is not None and finished
@@ -261,10 +265,10 @@ def kill_and_rerun(job: Job, ref: tuple[Run, Path], case: Path, *, kill_at: int 
     diffs = compare_trees(out, ref_out, volatile=job.volatile, skip=job.skip)
     assert not diffs, f"studio {job.name} killed at {at}, rerun: differs from the " \
                       f"uninterrupted run: {diffs[:12]}"
-    visible = sum(not hidden(r) for r in files(out))
     redone = (None if committed is None else
               len(renames(again.events)) - (len(renames(ref_run.events)) - committed))
-    return Outcome(at, visible, "refused (finished)" if refused else "resumed", redone)
+    return Outcome(at, k.killed[0] if k.killed else "timed", visible,
+                   "refused (finished)" if refused else "resumed", redone)
 
 
 def renames(events: list[tuple[int, str, str]]) -> list[int]:
@@ -280,8 +284,7 @@ def middle_commit(events: list[tuple[int, str, str]]) -> int:
 
 
 def report(job: Job, outcomes: list[Outcome]) -> None:
-    kinds = Counter(o.killed_at.split()[0] if "s" not in o.killed_at.split()[-1] else "timed"
-                    for o in outcomes)
+    kinds = Counter(o.kind for o in outcomes)
     print(f"\n{job.name}: {len(outcomes)} kills ({dict(kinds)}), reruns: "
           f"{dict(Counter(o.rerun for o in outcomes))}, all equal to the uninterrupted run")
     for o in outcomes:
