@@ -8,20 +8,44 @@ the boundary if an uncovered pixel lies in the 3x3 window around the pixel it pr
 uncovered; a vertex whose own pixel is outside the image (or that is behind the camera) is not a
 boundary vertex, since the distance image cannot be sampled there.
 
-Two rasterisers (a pixel is covered when its centre lies in a projected triangle):
+Three rasterisers (a pixel is covered when its centre lies in a projected triangle, edges
+included):
 
 * ``'torch'``: every (triangle, pixel of its bounding box) pair is enumerated, tested with edge
   functions (inclusive, so shared edges leave no gaps) and scattered into the mask; the same code
-  gives a perspective-correct z-buffer (``scatter_reduce`` amin). CPU or CUDA, exact.
+  gives a perspective-correct z-buffer (``scatter_reduce`` amin). CPU or CUDA, exact. The
+  reference.
+* ``'outline'``: coverage only, from the outline of the drawn triangles. The number of drawn
+  triangles containing a point is the winding number of the boundary of their union taken as a
+  chain: give every triangle its orientation sign (front +1, back -1, so each counts +1 inside)
+  and sum the signed half-edges per mesh edge; the edges shared by two triangles of the same
+  orientation cancel exactly (integers), and what is left is the outline (for a closed mesh the
+  contour generator: about 900 edges a view of the simulator's 12k-triangle subject). Each
+  outline edge adds its weight at the first pixel centre right of where it crosses each pixel
+  row (rows half-open in y), and a cumulative sum along the rows gives the count; covered where
+  it is non-zero.
+  Pixel centres on the outline itself (the inclusive edges of ``'torch'``) are covered too: an
+  edge whose weight leaves the region is added one pixel later when it crosses exactly at a
+  pixel centre, and outline vertices and horizontal outline edges on pixel centres are set
+  directly. In exact arithmetic it is the ``'torch'`` mask; in floating point the two can
+  differ only at pixel centres within rounding (~1e-5 px in float32) of an outline edge. CPU or
+  CUDA. It is what the silhouette loss uses: the 56 crops of a DefNet step (4 samples x 14
+  cameras, 12k triangles, 350 x 350) take 46 ms CPU time of one thread against 176 ms for
+  ``'torch'`` with ``front_only``.
 * ``'cv2'``: ``cv2.fillConvexPoly`` per triangle (8 bits of sub-pixel precision; a triangle with
   a corner beyond 2^20 pixels is skipped), CPU only. Never
   ``cv2.fillPoly`` over all triangles at once: it fills even-odd, leaving holes where front and
   back overlap. OpenCV also fills the pixels its edges touch, so this mask contains the torch
   one and exceeds it by at most one pixel along edges.
 
-The torch rasteriser is the default: exact, the same on every device, and on one CPU thread
-faster than the cv2 loop (12k triangles into 350 x 350 crops: 15.5 vs 28 ms CPU time per image;
-9 ms with ``front_only``); unlike the Python loop it also uses more threads.
+The torch rasteriser is the default of :func:`coverage_mask`: exact, the same on every device,
+and on one CPU thread faster than the cv2 loop (12k triangles into 350 x 350 crops: 15.5 vs
+28 ms CPU time per image; 9 ms with ``front_only``); unlike the Python loop it also uses more
+threads.
+
+:func:`boundary_vertices` reads the 9 pixels of each vertex's window directly (one gather per
+offset), not a 3 x 3 max-pool of the whole mask, which cost nearly as much as the torch raster
+(11 vs 112 ms CPU time for the 56 crops above).
 """
 
 from __future__ import annotations
@@ -31,13 +55,12 @@ from typing import Literal
 import cv2
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
 from deepcap.layers.ops import check_tensor
 from rig.errors import ShapeError
 
-RasterMethod = Literal["torch", "cv2"]
+RasterMethod = Literal["torch", "outline", "cv2"]
 MAX_CANDIDATES = 1 << 22
 """Most (triangle, pixel) pairs tested at once by the torch rasteriser (bounds memory to a few
 hundred MB)."""
@@ -68,11 +91,15 @@ def _cross2(a: Tensor, b: Tensor) -> Tensor:
     return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
 
 
+def _images_per_chunk(uv: Tensor, W: int, H: int) -> int:
+    return max(1, IMAGE_CHUNK_PIXELS.get(uv.device.type, 1 << 27) // (W * H))
+
+
 @torch.no_grad()
 def _rasterize_torch(uv: Tensor, faces: Tensor, W: int, H: int,
                      depth: Tensor | None, front_only: bool = False) -> Tensor:
     """:func:`_rasterize_images` over chunks of images (see ``IMAGE_CHUNK_PIXELS``)."""
-    per = max(1, IMAGE_CHUNK_PIXELS.get(uv.device.type, 1 << 27) // (W * H))
+    per = _images_per_chunk(uv, W, H)
     if uv.shape[0] <= per:
         return _rasterize_images(uv, faces, W, H, depth, front_only)
     return torch.cat([_rasterize_images(uv[i:i + per], faces, W, H,
@@ -160,6 +187,100 @@ def _raster_bucket(ids: Tensor, sw: int, sh: int, p0: Tensor, p1: Tensor, p2: Te
     out.scatter_reduce_(0, pix, 1.0 / inv, reduce="amin", include_self=True)
 
 
+def outline_edges(faces: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """The mesh's edges and how its triangles' half-edges run along them.
+
+    Args:
+        faces: (T, 3) long.
+    Returns:
+        ``edges`` (E, 2) long, each edge once as (lower, higher vertex index); ``edge_of``
+        (T, 3) long, the edge of half-edge k of triangle t (corner k to corner k + 1);
+        ``sign`` (T, 3) int, +1 where that half-edge runs from the edge's lower vertex to its
+        higher one, -1 the other way.
+    """
+    a, b = faces, faces.roll(-1, dims=1)  # half-edges f0 -> f1, f1 -> f2, f2 -> f0
+    lo, hi = torch.minimum(a, b), torch.maximum(a, b)
+    n = int(faces.max()) + 1 if faces.numel() else 1
+    key, edge_of = torch.unique((lo * n + hi).reshape(-1), return_inverse=True)
+    edges = torch.stack([key // n, key % n], dim=-1)
+    return edges, edge_of.reshape(faces.shape), torch.where(a < b, 1, -1).to(torch.int32)
+
+
+@torch.no_grad()
+def _rasterize_outline(uv: Tensor, faces: Tensor, W: int, H: int, front_only: bool = False
+                       ) -> Tensor:
+    """:func:`_outline_images` over chunks of images (see ``IMAGE_CHUNK_PIXELS``)."""
+    if uv.shape[0] == 0 or faces.shape[0] == 0:
+        return torch.zeros(uv.shape[0], H, W, dtype=torch.bool, device=uv.device)
+    mesh = outline_edges(faces)
+    per = _images_per_chunk(uv, W, H)
+    return torch.cat([_outline_images(uv[i:i + per], faces, mesh, W, H, front_only)
+                      for i in range(0, uv.shape[0], per)])
+
+
+def _outline_images(uv: Tensor, faces: Tensor, mesh: tuple[Tensor, Tensor, Tensor], W: int,
+                    H: int, front_only: bool) -> Tensor:
+    """Coverage (I, H, W) bool from the outline of the drawn triangles (the module doc)."""
+    I, T = uv.shape[0], faces.shape[0]
+    edges, edge_of, sign = mesh
+    dev = uv.device
+    # counts stay below 4 T (a pixel centre on many outline edges at once), and only count != 0
+    # is read, so 16-bit wrap-around is harmless below 2^16
+    ct = torch.int16 if 4 * T < 1 << 16 else torch.int32
+    tri = uv.index_select(1, faces.reshape(-1)).view(I, T, 3, 2)
+    area = _cross2(tri[:, :, 1] - tri[:, :, 0], tri[:, :, 2] - tri[:, :, 0])  # (I, T)
+    ok = torch.isfinite(area)  # the triangles 'torch' draws: finite, not degenerate
+    sigma = (ok & (area < 0)).to(ct)  # front: counter-clockwise from outside
+    if not front_only:
+        sigma = sigma - (ok & (area > 0)).to(ct)  # back faces count +1 inside as well
+    w = torch.zeros(I, edges.shape[0], dtype=ct, device=dev)  # signed half-edges per edge
+    w.index_add_(1, edge_of.reshape(-1), (sigma.unsqueeze(-1) * sign.to(ct)).view(I, 3 * T))
+    img, e = torch.nonzero(w, as_tuple=True)  # the outline: (image, edge) pairs
+    P = uv[img, edges[e, 0]].double()  # (L, 2) from the lower vertex ...
+    Q = uv[img, edges[e, 1]].double()  # ... to the higher one
+    v = torch.where(Q[:, 1] > P[:, 1], w[img, e], -w[img, e])  # +: entering left to right
+    # (outline edge, pixel row) pairs: rows j with min(y) <= j < max(y), inside the image
+    r0 = torch.ceil(torch.minimum(P[:, 1], Q[:, 1])).clamp(0, H)
+    r1 = torch.ceil(torch.maximum(P[:, 1], Q[:, 1])).clamp(0, H)
+    n_rows = (r1 - r0).long()
+    of = torch.repeat_interleave(n_rows)  # (R,) outline entry of each pair
+    j = r0.long()[of] + torch.arange(len(of), device=dev) - (torch.cumsum(n_rows, 0)
+                                                              - n_rows)[of]
+    Pr, Qr, vr = P[of], Q[of], v[of]
+    x = Pr[:, 0] + (j - Pr[:, 1]) * (Qr[:, 0] - Pr[:, 0]) / (Qr[:, 1] - Pr[:, 1])
+    # entering: from the first centre at or right of x; leaving: from the first one past it
+    col = torch.where(vr > 0, torch.ceil(x), torch.floor(x) + 1).clamp(0, W).long()
+    diff = torch.zeros(I * H * (W + 1), dtype=ct, device=dev)  # column W: right of the image
+    diff.index_put_(((img[of] * H + j) * (W + 1) + col,), vr.to(ct), accumulate=True)
+    count = torch.cumsum(diff.view(I, H, W + 1)[..., :W], dim=-1, dtype=ct)
+    cover = count != 0
+    _cover_outline_points(cover, img, P, Q)
+    return cover
+
+
+def _cover_outline_points(cover: Tensor, img: Tensor, P: Tensor, Q: Tensor) -> None:
+    """Set the pixel centres that outline vertices and horizontal outline edges lie on exactly
+    (the rows the half-open rule leaves out: a bottom vertex, a bottom edge). Nothing is set
+    unless a coordinate is an integer, so with float vertices this rarely does anything."""
+    I, H, W = cover.shape
+    ends = torch.cat([P, Q])  # (2 L, 2)
+    at = torch.nonzero((ends == torch.round(ends)).all(-1) & (ends[:, 0] >= 0)
+                       & (ends[:, 0] <= W - 1) & (ends[:, 1] >= 0) & (ends[:, 1] <= H - 1))[:, 0]
+    if len(at):
+        e = ends[at].long()
+        cover[torch.cat([img, img])[at], e[:, 1], e[:, 0]] = True
+    flat = torch.nonzero((P[:, 1] == Q[:, 1]) & (P[:, 1] == torch.round(P[:, 1]))
+                         & (P[:, 1] >= 0) & (P[:, 1] <= H - 1))[:, 0]
+    if len(flat):
+        c0 = torch.ceil(torch.minimum(P[flat, 0], Q[flat, 0])).clamp(0, W)
+        c1 = torch.floor(torch.maximum(P[flat, 0], Q[flat, 0])).clamp(-1, W - 1)
+        n = (c1 - c0 + 1).clamp_min(0).long()
+        of = torch.repeat_interleave(n)
+        c = c0.long()[of] + torch.arange(len(of), device=cover.device) - (torch.cumsum(n, 0)
+                                                                          - n)[of]
+        cover[img[flat][of], P[flat, 1].long()[of], c] = True
+
+
 def _rasterize_cv2(uv: Tensor, faces: Tensor, W: int, H: int, front_only: bool = False
                    ) -> Tensor:
     pts = uv.detach().cpu().double().numpy()  # (I, N, 2)
@@ -189,7 +310,9 @@ def coverage_mask(uv: Tensor, faces: Tensor, image_size, method: RasterMethod = 
             camera: their triangles are skipped).
         faces: (T, 3) long triangles.
         image_size: (width, height).
-        method: ``'torch'`` (any device; exact) or ``'cv2'`` (a CPU loop over triangles).
+        method: ``'torch'`` (any device; exact), ``'outline'`` (any device; the same mask up to
+            pixel centres within rounding of the outline, a few times faster) or ``'cv2'`` (a
+            CPU loop over triangles).
         front_only: rasterise only the triangles facing the camera (counter-clockwise from
             outside, so clockwise in y-down pixels): half the work, the same mask for a closed
             mesh in front of the camera (every ray into it enters through a front face); an
@@ -205,10 +328,12 @@ def coverage_mask(uv: Tensor, faces: Tensor, image_size, method: RasterMethod = 
     faces = faces.to(uv.device)
     if method == "torch":
         out = _rasterize_torch(flat, faces, W, H, None, front_only)
+    elif method == "outline":
+        out = _rasterize_outline(flat, faces, W, H, front_only)
     elif method == "cv2":
         out = _rasterize_cv2(flat, faces, W, H, front_only)
     else:
-        raise ValueError(f"method must be 'torch' or 'cv2', got {method!r}")
+        raise ValueError(f"method must be 'torch', 'outline' or 'cv2', got {method!r}")
     return out.reshape(*batch, H, W)
 
 
@@ -267,11 +392,17 @@ def boundary_vertices(uv: Tensor, coverage: Tensor) -> Tensor:
                          "their batch shape")
     H, W = coverage.shape[-2:]
     batch = uv.shape[:-2]
-    cov = coverage.reshape(-1, 1, H, W).to(uv.device)
-    uncovered = F.pad((~cov).to(torch.uint8), (1, 1, 1, 1), value=1).float()
-    near = F.max_pool2d(uncovered, 3, stride=1)[:, 0] > 0  # (I, H, W)
+    cov = coverage.reshape(-1, H, W).to(uv.device)
+    uncovered = torch.ones(cov.shape[0], H + 2, W + 2, dtype=torch.bool, device=uv.device)
+    uncovered[:, 1:-1, 1:-1] = ~cov  # a border of uncovered pixels outside the image
+    uncovered = uncovered.view(cov.shape[0], -1)
     col, row, inside = _pixel_of(uv.detach().reshape(-1, *uv.shape[-2:]), W, H)
-    return (_sample(near, col, row) & inside).reshape(*batch, uv.shape[-2])
+    centre = (row + 1) * (W + 2) + col + 1  # (I, N) in the padded image
+    near = torch.zeros_like(inside)
+    for dr in (-1, 0, 1):
+        for dc in (-1, 0, 1):
+            near |= torch.gather(uncovered, 1, centre + (dr * (W + 2) + dc))
+    return (near & inside).reshape(*batch, uv.shape[-2])
 
 
 @torch.no_grad()
