@@ -65,9 +65,12 @@ def _ensure_demo(demo: Path, quick: bool) -> None:
     subprocess.run(cmd, check=True)
 
 
-def _infer(demo: Path, model_dir: Path, source: Path, out: Path, frames: tuple[int, int] | None,
-           masks: Path | None, keypoints: Path | None, use_defnet: bool = True,
-           mean_theta: np.ndarray | None = None) -> tuple[Path, float]:
+def infer_held_out(demo: Path, model_dir: Path, source: Path, out: Path,
+                   frames: tuple[int, int] | None, masks: Path | None, keypoints: Path | None,
+                   use_defnet: bool = True, mean_theta: np.ndarray | None = None
+                   ) -> tuple[Path, float]:
+    """``studio infer`` of ``model_dir`` on ``source`` through the held-out camera (keyed when
+    no ``masks`` are given); returns the result folder and the seconds it took."""
     from deepcap.infer.run import InferJob, run_inference
     from deepcap.networks.model import load_model
 
@@ -131,8 +134,9 @@ def main(out_dir: str | Path = "bench/results", quick: bool = False,
                                  pose_every=1, iou_every=1))
         for label, kw in runs:
             mdir = kw.pop("model_dir", model)
-            folder, secs = _infer(demo, mdir, source, work / f"{name}-{label}".replace(" ", "_"),
-                                  frames, masks, kps, **kw)
+            folder, secs = infer_held_out(demo, mdir, source,
+                                          work / f"{name}-{label}".replace(" ", "_"),
+                                          frames, masks, kps, **kw)
             row = evaluate(read_prediction(folder, label), truth, pose_every=1, iou_every=1)
             rows.append(row)
             timing[label] = round(secs, 1)
