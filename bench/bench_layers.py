@@ -224,7 +224,7 @@ def resnet_seconds(batch: int, device: torch.device, repeats: int) -> dict:
 def main(out_dir: Path | str = Path("bench/results"), quick: bool = False, *,
          device: str | None = None, threads: int | None = None, batch: int | None = None,
          cameras: int = 14, vertices: int = 6000, nodes: int = 500, repeats: int | None = None,
-         raster: str = "torch") -> dict:
+         raster: str = "outline") -> dict:
     """Run the benchmark, write ``OUT/layers.json``, print a table, return the result.
 
     ``quick``: batch 10, one repeat and a smaller scaling sweep (the ResNet-50 reference runs on
@@ -255,8 +255,8 @@ def main(out_dir: Path | str = Path("bench/results"), quick: bool = False, *,
     differentiable = sum(v for k, v in stages.items() if k not in ("raster_boundary", "rho"))
     result["differentiable_part_wall_s"] = differentiable
     raster_times = {args.raster: stages["raster_boundary"]}
-    variants = [("torch", False), ("torch", True)] + ([("cv2", False)] if device.type == "cpu"
-                                                       else [])
+    variants = [("outline", False), ("torch", False), ("torch", True)] + (
+        [("cv2", False)] if device.type == "cpu" else [])
     for method, front in variants:
         name = method + (" front_only" if front else "")
         if name not in raster_times:
@@ -326,7 +326,7 @@ def _cli(argv: list[str] | None = None) -> None:
     p.add_argument("--vertices", type=int, default=6000)
     p.add_argument("--nodes", type=int, default=500)
     p.add_argument("--repeats", type=int, default=None, help="default 3, quick 1")
-    p.add_argument("--raster", default="torch", choices=("torch", "cv2"))
+    p.add_argument("--raster", default="outline", choices=("outline", "torch", "cv2"))
     a = p.parse_args(argv)
     main(a.out, a.quick, device=a.device, threads=a.threads, batch=a.batch, cameras=a.cameras,
          vertices=a.vertices, nodes=a.nodes, repeats=a.repeats, raster=a.raster)

@@ -158,7 +158,7 @@ def silhouette_loss(dt: Tensor, uv: Tensor, boundary: Tensor, rho: Tensor | None
 
 def silhouette_term(vertices: Tensor, faces: Tensor, cams: CameraTensors, dt: Tensor,
                     scale: Tensor, offset: Tensor, *, directional: bool = True,
-                    opposing_weight: float = OPPOSING_WEIGHT, raster: str = "torch",
+                    opposing_weight: float = OPPOSING_WEIGHT, raster: str = "outline",
                     front_only: bool = False) -> tuple[Tensor, Tensor]:
     """Eq. 11 from the mesh: project, rasterise, find boundary vertices, weight, sample.
 
@@ -166,8 +166,9 @@ def silhouette_term(vertices: Tensor, faces: Tensor, cams: CameraTensors, dt: Te
         vertices: (B, N, 3) world vertices V; faces: (T, 3) long.
         cams: (C,) cameras; dt: (B, C, H, W) DT images; scale, offset: (B, C, 2) image -> DT.
         directional: apply rho (else rho = 1).
-        raster: coverage rasteriser, ``'torch'`` or ``'cv2'``
-            (:func:`deepcap.layers.visibility.coverage_mask`).
+        raster: coverage rasteriser, ``'outline'`` (the default: the ``'torch'`` mask up to
+            pixel centres within float rounding of the outline, a third of its cost), ``'torch'``
+            or ``'cv2'`` (:func:`deepcap.layers.visibility.coverage_mask`).
         front_only: rasterise front faces only (half the cost; exact for a closed template).
     Returns:
         the loss (B,) and the boundary mask (B, C, N).

@@ -102,7 +102,7 @@ def deformed_prediction(model: CharacterModel, pose: PosePrediction, A: Tensor |
 def defnet_objective(model: CharacterModel, pred: DeformedPrediction, A: Tensor, T: Tensor,
                      keypoints: Tensor, confidence: Tensor, dt: Tensor, dt_scale: Tensor,
                      dt_offset: Tensor, views: Tensor, w_silhouette: float, w_kpgraph: float,
-                     w_arap: float, front_only: bool = False, raster: str = "torch",
+                     w_arap: float, front_only: bool = False, raster: str = "outline",
                      mark: Callable[[str], None] | None = None
                      ) -> tuple[Tensor, dict[str, Tensor]]:
     """DefNet's loss: (total (), {"silhouette", "kpgraph", "arap"} batch means).
@@ -110,7 +110,9 @@ def defnet_objective(model: CharacterModel, pred: DeformedPrediction, A: Tensor,
     Args:
         dt: (B, C, D, D) distance images; dt_scale, dt_offset: (B, C, 2) image -> DT pixels;
         views: (B, C) bool, the frame has a sample (a DT) of camera c.
-        raster: the coverage rasteriser (``deepcap.layers.visibility.coverage_mask``).
+        raster: the coverage rasteriser (``deepcap.layers.visibility.coverage_mask``); the
+            default ``'outline'`` gives the exact ``'torch'`` mask's boundary set at a third of
+            its cost (up to pixel centres within float rounding of the outline).
         mark: called with ``raster_boundary``, ``rho`` and ``losses`` after each part (the
             layer benchmark times them).
     """
