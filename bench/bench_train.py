@@ -14,6 +14,9 @@ the paper's networks (ResNet-50 at 256 px, BatchNorm) at a CPU-sized batch:
 - the peers: a bare torchvision ResNet-50 forward + backward on the same batch (and for DefNet
   one more no-grad forward: PoseNet's), so ``overhead = step / peer - 1`` is what the layers,
   losses and data path add (goal: under 25 %);
+- the boundary raster alone (coverage masks of every view of one DefNet batch, then the
+  boundary vertices) with each rasteriser, ``'outline'`` (what the step uses) and the exact
+  ``'torch'`` reference, and how many boundary vertices the two disagree on;
 - the loader: samples per second with 0 and 2 workers (PoseNet's keypoint-only samples, DefNet's
   with every view's distance image) against the samples per second a step consumes.
 
@@ -74,6 +77,38 @@ def _median_times(fn, device: torch.device, repeats: int) -> dict:
     return {"wall_s": walls[k], "parts_s": parts[k]}
 
 
+def raster_times(model, posenet, defnet, b: dict, front_only: bool, device: torch.device,
+                 repeats: int) -> dict:
+    """Median seconds of the boundary raster of batch ``b``'s DefNet mesh in every view, per
+    rasteriser, and the boundary vertices each disagrees on with ``'torch'``."""
+    from deepcap.data.loader import augment_batch
+    from deepcap.layers.visibility import boundary_vertices, coverage_mask
+    from deepcap.losses.silhouette import project_to_dt
+    from deepcap.train.objectives import deformed_prediction, pose_prediction
+
+    with torch.no_grad():
+        image = augment_batch(b["image"], b["mask"], b["augment"])
+        theta, alpha = posenet(image)
+        A, T = defnet(image)
+        pred = pose_prediction(model, theta, alpha, b["camera"], b["keypoints"], b["confidence"])
+        V = deformed_prediction(model, pred, A, T).vertices
+        uv = project_to_dt(V, model.cams, b["dt_scale"], b["dt_offset"])  # (B, C, N, 2)
+    D, faces = b["dt"].shape[-1], model.character.faces
+    out: dict = {"views": int(uv.shape[0] * uv.shape[1]), "triangles": int(faces.shape[0]),
+                 "dt_px": int(D)}
+    sets = {}
+    for method in ("torch", "outline"):
+        def run(method=method) -> dict:
+            sets[method] = boundary_vertices(uv, coverage_mask(uv, faces, (D, D), method=method,
+                                                               front_only=front_only))
+            return {}
+
+        out[f"{method}_s"] = _median_times(run, device, repeats)["wall_s"]
+    out["boundary_vertices"] = int(sets["torch"].sum())
+    out["boundary_differing"] = int((sets["torch"] != sets["outline"]).sum())
+    return out
+
+
 def step_times(dataset: Path, batch: int, device: torch.device, repeats: int) -> dict:
     """Median wall seconds of one PoseNet and one DefNet step and of their peers."""
     import torchvision
@@ -99,6 +134,7 @@ def step_times(dataset: Path, batch: int, device: torch.device, repeats: int) ->
     posenet = PoseNet(character.n_dofs, cfg.posenet_network).to(device)
     defnet = DefNet(character.n_nodes, cfg.defnet_network).to(device)
     out: dict = {}
+    last: dict = {}
     for phase in (phases[0], phases[-1]):
         net = posenet if phase.network == "posenet" else defnet
         posenet.train(phase.network == "posenet").requires_grad_(phase.network == "posenet")
@@ -121,6 +157,7 @@ def step_times(dataset: Path, batch: int, device: torch.device, repeats: int) ->
             idx = rng.integers(0, len(ds), batch)
             items = [ds[(int(i), int(i))] for i in idx]
             b = {k: torch.stack([it[k] for it in items]).to(device) for k in items[0]}
+            last["batch"] = b
             mark("data")
             loss, _ = step_objective(model, posenet, net, phase, 0, b, cfg, front, names, mark)
             opt.zero_grad(set_to_none=True)
@@ -131,6 +168,7 @@ def step_times(dataset: Path, batch: int, device: torch.device, repeats: int) ->
             return parts
 
         out[phase.network] = _median_times(step, device, repeats)
+    out["raster"] = raster_times(model, posenet, defnet, last["batch"], front, device, repeats)
     # the peers: bare torchvision ResNet-50 on the same batch
     x = torch.rand(batch, 3, 256, 256, device=device)
     bare = torchvision.models.resnet50(weights=None).to(device)
@@ -210,6 +248,8 @@ def main(out_dir: Path | str = Path("bench/results"), quick: bool = False, *,
         "defnet_overhead_vs_resnet50": dnet["wall_s"] / peer2 - 1,
         "posenet_samples_per_s": batch / pose["wall_s"],
         "defnet_samples_per_s": batch / dnet["wall_s"],
+        "raster_outline_s": st["raster"]["outline_s"],
+        "raster_torch_s": st["raster"]["torch_s"],
         "loader_posenet_2workers_over_demand": lr["posenet_workers2"]
         / result["demand_samples_per_s"]["posenet"],
         "loader_defnet_2workers_over_demand": lr["defnet_workers2"]
@@ -220,6 +260,11 @@ def main(out_dir: Path | str = Path("bench/results"), quick: bool = False, *,
         s = st[name]
         parts = "  ".join(f"{k} {v:.3f}" for k, v in s["parts_s"].items())
         print(f"{name:10s} {s['wall_s']:8.3f} {peer:8.3f} {s['wall_s'] / peer - 1:8.1%}  {parts}")
+    r = st["raster"]
+    print(f"\nboundary raster of one DefNet batch ({r['views']} views, {r['triangles']} triangles, "
+          f"{r['dt_px']} px): outline {r['outline_s']:.3f} s (the step's), torch "
+          f"{r['torch_s']:.3f} s (exact reference); boundary vertices differing "
+          f"{r['boundary_differing']} of {r['boundary_vertices']}")
     print("\nloader samples/s:", "  ".join(f"{k} {v:.1f}" for k, v in lr.items()))
     print("step demand samples/s:", "  ".join(
         f"{k} {v:.1f}" for k, v in result["demand_samples_per_s"].items()))
