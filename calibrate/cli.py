@@ -52,6 +52,7 @@ def calibrate(
             raise ConfigError(f"--export {fmt!r}: expected one of opencv, colmap, mrcal, skeletool")
     b = read_board(board)
     state = resume.state_folder(output)
+    resume.remove_finished(state)
     settings = {"capture": str(capture.resolve()), "board": hashlib.sha256(
                     board.read_bytes()).hexdigest(), "model": model, "floor_frame": floor_frame,
                 "refine": refine, "cameras": str(cameras.resolve()) if cameras else None,

@@ -79,8 +79,22 @@ def begin(folder: Path, settings: dict) -> bool:
 
 
 def finish(folder: Path) -> None:
-    """The run ended: nothing to resume."""
-    shutil.rmtree(folder, ignore_errors=True)
+    """The run ended: nothing to resume. Renamed first, so that a kill while it is deleted
+    leaves no folder that looks like an interrupted run (:func:`remove_finished` clears it)."""
+    done = _finished(folder)
+    shutil.rmtree(done, ignore_errors=True)
+    if folder.is_dir():
+        os.replace(folder, done)
+    shutil.rmtree(done, ignore_errors=True)
+
+
+def remove_finished(folder: Path) -> None:
+    """What a kill during :func:`finish` left."""
+    shutil.rmtree(_finished(folder), ignore_errors=True)
+
+
+def _finished(folder: Path) -> Path:
+    return folder.with_name(folder.name + ".done.tmp")
 
 
 class DetectionCache:
