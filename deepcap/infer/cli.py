@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Annotated
 
@@ -123,6 +124,10 @@ def finetune(
     profile: Annotated[str | None, typer.Option("--profile", help="paper (250 iterations each "
                                                 "at batch 90 / 50) or small (a CPU-sized run; "
                                                 "default without a GPU).")] = None,
+    depth_prior: Annotated[float | None, typer.Option(
+        "--depth-prior", help="Weight of the depth prior that keeps each frame's root depth "
+        "near the model's own prediction before adaptation (metres^2; 0: the paper's "
+        "adaptation; default 1).")] = None,
     device: Annotated[str, typer.Option("--device", help="cpu, cuda or auto.")] = "auto",
     force: Annotated[bool, typer.Option("--force", help="Replace an existing model in "
                                         "OUTPUT.")] = False,
@@ -141,6 +146,10 @@ def finetune(
     if profile not in ("paper", "small"):
         raise ConfigError(f"--profile must be paper or small, got {profile!r}")
     settings = FinetuneSettings() if profile == "paper" else FinetuneSettings.small()
+    if depth_prior is not None:
+        if not depth_prior >= 0:
+            raise ConfigError(f"--depth-prior must be >= 0, got {depth_prior}")
+        settings = dataclasses.replace(settings, w_depth=float(depth_prior))
     job = FinetuneJob(model, source, output, settings, camera=camera, calibration=calibration,
                       fov_deg=fov, masks=masks, key=key, keypoints=keypoints,
                       frames=_frame_range(frames), device=dev, force=force)

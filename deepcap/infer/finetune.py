@@ -7,6 +7,14 @@ keypoint-graph and ARAP losses at their training weights (1k, 0.05, 1.5k); 250 i
 at learning rate 1e-6 and the training batch sizes (90, 50). The silhouette needs the person's
 mask: without masks only PoseNet is adapted. Writes a new model folder (the old one is left
 as it was) whose ``model.yaml`` records the adaptation.
+
+**Depth prior (ours, not the paper's).** One camera's keypoint and silhouette losses leave the
+subject's distance along the viewing ray free: the single-view alignment (Eqs. 4-5) places the
+root where the adapted skeleton's projection fits, and a pose that shrinks or grows in the image
+slides the root along the ray (measured in docs/inference.md: the global location error rose
+from 58 to 243 mm on the demo's held-out take). ``w_depth`` adds ``(z - z0)^2`` (metres^2), the
+change of the root's camera depth from what the model predicted for that frame before the
+adaptation. 0 turns it off (the paper's adaptation).
 """
 
 from __future__ import annotations
@@ -55,6 +63,8 @@ class FinetuneSettings:
     w_silhouette: float = 1000.0
     w_kpgraph: float = 0.05
     w_arap: float = 1500.0
+    w_depth: float = 1.0
+    """Weight of the depth prior (module docstring), metres^2; 0: the paper's adaptation."""
     seed: int = 0
 
     @classmethod
@@ -126,6 +136,13 @@ def _targets(job: FinetuneJob, size: int, min_conf: float) -> tuple[dict, object
     return {k: v.to(dev) for k, v in t.items()}, inputs
 
 
+def _root_depth(layers: CharacterModel, pred) -> torch.Tensor:
+    """(B,) the root's depth in the (one) camera, metres: z of ``R_cam_world t + t_cam_world``
+    for the aligned world translation t."""
+    R, t = layers.cams.R_cam_world[0], layers.cams.t_cam_world[0]
+    return (pred.translation @ R.T + t)[:, 2]
+
+
 def finetune(job: FinetuneJob, progress: Callable[[str, int, int, float], None] | None = None
              ) -> dict:
     """Adapt the model of ``job`` to its target frames; returns the new model manifest."""
@@ -150,6 +167,19 @@ def finetune(job: FinetuneJob, progress: Callable[[str, int, int, float], None] 
     cam0 = torch.zeros(1, dtype=torch.long, device=job.device)
     t0 = time.perf_counter()
     log: dict = {}
+
+    # the depth prior's reference: each frame's root depth in the camera before adaptation
+    with torch.no_grad():
+        posenet_eval = model.posenet.eval()
+        z0 = []
+        for i in range(0, n, 16):
+            img = data["image"][i:i + 16].float() / 255
+            theta, alpha = posenet_eval(img)
+            k = len(img)
+            z0.append(_root_depth(layers, pose_prediction(
+                layers, theta, alpha, cam0.expand(k), data["keypoints"][i:i + 16],
+                data["confidence"][i:i + 16])))
+        data["depth0"] = torch.cat(z0)
 
     def batch(size: int) -> dict:
         idx = torch.randint(n, (size,), generator=g).to(job.device)
@@ -179,6 +209,9 @@ def finetune(job: FinetuneJob, progress: Callable[[str, int, int, float], None] 
                                        b["confidence"])
                 loss, _ = posenet_objective(layers, pred, b["keypoints"], b["confidence"], lam,
                                             st.w_keypoints, 0.0)
+                if st.w_depth:
+                    loss = loss + st.w_depth * (_root_depth(layers, pred) - b["depth0"]
+                                                ).square().mean()
             else:
                 with torch.no_grad():
                     theta, alpha = posenet(b["image"])

@@ -216,6 +216,43 @@ def test_finetuning_adapts_both_networks_in_a_new_folder(trained, train_session,
     assert (out / "subject" / "subject.yaml").is_file()
 
 
+def test_the_depth_prior_keeps_each_root_near_its_untuned_depth(trained, train_session,
+                                                                train_keypoints,
+                                                                train_dataset, tmp_path):
+    """One view's losses leave the distance along the ray free (finetune module docstring);
+    the depth prior holds each frame's root depth near the untuned model's. The same strong
+    adaptation with and without it: the first loss is the same (the prior starts at 0), and
+    inferred on the same frames the prior's root depths stay closer to the untuned ones."""
+    import dataclasses
+
+    from deepcap.infer.finetune import FinetuneJob, FinetuneSettings, finetune
+    from rig.formats.arrays import read_npz
+
+    cal = train_dataset / "calibration.yaml"
+    masks = train_session / "ground_truth" / "masks"
+    free = FinetuneSettings(posenet_iterations=8, defnet_iterations=0, learning_rate=3e-3,
+                            posenet_batch=4, defnet_batch=2, w_keypoints=1e-2, w_depth=0.0)
+    first = {}
+    for name, st in (("free", free), ("prior", dataclasses.replace(free, w_depth=1e4))):
+        m = finetune(FinetuneJob(trained, train_session, tmp_path / name, st, camera=CAMERA,
+                                 calibration=cal, masks=masks, keypoints=train_keypoints))
+        assert m["finetuned"]["settings"]["w_depth"] == st.w_depth
+        first[name] = m["finetuned"]["log"]["posenet"]["loss_first"]
+    assert first["prior"] == pytest.approx(first["free"], rel=1e-5)
+    cam = read_calibration(cal)[CAMERA]
+    depth = {}
+    for name, model in (("before", trained), ("free", tmp_path / "free"),
+                        ("prior", tmp_path / "prior")):
+        out = tmp_path / f"result_{name}"
+        run_inference(InferJob(model, train_session, out, camera=CAMERA, calibration=cal,
+                               masks=masks, keypoints=train_keypoints, smooth=False))
+        t = read_npz(out / "result.npz", ("translation",))["translation"]  # (F, 3) world
+        depth[name] = (t @ cam.R_cam_world.T + cam.t_cam_world)[:, 2]  # independent of torch
+    moved = {k: float(np.abs(depth[k] - depth["before"]).mean()) for k in ("free", "prior")}
+    assert moved["free"] > 1e-3, moved  # the adaptation did move the roots
+    assert moved["prior"] < 0.5 * moved["free"], moved
+
+
 def test_a_guessed_camera_is_said_and_exported_upright(trained, train_session, train_keypoints,
                                                        train_dataset, tmp_path, capsys):
     """Without a calibration: a pinhole of the given field of view at the origin (y down,
