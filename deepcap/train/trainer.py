@@ -56,8 +56,9 @@ from deepcap.train.objectives import (
 from deepcap.train.sampling import BatchPlan, PlanSampler
 from deepcap.train.schedule import Phase, landmark_weights, limit_weight, make_phases
 from deepcap.train.validate import evenly, validate
-from rig.errors import ConfigError, FileFormatError, StudioError
+from rig.errors import ConfigError, StudioError
 from rig.fileio import atomic_write_text
+from rig.formats.arrays import ArraySpec, read_npz
 from rig.formats.yamlio import dump_yaml
 
 VOLATILE = ("workers", "log_every", "image_every", "validation_every", "checkpoint_every",
@@ -195,12 +196,10 @@ def _settings(job: TrainJob, reader: DatasetReader, record: dict) -> dict:
 
 
 def _read_truth(path: Path) -> dict:
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            return {"frames": np.asarray(z["frames"]), "joints": np.asarray(z["joints"])}
-    except (OSError, ValueError, KeyError, EOFError) as err:
-        raise FileFormatError(path, f"expected a motion.npz with arrays 'frames' and 'joints' "
-                                    f"({type(err).__name__}: {err})") from None
+    """``--truth``: a motion.npz with ``frames`` (F,) and ``joints`` (F, J, 3)."""
+    return read_npz(path, {"frames": ArraySpec((None,), kind="iu"),
+                           "joints": ArraySpec((None, None, 3), kind="f")},
+                    expected="a motion.npz with arrays 'frames' and 'joints'")
 
 
 class _Logs:
