@@ -8,6 +8,7 @@ import torch
 from torch import Tensor
 
 from deepcap.data.loader import DatasetReader, crop_affine_of
+from deepcap.evaluate.metrics import mask_iou
 from deepcap.layers.visibility import coverage_mask
 from deepcap.losses.silhouette import project_to_dt
 from rig.geometry.torch_ops import CameraTensors
@@ -52,10 +53,7 @@ def view_ious(vertices: Tensor, faces: Tensor, cams: CameraTensors, masks: np.nd
         (B, C) IoU, NaN where not valid.
     """
     cover = crop_coverage(vertices, faces, cams, crops, masks.shape[-1], front_only)
-    inter = np.logical_and(cover, masks).sum((-1, -2))
-    union = np.logical_or(cover, masks).sum((-1, -2))
-    iou = np.where(union > 0, inter / np.maximum(union, 1), 1.0)
-    return np.where(valid, iou, np.nan)
+    return np.where(valid, mask_iou(cover, masks), np.nan)
 
 
 def iou_summary(iou: np.ndarray, input_camera: np.ndarray) -> dict[str, float]:

@@ -80,3 +80,24 @@ def test_pose_metrics_equal_a_brute_force_loop():
     assert abs(m["3DPCK"] - np.mean(pck)) < TOL
     assert abs(m["AUC"] - np.mean(auc)) < TOL
     assert 0 < m["3DPCK"] < 100 and 0 < m["AUC"] < 100  # neither saturated: the test has teeth
+
+
+def test_mask_iou_against_a_pixel_loop():
+    """The IoU of the silhouette metrics (AMVIoU, SVIoU, RVIoU) against counting pixels one by
+    one; 1 where both masks are empty (nothing to disagree on)."""
+    from deepcap.evaluate.metrics import mask_iou
+
+    rng = np.random.default_rng(3)
+    pred = rng.random((4, 3, 9, 7)) < 0.4
+    gt = rng.random((4, 3, 9, 7)) < 0.5
+    pred[0, 0] = gt[0, 0] = False
+    got = mask_iou(pred, gt)
+    for b in range(4):
+        for c in range(3):
+            inter = union = 0
+            for y in range(9):
+                for x in range(7):
+                    inter += bool(pred[b, c, y, x] and gt[b, c, y, x])
+                    union += bool(pred[b, c, y, x] or gt[b, c, y, x])
+            assert got[b, c] == (inter / union if union else 1.0)
+    assert got[0, 0] == 1.0
