@@ -96,12 +96,15 @@ def atomic_write_image(path: str | Path, image, params: tuple[int, ...] = ()) ->
     atomic_write_bytes(path, buf.tobytes())
 
 
-#: what atomic_path and atomic_dir name their temporaries: ``.<name>.<random>.tmp[<suffix>]``
-_TEMPORARY = re.compile(r"^\..+\.\w+\.tmp(\.[^.]+)?$")
+#: what atomic_path and atomic_dir name their temporaries, ``.<name>.<random>.tmp[<suffix>]``,
+#: and what safetensors' ``save_file`` (Rust's tempfile crate) writes before its own rename,
+#: ``.tmp<6 random>``
+_TEMPORARY = re.compile(r"^(\..+\.\w+\.tmp(\.[^.]+)?|\.tmp[A-Za-z0-9]{6})$")
 
 
 def is_temporary(name: str) -> bool:
-    """Is ``name`` that of a temporary of :func:`atomic_path` or :func:`atomic_dir`?"""
+    """Is ``name`` that of a temporary of :func:`atomic_path` or :func:`atomic_dir` (or of
+    safetensors' writer inside one)?"""
     return _TEMPORARY.match(name) is not None
 
 
