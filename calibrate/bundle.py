@@ -25,6 +25,12 @@ its own units. Their residuals are scaled by the corner noise found in the previ
 prior means the same whatever the number of corners. They matter where the data say little:
 lens distortion far from every board view, and the principal point, which trades against
 the camera's rotation.
+
+Lenses calibrated beforehand (:mod:`calibrate.lenses`: a camera's own intrinsic take, or a
+previous calibration) are held (``fixed_intrinsics_cameras``) or enter as a full Gaussian prior
+``sigma^2 (x - m)^T L (x - m)`` with the take's information matrix ``L``
+(``intrinsics_prior``; :meth:`BundleAdjuster.intrinsics_information` computes it), scaled by
+the corner noise like the priors above so that it is a MAP estimate with the take.
 """
 
 from __future__ import annotations
@@ -91,6 +97,14 @@ class BundleConfig:
     prior_principal_point_sigma_px: float | None = None
     """Standard deviation of a Gaussian prior of the principal point around the image centre,
     px (needs the image sizes); ``None`` = no prior."""
+    fixed_intrinsics_cameras: tuple[int, ...] = ()
+    """Cameras whose intrinsics are held at their seed (lenses calibrated beforehand, from
+    their own takes or a previous calibration: :mod:`calibrate.intrinsics`)."""
+    intrinsics_prior: tuple[tuple[int, np.ndarray, np.ndarray], ...] = ()
+    """Per camera ``(camera, mean (4 + D,), information (4 + D, 4 + D))``: a Gaussian prior of
+    its intrinsics with that inverse covariance (parameter units; an intrinsic take's
+    :meth:`BundleAdjuster.intrinsics_information`). It replaces the distortion prior above
+    for that camera (the take's own solve had it)."""
 
 
 @dataclass
@@ -225,6 +239,8 @@ class BundleAdjuster:
         for k in self.cfg.fix_dist:
             if 4 + k < nI:
                 free[:, 4 + k] = False
+        for c in self.cfg.fixed_intrinsics_cameras:
+            free[c, :nI] = False
         free[state.ref_camera, nI:] = False
         return free
 
@@ -248,7 +264,23 @@ class BundleAdjuster:
             wh = np.asarray(self.image_sizes, dtype=np.float64)
             mean[:, 2:4] = (wh - 1.0) / 2.0
             inv_sigma[:, 2:4] = 1.0 / cfg.prior_principal_point_sigma_px
+        for c, _mean, _info in cfg.intrinsics_prior:
+            inv_sigma[c] = 0.0  # the camera's full prior (_full_prior) takes over
         return mean, inv_sigma
+
+    def _full_prior(self, state: BundleState) -> list[tuple[int, np.ndarray, np.ndarray]]:
+        """``intrinsics_prior`` checked against the state: (camera, mean, information)."""
+        C, nI = state.intrinsics.shape
+        out = []
+        for c, mean, info in self.cfg.intrinsics_prior:
+            mean = np.asarray(mean, dtype=np.float64).reshape(-1)
+            info = np.asarray(info, dtype=np.float64)
+            if not 0 <= c < C or mean.shape != (nI,) or info.shape != (nI, nI):
+                raise StudioError(f"bundle adjustment: the intrinsics prior of camera {c} needs "
+                                  f"a mean ({nI},) and an information ({nI}, {nI}), got "
+                                  f"{mean.shape} and {info.shape}")
+            out.append((c, mean, 0.5 * (info + info.T)))
+        return out
 
     # -- projection -----------------------------------------------------------------------------
     @staticmethod
@@ -273,12 +305,16 @@ class BundleAdjuster:
             out[idx] = project_camera_points(Xc, _K(intr), intr[4:]) - uv
         return out
 
-    def _cost(self, state: BundleState, pk: _Packed, wm: np.ndarray, prior) -> float:
+    def _cost(self, state: BundleState, pk: _Packed, wm: np.ndarray, prior,
+              full_prior=(), noise_px: float = 1.0) -> float:
         r = self._residuals(state, pk) * wm[..., None]
         total = float(np.sum(r * r))
         if prior is not None:
             mean, inv_sigma, noise = prior
             total += float(np.sum((noise * inv_sigma * (state.intrinsics - mean)) ** 2))
+        for c, mean, info in full_prior:  # noise^2 (x - m)^T L (x - m): px^2, as the corners
+            d = state.intrinsics[c] - mean
+            total += float(noise_px**2 * d @ info @ d)
         return total if np.isfinite(total) else np.inf
 
     def _normal_equations(self, state: BundleState, pk: _Packed, wm: np.ndarray,
@@ -380,9 +416,11 @@ class BundleAdjuster:
         mean, inv_sigma = self._prior(state)
         inv_sigma = inv_sigma * free[:, : state.intrinsics.shape[1]]
         prior = (mean, inv_sigma, noise_px) if np.any(inv_sigma > 0) else None
+        full_prior = [(c, m, info) for c, m, info in self._full_prior(state)
+                      if free[c, : state.intrinsics.shape[1]].any()]
         nI = state.intrinsics.shape[1]
         lam = 1e-5  # a good seed: start close to Gauss-Newton
-        cost = self._cost(state, pk, wm, prior)
+        cost = self._cost(state, pk, wm, prior, full_prior, noise_px)
         history = [cost]
         it = 0
         while it < cfg.max_iterations:
@@ -393,6 +431,9 @@ class BundleAdjuster:
                 k = np.arange(nI)
                 U[:, k, k] += p2
                 g_c[:, :nI] += p2 * (state.intrinsics - mean)
+            for c, m, info in full_prior:  # held terms (fix_dist, ...) stay out of it
+                U[c, :nI, :nI] += noise_px**2 * info * np.outer(free[c, :nI], free[c, :nI])
+                g_c[c, :nI] += noise_px**2 * info @ (state.intrinsics[c] - m)
             improved, rel = False, 0.0
             for _ in range(12):
                 try:
@@ -401,7 +442,7 @@ class BundleAdjuster:
                     lam *= 10.0
                     continue
                 trial = self._apply(state, dc, df)
-                new_cost = self._cost(trial, pk, wm, prior)
+                new_cost = self._cost(trial, pk, wm, prior, full_prior, noise_px)
                 if new_cost < cost:
                     rel = (cost - new_cost) / max(cost, 1e-300)
                     state, cost = trial, new_cost
@@ -413,6 +454,36 @@ class BundleAdjuster:
             if not improved or rel < cfg.tolerance:
                 break
         return state, history, it
+
+    def intrinsics_information(self, result: BundleResult) -> np.ndarray:
+        """(C, 4 + D, 4 + D) Fisher information (inverse covariance, parameter units) of each
+        camera's intrinsics at ``result``: the board poses marginalised (Schur complement),
+        every other camera parameter held, the inlier corners weighted as in the solve with
+        noise ``result.sigma_px``, plus the priors. In a one-camera solve (a lens from its
+        own take, the camera pose being the fixed gauge) its inverse is the covariance of the
+        lens; held parameters have zero rows."""
+        state = result.state
+        C, nI = state.intrinsics.shape
+        pk = _Packed(self.obj, self.obs, C)
+        mask = np.zeros_like(pk.valid)
+        for k, m in enumerate(result.inlier):
+            mask[k, : len(m)] = m
+        free = self._free_camera_params(state)
+        with single_threaded_blas():
+            U, _g, V, _gf, W = self._normal_equations(state, pk, pk.w * mask, free)
+            used = np.zeros(V.shape[0], dtype=bool)
+            used[pk.frame[mask.any(axis=1)]] = True
+            V[~used] = np.eye(6)
+            Vinv = np.linalg.inv(V)
+            out = np.stack([U[c, :nI, :nI] - np.einsum("fij,fjk,flk->il", W[:, c, :nI], Vinv,
+                                                       W[:, c, :nI]) for c in range(C)])
+        out /= max(float(result.sigma_px), 1e-12) ** 2
+        _mean, inv_sigma = self._prior(state)
+        k = np.arange(nI)
+        out[:, k, k] += (inv_sigma * free[:, :nI]) ** 2
+        for c, _m, info in self._full_prior(state):
+            out[c] += info * np.outer(free[c, :nI], free[c, :nI])
+        return 0.5 * (out + out.transpose(0, 2, 1))
 
     def solve(self, seed: BundleState) -> BundleResult:
         """Refine from ``seed``; alternate LM solves with outlier rejection."""

@@ -24,6 +24,9 @@ def calibrate(
     bayer: Annotated[str, typer.Option("--bayer", help="Session Bayer frames: white-balance (default: each site scaled to neutral, no interpolation) or demosaic.")] = "white-balance",
     workers: Annotated[int, typer.Option("--workers", help="Detection processes (0 = all cores).")] = 0,
     min_motion: Annotated[float, typer.Option("--min-motion", help="Videos: skip frame sets where no camera's image changed by this many grey levels (32 px block mean); 0 = every frame.")] = 4.0,
+    intrinsic_capture: Annotated[Path | None, typer.Option("--intrinsic-capture", help="Per-camera intrinsic takes, DIR/<camera>.mp4 or DIR/<camera>/<frame>.png (the board waved in front of each camera alone): each lens is calibrated from its own take, then the extrinsics with it.")] = None,
+    intrinsics: Annotated[Path | None, typer.Option("--intrinsics", help="Reuse the lenses of a previous calibration.yaml (held as they are).")] = None,
+    intrinsics_as: Annotated[str, typer.Option("--intrinsics-as", help="How the intrinsic takes' lenses enter the extrinsic solve: held (default) or prior (their covariance).")] = "held",
     truth: Annotated[Path | None, typer.Option("--truth", help="True calibration (simulated captures): print the accuracy against it.")] = None,
     force: Annotated[bool, typer.Option("--force", help="Overwrite existing outputs.")] = False,
 ) -> None:
@@ -35,6 +38,7 @@ def calibrate(
 
     from calibrate import resume
     from calibrate.detect import DetectionConfig
+    from calibrate.intrinsics import lens_settings, lenses_for
     from calibrate.pipeline import LENS_MODELS, CalibrationConfig, calibrate_capture
     from calibrate.video import FrameSampling
     from rig.boards import read_board
@@ -57,7 +61,8 @@ def calibrate(
                     board.read_bytes()).hexdigest(), "model": model, "floor_frame": floor_frame,
                 "refine": refine, "cameras": str(cameras.resolve()) if cameras else None,
                 "bayer": bayer, "min_motion": min_motion, "export": exports,
-                "report": str(report.resolve()) if report else None}
+                "report": str(report.resolve()) if report else None,
+                **lens_settings(intrinsic_capture, intrinsics, intrinsics_as)}
     # outputs a killed run with the same settings left are its own: they are replaced
     interrupted = resume.same_run(state, settings)
     outputs = [output] + ([report] if report else [])
@@ -69,12 +74,15 @@ def calibrate(
         raise ConfigError(f"--min-motion must be 0 or more grey levels, got {min_motion}")
     cfg = CalibrationConfig(model=model, floor_frame=floor_frame,
                             detection=DetectionConfig(refine=refine, bayer=bayer),
-                            sampling=FrameSampling(min_motion=min_motion))
+                            sampling=FrameSampling(min_motion=min_motion),
+                            lens_mode=intrinsics_as)
     resume.begin(state, settings)
     try:
         t0 = time.perf_counter()
+        lenses = lenses_for(capture, order, intrinsic_capture, intrinsics, b, cfg,
+                            workers or None)
         result = calibrate_capture(capture, b, cfg, camera_order=order, workers=workers or None,
-                                   cache=resume.DetectionCache(state))
+                                   cache=resume.DetectionCache(state), lenses=lenses)
         t_solve = time.perf_counter() - t0
         _write_outputs(result, b, output, report, exports, model, refine, force or interrupted,
                        t_solve, truth)
@@ -102,6 +110,10 @@ def _write_outputs(result, b, output: Path, report: Path | None, exports: list[s
         "board": b.describe(), "model": model, "refine": refine, "verdict": quality.verdict,
         "sigma_px": round(float(quality.sigma_px), 6),
         "held_out_rms_mm": None if quality.held_out is None else round(quality.held_out.rms_mm, 4)}
+    if result.lenses:
+        from calibrate.stages import record_lenses
+
+        record_lenses(result, quality)
     write_calibration(rig, output)
     for fmt in exports:
         dest = output.with_name(output.stem + {"opencv": ".opencv.yml", "colmap": "_colmap",
@@ -117,6 +129,11 @@ def _write_outputs(result, b, output: Path, report: Path | None, exports: list[s
         typer.echo(f"warning: {w}", err=True)
     for note in result.notes:
         typer.echo(note)
+    if quality.stages is not None:
+        from calibrate.stages import lens_lines
+
+        for line in lens_lines(result, quality):
+            typer.echo(line)
     ho = quality.held_out
     typer.echo(
         f"calibrated {len(rig)} cameras in {t_solve:.1f} s: verdict {quality.verdict.upper()}; "

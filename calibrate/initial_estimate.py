@@ -74,13 +74,18 @@ class InitResult:
 
 def init_intrinsics(object_points: np.ndarray, observations: list[Observation], n_cameras: int,
                     image_sizes: list[tuple[int, int]], camera_names: list[str], n_dist: int = 5,
-                    min_views: int = 4) -> np.ndarray:
-    """Per-camera ``cv2.calibrateCamera`` on that camera's views: (C, 4 + n_dist)."""
+                    min_views: int = 4, given: dict[int, np.ndarray] | None = None) -> np.ndarray:
+    """Per-camera ``cv2.calibrateCamera`` on that camera's views: (C, 4 + n_dist).
+    ``given``: camera -> (4 + n_dist,) intrinsics known already (a lens calibrated from its own
+    take, :mod:`calibrate.intrinsics`), used as they are."""
     intr = np.zeros((n_cameras, 4 + n_dist))
     by_cam: dict[int, list[Observation]] = defaultdict(list)
     for o in observations:
         by_cam[o.camera].append(o)
     for c in range(n_cameras):
+        if given is not None and c in given:
+            intr[c] = given[c]
+            continue
         views = [o for o in by_cam[c] if len(o.point_ids) >= 6]
         if len(views) < min_views:
             raise StudioError(

@@ -47,6 +47,10 @@ class CalibrationConfig:
     sampling: FrameSampling = field(default_factory=FrameSampling)
     """Video captures: which frames are searched for the board (still ones are skipped)."""
     min_views_per_camera: int = 4
+    lens_mode: str = "held"
+    """How lenses calibrated beforehand (``lenses=`` of :func:`calibrate_detections`: intrinsic
+    takes, a previous calibration) enter the solve: ``held`` (fixed) or ``prior`` (a Gaussian
+    prior with the take's covariance; a file's lenses, which have none, stay held)."""
 
 
 @dataclass
@@ -66,6 +70,11 @@ class CalibrationResult:
     board: Board | None = None
     notes: list[str] = field(default_factory=list)
     """What the input stage did, for people (video: how many frame sets were searched)."""
+    lenses: dict = field(default_factory=dict)
+    """camera name -> :class:`calibrate.lenses.Lens` calibrated beforehand and used by the
+    solve (empty: every lens was solved from these board views)."""
+    bundle_config: BundleConfig | None = None
+    """The joint solve's options (lenses held or their priors included)."""
 
 
 def _T_from_rt(rt: np.ndarray) -> np.ndarray:
@@ -114,8 +123,13 @@ def _natural(s: str):
 
 def calibrate_detections(detections: list[Detection], board: Board, cameras: list[str],
                          image_sizes: dict[str, tuple[int, int]],
-                         config: CalibrationConfig | None = None) -> CalibrationResult:
-    """Solve intrinsics and extrinsics of ``cameras`` from board detections."""
+                         config: CalibrationConfig | None = None,
+                         lenses: dict | None = None) -> CalibrationResult:
+    """Solve intrinsics and extrinsics of ``cameras`` from board detections. ``lenses``:
+    camera name -> :class:`calibrate.lenses.Lens` calibrated beforehand (its own take, a
+    previous calibration), held or a prior (``config.lens_mode``)."""
+    from calibrate.lenses import lens_bundle_options, lenses_by_index
+
     cfg = config or CalibrationConfig()
     if cfg.model not in LENS_MODELS:
         raise StudioError(f"unknown lens model {cfg.model!r}; choose one of {', '.join(LENS_MODELS)}")
@@ -131,11 +145,14 @@ def calibrate_detections(detections: list[Detection], board: Board, cameras: lis
     obs, frames = detections_to_observations(detections, cameras, cfg.weighting)
     obj = board.corner_points()
     sizes = [image_sizes[c] for c in cameras]
+    held = lenses_by_index(lenses or {}, cameras, sizes, n_dist)
     intr0 = init_intrinsics(obj, obs, len(cameras), sizes, cameras, n_dist=n_dist,
-                            min_views=cfg.min_views_per_camera)
+                            min_views=cfg.min_views_per_camera,
+                            given={c: lens.intrinsics for c, lens in held.items()})
     ini = init_extrinsics(obj, obs, intr0, len(frames), cameras, ref_camera=cfg.ref_camera)
     obs_used = [o for o, ok in zip(obs, ini.board_pose_ok) if ok]
-    bcfg = BundleConfig(**{**cfg.bundle.__dict__, "n_dist": n_dist})
+    bcfg = BundleConfig(**{**cfg.bundle.__dict__, "n_dist": n_dist,
+                           **lens_bundle_options(held, cfg.lens_mode)})
     result = BundleAdjuster(obj, obs_used, bcfg, image_sizes=sizes).solve(ini.state)
     state = result.state
     # world frame
@@ -164,17 +181,21 @@ def calibrate_detections(detections: list[Detection], board: Board, cameras: lis
     rig = Rig(cams, TriggerConfig(), world)
     return CalibrationResult(rig=rig, detections=detections, observations=obs_used, frames=frames,
                              bundle=result, state_ref=state, T_world_ref=T_world_ref,
-                             tree_edges=ini.tree_edges, board=board)
+                             tree_edges=ini.tree_edges, board=board,
+                             lenses={cameras[c]: lens for c, lens in held.items()},
+                             bundle_config=bcfg,
+                             warnings=[w for lens in held.values() for w in lens.warnings])
 
 
 def calibrate_capture(capture: str | Path, board: Board, config: CalibrationConfig | None = None,
                       camera_order: list[str] | None = None, workers: int | None = None,
-                      progress: bool = True, cache=None) -> CalibrationResult:
+                      progress: bool = True, cache=None,
+                      lenses: dict | None = None) -> CalibrationResult:
     """Detect the board in every image of a capture folder, every frame of a recorded
     session, or the moving frames of videos (:func:`calibrate.capture_io.open_capture`,
     :mod:`calibrate.video`) and calibrate. ``cache``: a
     :class:`calibrate.resume.DetectionCache` (image folders and sessions; videos are detected
-    afresh), for resuming an interrupted run."""
+    afresh), for resuming an interrupted run. ``lenses``: as :func:`calibrate_detections`."""
     cfg = config or CalibrationConfig()
     cap = open_capture(capture, camera_order)
     notes: list[str] = []
@@ -207,7 +228,7 @@ def calibrate_capture(capture: str | Path, board: Board, config: CalibrationConf
     missing_size = [c for c in cap.cameras if c not in sizes]
     if missing_size:
         raise StudioError(f"camera(s) {', '.join(missing_size)}: no readable image")
-    res = calibrate_detections(detections, board, cap.cameras, sizes, cfg)
+    res = calibrate_detections(detections, board, cap.cameras, sizes, cfg, lenses)
     res.warnings = warnings + res.warnings
     res.notes = notes + res.notes
     return res

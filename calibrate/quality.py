@@ -67,6 +67,9 @@ class QualityReport:
     residuals: list[np.ndarray] = field(repr=False, default_factory=list)
     verdict: str = "unknown"
     reasons: list[str] = field(default_factory=list)
+    stages: object = None
+    """With lenses calibrated beforehand (``result.lenses``): the
+    :class:`calibrate.stages.StageSummary` of the two stages, and which one limits."""
 
 
 def camera_quality(result: CalibrationResult, grid: int = 8) -> list[CameraQuality]:
@@ -137,7 +140,10 @@ def held_out_check(result: CalibrationResult) -> HeldOutCheck | None:
         cams_train = {o.camera for o in train}
         if len(cams_train) < len(result.rig):
             continue
-        cfg = BundleConfig(n_dist=n_dist, outlier_rounds=2, max_iterations=30)
+        lens = {k: getattr(result.bundle_config, k) for k in ("fixed_intrinsics_cameras",
+                                                              "intrinsics_prior")
+                if result.bundle_config is not None}  # lenses held or priors, as in the solve
+        cfg = BundleConfig(n_dist=n_dist, outlier_rounds=2, max_iterations=30, **lens)
         try:
             sol = BundleAdjuster(obj, train, cfg).solve(result.state_ref).state
         except StudioError:
@@ -240,11 +246,17 @@ def mrcal_uncertainty(result: CalibrationResult, quality: list[CameraQuality]) -
 def assess(result: CalibrationResult, *, uncertainty: bool = True, held_out: bool = True) -> QualityReport:
     """Compute every quality figure and a verdict with its reasons."""
     cams = camera_quality(result)
-    if uncertainty:
+    lensed = result.lenses  # lenses from their own takes or a file: judged by calibrate.stages
+    if uncertainty and len(lensed) < len(cams):
         try:
             mrcal_uncertainty(result, cams)
         except StudioError as err:
             result.warnings.append(str(err))
+    for q in cams:
+        if q.name in lensed:  # the lens's uncertainty is its take's (none known for a file's)
+            lq = lensed[q.name].quality
+            q.uncertainty_px = lq.uncertainty_px if lq is not None else float("nan")
+            q.uncertainty_corner_px = lq.uncertainty_corner_px if lq is not None else float("nan")
     ho = held_out_check(result) if held_out else None
     n_corners = sum(len(o.point_ids) for o in result.observations)
     n_out = sum(int(np.sum(~m)) for m in result.bundle.inlier)
@@ -256,7 +268,7 @@ def assess(result: CalibrationResult, *, uncertainty: bool = True, held_out: boo
         if q.views < 8:
             check = True
             reasons.append(f"{q.name}: only {q.views} board views (>= 15 recommended)")
-        if q.coverage < 0.35:
+        if q.coverage < 0.35 and q.name not in lensed:
             check = True
             reasons.append(f"{q.name}: corners cover {q.coverage:.0%} of the image; move the "
                            f"board into the empty regions (see the coverage map)")
@@ -268,7 +280,8 @@ def assess(result: CalibrationResult, *, uncertainty: bool = True, held_out: boo
             reasons.append(f"{q.name}: RMS {q.rms_px:.3f} px is well above the rig's "
                            f"{result.bundle.sigma_px:.3f} px: a lens model too simple, or a bad "
                            f"detection")
-        if np.isfinite(q.uncertainty_corner_px) and q.uncertainty_corner_px > 0.5:
+        if np.isfinite(q.uncertainty_corner_px) and q.uncertainty_corner_px > 0.5 \
+                and q.name not in lensed:
             check = True
             reasons.append(f"{q.name}: projection uncertainty {q.uncertainty_corner_px:.2f} px "
                            f"at the image corners (board views near the corners reduce it)")
@@ -279,6 +292,13 @@ def assess(result: CalibrationResult, *, uncertainty: bool = True, held_out: boo
         bad = ho.rms_mm > 5.0 or bad
         check = True
         reasons.append(f"held-out triangulation RMS {ho.rms_mm:.2f} mm")
+    if lensed:
+        from calibrate.stages import stage_summary
+
+        rep.stages = stage_summary(result, rep)
+        reasons += rep.stages.reasons
+        bad = bad or rep.stages.bad
+        check = check or rep.stages.check
     rep.verdict = "bad" if bad else ("check" if check else "good")
     if not reasons:
         reasons.append("every camera is well covered, residuals match the corner noise and the "

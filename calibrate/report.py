@@ -106,7 +106,7 @@ def _residual_plot(result: CalibrationResult, quality: QualityReport):
     return fig
 
 
-def _coverage_plot(quality: QualityReport):
+def _coverage_plot(quality: QualityReport, title: str | None = None):
     import matplotlib.pyplot as plt
 
     n = len(quality.cameras)
@@ -123,8 +123,54 @@ def _coverage_plot(quality: QualityReport):
         q = quality.cameras[k]
         ax.imshow(q.coverage_grid, cmap="viridis", vmin=0, vmax=vmax)
         ax.set_title(f"{q.name} {q.coverage:.0%}", fontsize=8)
-    fig.suptitle("corners per image cell (8 x 8); empty cells constrain the lens poorly", fontsize=9)
+    fig.suptitle(title or "corners per image cell (8 x 8); empty cells constrain the lens poorly",
+                 fontsize=9)
     return fig
+
+
+def _lens_section(result: CalibrationResult, quality: QualityReport) -> str:
+    """Stage 1 of a two-stage calibration: each lens, from its own take or a file."""
+    from types import SimpleNamespace
+
+    from calibrate.stages import lens_mode_of
+
+    rows, takes = [], []
+    for cam in result.rig.cameras:
+        lens = result.lenses.get(cam.name)
+        if lens is None:
+            rows.append(f"<tr><td>{html.escape(cam.name)}</td><td>extrinsic take</td>"
+                        + "<td></td>" * 12 + "</tr>")
+            continue
+        q, sd = lens.quality, lens.stddev()
+        cells = ["", "", "", "", "", ""] if q is None else [
+            str(q.views), str(q.corners), f"{q.outliers}", f"{q.rms_px:.3f}", f"{q.coverage:.0%}",
+            "" if q.uncertainty_px != q.uncertainty_px
+            else f"{q.uncertainty_px:.3f} / {q.uncertainty_corner_px:.3f}"]
+        if q is not None:
+            takes.append(q)
+        rows.append(
+            f"<tr><td>{html.escape(cam.name)}</td><td>{'take' if lens.kind == 'take' else 'file'}"
+            f"</td><td style='text-align:left'>{html.escape(lens.source)}</td>"
+            + "".join(f"<td>{c}</td>" for c in cells)
+            + f"<td>{cam.fx:.2f}{'' if sd is None else f' &plusmn; {sd[0]:.2f}'}</td>"
+            f"<td>{cam.fy:.2f}</td><td>{cam.cx:.2f}</td><td>{cam.cy:.2f}</td>"
+            f"<td>{lens_mode_of(result, cam.name)}</td></tr>")
+    title = "intrinsic takes: corners per image cell (8 x 8); a take should fill every cell"
+    cover = "" if not takes else \
+        f'<img src="{_png(_coverage_plot(SimpleNamespace(cameras=takes), title))}">'
+    limit = "" if quality.stages is None else f"<p><b>{html.escape(quality.stages.text)}</b></p>"
+    return f"""<h2>Stage 1: the lenses</h2>
+<p>Each lens calibrated before the extrinsic solve, from its camera's own take (the board waved
+in front of it alone) or read from a previous calibration, then held in (or a prior of) the
+extrinsic solve. RMS per coordinate; uncertainty: mrcal's projection uncertainty of the take's
+lens (1 sigma, at infinity) at the image centre / worst corner; fx &plusmn; its standard
+deviation from the take.</p>
+<table><tr><th>camera</th><th>from</th><th>source</th><th>views</th><th>corners</th>
+<th>outliers</th><th>RMS/coord px</th><th>coverage</th><th>uncertainty px</th><th>fx</th>
+<th>fy</th><th>cx</th><th>cy</th><th>in the solve</th></tr>{''.join(rows)}</table>
+{cover}
+<h2>Which stage limits</h2>{limit}
+<h2>Stage 2: the extrinsic solve</h2>"""
 
 
 def write_report(path: str | Path, result: CalibrationResult, quality: QualityReport,
@@ -163,6 +209,7 @@ th{{background:#f3f3f3}}.verdict{{font-size:28px;color:white;background:{colour}
 World frame: {html.escape(result.rig.world.description)}.
 Estimated corner noise (per coordinate, robust): {quality.sigma_px:.4f} px.
 {'' if elapsed_s is None else f'Detection and solve took {elapsed_s:.1f} s.'}</p>
+{_lens_section(result, quality) if result.lenses else ''}
 <h2>Per camera</h2>
 <p>RMS per coordinate is mrcal's convention; per point is OpenCV's (= sqrt(2) x per coordinate).
 Uncertainty: mrcal's projection uncertainty (1 sigma, at infinity) at the image centre / worst corner.</p>
