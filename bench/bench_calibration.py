@@ -28,7 +28,13 @@ Bayer session (``OUT/cache/..._session``) and detected from there, to time and s
 
 prints the tables of docs/calibration.md (sections 5 and 6) from a result file.
 
-    .venv/bin/python -m bench.bench_calibration [--quick] [--out bench/results]
+Real data: caliscope's 4-webcam recording (``/work/shared/data/real/caliscope_charuco_4cam``)
+calibrated from its videos and scored, with the peer's published calibration, by the
+independent board-geometry check of ``bench/real_caliscope.py`` (shared with
+``tests/calibrate/test_real_caliscope.py``); skipped where the recording is not installed.
+``--real-only`` runs that row alone (``OUT/calibration_real.json``).
+
+    .venv/bin/python -m bench.bench_calibration [--quick] [--real-only] [--out bench/results]
 
 Per-image costs are measured on one OpenCV thread, as the detection workers run. Writes ``OUT/calibration.json`` and prints a table; asserts nothing about time.
 """
@@ -417,6 +423,107 @@ def _solve_in_child(key: str, dets, board, names, sizes, time_limit_s: float) ->
 
 
 # ----------------------------------------------------------------------------------------------
+# the real-data row
+def real_data_row(workers: int) -> dict:
+    """caliscope's real 4-webcam recording (``bench/real_caliscope.py``) calibrated straight
+    from its videos by ours (``calibrate_capture``, default options) and scored by the
+    independent board-geometry check, beside the peer's published calibration of the same
+    recording scored the same way; then ours calibrated on the even sync indices alone, both
+    scored on the odd ones (the peer's calibration saw every frame). A dict with ``skipped``
+    where the recording or PyAV is missing."""
+    from bench import real_caliscope as rc
+    from calibrate.pipeline import calibrate_capture
+    from calibrate.quality import assess
+
+    root = rc.find_data()
+    if root is None:
+        return {"skipped": f"{rc.SET} not found in {', '.join(map(str, rc.ROOTS))}"}
+    try:
+        import av  # noqa: F401 - the videos are read with PyAV
+    except ImportError:
+        return {"skipped": "reading the videos needs PyAV (pip install av)"}
+    with CpuTimer() as t:
+        res = calibrate_capture(root, rc.BOARD, CalibrationConfig(), workers=workers,
+                                progress=False)
+    quality = assess(res)
+    with CpuTimer() as t_cv:
+        by_sync = rc.corners_by_sync(root, rc.opencv_corners(root))
+    frames = sorted({f for _c, f in by_sync})
+    peer = rc.peer_cameras(root)
+    with open(root / "caliscope_camera_array.toml", "rb") as fh:
+        import tomllib
+
+        peer_rms = {f"cam_{k}": float(v["error"]) for k, v in tomllib.load(fh)["cameras"].items()}
+    sizes = {c.name: c.image_size for c in res.rig.cameras}
+    even = calibrate_detections([d for d in res.detections if int(d.frame) % 2 == 0], rc.BOARD,
+                                res.rig.names, sizes, CalibrationConfig())
+    odd = [f for f in frames if f % 2]
+    cams = []
+    for q, cam in zip(quality.cameras, res.rig.cameras, strict=True):
+        K = peer[cam.name][0]
+        cams.append({"camera": cam.name, "views": q.views, "rms_px": q.rms_px,
+                     "coverage": q.coverage, "uncertainty_corner_px": q.uncertainty_corner_px,
+                     "fx": cam.fx, "fy": cam.fy, "peer_fx": float(K[0, 0]),
+                     "peer_fy": float(K[1, 1]), "peer_rms_point_px": peer_rms.get(cam.name),
+                     "fx_vs_peer_pct": 100.0 * (cam.fx / K[0, 0] - 1.0)})
+    out = {
+        "data": str(root), "board": rc.BOARD.describe(), "notes": res.notes,
+        "calibrate_wall_s": t.wall_s, "calibrate_cpu_s": t.cpu_s, "opencv_corners_cpu_s": t_cv.cpu_s,
+        "verdict": quality.verdict, "reasons": quality.reasons, "cameras": cams,
+        "ours": rc.board_geometry(rc.rig_cameras(res.rig), by_sync, frames),
+        "peer": rc.board_geometry(peer, by_sync, frames),
+        "ours_even_on_odd": rc.board_geometry(rc.rig_cameras(even.rig), by_sync, odd),
+        "peer_on_odd": rc.board_geometry(peer, by_sync, odd)}
+    return out
+
+
+def print_real(r: dict) -> None:
+    if "skipped" in r:
+        print(f"\nreal data: skipped ({r['skipped']})")
+        return
+    print(f"\nreal data: {r['data']} ({r['board']}); calibrated in {r['calibrate_wall_s']:.1f} s "
+          f"({r['calibrate_cpu_s']:.1f} CPU s), verdict {r['verdict'].upper()}")
+    print(f"  board geometry on OpenCV's corners ({r['ours']['frame_sets']} frame sets, "
+          f"{r['ours']['corners']} corners):")
+    for key, label in (("ours", "ours"), ("peer", "peer (published)"),
+                       ("ours_even_on_odd", "ours, even frames, on odd"),
+                       ("peer_on_odd", "peer, on odd")):
+        g = r[key]
+        print(f"    {label:28s} RMS {g['rms_mm']:.3f} mm, median {g['median_mm']:.3f} mm, "
+              f"median reprojection {g['median_reprojection_px']:.3f} px")
+    for c in r["cameras"]:
+        print(f"    {c['camera']}: fx {c['fx']:.1f} (peer {c['peer_fx']:.1f}, "
+              f"{c['fx_vs_peer_pct']:+.1f} %), {c['views']} views, RMS {c['rms_px']:.3f} px, "
+              f"coverage {c['coverage']:.0%}")
+
+
+def markdown_real(r: dict) -> str:
+    """The real-data table of docs/calibration.md section 5."""
+    if "skipped" in r:
+        return f"Real data: skipped ({r['skipped']}).\n"
+    lines = [f"caliscope's 4-webcam recording, board geometry on OpenCV's corners (independent "
+             f"check, `bench/real_caliscope.py`; {r['ours']['frame_sets']} frame sets, "
+             f"{r['ours']['corners']} corners):", "",
+             "| calibration | scored on | board RMS mm | median mm | median reprojection px |",
+             "|---|---|---|---|---|"]
+    for key, label, on in (("ours", "ours, from the videos", "every frame set"),
+                           ("peer", "caliscope's published", "every frame set"),
+                           ("ours_even_on_odd", "ours, even sync indices only", "odd ones"),
+                           ("peer_on_odd", "caliscope's published", "odd ones")):
+        g = r[key]
+        lines.append(f"| {label} | {on} ({g['frame_sets']}) | {g['rms_mm']:.2f} | "
+                     f"{g['median_mm']:.2f} | {g['median_reprojection_px']:.2f} |")
+    lines += ["", "| camera | views | RMS px | coverage | fx ours / peer | fx vs peer |",
+              "|---|---|---|---|---|---|"]
+    for c in r["cameras"]:
+        lines.append(f"| {c['camera']} | {c['views']} | {c['rms_px']:.2f} | {c['coverage']:.0%} | "
+                     f"{c['fx']:.0f} / {c['peer_fx']:.0f} | {c['fx_vs_peer_pct']:+.1f} % |")
+    lines += ["", f"Ours: verdict `{r['verdict']}`, detection + solve {r['calibrate_cpu_s']:.0f} "
+              f"CPU s ({r['calibrate_wall_s']:.0f} s wall)."]
+    return "\n".join(lines) + "\n"
+
+
+# ----------------------------------------------------------------------------------------------
 def targets(methods: dict) -> dict:
     peers = [methods[k] for k in PEERS if "triangulation_rms_mm" in methods[k]]
     ours = methods["ours"]
@@ -508,6 +615,8 @@ def print_table(res: dict) -> None:
                  if "projected_total_s_session" in row else "")
               + f"; tri {row['triangulation_rms_mm']:.4f} mm, "
               f"worst centre {row['center_error_max_mm']:.3f} mm")
+    if "real_data" in res:
+        print_real(res["real_data"])
 
 
 def _f(v, fmt: str) -> str:
@@ -576,6 +685,8 @@ def markdown_tables(res: dict) -> str:
                      f"{row['solve_cpu_s']:.0f} | {row['projected_total_s']:.0f} / "
                      f"{_f(row.get('projected_total_s_session'), '.0f')} | "
                      f"{row['triangulation_rms_mm']:.4f} | {row['center_error_max_mm']:.3f} |")
+    if "real_data" in res:
+        lines += ["", markdown_real(res["real_data"]).rstrip("\n")]
     return "\n".join(lines) + "\n"
 
 
@@ -613,9 +724,14 @@ def main(out_dir: Path | str = Path("bench/results"), quick: bool = False) -> di
         "detection": det_time, "corners": corner_acc, "methods": methods,
         "targets": targets(methods), "per_image_cpu_ms": costs, "scale": scale,
     }
+    res["real_data"] = real_data_row(workers)
     res["summary"] = {"ours_triangulation_rms_mm": methods["ours"].get("triangulation_rms_mm"),
                       "ours_center_error_max_mm": methods["ours"].get("center_error_max_mm"),
                       **{k: v for k, v in res["targets"].items() if k.endswith(("ratio", "met"))}}
+    if "ours" in res["real_data"]:
+        res["summary"]["real_board_rms_mm"] = res["real_data"]["ours"]["rms_mm"]
+        res["summary"]["real_board_rms_ratio_to_peer"] = (res["real_data"]["ours"]["rms_mm"]
+                                                          / res["real_data"]["peer"]["rms_mm"])
     atomic_write_text(out_dir / "calibration.json", json.dumps(res, indent=2) + "\n")
     print_table(res)
     return res
@@ -627,8 +743,18 @@ if __name__ == "__main__":
     ap.add_argument("--quick", action="store_true", help="small capture and scale run")
     ap.add_argument("--markdown", type=Path, default=None, metavar="RESULT_JSON",
                     help="print the docs tables of a result file and exit")
+    ap.add_argument("--real-only", action="store_true",
+                    help="run only the real-data row; writes OUT/calibration_real.json")
     args = ap.parse_args()
     if args.markdown is not None:
-        print(markdown_tables(json.loads(args.markdown.read_text())), end="")
+        result = json.loads(args.markdown.read_text())
+        print(markdown_tables(result) if "methods" in result else
+              markdown_real(result["real_data"]), end="")
+    elif args.real_only:
+        real = {"machine": {"cpus": os.cpu_count(), "load_average_start": list(os.getloadavg())},
+                "real_data": real_data_row(os.cpu_count() or 1)}
+        real["machine"]["load_average_end"] = list(os.getloadavg())
+        atomic_write_text(args.out / "calibration_real.json", json.dumps(real, indent=2) + "\n")
+        print_real(real["real_data"])
     else:
         main(args.out, args.quick)
