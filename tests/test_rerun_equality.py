@@ -283,9 +283,10 @@ def middle_commit(events: list[tuple[int, str, str]]) -> int:
     return commits[len(commits) // 2]
 
 
-def report(job: Job, outcomes: list[Outcome]) -> None:
+def report(job: Job, ref: Run, outcomes: list[Outcome]) -> None:
     kinds = Counter(o.kind for o in outcomes)
-    print(f"\n{job.name}: {len(outcomes)} kills ({dict(kinds)}), reruns: "
+    print(f"\n{job.name}: reference {len(ref.events)} changes, {len(renames(ref.events))} "
+          f"commits, {ref.seconds:.1f} s; {len(outcomes)} kills ({dict(kinds)}), reruns: "
           f"{dict(Counter(o.rerun for o in outcomes))}, all equal to the uninterrupted run")
     for o in outcomes:
         print(f"  killed at {o.killed_at}: {o.visible} visible files, {o.rerun}"
@@ -325,11 +326,11 @@ def test_killed_anywhere_a_rerun_equals_an_uninterrupted_run(name, request, tmp_
     rng = np.random.default_rng([SEED, JOBS.index(name)])
     n = len(ref[0].events)
     points = sorted(rng.choice(n, size=min(n, SLOW_EVENT_KILLS), replace=False).tolist())
-    delays = np.sort(rng.uniform(0.15, 1.0, SLOW_TIMED_KILLS)) * ref[0].seconds
+    delays = np.sort(rng.uniform(0.1, 0.8, SLOW_TIMED_KILLS)) * ref[0].seconds
     outcomes = [kill_and_rerun(job, ref, tmp_path / f"at{k}", kill_at=k) for k in points]
     outcomes += [kill_and_rerun(job, ref, tmp_path / f"t{i}", delay_s=float(d))
                  for i, d in enumerate(delays)]
-    report(job, outcomes)
+    report(job, ref[0], outcomes)
 
 
 def test_the_kill_hook_kills_where_it_is_told(tmp_path):
