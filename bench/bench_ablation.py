@@ -14,17 +14,19 @@ settings (``train.yaml``), changing one thing:
   a shorter recording of the same session).
 - **PoseNet-only** against **PoseNet + DefNet** for the model with every camera and frame.
 
-Test sets, both seen through the held-out camera only and scored against the simulator's truth
+Test sets, seen through the held-out camera only and scored against the simulator's truth
 (read here only to score): another motion in the training studio's look (rendered by this
-benchmark into ``DEMO/ablation/test_studio``, cached), and the demo's held-out take (another
-motion in another look: paint, light, lens). Metrics as ``studio eval`` (docs/evaluation.md),
-every frame: 3DPCK and AMVIoU (the paper's Table 3 columns), plus MPJPE and GLE.
+benchmark into ``DEMO/ablation/test_studio``, cached, as the paper's test sequences are of the
+training studio), and with ``--other-look`` the demo's held-out take (another motion in
+another look: paint, light, lens). Metrics as ``studio eval`` (docs/evaluation.md), every
+frame: 3DPCK and AMVIoU (the paper's Table 3 columns), plus MPJPE and GLE.
 
 Trained models are kept in ``DEMO/ablation/<run>/`` and reused when their config is unchanged,
 so an interrupted benchmark continues where it stopped. Writes ``bench/results/ablation.json``
 and ``ablation.md``; asserts nothing.
 
     .venv/bin/python -m bench.bench_ablation [--demo out/demo] [--quick] [--steps-scale S]
+        [--other-look]
 """
 
 from __future__ import annotations
@@ -165,7 +167,8 @@ def _table(rows: list[dict], sets: list[str]) -> str:
 
 
 def main(out_dir: str | Path = "bench/results", quick: bool = False,
-         demo: str | Path = "out/demo", steps_scale: float | None = None) -> dict:
+         demo: str | Path = "out/demo", steps_scale: float | None = None,
+         other_look: bool = False) -> dict:
     from deepcap.data.loader import DatasetReader
     from deepcap.train.config import config_from_dict
     from deepcap.train.trainer import split_samples
@@ -186,7 +189,7 @@ def main(out_dir: str | Path = "bench/results", quick: bool = False,
     runs += [(f"{f:g} of the frames", "frames", {"frame_fraction": f}) for f in FRAME_FRACTIONS]
     runs.append(("all", "all", {}))
     tests = {"studio look": _ensure_test_session(demo, root / "test_studio", TEST_FRAMES)}
-    if (demo / "heldout" / "ground_truth").is_dir():
+    if other_look and (demo / "heldout" / "ground_truth").is_dir():
         tests["other look"] = demo / "heldout"
     result: dict = {"demo": str(demo), "held_out_camera": HELD_OUT_CAMERA, "steps_scale": scale,
                     "base_config": load_yaml(demo / "train.yaml"), "tests": {
@@ -249,6 +252,8 @@ if __name__ == "__main__":
                     help="a quarter of the demo's training steps (and `--quick` for the demo)")
     ap.add_argument("--steps-scale", type=float, default=None,
                     help="scale the demo's training steps by this factor")
+    ap.add_argument("--other-look", action="store_true",
+                    help="also score on the demo's held-out take in another look")
     ap.add_argument("--out", default="bench/results")
     args = ap.parse_args()
-    main(args.out, args.quick, args.demo, args.steps_scale)
+    main(args.out, args.quick, args.demo, args.steps_scale, args.other_look)
