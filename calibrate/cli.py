@@ -26,7 +26,7 @@ def calibrate(
     min_motion: Annotated[float, typer.Option("--min-motion", help="Videos: skip frame sets where no camera's image changed by this many grey levels (32 px block mean); 0 = every frame.")] = 4.0,
     intrinsic_capture: Annotated[Path | None, typer.Option("--intrinsic-capture", help="Per-camera intrinsic takes, DIR/<camera>.mp4 or DIR/<camera>/<frame>.png (the board waved in front of each camera alone): each lens is calibrated from its own take, then the extrinsics with it.")] = None,
     intrinsics: Annotated[Path | None, typer.Option("--intrinsics", help="Reuse the lenses of a previous calibration.yaml (held as they are).")] = None,
-    intrinsics_as: Annotated[str, typer.Option("--intrinsics-as", help="How the intrinsic takes' lenses enter the extrinsic solve: held (default) or prior (their covariance).")] = "held",
+    intrinsics_as: Annotated[str, typer.Option("--intrinsics-as", help="How the intrinsic takes' lenses enter the extrinsic solve: prior (default: a Gaussian prior with each take's covariance) or held (fixed).")] = "prior",
     truth: Annotated[Path | None, typer.Option("--truth", help="True calibration (simulated captures): print the accuracy against it.")] = None,
     force: Annotated[bool, typer.Option("--force", help="Overwrite existing outputs.")] = False,
 ) -> None:

@@ -47,10 +47,11 @@ class CalibrationConfig:
     sampling: FrameSampling = field(default_factory=FrameSampling)
     """Video captures: which frames are searched for the board (still ones are skipped)."""
     min_views_per_camera: int = 4
-    lens_mode: str = "held"
+    lens_mode: str = "prior"
     """How lenses calibrated beforehand (``lenses=`` of :func:`calibrate_detections`: intrinsic
-    takes, a previous calibration) enter the solve: ``held`` (fixed) or ``prior`` (a Gaussian
-    prior with the take's covariance; a file's lenses, which have none, stay held)."""
+    takes, a previous calibration) enter the solve: ``prior`` (a Gaussian prior with the take's
+    covariance, default; a file's lenses, which have none, stay held) or ``held`` (fixed).
+    docs/calibration.md section 2 has the measurement that chose the default."""
 
 
 @dataclass

@@ -11,7 +11,8 @@ or as priors): the extrinsic take's reprojection RMS with those lenses, and the 
 triangulation check (:func:`calibrate.quality.held_out_check`, which holds the same lenses).
 
 Which one limits: both expressed in pixels of each camera. The lens's figure is its projection
-uncertainty at the worst image corner. The extrinsic stage's is the held-out triangulation
+uncertainty at the worst image corner, from its take alone (for a lens that entered the solve
+as a prior, an upper bound: the extrinsic views refine it). The extrinsic stage's is the held-out triangulation
 RMS (a 3D norm, so divided by sqrt(3) for one coordinate) seen from the camera at its median
 board distance, ``rms / sqrt(3) x fx / depth``: how far a triangulated point of the volume
 lands from the truth, in that camera's pixels. The larger of the two worst cameras limits. A
@@ -144,9 +145,12 @@ def stage_summary(result, quality) -> StageSummary:
     else:
         lw, ew = max(finite, key=finite.get), max(ext_px, key=ext_px.get)
         limiting = "intrinsic" if finite[lw] > ext_px[ew] else "extrinsic"
+        bound = (", an upper bound: the extrinsic views refine a lens taken as a prior"
+                 if lens_from[lw] == "take" and lens_mode_of(result, lw) == "prior" else "")
         lens_text = (f"the lenses' projection uncertainty (1 sigma per coordinate, worst image "
                      f"corner) is at most {finite[lw]:.3f} px ({lw}, lens from "
-                     f"{'its own take' if lens_from[lw] == 'take' else 'the extrinsic take'})")
+                     f"{'its own take' if lens_from[lw] == 'take' else 'the extrinsic take'}"
+                     f"{bound})")
         ext_text = (f"the extrinsic stage's held-out triangulation, {ho.rms_mm:.3f} mm RMS, is "
                     f"up to {ext_px[ew]:.3f} px per coordinate ({ew}, at its median board "
                     f"distance)")

@@ -101,6 +101,32 @@ def sim_calibration(
     typer.echo(f"wrote {out}: {summary}")
 
 
+@app.command("intrinsics")
+def sim_intrinsics(
+    out: Annotated[Path, typer.Argument(help="Output folder: OUT/<camera>/<frame:06d>.png, one take per camera.")],
+    rig: Annotated[Path, typer.Option("--rig", help="The studio whose lenses to render: a calibration.yaml, e.g. the ground truth of `studio sim calibration`.")],
+    board: Annotated[Path | None, typer.Option("--board", help="board.yaml to render (default ChArUco 9x7, 0.11 m).")] = None,
+    frames: Annotated[int, typer.Option("--frames", help="Board views per camera.")] = 20,
+    seed: SeedOpt = 0,
+    force: Annotated[bool, typer.Option("--force", help="Overwrite an existing folder.")] = False,
+) -> None:
+    """Render intrinsic takes: the board waved in front of each camera alone, into every part
+    of its image (``studio calibrate --intrinsic-capture OUT``)."""
+    from rig.boards import read_board
+    from rig.sim.calibration_capture import default_calibration_board
+    from rig.sim.intrinsic_takes import IntrinsicTakeConfig, simulate_intrinsic_takes
+
+    if frames < 1:
+        raise ConfigError(f"--frames must be at least 1, got {frames}")
+    _check_new_output(out, force)
+    studio = _read_rig(rig)
+    b = read_board(board) if board is not None else default_calibration_board()
+    views = simulate_intrinsic_takes(out, studio, b, IntrinsicTakeConfig(n_frames=frames),
+                                     np.random.default_rng(seed), overwrite=force)
+    typer.echo(f"wrote {out}: {sum(views.values())} images ({len(views)} cameras x {frames} "
+               f"views) of {b.describe()}")
+
+
 @app.command("session")
 def sim_session(
     out: Annotated[Path, typer.Argument(help="Output folder.")],

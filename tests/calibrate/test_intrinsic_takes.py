@@ -106,7 +106,8 @@ def test_cli_reports_both_stages_and_reuses_the_lenses_exactly(capture512, takes
                                                                 capsys):
     out, report = tmp_path / "a" / "calibration.yaml", tmp_path / "a" / "report.html"
     code, stdout, err = run(capsys, capture512, "--board", capture512 / "board.yaml", "-o", out,
-                            "--report", report, "--intrinsic-capture", takes, "--workers", "1")
+                            "--report", report, "--intrinsic-capture", takes,
+                            "--intrinsics-as", "held", "--workers", "1")
     assert code == 0, err
     assert "lens cam00: intrinsic take" in stdout and "stage limits the result" in stdout
     page = report.read_text()

@@ -133,8 +133,8 @@ def test_a_strong_prior_is_the_held_lens_and_none_is_the_free_solve():
     off = np.array([cam.fx * 1.002, cam.fy * 1.002, cam.cx + 1, cam.cy - 1, *cam.dist])
     strong = {"cam0": Lens("cam0", cam.image_size, off, "t", "take", information=np.eye(9) * 1e12)}
     weak = {"cam0": Lens("cam0", cam.image_size, off, "t", "take", information=np.eye(9) * 1e-12)}
-    held = calibrate_detections(dets, BOARD, ["cam0", "cam1"], sizes, CalibrationConfig(),
-                                strong)
+    held = calibrate_detections(dets, BOARD, ["cam0", "cam1"], sizes,
+                                CalibrationConfig(lens_mode="held"), strong)
     pr = calibrate_detections(dets, BOARD, ["cam0", "cam1"], sizes,
                               CalibrationConfig(lens_mode="prior"), strong)
     free = calibrate_detections(dets, BOARD, ["cam0", "cam1"], sizes, CalibrationConfig())
