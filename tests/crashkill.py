@@ -50,6 +50,8 @@ class Run:
     events: list[tuple[int, str, str]]
     """``(index, event, absolute path)`` of each change under the watched folder, in order
     (empty without ``root``)."""
+    active_s: float = 0.0
+    """Seconds from the first change under the watched folder to the last."""
     killed: tuple[str, str] | None = None
     """``(event, path)`` the hook killed the process at."""
 
@@ -89,30 +91,39 @@ def run(argv: list, *, root: Path | None = None, kill_at: int | None = None,
         proc = subprocess.run(studio(argv), env=e, cwd=REPO, capture_output=True, text=True,
                               timeout=timeout_s, start_new_session=True, check=False)
         seconds = time.monotonic() - t0
-        events, killed = [], None
+        events, killed, times = [], None, []
         if log.is_file():
             for line in log.read_text(encoding="utf-8", errors="surrogateescape").splitlines():
-                k, event, path = line.split("\t", 2)
+                k, event, rest = line.split("\t", 2)
                 if k == "kill":
-                    killed = (event, path)
+                    killed = (event, rest)
                 else:
+                    t, path = rest.split("\t", 1)
                     events.append((int(k), event, path))
-    return Run(argv, proc.returncode, proc.stdout, proc.stderr, seconds, events, killed)
+                    times.append(float(t))
+    active = times[-1] - times[0] if times else 0.0
+    return Run(argv, proc.returncode, proc.stdout, proc.stderr, seconds, events, active, killed)
 
 
-def run_killed_after(argv: list, delay_s: float, *, timeout_s: float = 600.0) -> Run:
-    """Start ``studio argv``, SIGKILL its process group ``delay_s`` after the start (if it is
-    still running), and wait for it."""
+def run_killed_after(argv: list, delay_s: float, *, started: Path | None = None,
+                     timeout_s: float = 600.0) -> Run:
+    """Start ``studio argv``, SIGKILL its process group ``delay_s`` after the start, or after
+    ``started`` appeared (its first output: the kill lands in the work, not the imports), if it
+    is still running; wait for it."""
     argv = [str(a) for a in argv]
     t0 = time.monotonic()
-    proc = subprocess.Popen(studio(argv), env=env(), cwd=REPO, stdout=subprocess.PIPE,
+    proc = subprocess.Popen(studio(argv), env=env(), cwd=REPO, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True, start_new_session=True)
+    while started is not None and not started.exists() and proc.poll() is None:
+        if time.monotonic() - t0 > timeout_s:
+            break
+        time.sleep(0.005)
     try:
         proc.wait(timeout=delay_s)
     except subprocess.TimeoutExpired:
         os.killpg(proc.pid, signal.SIGKILL)
-    out, err = proc.communicate(timeout=timeout_s)
-    return Run(argv, proc.returncode, out, err, time.monotonic() - t0, [])
+    _, err = proc.communicate(timeout=timeout_s)
+    return Run(argv, proc.returncode, "", err, time.monotonic() - t0, [])
 
 
 # ----------------------------------------------------------------------------- comparing

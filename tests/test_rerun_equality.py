@@ -11,7 +11,7 @@ design; the JSON-lines logs hold the same numbers and are compared).
 
 The kills (tests/crashkill.py): just before a chosen file-system change under the output folder
 (the reference run lists them: new folders, files opened for writing, renames, removals), or
-at a wall-clock moment. After each kill:
+at a wall-clock moment once the output folder exists. After each kill:
 
 - no half-written file is visible: every file whose path has no hidden (dot) component is
   either the uninterrupted run's file, complete (a log being appended: a prefix of whole
@@ -250,7 +250,7 @@ def kill_and_rerun(job: Job, ref: tuple[Run, Path], case: Path, *, kill_at: int 
         assert k.returncode == -signal.SIGKILL and k.killed, k.describe()
         at = f"{k.killed[0]} {Path(k.killed[1]).relative_to(out.parent).as_posix()}"
     else:
-        k = run_killed_after(job.argv(out), delay_s)
+        k = run_killed_after(job.argv(out), delay_s, started=out)
         assert k.returncode in (0, -signal.SIGKILL), k.describe()
         at = f"{delay_s:.2f} s" + (" (had finished)" if k.returncode == 0 else "")
     problems = left_behind(job, out, ref_out)
@@ -286,7 +286,7 @@ def middle_commit(events: list[tuple[int, str, str]]) -> int:
 def report(job: Job, ref: Run, outcomes: list[Outcome]) -> None:
     kinds = Counter(o.kind for o in outcomes)
     print(f"\n{job.name}: reference {len(ref.events)} changes, {len(renames(ref.events))} "
-          f"commits, {ref.seconds:.1f} s; {len(outcomes)} kills ({dict(kinds)}), reruns: "
+          f"commits, {ref.seconds:.1f} s ({ref.active_s:.1f} s writing); {len(outcomes)} kills ({dict(kinds)}), reruns: "
           f"{dict(Counter(o.rerun for o in outcomes))}, all equal to the uninterrupted run")
     for o in outcomes:
         print(f"  killed at {o.killed_at}: {o.visible} visible files, {o.rerun}"
@@ -326,7 +326,8 @@ def test_killed_anywhere_a_rerun_equals_an_uninterrupted_run(name, request, tmp_
     rng = np.random.default_rng([SEED, JOBS.index(name)])
     n = len(ref[0].events)
     points = sorted(rng.choice(n, size=min(n, SLOW_EVENT_KILLS), replace=False).tolist())
-    delays = np.sort(rng.uniform(0.1, 0.8, SLOW_TIMED_KILLS)) * ref[0].seconds
+    # after the output folder appeared, within the time the reference spent writing
+    delays = np.sort(rng.uniform(0.0, 1.0, SLOW_TIMED_KILLS)) * ref[0].active_s
     outcomes = [kill_and_rerun(job, ref, tmp_path / f"at{k}", kill_at=k) for k in points]
     outcomes += [kill_and_rerun(job, ref, tmp_path / f"t{i}", delay_s=float(d))
                  for i, d in enumerate(delays)]

@@ -10,7 +10,7 @@ at an ``os.replace``" means the temporary file is complete and not yet renamed, 
 ``open``" means the file before it is closed and this one not created. Writes into an open file
 raise no event: a kill in the middle of a ``write`` is what the timed kills of the tests try.
 
-Every event is logged, tab-separated (``index``, ``event``, ``path``), to
+Every event is logged, tab-separated (``index``, ``event``, ``time.monotonic()``, ``path``), to
 ``$STUDIO_CRASH_LOG``; a kill logs ``kill`` first. Only the process that loaded the hook first
 counts (its pid is put in ``$STUDIO_CRASH_PID``): worker processes it spawns inherit the
 variables and stay silent, so the indices are those of a single-process run.
@@ -21,6 +21,7 @@ from __future__ import annotations
 import os
 import signal
 import sys
+import time
 
 _ROOT = os.environ.get("STUDIO_CRASH_ROOT")
 _WRITE_FLAGS = os.O_WRONLY | os.O_RDWR | os.O_CREAT | os.O_APPEND | os.O_TRUNC
@@ -62,7 +63,8 @@ def _install(root: str, log_path: str, at: int | None) -> None:
             if os.getpgrp() == os.getpid():  # a session leader: its workers die with it
                 os.killpg(os.getpgrp(), signal.SIGKILL)
             os.kill(os.getpid(), signal.SIGKILL)
-        os.write(fd, f"{k}\t{event}\t{paths[-1]}\n".encode("utf-8", "surrogateescape"))
+        os.write(fd, f"{k}\t{event}\t{time.monotonic():.6f}\t{paths[-1]}\n".encode(
+            "utf-8", "surrogateescape"))
 
     sys.addaudithook(hook)
 
