@@ -115,9 +115,12 @@ def projected_normals(vertices: Tensor, normals: Tensor, cams: CameraTensors,
 
     The derivative of the pinhole projection ``(fx x/z + s y/z, fy y/z)`` along the normal
     (lens distortion barely turns a direction and is left out), times the DT scale.
+    ``vertices`` and ``normals`` are (B, N, 3), or (B, C, N, 3) for points chosen per camera.
     """
-    X = world_to_camera(vertices.unsqueeze(1), cams)  # (B, C, N, 3)
-    n = mat_vec(cams.R_cam_world.unsqueeze(-3), normals.unsqueeze(1))  # (B, C, N, 3)
+    if vertices.dim() == 3:
+        vertices, normals = vertices.unsqueeze(1), normals.unsqueeze(1)
+    X = world_to_camera(vertices, cams)  # (B, C, N, 3)
+    n = mat_vec(cams.R_cam_world.unsqueeze(-3), normals)  # (B, C, N, 3)
     z = X[..., 2].clamp_min(1e-9)
     dx = (n[..., 0] * z - X[..., 0] * n[..., 2]) / (z * z)  # d(x/z)
     dy = (n[..., 1] * z - X[..., 1] * n[..., 2]) / (z * z)
@@ -136,6 +139,37 @@ def directional_weights(dt: Tensor, uv: Tensor, normals_2d: Tensor,
     agree = (normals_2d * g).sum(-1) >= 0
     one = torch.ones_like(g[..., 0])
     return torch.where(agree, one, one * opposing_weight)
+
+
+@torch.no_grad()
+def boundary_weights(dt: Tensor, uv: Tensor, vertices: Tensor, normals: Tensor,
+                     cams: CameraTensors, scale: Tensor, boundary: Tensor,
+                     opposing_weight: float = OPPOSING_WEIGHT) -> Tensor:
+    """rho (B, C, N) computed at the boundary vertices only, 1 elsewhere (where Eq. 11 does not
+    read it): there it is ``directional_weights(dt, uv, projected_normals(vertices, normals,
+    cams, scale))`` value for value (each vertex's arithmetic is the same), at the cost of the
+    boundary set (about a fifth of the vertices of a view) instead of every vertex.
+
+    Args:
+        dt: (B, C, H, W); uv: (B, C, N, 2) DT pixels; vertices, normals: (B, N, 3) world;
+        scale: (B, C, 2); boundary: (B, C, N) bool.
+    """
+    B, C, N = boundary.shape
+    rho = torch.ones(B, C, N, dtype=uv.dtype, device=uv.device)
+    M = int(boundary.sum(-1).max()) if boundary.numel() else 0
+    if M == 0:
+        return rho
+    # per view, the boundary vertices first (padded with others up to the largest count)
+    idx = torch.argsort((~boundary).to(torch.uint8), dim=-1, stable=True)[..., :M]  # (B, C, M)
+    valid = torch.gather(boundary, -1, idx)
+
+    def pick(x: Tensor) -> Tensor:  # (B, C or 1, N, k) -> (B, C, M, k)
+        x = x.expand(B, C, N, x.shape[-1])
+        return torch.gather(x, -2, idx.unsqueeze(-1).expand(B, C, M, x.shape[-1]))
+
+    n2d = projected_normals(pick(vertices.unsqueeze(1)), pick(normals.unsqueeze(1)), cams, scale)
+    r = directional_weights(dt, pick(uv), n2d, opposing_weight)  # (B, C, M)
+    return rho.scatter_(-1, idx, torch.where(valid, r, torch.ones_like(r)))
 
 
 def silhouette_loss(dt: Tensor, uv: Tensor, boundary: Tensor, rho: Tensor | None = None
@@ -182,8 +216,7 @@ def silhouette_term(vertices: Tensor, faces: Tensor, cams: CameraTensors, dt: Te
                                                    front_only=front_only))
     rho = None
     if directional:
-        with torch.no_grad():
-            n2d = projected_normals(vertices.detach(), vertex_normals(vertices.detach(), faces),
-                                    cams, scale)
-        rho = directional_weights(dt, uv.detach(), n2d, opposing_weight)
+        V = vertices.detach()
+        rho = boundary_weights(dt, uv.detach(), V, vertex_normals(V, faces), cams, scale,
+                               boundary, opposing_weight)
     return silhouette_loss(dt, uv, boundary, rho), boundary

@@ -21,12 +21,7 @@ from deepcap.layers.character_model import CharacterModel
 from deepcap.layers.ops import camera_to_world, vertex_normals
 from deepcap.layers.visibility import boundary_vertices, coverage_mask
 from deepcap.losses import arap_loss, keypoint_graph_loss, keypoint_loss, limit_loss
-from deepcap.losses.silhouette import (
-    directional_weights,
-    project_to_dt,
-    projected_normals,
-    silhouette_loss,
-)
+from deepcap.losses.silhouette import boundary_weights, project_to_dt, silhouette_loss
 
 
 @dataclass
@@ -126,8 +121,8 @@ def defnet_objective(model: CharacterModel, pred: DeformedPrediction, A: Tensor,
         if mark:
             mark("raster_boundary")
         V = pred.vertices.detach()
-        rho = directional_weights(dt, uv.detach(), projected_normals(
-            V, vertex_normals(V, c.faces), cams, dt_scale))
+        rho = boundary_weights(dt, uv.detach(), V, vertex_normals(V, c.faces), cams, dt_scale,
+                               boundary)
         if mark:
             mark("rho")
     sil = silhouette_loss(dt, uv, boundary, rho).mean()

@@ -128,6 +128,32 @@ def test_projected_normals_point_where_projection_moves(rig14, cams64):
         assert cos.min() > 1 - 1e-6
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_boundary_weights_are_directional_weights_on_the_boundary(rig14, cams64, dtype):
+    """rho from the boundary vertices alone equals the all-vertex rho there, bit for bit (the
+    loss reads it nowhere else), and is 1 elsewhere; a view without boundary vertices too."""
+    from deepcap.losses.silhouette import boundary_weights
+
+    rng = np.random.default_rng(6)
+    B, C, N = 2, len(rig14), 300
+    cams = cams64.to(dtype=dtype)
+    V = torch.tensor(np.array([0.0, 0.0, 1.0]) + rng.normal(0, 0.4, (B, N, 3)), dtype=dtype)
+    n = torch.nn.functional.normalize(torch.tensor(rng.normal(size=(B, N, 3)), dtype=dtype), dim=-1)
+    scale = torch.full((B, C, 2), 350 / 1024, dtype=dtype)
+    offset = torch.zeros(B, C, 2, dtype=dtype)
+    uv = project_to_dt(V, cams, scale, offset)
+    ys, xs = np.mgrid[0:350, 0:350]
+    dt = torch.tensor(np.maximum(np.hypot(xs - 170.3, ys - 180.1) - 60.0, 0.0)
+                      * rng.uniform(0.5, 1.5, (B, C, 1, 1)), dtype=dtype)
+    boundary = torch.tensor(rng.random((B, C, N)) < rng.uniform(0.05, 0.5, (B, C, 1)))
+    boundary[1, 3] = False
+    want = directional_weights(dt, uv, projected_normals(V, n, cams, scale), 0.25)
+    got = boundary_weights(dt, uv, V, n, cams, scale, boundary, 0.25)
+    assert ((want == 0.25) & boundary).any() and ((want == 1) & boundary).any()
+    np.testing.assert_array_equal(got[boundary].numpy(), want[boundary].numpy())
+    np.testing.assert_array_equal(got[~boundary].numpy(), 1.0)
+
+
 def test_bad_shapes(dts):
     uv = torch.zeros(2, 3, 5, 2, dtype=torch.float64)
     with pytest.raises(ShapeError, match="uv"):
