@@ -13,7 +13,10 @@ the paper's networks (ResNet-50 at 256 px, BatchNorm) at a CPU-sized batch:
   boundary raster, rho, the silhouette, keypoint-graph and ARAP losses, backward, Adam;
 - the peers: a bare torchvision ResNet-50 forward + backward on the same batch (and for DefNet
   one more no-grad forward: PoseNet's), so ``overhead = step / peer - 1`` is what the layers,
-  losses and data path add (goal: under 25 %);
+  losses and data path add (goal: under 25 %). Each repeat times a step and its peer back to
+  back (alternating which goes first); besides the ratio of the medians the table gives the
+  median of the per-repeat ratios (``paired``), which a load changing over the run disturbs
+  less, and the same with process CPU time (``cpu``);
 - the boundary raster alone (coverage masks of every view of one DefNet batch, then the
   boundary vertices) with each rasteriser, ``'outline'`` (what the step uses) and the exact
   ``'torch'`` reference, and how many boundary vertices the two disagree on;
@@ -77,6 +80,33 @@ def _median_times(fn, device: torch.device, repeats: int) -> dict:
     return {"wall_s": walls[k], "parts_s": parts[k]}
 
 
+def _paired_times(fn, peer, device: torch.device, repeats: int) -> tuple[dict, dict, float]:
+    """:func:`_median_times` of ``fn`` and of its ``peer`` run back to back in every repeat
+    (alternating which goes first), and the median of the per-repeat ratios ``fn / peer``: on
+    a shared machine the two halves of a pair see about the same load, separate runs need not."""
+    fn(), peer()  # warm-up
+    walls: dict = {"fn": [], "peer": []}
+    cpus: dict = {"fn": [], "peer": []}
+    parts: list[dict] = []
+    for r in range(repeats):
+        for which in (("fn", "peer") if r % 2 == 0 else ("peer", "fn")):
+            _sync(device)
+            t0, c0 = time.perf_counter(), time.process_time()
+            p = (fn if which == "fn" else peer)()
+            _sync(device)
+            walls[which].append(time.perf_counter() - t0)
+            cpus[which].append(time.process_time() - c0)
+            if which == "fn":
+                parts.append(p)
+    k = int(np.argsort(walls["fn"])[len(walls["fn"]) // 2])
+    ratio = float(np.median(np.array(walls["fn"]) / np.array(walls["peer"])))
+    cpu_ratio = float(np.median(np.array(cpus["fn"]) / np.array(cpus["peer"])))
+    return ({"wall_s": walls["fn"][k], "parts_s": parts[k], "walls_s": walls["fn"],
+             "cpu_s": cpus["fn"], "paired_cpu_ratio": cpu_ratio},
+            {"wall_s": float(np.median(walls["peer"])), "walls_s": walls["peer"],
+             "cpu_s": cpus["peer"]}, ratio)
+
+
 def raster_times(model, posenet, defnet, b: dict, front_only: bool, device: torch.device,
                  repeats: int) -> dict:
     """Median seconds of the boundary raster of batch ``b``'s DefNet mesh in every view, per
@@ -133,6 +163,23 @@ def step_times(dataset: Path, batch: int, device: torch.device, repeats: int) ->
     torch.manual_seed(0)
     posenet = PoseNet(character.n_dofs, cfg.posenet_network).to(device)
     defnet = DefNet(character.n_nodes, cfg.defnet_network).to(device)
+    # the peers: bare torchvision ResNet-50 on the same batch
+    x = torch.rand(batch, 3, 256, 256, device=device)
+    bare = torchvision.models.resnet50(weights=None).to(device)
+    frozen = torchvision.models.resnet50(weights=None).to(device).eval()
+
+    def fwd_bwd() -> dict:
+        bare.zero_grad(set_to_none=True)
+        bare(x).square().mean().backward()
+        return {}
+
+    def fwd_then_fwd_bwd() -> dict:
+        with torch.no_grad():
+            frozen(x)
+        return fwd_bwd()
+
+    peers = {"posenet": ("resnet50_fwd_bwd", fwd_bwd),
+             "defnet": ("resnet50_fwd_plus_fwd_bwd", fwd_then_fwd_bwd)}
     out: dict = {}
     last: dict = {}
     for phase in (phases[0], phases[-1]):
@@ -167,25 +214,10 @@ def step_times(dataset: Path, batch: int, device: torch.device, repeats: int) ->
             mark("optimizer")
             return parts
 
-        out[phase.network] = _median_times(step, device, repeats)
+        peer_name, peer = peers[phase.network]
+        out[phase.network], out[peer_name], ratio = _paired_times(step, peer, device, repeats)
+        out[phase.network]["paired_ratio"] = ratio
     out["raster"] = raster_times(model, posenet, defnet, last["batch"], front, device, repeats)
-    # the peers: bare torchvision ResNet-50 on the same batch
-    x = torch.rand(batch, 3, 256, 256, device=device)
-    bare = torchvision.models.resnet50(weights=None).to(device)
-    frozen = torchvision.models.resnet50(weights=None).to(device).eval()
-
-    def fwd_bwd() -> dict:
-        bare.zero_grad(set_to_none=True)
-        bare(x).square().mean().backward()
-        return {}
-
-    def fwd_then_fwd_bwd() -> dict:
-        with torch.no_grad():
-            frozen(x)
-        return fwd_bwd()
-
-    out["resnet50_fwd_bwd"] = _median_times(fwd_bwd, device, repeats)
-    out["resnet50_fwd_plus_fwd_bwd"] = _median_times(fwd_then_fwd_bwd, device, repeats)
     return out
 
 
@@ -246,6 +278,10 @@ def main(out_dir: Path | str = Path("bench/results"), quick: bool = False, *,
         "posenet_step_s": pose["wall_s"], "defnet_step_s": dnet["wall_s"],
         "posenet_overhead_vs_resnet50": pose["wall_s"] / peer1 - 1,
         "defnet_overhead_vs_resnet50": dnet["wall_s"] / peer2 - 1,
+        "posenet_overhead_paired": pose["paired_ratio"] - 1,
+        "defnet_overhead_paired": dnet["paired_ratio"] - 1,
+        "posenet_overhead_paired_cpu": pose["paired_cpu_ratio"] - 1,
+        "defnet_overhead_paired_cpu": dnet["paired_cpu_ratio"] - 1,
         "posenet_samples_per_s": batch / pose["wall_s"],
         "defnet_samples_per_s": batch / dnet["wall_s"],
         "raster_outline_s": st["raster"]["outline_s"],
@@ -255,11 +291,16 @@ def main(out_dir: Path | str = Path("bench/results"), quick: bool = False, *,
         "loader_defnet_2workers_over_demand": lr["defnet_workers2"]
         / result["demand_samples_per_s"]["defnet"],
     }
-    print(f"\n{'step':10s} {'wall s':>8s} {'peer s':>8s} {'overhead':>9s}  parts (s)")
+    print(f"\n{'step':10s} {'wall s':>8s} {'peer s':>8s} {'overhead':>9s} {'paired':>8s} "
+          f"{'cpu':>8s}  parts (s)")
     for name, peer in (("posenet", peer1), ("defnet", peer2)):
         s = st[name]
         parts = "  ".join(f"{k} {v:.3f}" for k, v in s["parts_s"].items())
-        print(f"{name:10s} {s['wall_s']:8.3f} {peer:8.3f} {s['wall_s'] / peer - 1:8.1%}  {parts}")
+        print(f"{name:10s} {s['wall_s']:8.3f} {peer:8.3f} {s['wall_s'] / peer - 1:8.1%} "
+              f"{s['paired_ratio'] - 1:8.1%} {s['paired_cpu_ratio'] - 1:8.1%}  {parts}")
+    print("(overhead: median step / median peer - 1; paired: the median of step / peer - 1 over "
+          "repeats that time each step right next to its peer; cpu: the same with process CPU "
+          "time)")
     r = st["raster"]
     print(f"\nboundary raster of one DefNet batch ({r['views']} views, {r['triangles']} triangles, "
           f"{r['dt_px']} px): outline {r['outline_s']:.3f} s (the step's), torch "
