@@ -25,7 +25,8 @@ _FMT_HELP = f"Input format ({', '.join(FORMATS)}); detected from the file when l
 FromOption = Annotated[str | None, typer.Option("--from", help=_FMT_HELP, show_default=False)]
 FileArgument = Annotated[Path, typer.Argument(
     help="Calibration file or folder (calibration.yaml, OpenCV .yml/.xml, COLMAP folder, "
-         "mrcal folder or .cameramodel, Skeletool .calibration).", show_default=False)]
+         "mrcal folder or .cameramodel, Skeletool .calibration, Qualisys .qca.txt).",
+    show_default=False)]
 #: principal point may sit this far outside the image before validate calls it an error
 _PP_MARGIN = 0.25
 

@@ -8,6 +8,7 @@ opencv     OpenCV FileStorage                          a ``.yml``/``.yaml``/``.x
 colmap     COLMAP sparse model (text or binary)        a folder
 mrcal      mrcal ``.cameramodel``, one per camera      a folder (or one file)
 skeletool  Skeletool ``.calibration`` (DeepCap data)   a ``.calibration`` file
+qualisys   Qualisys (QTM) calibration export (XML)     a ``.qca.txt`` file
 ========== =========================================== ==========================
 """
 
@@ -18,9 +19,10 @@ import re
 from pathlib import Path
 
 from rig.errors import FileFormatError, StudioError
+from rig.formats.qualisys import looks_like_qualisys
 from rig.rig import Rig
 
-FORMATS: tuple[str, ...] = ("studio", "opencv", "colmap", "mrcal", "skeletool")
+FORMATS: tuple[str, ...] = ("studio", "opencv", "colmap", "mrcal", "skeletool", "qualisys")
 #: formats whose output is a folder
 FOLDER_FORMATS = frozenset({"colmap", "mrcal"})
 #: format -> (module, reader, writer); modules are imported on first use (mrcal and pycolmap
@@ -31,6 +33,7 @@ _BACKENDS = {
     "colmap": ("rig.formats.colmap", "read_colmap", "write_colmap"),
     "mrcal": ("rig.formats.mrcal_model", "read_mrcal", "write_mrcal"),
     "skeletool": ("rig.formats.skeletool", "read_skeletool", "write_skeletool"),
+    "qualisys": ("rig.formats.qualisys", "read_qualisys", "write_qualisys"),
 }
 # any version, so that the studio reader names a wrong version instead of "unknown format"
 _STUDIO_RE = re.compile(r"^format:\s*['\"]?studio-calibration/", re.MULTILINE)
@@ -64,13 +67,15 @@ def detect_format(path: str | Path) -> str:
         return "mrcal"
     if suffix == ".calibration":
         return "skeletool"
-    if suffix == ".xml":
-        return "opencv"
     try:
         with open(path, encoding="utf-8", errors="replace") as fh:
             head = fh.read(65536)
     except OSError as err:
         raise FileFormatError(path, f"cannot read: {err}") from None
+    if looks_like_qualisys(head):  # a QTM export: <calibration>, whatever the suffix
+        return "qualisys"
+    if suffix == ".xml":
+        return "opencv"
     if _STUDIO_RE.search(head):
         return "studio"
     if head.startswith("%YAML"):  # OpenCV writes %YAML:1.0 (OpenCV 4) or %YAML 1.2 (OpenCV 5)

@@ -19,10 +19,14 @@ from rig.formats.studio import dumps_calibration, write_calibration
 
 #: where each format's output goes (files or folders)
 OUTPUTS = {"studio": "out.yaml", "opencv": "out.yml", "colmap": "sparse", "mrcal": "models",
-           "skeletool": "out.calibration"}
-#: round-trip tolerances of the formats (see their tests): mrcal keeps 10 significant digits
-RTOL = {"studio": 0.0, "opencv": 0.0, "colmap": 2.3e-16, "mrcal": 5e-10, "skeletool": 2.3e-16}
-R_ATOL = {"studio": 0.0, "opencv": 0.0, "colmap": 4e-15, "mrcal": 2e-9, "skeletool": 0.0}
+           "skeletool": "out.calibration", "qualisys": "out.qca.txt"}
+#: round-trip tolerances of the formats (see their tests): mrcal keeps 10 significant digits;
+#: Qualisys holds the camera centre in mm, t comes back within 1e-15 m, relative 1.6e-14 on
+#: this rig's smallest |t| component (3 mm)
+RTOL = {"studio": 0.0, "opencv": 0.0, "colmap": 2.3e-16, "mrcal": 5e-10, "skeletool": 2.3e-16,
+        "qualisys": 1e-13}
+R_ATOL = {"studio": 0.0, "opencv": 0.0, "colmap": 4e-15, "mrcal": 2e-9, "skeletool": 0.0,
+          "qualisys": 0.0}
 #: a lens only mrcal and calibration.yaml can hold
 SPLINED = "mrcal:LENSMODEL_SPLINED_STEREOGRAPHIC_order=3_Nx=8_Ny=6_fov_x_deg=60"
 
