@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import os
 import re
 import shutil
@@ -144,3 +145,13 @@ def read_text(path: str | Path) -> str:
         raise FileFormatError(path, "file not found") from None
     except (OSError, UnicodeDecodeError) as err:
         raise FileFormatError(path, f"cannot read: {err}") from None
+
+
+def sha256_file(path: str | Path) -> str:
+    """The SHA-256 hex digest of a file's bytes, read in 1 MiB blocks (the fingerprints of
+    calibrations, subjects and datasets in the suite's manifests)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()

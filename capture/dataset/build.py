@@ -30,7 +30,7 @@ import numpy as np
 from capture.keypoints.format import CONFIDENCE_THRESHOLD, LANDMARK_NAMES, N_LANDMARKS, Keypoints
 from rig.camera import Camera
 from rig.errors import ConfigError, FileFormatError
-from rig.fileio import atomic_dir, atomic_path, atomic_write_text, remove_temporaries
+from rig.fileio import atomic_dir, atomic_path, atomic_write_text, remove_temporaries, sha256_file
 from rig.formats.arrays import ArraySpec, read_npy
 from rig.formats.yamlio import dump_yaml, load_yaml
 from rig.geometry.crops import crop_camera, crop_padded
@@ -274,14 +274,6 @@ class BuildResult:
     shards_reused: int
     elapsed_s: float
     manifest: dict = field(default_factory=dict)
-
-
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def check_subject(folder: Path) -> dict:

@@ -21,7 +21,6 @@ command again continues after the last of them.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -35,7 +34,7 @@ from deepcap.data.loader import DatasetReader, crop_affine_of, frame_views
 from deepcap.evaluate.metrics import pose_metrics, vertex_error_mm
 from deepcap.track.mvbl import FrameObservation, FramePose, MultiViewTracker, TrackConfig
 from rig.errors import ConfigError, FileFormatError
-from rig.fileio import atomic_path, atomic_write_text, remove_temporaries
+from rig.fileio import atomic_path, atomic_write_text, remove_temporaries, sha256_file
 from rig.formats.arrays import ArraySpec, read_npz
 from rig.formats.yamlio import dump_yaml
 from rig.geometry.torch_ops import CameraTensors
@@ -120,7 +119,7 @@ def silhouette_iou(tracker: MultiViewTracker, pose: FramePose, reader: DatasetRe
 
 
 def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else ""
+    return sha256_file(path) if path.is_file() else ""
 
 
 def _settings(job: TrackJob, cfg: TrackConfig, subject: Path) -> dict:

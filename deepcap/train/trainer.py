@@ -16,7 +16,6 @@ The loop is short on purpose; what it calls lives elsewhere: the schedule
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import math
 import os
@@ -57,7 +56,7 @@ from deepcap.train.sampling import BatchPlan, PlanSampler
 from deepcap.train.schedule import Phase, landmark_weights, limit_weight, make_phases
 from deepcap.train.validate import evenly, validate
 from rig.errors import ConfigError, StudioError
-from rig.fileio import atomic_write_text
+from rig.fileio import atomic_write_text, sha256_file
 from rig.formats.arrays import ArraySpec, read_npz
 from rig.formats.yamlio import dump_yaml
 
@@ -142,7 +141,7 @@ class Dist:
 
 
 def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else ""
+    return sha256_file(path) if path.is_file() else ""
 
 
 def camera_mask(reader: DatasetReader, cfg: TrainConfig) -> np.ndarray | None:

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import contextlib
 import datetime as _dt
-import hashlib
 import json
 import math
 import os
@@ -20,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from rig.errors import ConfigError, FileFormatError
-from rig.fileio import atomic_path, atomic_write_text
+from rig.fileio import atomic_path, atomic_write_text, sha256_file
 from rig.formats.session.layout import _NAME_RE, PULSE_RECORD, SESSION_FORMAT, check_name
 
 
@@ -35,14 +34,6 @@ def software_version() -> str:
 
 def utc_now() -> str:
     return _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds")
-
-
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def part_dir(session: Path, host: str) -> Path:
