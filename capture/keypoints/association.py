@@ -25,7 +25,9 @@ the last frame they were found in:
    ``R`` known, only poses whose centre lies within ``track_radius_m`` (plus
    ``track_speed_m_per_frame`` per frame since ``R`` was seen) of ``R``'s centre are the
    subject; at the start, any. Of those the one seen in most views wins, then the one nearest
-   ``R`` (at the start: nearest the world origin, the centre of the capture volume).
+   ``R`` (at the start: nearest the centre of the capture volume, the point the cameras look
+   at, :func:`volume_centre`; a lab's world origin may lie anywhere, on the floor's edge or
+   beside the subject).
 4. **Nothing found**: every view of the frame is left empty and ``R`` stays. A person that
    agrees with the subject's place in one view only cannot be told from a bystander passing in
    front of or behind the subject.
@@ -44,6 +46,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from rig.camera import Camera
+from rig.formats.keypoints import N_LANDMARKS
 from rig.geometry.projection import project
 from rig.geometry.triangulation import triangulate
 
@@ -185,6 +188,24 @@ def _centre(X: np.ndarray) -> np.ndarray:
     return X[ok].mean(axis=0) if ok.any() else np.full(3, np.nan)
 
 
+def volume_centre(cams: Sequence[Camera]) -> np.ndarray:
+    """(3,) the centre of the capture volume: the point nearest to every camera's optical axis
+    in least squares (where the cameras look). The world origin where the axes do not pin a
+    point down (fewer than two cameras, parallel axes) or the point lies behind a camera."""
+    A, b = np.zeros((3, 3)), np.zeros(3)
+    for cam in cams:
+        d = cam.R_cam_world[2]  # the optical axis in world coordinates
+        P = np.eye(3) - np.outer(d, d)  # distance to the axis, squared = |P (X - o)|^2
+        A += P
+        b += P @ cam.center_world
+    if len(cams) < 2 or np.linalg.cond(A) > 1e6:
+        return np.zeros(3)
+    X = np.linalg.solve(A, b)
+    if any((cam.R_cam_world @ X + cam.t_cam_world)[2] <= 0 for cam in cams):
+        return np.zeros(3)
+    return X
+
+
 def _search(people_uv, people_w, cams, cfg) -> list[tuple[np.ndarray, np.ndarray]]:
     """Step 3's poses: (assignment (C,), pose (M, 3)) grown from every pair of candidates."""
     C = len(cams)
@@ -237,6 +258,7 @@ def associate_subject(people_uv: Sequence[Sequence[np.ndarray]],
     report = AssociationReport()
     R: np.ndarray | None = None
     last_seen = 0
+    start = volume_centre(cams)
     for f in range(F):
         uv_f, w_f = [], []
         for c in range(C):
@@ -251,7 +273,7 @@ def associate_subject(people_uv: Sequence[Sequence[np.ndarray]],
         cand_uv = [u for u, _ in uv_f]
         assign = np.full(C, -1)
         accepted = False
-        ref = _centre(R) if R is not None else np.zeros(3)
+        ref = _centre(R) if R is not None else start
         radius = np.inf
         if R is not None:
             radius = cfg.track_radius_m + cfg.track_speed_m_per_frame * (int(frames[f])
@@ -287,3 +309,59 @@ def associate_subject(people_uv: Sequence[Sequence[np.ndarray]],
                     report.per_camera_not_most_confident[names[c]] = \
                         report.per_camera_not_most_confident.get(names[c], 0) + 1
     return choice, report
+
+
+PERSON_RULES = ("auto", "most-confident", "associate")
+
+
+def select_subject(people: Sequence[Sequence[tuple[np.ndarray, np.ndarray]]],
+                   names: Sequence[str], frames: np.ndarray, rig, person: str = "auto",
+                   cfg: AssociationConfig | None = None, *, source: str = "the detections"
+                   ) -> tuple[np.ndarray, np.ndarray, str, AssociationReport | None]:
+    """The subject's landmarks in every frame and camera, from every person detected there.
+
+    Args:
+        people: ``people[f][c]`` = (uv (K, M, 2), confidence (K, M)) of the K people detected in
+            camera ``names[c]`` at frame f.
+        rig: the calibration (:class:`rig.rig.Rig`) or ``None``.
+        person: ``most-confident`` (the highest summed confidence), ``associate``
+            (:func:`associate_subject`, needs ``rig``) or ``auto`` (``associate`` when there is
+            a calibration and some view holds several people, else ``most-confident``).
+        source: what the people were read from, for error messages.
+    Returns:
+        uv (F, C, M, 2) NaN where nobody was chosen, confidence (F, C, M), the rule used and the
+        association's report (``None`` for ``most-confident``).
+    """
+    from rig.errors import ConfigError
+
+    if person not in PERSON_RULES:
+        raise ConfigError(f"person must be {', '.join(PERSON_RULES)}, got {person!r}")
+    if person == "associate" and rig is None:
+        raise ConfigError("choosing the subject by agreement across views needs the calibration "
+                          "(pass --calibration)")
+    F, C = len(people), len(names)
+    several = any(len(people[i][c][1]) > 1 for i in range(F) for c in range(C))
+    rule = person if person != "auto" else ("associate" if rig is not None and several
+                                            else "most-confident")
+    report = None
+    if rule == "associate":
+        missing_cams = [n for n in names if n not in rig.names]
+        if missing_cams:
+            raise ConfigError(f"camera(s) {', '.join(missing_cams)} of {source} are not in the "
+                              f"calibration (cameras: {', '.join(rig.names)})")
+        choice, report = associate_subject([[pc[0] for pc in pf] for pf in people],
+                                           [[pc[1] for pc in pf] for pf in people],
+                                           [rig[n] for n in names], frames, cfg, names)
+    else:
+        choice = np.array([[int(np.argmax(people[i][c][1].sum(axis=1)))
+                            if len(people[i][c][1]) else -1 for c in range(C)]
+                           for i in range(F)], dtype=np.int64).reshape(F, C)
+    M = people[0][0][0].shape[1] if F and C else N_LANDMARKS
+    uv = np.full((F, C, M, 2), np.nan)
+    conf = np.zeros((F, C, M))
+    for i in range(F):
+        for c in range(C):
+            k = choice[i, c]
+            if k >= 0:
+                uv[i, c], conf[i, c] = people[i][c][0][k], people[i][c][1][k]
+    return uv, conf, rule, report

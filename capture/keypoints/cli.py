@@ -77,12 +77,19 @@ def keypoints(
                                                   "DIR/<camera>/*.json.")] = None,
     openpose_model: Annotated[str, typer.Option("--openpose-model", help="BODY_25 or BODY_25B "
                                                 "(the JSON does not say).")] = "BODY_25",
-    person: Annotated[str, typer.Option("--person", help="openpose-json: the subject among "
-                                        "several people: auto (associate with a calibration), "
-                                        "associate (agreement across views and in time) or "
-                                        "most-confident.")] = "auto",
-    calibration: Annotated[Path | None, typer.Option("--calibration", help="calibration.yaml "
-                                                     "for the multi-view filters (default: the "
+    person: Annotated[str, typer.Option("--person", help="openpose-json, mediapipe with "
+                                        "--people > 1: the subject among several people: auto "
+                                        "(associate with a calibration), associate (agreement "
+                                        "across views and in time) or most-confident.")]
+    = "auto",
+    people: Annotated[int, typer.Option("--people", help="mediapipe: people to look for in "
+                                        "each image (1: one person, tracked; more: up to N "
+                                        "people an image, those of the previous frame first, "
+                                        "the subject chosen among them by --person).")] = 1,
+    calibration: Annotated[Path | None, typer.Option("--calibration", help="The calibration "
+                                                     "for the multi-view filters, in any format "
+                                                     "studio rig reads (calibration.yaml, "
+                                                     "Qualisys .qca.txt, ...; default: the "
                                                      "session's copy).")] = None,
     temporal: Annotated[str, typer.Option("--filter", help="Temporal filter: savgol, "
                                           "butterworth or none.")] = "savgol",
@@ -120,6 +127,8 @@ def keypoints(
 
     _check_options(detector, json_dir, temporal, [output] + ([raw_output] if raw_output else []),
                    force, source, truth)
+    if people < 1:
+        raise ConfigError(f"--people must be at least 1, got {people}")
     console = _console()
     only = [c.strip() for c in cameras_opt.split(",") if c.strip()] if cameras_opt else None
     frames_src, rig = _open_inputs(source, only, calibration, detector)
@@ -131,12 +140,14 @@ def keypoints(
     else:
         raw = _detect(detector, source, frames_src, rig, json_dir=json_dir,
                       openpose_model=openpose_model, person=person, static=static,
-                      workers=workers)
+                      workers=workers, people=people)
     if rig is not None:
         order = [c for c in rig.names if c in raw.cameras]
         raw = raw.subset_cameras(order)
-    rate = fps or (rig.trigger.frame_rate_hz if rig is not None else None) or (
-        frames_src.frame_rate_hz if frames_src is not None else None)
+    # the recording's own rate first: a calibration read from a format without one (Qualisys,
+    # COLMAP, ...) holds the default trigger rate, not the video's
+    rate = fps or (frames_src.frame_rate_hz if frames_src is not None else None) or (
+        rig.trigger.frame_rate_hz if rig is not None else None)
     cfg = FilterConfig(temporal=temporal, frame_rate_hz=rate, multiview=not no_multiview)
     filtered, report = filter_keypoints(raw, rig, cfg)
     if raw_output is not None:
@@ -173,11 +184,11 @@ def _open_inputs(source: Path, only: list[str] | None, calibration: Path | None,
     no image) and the calibration (``--calibration``, else the session's copy; ``None`` without
     one), its image sizes checked against the frames'."""
     from rig.formats.frames import check_image_sizes, open_frames
-    from rig.formats.studio import read_calibration
+    from rig.formats.registry import read_rig
 
     frames_src = None if detector == "truth" else open_frames(source, only)
     cal_path = calibration or (frames_src.calibration_path if frames_src is not None else None)
-    rig = read_calibration(cal_path) if cal_path is not None else None
+    rig = read_rig(cal_path) if cal_path is not None else None
     if rig is not None:
         src = frames_src or open_frames(source)
         try:
@@ -200,7 +211,7 @@ def _truth_keypoints(truth: Path | None, seed: int, **noise: float):
 
 
 def _detect(detector: str, source: Path, frames_src, rig, *, json_dir: Path | None,
-            openpose_model: str, person: str, static: bool, workers: int):
+            openpose_model: str, person: str, static: bool, workers: int, people: int = 1):
     """Raw 2-D keypoints of every camera (in rig order where there is a calibration) from
     OpenPose JSON or MediaPipe."""
     import os
@@ -217,6 +228,7 @@ def _detect(detector: str, source: Path, frames_src, rig, *, json_dir: Path | No
                                     person=person)
     from capture.keypoints.mediapipe_detector import MediapipeConfig, mediapipe_keypoints
 
+    # several people an image: the subject is the one the views agree on, as for OpenPose
     return mediapipe_keypoints(source, cameras, frames_src.frames(),
-                               MediapipeConfig(static_image_mode=static),
-                               workers=workers or os.cpu_count() or 1)
+                               MediapipeConfig(static_image_mode=static, max_people=people),
+                               workers=workers or os.cpu_count() or 1, rig=rig, person=person)

@@ -11,12 +11,23 @@ BlazePose's normalised coordinates have the image's left edge at 0 and its right
 pixel centre coordinates are ``u = x W - 0.5`` (docs/conventions.md). Its ``visibility`` is the
 confidence; it stays near 1 for face points seen from behind and for whole-body left/right
 mirrors (field notes Sec. 3): the multi-view filters catch those, the confidence cannot.
+
+BlazePose finds one person an image. With several people in view (``max_people`` > 1), in
+static mode (:meth:`MediapipePoseDetector.detect_people`), each person of the previous frame is
+looked for first in its own region of the image (the box of its points grown by
+``track_margin_frac``; one found twice counts once), then the whole image with the people found
+painted over (the convex hull of their 33 points grown by ``mask_margin_frac`` of their size,
+filled with the image's mean colour), again after each person it finds, up to ``max_people``
+people. The regions keep a person whom the whole-image detector passes over for another (the
+nearer of two overlapping people, whose painted outline would hide the other). The subject is then
+chosen among them by agreement across views and in time (:mod:`capture.keypoints.association`),
+as for OpenPose files. A person mostly hidden behind one found first is painted over with it.
 """
 
 from __future__ import annotations
 
 import warnings
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -76,6 +87,30 @@ class MediapipeConfig:
     """Person detector threshold."""
     min_tracking_confidence: float = 0.5
     """Below this the tracker falls back to detection."""
+    max_people: int = 1
+    """People to look for in each image. 1: one person, tracked (``static_image_mode`` as
+    set); more: every image is searched up to this many times in static mode, the people found
+    painted over (module doc)."""
+    mask_margin_frac: float = 0.1
+    """The painted region around a person found: its points' convex hull grown by this fraction
+    of the diagonal of their box (BlazePose's points lie inside the body outline)."""
+    track_margin_frac: float = 0.25
+    """A person of the previous frame is looked for first in the box of its points grown by
+    this fraction of the box's larger side on every side."""
+
+    def __post_init__(self) -> None:
+        if self.max_people < 1:
+            raise ConfigError(f"max_people must be at least 1, got {self.max_people}")
+        if not 0.0 <= self.mask_margin_frac <= 1.0:
+            raise ConfigError(f"mask_margin_frac must be in [0, 1], got {self.mask_margin_frac}")
+        if not 0.0 <= self.track_margin_frac <= 2.0:
+            raise ConfigError(f"track_margin_frac must be in [0, 2], got "
+                              f"{self.track_margin_frac}")
+
+    @property
+    def static(self) -> bool:
+        """Whether the graph runs in static mode (always, to look for several people)."""
+        return self.static_image_mode or self.max_people > 1
 
 
 class MediapipePoseDetector:
@@ -89,7 +124,7 @@ class MediapipePoseDetector:
                               "pose_landmark_full.tflite; 0 and 2 download their models)")
         mp = _import_mediapipe()
         self._pose = mp.solutions.pose.Pose(
-            static_image_mode=cfg.static_image_mode, model_complexity=1, smooth_landmarks=False,
+            static_image_mode=cfg.static, model_complexity=1, smooth_landmarks=False,
             enable_segmentation=False, min_detection_confidence=cfg.min_detection_confidence,
             min_tracking_confidence=cfg.min_tracking_confidence)
 
@@ -113,6 +148,60 @@ class MediapipePoseDetector:
         """(H, W, 3) uint8 RGB -> studio landmarks (M, 2) pixels and confidence (M,)."""
         return apply_mapping(*self.detect_blazepose(rgb), BLAZEPOSE_TO_STUDIO)
 
+    def detect_people(self, rgb: np.ndarray, boxes: Sequence[np.ndarray] = ()
+                      ) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
+        """(H, W, 3) uint8 RGB -> up to ``max_people`` people (module doc).
+
+        Args:
+            boxes: the people of the previous frame, (4,) ``x0 y0 x1 y1`` pixel boxes of their
+                33 points (the third output of the previous call): each is looked for first
+                in its box grown by ``track_margin_frac``, then the whole image.
+        Returns:
+            studio landmarks (K, M, 2) and confidences (K, M) in the order found, and the K
+            people's boxes.
+        """
+        H, W = rgb.shape[:2]
+        cfg = self.config
+        uvs, confs, found, points = [], [], [], []
+
+        def take(pts: np.ndarray, vis: np.ndarray) -> None:
+            ok = np.all(np.isfinite(pts), axis=-1)
+            uv, conf = apply_mapping(pts, vis, BLAZEPOSE_TO_STUDIO)
+            uvs.append(uv)
+            confs.append(conf)
+            found.append(np.concatenate([pts[ok].min(axis=0), pts[ok].max(axis=0)]))
+            points.append(pts[ok])
+
+        # the previous frame's people, each in its own region of the unpainted image (painting
+        # one would hide another it overlaps); a region that finds someone already found adds
+        # nobody
+        for box in list(boxes)[:cfg.max_people]:
+            region = _grown(box, cfg.track_margin_frac, W, H)
+            if region is None:
+                continue
+            x0, y0, x1, y1 = region
+            pts, vis = self.detect_blazepose(np.ascontiguousarray(rgb[y0:y1, x0:x1]))
+            if np.all(np.isfinite(pts), axis=-1).sum() >= 3:
+                pts = pts + np.array([x0, y0])
+                if not any(_same_person(pts, q) for q in found):
+                    take(pts, vis)
+        # then the whole image, the people found painted over
+        image = np.array(rgb, dtype=np.uint8, copy=True)
+        fill = np.round(image.reshape(-1, 3).mean(axis=0)).astype(np.uint8)
+        for pts in points:
+            _paint(image, pts, cfg.mask_margin_frac, fill)
+        for _ in range(cfg.max_people - len(uvs)):
+            pts, vis = self.detect_blazepose(image)
+            ok = np.all(np.isfinite(pts), axis=-1)
+            if ok.sum() < 3:
+                break
+            if not any(_same_person(pts, q) for q in found):  # what the paint left of one
+                take(pts, vis)
+            _paint(image, pts[ok], cfg.mask_margin_frac, fill)
+        if not uvs:
+            return np.zeros((0, N_LANDMARKS, 2)), np.zeros((0, N_LANDMARKS)), []
+        return np.stack(uvs), np.stack(confs), found
+
     def close(self) -> None:
         self._pose.close()
 
@@ -121,6 +210,39 @@ class MediapipePoseDetector:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def _grown(box: np.ndarray, frac: float, W: int, H: int) -> tuple[int, int, int, int] | None:
+    """``box`` (4,) grown by ``frac`` of its larger side on every side, as integer pixel bounds
+    clipped to the image; None when nothing of it is left."""
+    x0, y0, x1, y1 = (float(v) for v in box)
+    g = frac * max(x1 - x0, y1 - y0)
+    out = (max(0, int(np.floor(x0 - g))), max(0, int(np.floor(y0 - g))),
+           min(W, int(np.ceil(x1 + g)) + 1), min(H, int(np.ceil(y1 + g)) + 1))
+    return out if out[2] - out[0] >= 8 and out[3] - out[1] >= 8 else None
+
+
+def _same_person(pts: np.ndarray, box: np.ndarray, frac: float = 0.1) -> bool:
+    """Whether BlazePose points ``pts`` (33, 2) are a person whose box is ``box`` (4,): their
+    own box's corners within ``frac`` of its diagonal of ``box``'s."""
+    ok = np.all(np.isfinite(pts), axis=-1)
+    mine = np.concatenate([pts[ok].min(axis=0), pts[ok].max(axis=0)])
+    diag = float(np.linalg.norm(box[2:] - box[:2]))
+    return bool(np.abs(mine - box).max() <= frac * max(diag, 1.0))
+
+
+def _paint(image: np.ndarray, pts: np.ndarray, margin_frac: float, fill: np.ndarray) -> None:
+    """Fill the convex hull of ``pts`` (N, 2), grown by ``margin_frac`` of their box's diagonal,
+    with ``fill`` (3,) in place."""
+    import cv2
+
+    mask = np.zeros(image.shape[:2], np.uint8)
+    cv2.fillConvexPoly(mask, cv2.convexHull(np.round(pts).astype(np.int32)), 255)
+    grow = int(round(margin_frac * float(np.linalg.norm(np.ptp(pts, axis=0)))))
+    if grow > 0:
+        mask = cv2.dilate(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE,
+                                                          (2 * grow + 1, 2 * grow + 1)))
+    image[mask > 0] = fill
 
 
 def detect_camera(images: Iterable[tuple[int, np.ndarray | None]],
@@ -151,33 +273,64 @@ def detect_camera(images: Iterable[tuple[int, np.ndarray | None]],
             np.stack(confs) if F else np.zeros((0, N_LANDMARKS)))
 
 
+def detect_camera_people(images: Iterable[tuple[int, np.ndarray | None]],
+                         config: MediapipeConfig,
+                         on_frame: Callable[[], None] | None = None
+                         ) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Every person of one camera's frames (:meth:`MediapipePoseDetector.detect_people`):
+    per frame (uv (K, M, 2), confidence (K, M)), K = 0 where the camera has no frame."""
+    out = []
+    empty = (np.zeros((0, N_LANDMARKS, 2)), np.zeros((0, N_LANDMARKS)))
+    boxes: list[np.ndarray] = []
+    with MediapipePoseDetector(config) as det:
+        for _, img in images:
+            if img is None:
+                out.append(empty)
+                boxes = []
+            else:
+                uv, conf, boxes = det.detect_people(img, boxes)
+                out.append((uv, conf))
+            if on_frame is not None:
+                on_frame()
+    return out
+
+
 def _detect_one(path, cameras: list[str], c: int, frames: np.ndarray, config: MediapipeConfig,
-                tick: Callable[[], None] | None) -> tuple[np.ndarray, np.ndarray]:
+                tick: Callable[[], None] | None):
     """Detect camera ``cameras[c]`` of the frame source at ``path`` (opened here, so that a
-    worker process opens its own)."""
+    worker process opens its own): (uv (F, M, 2), confidence (F, M)) of the one tracked person,
+    or with ``config.max_people`` > 1 the list of :func:`detect_camera_people`."""
     from rig.formats.frames import open_frames
 
     src = open_frames(path, cameras)
     name = cameras[c]
     images = ((f, src.read_rgb(name, f) if src.has(name, f) else None) for f in frames)
     try:
+        if config.max_people > 1:
+            return detect_camera_people(images, config, tick)
         _, uv, conf = detect_camera(images, config, tick)
     finally:
         src.close()
     return uv, conf
 
 
-def _camera_job(args) -> tuple[int, np.ndarray, np.ndarray]:
+def _camera_job(args):
     path, cameras, c, frames, config, queue = args
-    uv, conf = _detect_one(path, cameras, c, frames, config, lambda: queue.put(1))
-    return c, uv, conf
+    return c, _detect_one(path, cameras, c, frames, config, lambda: queue.put(1))
 
 
 def mediapipe_keypoints(path, cameras: list[str], frames: np.ndarray,
                         config: MediapipeConfig | None = None, workers: int = 1,
-                        progress: bool = True) -> Keypoints:
-    """MediaPipe keypoints of every camera of the frame source at ``path`` (an image folder or a
-    recorder session), one tracking detector per camera, cameras in parallel processes."""
+                        progress: bool = True, *, rig=None, person: str = "auto",
+                        association=None) -> Keypoints:
+    """MediaPipe keypoints of every camera of the frame source at ``path`` (an image folder, a
+    recorder session or videos), one detector per camera, cameras in parallel processes.
+
+    With ``config.max_people`` > 1 every person found is a candidate and the subject is chosen
+    by :func:`capture.keypoints.association.select_subject` (``person``, ``rig``,
+    ``association``: as for OpenPose files); its report goes to
+    ``info["detector"]["association"]``.
+    """
     import multiprocessing as mp
     import queue as queue_mod
     from concurrent.futures import ProcessPoolExecutor
@@ -188,15 +341,14 @@ def mediapipe_keypoints(path, cameras: list[str], frames: np.ndarray,
     cfg = config or MediapipeConfig()
     frames = np.asarray(frames, dtype=np.int64)
     F, C = len(frames), len(cameras)
-    uv = np.full((F, C, N_LANDMARKS, 2), np.nan)
-    conf = np.zeros((F, C, N_LANDMARKS))
+    results: list = [None] * C
     with Progress("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(),
                   TimeRemainingColumn(), disable=not progress, transient=True) as bar:
         task = bar.add_task(f"mediapipe: {C} cameras x {F} frames", total=F * C)
         if workers <= 1 or C == 1:
             for c in range(C):
-                uv[:, c], conf[:, c] = _detect_one(path, cameras, c, frames, cfg,
-                                                   lambda: bar.advance(task))
+                results[c] = _detect_one(path, cameras, c, frames, cfg,
+                                         lambda: bar.advance(task))
         else:
             ctx = mp.get_context("spawn")
             with ctx.Manager() as manager, ProcessPoolExecutor(min(workers, C),
@@ -212,11 +364,27 @@ def mediapipe_keypoints(path, cameras: list[str], frames: np.ndarray,
                         pass
                     finished = {f for f in pending if f.done()}
                     for fut in finished:
-                        c, uv[:, c], conf[:, c] = fut.result()  # re-raises a worker's error
+                        c, out = fut.result()  # re-raises a worker's error
+                        results[c] = out
                     pending -= finished
-    return Keypoints(list(cameras), frames, uv, conf, DETECTOR_NAME, info={
-        "detector": {"name": DETECTOR_NAME, "model_complexity": cfg.model_complexity,
-                     "static_image_mode": cfg.static_image_mode,
-                     "min_detection_confidence": cfg.min_detection_confidence,
-                     "min_tracking_confidence": cfg.min_tracking_confidence,
-                     "smooth_landmarks": False}})
+    info = {"name": DETECTOR_NAME, "model_complexity": cfg.model_complexity,
+            "static_image_mode": cfg.static, "min_detection_confidence":
+            cfg.min_detection_confidence, "min_tracking_confidence": cfg.min_tracking_confidence,
+            "smooth_landmarks": False, "max_people": cfg.max_people}
+    if cfg.max_people > 1:
+        from capture.keypoints.association import select_subject
+
+        people = [[results[c][i] for c in range(C)] for i in range(F)]
+        uv, conf, rule, report = select_subject(people, cameras, frames, rig, person,
+                                                association, source=str(path))
+        info.update(person=rule, mask_margin_frac=cfg.mask_margin_frac,
+                    people_found=[int(sum(len(results[c][i][1]) for i in range(F)))
+                                  for c in range(C)])
+        if report is not None:
+            info["association"] = report.to_dict()
+    else:
+        uv = np.stack([results[c][0] for c in range(C)], axis=1) if C else \
+            np.full((F, 0, N_LANDMARKS, 2), np.nan)
+        conf = np.stack([results[c][1] for c in range(C)], axis=1) if C else \
+            np.zeros((F, 0, N_LANDMARKS))
+    return Keypoints(list(cameras), frames, uv, conf, DETECTOR_NAME, info={"detector": info})

@@ -204,34 +204,15 @@ def read_openpose_folder(folder: str | Path, *, model: str = "BODY_25",
         for f, p in files[name].items():
             if f in row:
                 people[row[f]][c] = read_openpose_people(p, model)
-    several = any(len(people[i][c][1]) > 1 for i in range(F) for c in range(C))
-    rule = person if person != "auto" else ("associate" if rig is not None and several
-                                            else "most-confident")
+    from capture.keypoints.association import select_subject
+
+    uv, conf, rule, report = select_subject(people, names, all_frames, rig, person, association,
+                                            source=str(folder))
     key = model.upper().replace("-", "_")
     info = {"detector": {"name": "openpose-json", "model": key, "folder": str(folder),
                          "person": rule}}
-    if rule == "associate":
-        from capture.keypoints.association import associate_subject
-
-        missing_cams = [n for n in names if n not in rig.names]
-        if missing_cams:
-            raise ConfigError(f"camera(s) {', '.join(missing_cams)} of {folder} are not in the "
-                              f"calibration (cameras: {', '.join(rig.names)})")
-        choice, report = associate_subject([[pc[0] for pc in pf] for pf in people],
-                                           [[pc[1] for pc in pf] for pf in people],
-                                           [rig[n] for n in names], all_frames, association,
-                                           names)
+    if report is not None:
         info["detector"]["association"] = report.to_dict()
-    else:
-        choice = np.array([[most_confident(people[i][c][1]) for c in range(C)]
-                           for i in range(F)], dtype=np.int64).reshape(F, C)
-    uv = np.full((F, C, N_LANDMARKS, 2), np.nan)
-    conf = np.zeros((F, C, N_LANDMARKS))
-    for i in range(F):
-        for c in range(C):
-            k = choice[i, c]
-            if k >= 0:
-                uv[i, c], conf[i, c] = people[i][c][0][k], people[i][c][1][k]
     return Keypoints(names, all_frames, uv, conf, f"openpose-{key.lower().replace('_', '')}",
                      info=info)
 
