@@ -18,8 +18,8 @@ looked for first in its own region of the image (the box of its points grown by
 ``track_margin_frac``; one found twice counts once), then the whole image with the people found
 painted over (the convex hull of their 33 points grown by ``mask_margin_frac`` of their size,
 filled with the image's mean colour), again after each person it finds, up to ``max_people``
-people. The regions keep a person whom the whole-image detector passes over for another (the
-nearer of two overlapping people, whose painted outline would hide the other). The subject is then
+people. The regions keep a person whom the whole-image detector passes over for another who
+overlaps it, and whose painted outline would then hide it. The subject is then
 chosen among them by agreement across views and in time (:mod:`capture.keypoints.association`),
 as for OpenPose files. A person mostly hidden behind one found first is painted over with it.
 """
