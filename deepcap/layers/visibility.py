@@ -68,6 +68,10 @@ IMAGE_CHUNK_PIXELS = {"cpu": 1 << 22, "cuda": 1 << 27}
 """Images rasterised together hold at most this many pixels (on the CPU 34 crops of 350 x 350):
 bounds the per-triangle arrays' memory; per image it is slightly faster than all at once
 (14.2 vs 15.7 ms for 280 crops of 12k triangles, one thread)."""
+OUTLINE_CHUNK_PIXELS = {"cpu": 1 << 21, "cuda": 1 << 27}
+"""The same for the outline rasteriser: on the CPU 17 crops of 350 x 350, whose count images
+stay in cache (2 threads, a DefNet step's 56 crops: 23 ms in chunks of 14 to 28, 43 ms in one
+piece)."""
 CV2_SHIFT = 8
 """Sub-pixel bits of the cv2 rasteriser's fixed-point vertices."""
 
@@ -91,8 +95,8 @@ def _cross2(a: Tensor, b: Tensor) -> Tensor:
     return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
 
 
-def _images_per_chunk(uv: Tensor, W: int, H: int) -> int:
-    return max(1, IMAGE_CHUNK_PIXELS.get(uv.device.type, 1 << 27) // (W * H))
+def _images_per_chunk(uv: Tensor, W: int, H: int, limits: dict = IMAGE_CHUNK_PIXELS) -> int:
+    return max(1, limits.get(uv.device.type, 1 << 27) // (W * H))
 
 
 @torch.no_grad()
@@ -213,7 +217,9 @@ def _rasterize_outline(uv: Tensor, faces: Tensor, W: int, H: int, front_only: bo
     if uv.shape[0] == 0 or faces.shape[0] == 0:
         return torch.zeros(uv.shape[0], H, W, dtype=torch.bool, device=uv.device)
     mesh = outline_edges(faces)
-    per = _images_per_chunk(uv, W, H)
+    per = _images_per_chunk(uv, W, H, OUTLINE_CHUNK_PIXELS)
+    if uv.shape[0] <= per:
+        return _outline_images(uv, faces, mesh, W, H, front_only)
     return torch.cat([_outline_images(uv[i:i + per], faces, mesh, W, H, front_only)
                       for i in range(0, uv.shape[0], per)])
 
@@ -227,8 +233,13 @@ def _outline_images(uv: Tensor, faces: Tensor, mesh: tuple[Tensor, Tensor, Tenso
     # counts stay below 4 T (a pixel centre on many outline edges at once), and only count != 0
     # is read, so 16-bit wrap-around is harmless below 2^16
     ct = torch.int16 if 4 * T < 1 << 16 else torch.int32
-    tri = uv.index_select(1, faces.reshape(-1)).view(I, T, 3, 2)
-    area = _cross2(tri[:, :, 1] - tri[:, :, 0], tri[:, :, 2] - tri[:, :, 0])  # (I, T)
+    # corners per coordinate, contiguous (3 times faster than strided corner pairs); the same
+    # arithmetic as _rasterize_images' area, so front, back and degenerate are decided alike
+    x, y = uv[..., 0].contiguous(), uv[..., 1].contiguous()  # (I, N)
+    f = [faces[:, k].contiguous() for k in range(3)]
+    x0, x1, x2 = (x.index_select(1, fk) for fk in f)  # (I, T)
+    y0, y1, y2 = (y.index_select(1, fk) for fk in f)
+    area = (x1 - x0) * (y2 - y0) - (y1 - y0) * (x2 - x0)  # (I, T)
     ok = torch.isfinite(area)  # the triangles 'torch' draws: finite, not degenerate
     sigma = (ok & (area < 0)).to(ct)  # front: counter-clockwise from outside
     if not front_only:

@@ -143,7 +143,7 @@ def test_outline_is_inclusive_like_torch_on_integer_vertices(dtype):
 def test_outline_chunks_and_empty_input(scene, monkeypatch):
     uv, _, F = scene
     ref = coverage_mask(torch.tensor(uv), torch.tensor(F), (W, H), method="outline")
-    monkeypatch.setattr(vis, "IMAGE_CHUNK_PIXELS", {"cpu": W * H})  # one image per chunk
+    monkeypatch.setattr(vis, "OUTLINE_CHUNK_PIXELS", {"cpu": W * H})  # one image per chunk
     got = coverage_mask(torch.tensor(uv), torch.tensor(F), (W, H), method="outline")
     np.testing.assert_array_equal(got.numpy(), ref.numpy())
     empty = coverage_mask(torch.zeros(0, 5, 2), torch.tensor(F), (W, H), method="outline")
