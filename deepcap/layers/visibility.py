@@ -30,8 +30,8 @@ included):
   directly. In exact arithmetic it is the ``'torch'`` mask; in floating point the two can
   differ only at pixel centres within rounding (~1e-5 px in float32) of an outline edge. CPU or
   CUDA. It is what the silhouette loss uses: the 56 crops of a DefNet step (4 samples x 14
-  cameras, 12k triangles, 350 x 350) take 46 ms CPU time of one thread against 176 ms for
-  ``'torch'`` with ``front_only``.
+  cameras, 12k triangles, 350 x 350) take about a quarter of the time of ``'torch'`` with
+  ``front_only`` (one thread: 46-50 against 176-226 ms CPU time on the shared machine).
 * ``'cv2'``: ``cv2.fillConvexPoly`` per triangle (8 bits of sub-pixel precision; a triangle with
   a corner beyond 2^20 pixels is skipped), CPU only. Never
   ``cv2.fillPoly`` over all triangles at once: it fills even-odd, leaving holes where front and
