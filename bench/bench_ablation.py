@@ -91,8 +91,14 @@ def _ensure_demo(demo: Path, quick: bool) -> None:
 def _ensure_test_session(demo: Path, out: Path, frames: int) -> Path:
     """Another motion in the training studio's look, rendered with the studio's rig (the
     simulated world, as the demo's own sessions are)."""
-    if (out / "ground_truth" / "motion.npz").is_file():
-        return out
+    from rig.errors import StudioError
+    from rig.formats.session import open_session
+
+    try:  # rendered before: the session opens and has every frame
+        if len(open_session(out).frames()) >= frames:
+            return out
+    except (StudioError, OSError):
+        pass
     stage = next(s for s in _demo_stages(demo) if s["stage"] == "sim session")
     argv = stage["argv"]
     rig = argv[argv.index("--rig") + 1]
