@@ -338,7 +338,7 @@ def _collinear(board: Board, ids: np.ndarray) -> bool:
 
 def scale_run(n_frames: int, board: Board, corner_acc: dict, costs: dict,
               time_limit_s: float = 300.0) -> dict:
-    from rig.sim.studio_rig import StudioRigConfig, make_studio_rig
+    from rig.drivers.simulated.studio_rig import StudioRigConfig, make_studio_rig
 
     rig = make_studio_rig(StudioRigConfig(n_cameras=SCALE_CAMERAS), rng=np.random.default_rng(SEED))
     sizes = {c.name: c.image_size for c in rig}

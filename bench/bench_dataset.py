@@ -25,8 +25,8 @@ from rig.fileio import atomic_write_text
 
 
 def _session(scratch: Path, quick: bool) -> tuple[Path, dict]:
-    from rig.sim.session import SimSessionConfig, simulate_session
     from rig.sim.subject.subject import SimSubjectConfig
+    from rig.sim.synthetic_session import SimSessionConfig, simulate_session
 
     cfg = (SimSessionConfig(n_cameras=4, n_frames=8, image_size=(512, 512),
                             subject=SimSubjectConfig(n_vertices=3000, texture_size_px=512),

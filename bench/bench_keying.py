@@ -32,8 +32,8 @@ LIVE_CAMERAS, LIVE_FPS = 14, 50.0
 def studio_frames(size: int, n_cameras: int, quick: bool, seed: int = 0):
     """(frames (C, H, W, 3) uint8, plates (C, H, W, 3) uint8, truth masks (C, H, W) bool) of a
     dance pose seen by ``n_cameras`` ring cameras."""
-    from rig.sim.render import Mesh, Renderer
-    from rig.sim.studio_rig import StudioRigConfig, make_studio_rig
+    from rig.drivers.simulated.studio_rig import StudioRigConfig, make_studio_rig
+    from rig.render import Mesh, Renderer
     from rig.sim.studio_scene import StudioSceneConfig, render_empty_studio, render_studio_frame
     from rig.sim.subject.motions import make_motion
     from rig.sim.subject.subject import SimSubjectConfig, make_subject

@@ -38,6 +38,7 @@ from deepcap.train.objectives import (
     pose_prediction,
     posenet_objective,
 )
+from rig.drivers.simulated.studio_rig import StudioRigConfig, make_studio_rig
 from rig.fileio import atomic_write_text
 from rig.geometry.torch_ops import cameras_to_tensors, project_points
 from rig.mesh.graph import (
@@ -47,7 +48,6 @@ from rig.mesh.graph import (
     node_skin_weights,
 )
 from rig.mesh.rigidity import edge_weights, node_rigidity
-from rig.sim.studio_rig import StudioRigConfig, make_studio_rig
 from rig.sim.subject.subject import SimSubjectConfig, make_subject
 
 DT_SIZE = 350

@@ -54,9 +54,9 @@ from pathlib import Path
 import numpy as np
 
 from capture.record.recorder import RecordConfig, Recorder
+from rig.drivers.simulated.hardware import make_simulated_studio_hardware
+from rig.drivers.simulated.studio_rig import StudioRigConfig, make_studio_rig
 from rig.formats.session import FRAME_HEADER_SIZE, INDEX_RECORD_SIZE
-from rig.sim.hardware import make_simulated_studio_hardware
-from rig.sim.studio_rig import StudioRigConfig, make_studio_rig
 
 RESULTS = Path(__file__).resolve().parent / "results" / "record.json"
 STEP_HZ = 5.0

@@ -25,10 +25,10 @@ import cv2
 import numpy as np
 import trimesh
 
+from rig.drivers.simulated.studio_rig import StudioRigConfig, make_studio_rig
 from rig.fileio import atomic_write_text
 from rig.geometry.projection import project
-from rig.sim.render import Mesh, Renderer
-from rig.sim.studio_rig import StudioRigConfig, make_studio_rig
+from rig.render import Mesh, Renderer
 from rig.sim.studio_scene import StudioSceneConfig, render_empty_studio, render_studio_frame
 
 SESSION_FRAMES = 100

@@ -120,7 +120,7 @@ def main(out_dir: str | Path = "bench/results", quick: bool = False,
     from capture.template.reconstruct import load_photo_set
     from rig.formats.studio import read_calibration
     from rig.formats.subject import read_subject
-    from rig.sim.session import SimSessionConfig, simulate_session
+    from rig.sim.synthetic_session import SimSessionConfig, simulate_session
 
     if (tpose is None) != (calibration is None):
         raise SystemExit("--tpose and --calibration go together (a simulated set and its "

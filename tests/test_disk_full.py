@@ -131,8 +131,8 @@ def one_clear_line(run: TinyDisk, *names: str) -> str:
 def test_record_stops_cleanly_when_the_disk_fills_and_the_session_verifies(tmp_path):
     from capture.record.recorder import RESERVE_BYTES
     from capture.session.verify import verify_session
+    from rig.drivers.simulated.hardware import decode_test_pattern
     from rig.formats.session import open_session
-    from rig.sim.hardware import decode_test_pattern
     from tests.capture.simstudio import write_studio_yaml
 
     studio_yaml = write_studio_yaml(tmp_path / "STUDIO.yaml", 3)

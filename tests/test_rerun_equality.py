@@ -340,8 +340,8 @@ def test_the_kill_hook_kills_where_it_is_told(tmp_path):
     out = tmp_path / "out"
     argv = ["rig", "convert", "--help"]
     assert run(argv, root=out).returncode == 0  # no change under out: nothing listed
+    from rig.drivers.simulated.studio_rig import StudioRigConfig, make_studio_rig
     from rig.formats.studio import write_calibration
-    from rig.sim.studio_rig import StudioRigConfig, make_studio_rig
 
     rig_file = tmp_path / "rig.yaml"
     write_calibration(make_studio_rig(StudioRigConfig(n_cameras=3),

@@ -313,8 +313,8 @@ def test_the_model_copies_a_hostile_named_subject_into_its_own_folder(pipeline):
 # ----------------------------------------------------- names cannot escape their folders
 
 def _calibration(path: Path, n: int = 2) -> Path:
+    from rig.drivers.simulated.studio_rig import StudioRigConfig, make_studio_rig
     from rig.formats.studio import write_calibration
-    from rig.sim.studio_rig import StudioRigConfig, make_studio_rig
 
     rig = make_studio_rig(StudioRigConfig(n_cameras=n, image_size=(64, 48)),
                           rng=np.random.default_rng(0))

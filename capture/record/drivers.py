@@ -3,10 +3,10 @@
 Real drivers are imported lazily, only when a configuration names them; a missing optional
 library gives a :class:`MissingDriverError` that names the camera and what to install.
 ``simulated`` cameras and trigger box come from
-:func:`rig.sim.hardware.make_simulated_studio_hardware`, seeded with ``simulation.seed``; the
-``simulation`` section may also set ``image_size``, ``pixel_format``, ``frame_id_bits``,
-``frame_id_start``, ``auto_reconnect``, ``buffer_frames``, ``image_pool``, ``box``
-(SimTriggerBoxConfig fields) and ``faults`` (per camera, FaultPlan fields).
+:func:`rig.drivers.simulated.hardware.make_simulated_studio_hardware`, seeded with
+``simulation.seed``; the ``simulation`` section may also set ``image_size``, ``pixel_format``,
+``frame_id_bits``, ``frame_id_start``, ``auto_reconnect``, ``buffer_frames``, ``image_pool``,
+``box`` (SimTriggerBoxConfig fields) and ``faults`` (per camera, FaultPlan fields).
 
 How each camera is triggered (:func:`camera_trigger`; a camera entry's ``trigger:`` key
 overrides it): with a trigger box, ``line`` (DepthAI: FSYNC slave, its ``line_rate_hz`` set to
@@ -177,7 +177,8 @@ class StudioHardware:
     drivers: dict[str, str]
     """Driver name per camera."""
     simulated: Any = None
-    """The :class:`~rig.sim.hardware.SimulatedStudioHardware` (ground truth) or ``None``."""
+    """The :class:`~rig.drivers.simulated.hardware.SimulatedStudioHardware` (ground truth) or
+    ``None``."""
     _closers: list[Callable[[], None]] = field(default_factory=list)
 
     def close(self) -> None:
@@ -187,7 +188,7 @@ class StudioHardware:
 
 
 def _fault_plans(sim: dict[str, Any], names: list[str]):
-    from rig.sim.hardware import FaultPlan
+    from rig.drivers.simulated.faults import FaultPlan
 
     faults = sim.get("faults") or {}
     if not isinstance(faults, dict):
@@ -211,9 +212,9 @@ def _fault_plans(sim: dict[str, Any], names: list[str]):
 
 def _simulated(config: StudioConfig, triggers: dict[str, str]) -> StudioHardware:
     from capture.record.softtrigger import HostTrigger
-    from rig.sim.hardware import make_simulated_studio_hardware
-    from rig.sim.studio_rig import StudioRigConfig, make_studio_rig
-    from rig.sim.usb_triggerbox import SimTriggerBoxConfig
+    from rig.drivers.simulated.hardware import make_simulated_studio_hardware
+    from rig.drivers.simulated.studio_rig import StudioRigConfig, make_studio_rig
+    from rig.drivers.simulated.usb_triggerbox import SimTriggerBoxConfig
 
     sim = dict(config.simulation)
     unknown = sorted(set(sim) - set(SIM_KEYS))

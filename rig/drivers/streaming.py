@@ -29,8 +29,8 @@ Aravis (GigE / USB3 Vision), V4L2 and DepthAI deliver frames the same way, and
   keeps returning them, past the deadline too, until the driver's wait raises. No driver
   reconnects by itself; the recorder re-opens the camera (its acquisition thread).
 
-The simulated camera (``rig.sim.hardware``) does not use this class: it plays a whole device
-(trigger fan-out, fault plans, outages) under one condition variable.
+The simulated camera (``rig.drivers.simulated.hardware``) does not use this class: it plays a
+whole device (trigger fan-out, fault plans, outages) under one condition variable.
 """
 
 from __future__ import annotations

@@ -1,9 +1,9 @@
 """Driver for the studio's USB trigger box (wire protocol: docs/trigger-box-protocol.md).
 
 Uses pyusb's public API only, so the same code runs against a real box through libusb and
-against :class:`rig.sim.usb_triggerbox.SimUsbBackend` in tests. A background thread drains the
-bulk IN endpoint into a host-side list of ``(pulse index, box timestamp ns)`` records so that the
-box's FIFO never overflows while the recorder is busy.
+against :class:`rig.drivers.simulated.usb_triggerbox.SimUsbBackend` in tests. A background
+thread drains the bulk IN endpoint into a host-side list of ``(pulse index, box timestamp ns)``
+records so that the box's FIFO never overflows while the recorder is busy.
 """
 
 from __future__ import annotations

@@ -31,6 +31,7 @@ import numpy as np
 
 from rig.boards import Board, write_board
 from rig.camera import Camera
+from rig.drivers.simulated.studio_rig import StudioRigConfig, make_studio_rig
 from rig.errors import ConfigError, StudioError
 from rig.fileio import atomic_dir, atomic_write_text
 from rig.formats.studio import write_calibration
@@ -44,7 +45,6 @@ from rig.sim.boards import (
     camera_rays,
     render_board,
 )
-from rig.sim.studio_rig import StudioRigConfig, make_studio_rig
 
 POSES_FORMAT = "studio-board-poses/1"
 #: face_seen codes in corners.npz

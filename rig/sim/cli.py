@@ -49,8 +49,8 @@ def sim_rig(
     The true calibration goes to ground_truth/calibration.yaml beside OUT; ``studio record``
     accepts OUT.
     """
+    from rig.drivers.simulated.studio_rig import StudioRigConfig, make_studio_rig
     from rig.formats.studio import write_calibration
-    from rig.sim.studio_rig import StudioRigConfig, make_studio_rig
     from rig.studio_config import CameraEntry, StudioConfig, TriggerBoxEntry, write_studio_config
 
     _check_cameras(cameras)

@@ -273,9 +273,9 @@ def simulate_session(out_dir: str | Path, config: SimSessionConfig | None = None
     """
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
 
+    from rig.drivers.simulated.studio_rig import StudioRigConfig, make_studio_rig
     from rig.formats.studio import write_calibration
     from rig.formats.subject import write_subject
-    from rig.sim.studio_rig import StudioRigConfig, make_studio_rig
     from rig.sim.subject.motions import make_motion, motion_names
     from rig.sim.subject.subject import make_subject
 

@@ -13,9 +13,9 @@ from calibrate.detect import Detection
 from calibrate.evaluate import compare_to_truth
 from calibrate.pipeline import CalibrationConfig, calibrate_detections
 from rig.boards import Board
+from rig.drivers.simulated.studio_rig import StudioRigConfig, make_studio_rig
 from rig.rig import Rig
 from rig.sim.boards import corner_visibility, facing_rotation, floor_board_pose
-from rig.sim.studio_rig import StudioRigConfig, make_studio_rig
 
 BOARD = Board.charuco((9, 7), 0.11, 0.085, "DICT_5X5_250")
 #: exact corners: only float rounding and the LM tolerance remain

@@ -18,8 +18,8 @@ from calibrate.detect import (
 )
 from rig.boards import Board
 from rig.camera import Camera
+from rig.drivers.simulated.studio_rig import make_studio_rig
 from rig.sim.boards import BoardLighting, camera_rays, facing_rotation, render_board
-from rig.sim.studio_rig import make_studio_rig
 
 BOARDS = {
     "charuco": Board.charuco((9, 7), 0.11, 0.085, "DICT_5X5_250"),

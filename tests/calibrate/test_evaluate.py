@@ -10,8 +10,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from calibrate.evaluate import compare_to_truth, volume_points
+from rig.drivers.simulated.studio_rig import make_studio_rig
 from rig.rig import Rig
-from rig.sim.studio_rig import make_studio_rig
 
 #: Noise-free pixels triangulated over a few metres: float64 round-off, in mm.
 EXACT_MM = 1e-6

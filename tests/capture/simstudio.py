@@ -6,10 +6,10 @@ from pathlib import Path
 
 import numpy as np
 
+from rig.drivers.simulated.faults import Fate
+from rig.drivers.simulated.hardware import make_simulated_studio_hardware
+from rig.drivers.simulated.studio_rig import StudioRigConfig, make_studio_rig
 from rig.formats.yamlio import dump_yaml
-from rig.sim.faults import Fate
-from rig.sim.hardware import make_simulated_studio_hardware
-from rig.sim.studio_rig import StudioRigConfig, make_studio_rig
 
 #: High trigger rate and small images keep the recording tests short.
 RATE_HZ = 200.0

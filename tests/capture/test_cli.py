@@ -8,8 +8,8 @@ import importlib.util
 import pytest
 
 from rig.cli.main import main
+from rig.drivers.simulated.index_pattern import decode_test_pattern
 from rig.formats.session import open_session
-from rig.sim.index_pattern import decode_test_pattern
 from tests.capture.simstudio import write_studio_yaml
 
 

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from rig.drivers.simulated.studio_rig import StudioRigConfig, make_studio_rig
 from rig.formats.subject import Subject, write_subject
 from rig.mesh.graph import (
     EmbeddedGraphConfig,
@@ -17,7 +18,6 @@ from rig.mesh.graph import (
 )
 from rig.mesh.rigidity import RigidityTable, edge_weights, node_rigidity
 from rig.rig import Rig
-from rig.sim.studio_rig import StudioRigConfig, make_studio_rig
 from rig.sim.subject.subject import SimSubject, SimSubjectConfig, make_subject
 
 SUBJECT_VERTICES = 800

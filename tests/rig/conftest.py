@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from rig.drivers.simulated.studio_rig import make_studio_rig
 from rig.rig import Rig
-from rig.sim.studio_rig import make_studio_rig
 
 
 @pytest.fixture

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import yaml
 
+from rig.drivers.simulated.studio_rig import make_studio_rig
 from rig.errors import FileFormatError
 from rig.formats.studio import (
     dumps_calibration,
@@ -16,7 +17,6 @@ from rig.formats.studio import (
     rig_to_dict,
     write_calibration,
 )
-from rig.sim.studio_rig import make_studio_rig
 
 _DUMPER = getattr(yaml, "CSafeDumper", yaml.SafeDumper)  # libyaml when present: fast
 

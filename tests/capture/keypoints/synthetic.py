@@ -6,9 +6,9 @@ from __future__ import annotations
 import numpy as np
 
 from capture.keypoints.format import Keypoints
+from rig.drivers.simulated.studio_rig import StudioRigConfig, make_studio_rig
 from rig.geometry.projection import project
 from rig.rig import Rig
-from rig.sim.studio_rig import StudioRigConfig, make_studio_rig
 
 # the figure's own frame: x = its left, y = forward, z up; metres
 REST = np.array([

@@ -15,11 +15,11 @@ from capture.keypoints.mediapipe_detector import (
     mediapipe_available,
 )
 from rig.cli.main import main
+from rig.drivers.simulated.studio_rig import make_studio_rig
 from rig.errors import ConfigError
 from rig.formats.frames import open_frames
 from rig.formats.qualisys import write_qualisys
 from rig.formats.studio import read_calibration
-from rig.sim.studio_rig import make_studio_rig
 
 needs_mediapipe = pytest.mark.skipif(not mediapipe_available(),
                                      reason="mediapipe is not installed")

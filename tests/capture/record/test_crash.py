@@ -14,8 +14,8 @@ import time
 from pathlib import Path
 
 from capture.session.verify import verify_session
+from rig.drivers.simulated.hardware import decode_test_pattern
 from rig.formats.session import FRAME_HEADER_SIZE, open_session
-from rig.sim.hardware import decode_test_pattern
 from tests.capture.simstudio import IMAGE_SIZE, RATE_HZ, write_studio_yaml
 
 REPO = Path(__file__).resolve().parents[3]

@@ -34,7 +34,7 @@ import pytest
 
 from capture.session.verify import verify_session
 from rig.cli.main import main
-from rig.sim.hardware import decode_test_pattern
+from rig.drivers.simulated.hardware import decode_test_pattern
 from tests.capture.record.test_crash import REPO, env, studio_cmd
 from tests.capture.simstudio import IMAGE_SIZE, write_studio_yaml
 from tests.one_line import one_line_error

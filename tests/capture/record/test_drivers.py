@@ -12,8 +12,8 @@ from capture.record.drivers import (
     camera_driver_class,
 )
 from rig.drivers.base import CameraDriver, TriggerBox
+from rig.drivers.simulated.hardware import SimulatedCamera
 from rig.errors import ConfigError
-from rig.sim.hardware import SimulatedCamera
 from rig.studio_config import read_studio_config
 from tests.capture.simstudio import write_studio_yaml
 

@@ -16,8 +16,8 @@ import pytest
 from capture.record.chunkwriter import ChunkStreamWriter
 from capture.record.recorder import RecordConfig, Recorder
 from capture.session.verify import verify_session
+from rig.drivers.simulated.hardware import Fate, FaultPlan, decode_test_pattern, render_test_pattern
 from rig.formats.session import open_session
-from rig.sim.hardware import Fate, FaultPlan, decode_test_pattern, render_test_pattern
 from tests.capture.simstudio import RATE_HZ, delivered, fates, sim_studio
 
 #: Device timestamps are exact to the 1 ns rounding of each simulated clock: the fitted drift is

@@ -9,15 +9,15 @@ import numpy as np
 import pytest
 
 from capture.record.recorder import RecordConfig, Recorder
-from rig.errors import ConfigError
-from rig.formats.session import open_session
-from rig.sim.hardware import (
+from rig.drivers.simulated.hardware import (
     FaultPlan,
     SimCameraConfig,
     SimulatedCamera,
     decode_test_pattern,
     render_test_pattern,
 )
+from rig.errors import ConfigError
+from rig.formats.session import open_session
 from tests.capture.simstudio import RATE_HZ, delivered, sim_studio
 
 

@@ -20,11 +20,11 @@ from capture.record.recorder import RecordConfig, Recorder
 from capture.record.softtrigger import SYNCHRONIZATION, HostTrigger
 from capture.session.verify import verify_session
 from rig.drivers.base import CameraSettings, DeviceError
+from rig.drivers.simulated.hardware import Fate, FaultPlan, decode_test_pattern
+from rig.drivers.simulated.usb_triggerbox import SimTriggerBoxConfig
 from rig.errors import ConfigError
 from rig.formats.session import FLAG_DUPLICATE, FLAG_HOST_ANCHORED, FrameRecord, open_session
 from rig.formats.yamlio import dump_yaml, load_yaml
-from rig.sim.hardware import Fate, FaultPlan, decode_test_pattern
-from rig.sim.usb_triggerbox import SimTriggerBoxConfig
 from rig.studio_config import CameraEntry, read_studio_config
 from tests.capture.simstudio import sim_studio, write_studio_yaml
 

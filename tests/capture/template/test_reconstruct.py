@@ -40,7 +40,7 @@ def test_opencv_sift_in_colmap_conventions():
 
 
 def test_camera_pairs_are_neighbours():
-    from rig.sim.studio_rig import StudioRigConfig, make_studio_rig
+    from rig.drivers.simulated.studio_rig import StudioRigConfig, make_studio_rig
 
     rig = make_studio_rig(StudioRigConfig(n_cameras=14), rng=np.random.default_rng(0))
     cams = list(rig.cameras)

@@ -1,8 +1,9 @@
 """DepthAICamera through depthai 3.x without a device: host-only pipelines (``dai.Pipeline(False)``
 + ``ReplayVideo``) replay a small video the test writes with cv2.VideoWriter, so sequence
 numbers and timestamps come out of real ``dai.ImgFrame`` objects. Frame ``i`` of the video
-carries ``i`` in the simulated studio's test pattern (:func:`rig.sim.index_pattern.render_test_pattern`:
-8-pixel black/white cells that survive MJPG), so every delivered image tells which frame it is.
+carries ``i`` in the simulated studio's test pattern
+(:func:`rig.drivers.simulated.index_pattern.render_test_pattern`: 8-pixel black/white cells that
+survive MJPG), so every delivered image tells which frame it is.
 The FSYNC plan is checked on real ``dai.CameraControl`` objects; a hardware tier runs where an
 OAK is connected."""
 
@@ -16,8 +17,8 @@ import numpy as np
 import pytest
 
 from rig.drivers.base import CameraDriver, CameraSettings, DeviceError, DeviceNotFound
+from rig.drivers.simulated.index_pattern import decode_test_pattern, render_test_pattern
 from rig.errors import ConfigError
-from rig.sim.index_pattern import decode_test_pattern, render_test_pattern
 
 dai = pytest.importorskip("depthai", reason="depthai not installed")
 cv2 = pytest.importorskip("cv2")

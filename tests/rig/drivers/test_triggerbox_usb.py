@@ -23,8 +23,12 @@ from rig.drivers.base import (
     DeviceTimeout,
     TriggerBox,
 )
+from rig.drivers.simulated.usb_triggerbox import (
+    SimTriggerBoxConfig,
+    SimTriggerBoxDevice,
+    SimUsbBackend,
+)
 from rig.drivers.triggerbox_usb import PRODUCT_ID, VENDOR_ID, UsbTriggerBox
-from rig.sim.usb_triggerbox import SimTriggerBoxConfig, SimTriggerBoxDevice, SimUsbBackend
 
 RATE_HZ = 200.0
 PERIOD_NS = 5_000_000

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from rig.camera import Camera
+from rig.drivers.simulated.studio_rig import make_studio_rig
 from rig.errors import ShapeError
 from rig.geometry import projection as P
-from rig.sim.studio_rig import make_studio_rig
 
 #: numpy vs cv2.projectPoints: both evaluate the same float64 formulas; 1000 px coordinates
 #: carry ~1e-13 px of round-off, so 1e-9 px leaves four orders of margin and still catches

@@ -9,11 +9,11 @@ import torch
 from torch.autograd import gradcheck
 
 from rig.camera import Camera
+from rig.drivers.simulated.studio_rig import make_studio_rig
 from rig.errors import ShapeError, StudioError
 from rig.geometry import projection as P
 from rig.geometry import rotations as rot
 from rig.geometry import torch_ops as T
-from rig.sim.studio_rig import make_studio_rig
 
 F64 = torch.float64
 

@@ -12,12 +12,12 @@ import torch
 from scipy.optimize import least_squares
 from torch.autograd import gradcheck
 
+from rig.drivers.simulated.studio_rig import make_studio_rig
 from rig.errors import ShapeError
 from rig.geometry import torch_triangulation as TT
 from rig.geometry import triangulation as TR
 from rig.geometry.projection import project
 from rig.geometry.torch_ops import cameras_to_tensors
-from rig.sim.studio_rig import make_studio_rig
 
 F64 = torch.float64
 

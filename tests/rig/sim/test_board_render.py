@@ -303,7 +303,7 @@ import pupil_apriltags
 sys.path.insert(0, sys.argv[1])
 from test_board_render import BOARDS, facing_pose
 from rig.sim.boards import render_board
-from rig.sim.studio_rig import make_studio_rig
+from rig.drivers.simulated.studio_rig import make_studio_rig
 
 cam, board = make_studio_rig(rng=np.random.default_rng(1))[0], BOARDS["aprilgrid"]
 detector = pupil_apriltags.Detector(families="tag36h11", quad_decimate=1.0, refine_edges=True)

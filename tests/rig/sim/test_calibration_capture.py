@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from rig.boards import Board, read_board
+from rig.drivers.simulated.studio_rig import StudioRigConfig, make_studio_rig
 from rig.errors import ConfigError
 from rig.formats.studio import read_calibration
 from rig.formats.yamlio import load_yaml
@@ -17,7 +18,6 @@ from rig.sim.calibration_capture import (
     default_calibration_board,
     simulate_calibration_capture,
 )
-from rig.sim.studio_rig import StudioRigConfig, make_studio_rig
 
 SMALL = CalibrationCaptureConfig(n_cameras=3, n_frames=3, image_size=(320, 256))
 

@@ -14,6 +14,7 @@ import pytest
 import trimesh
 
 from rig.camera import Camera
+from rig.drivers.simulated.studio_rig import make_studio_rig
 from rig.errors import ConfigError, ShapeError
 from rig.geometry.projection import project, rays_world, unproject, world_to_camera
 from rig.render import (
@@ -24,7 +25,6 @@ from rig.render import (
     opencv_clip_from_camera,
     srgb_to_linear,
 )
-from rig.sim.studio_rig import make_studio_rig
 from rig.sim.studio_scene import (
     StudioLight,
     StudioSceneConfig,

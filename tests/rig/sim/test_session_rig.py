@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from rig.drivers.simulated.studio_rig import StudioRigConfig, make_studio_rig
 from rig.formats.studio import read_calibration, write_calibration
-from rig.sim.studio_rig import StudioRigConfig, make_studio_rig
 from rig.sim.subject.subject import SimSubjectConfig
 from rig.sim.synthetic_session import SimSessionConfig, simulate_session
 

@@ -4,7 +4,7 @@ A :class:`FaultPlan` decides per trigger index (:class:`TriggerFaults`) whether 
 the trigger, drops or delays the frame, delivers it incomplete, or loses its link; every decision
 is a pure function of the plan's seed and the index, so threads scheduled differently see the
 same faults. :class:`SimFrameRecord` and :class:`Fate` are the camera's log of what became of
-each trigger (:attr:`rig.sim.hardware.SimulatedCamera.log`).
+each trigger (:attr:`rig.drivers.simulated.hardware.SimulatedCamera.log`).
 """
 
 from __future__ import annotations

@@ -1,15 +1,15 @@
 """Simulated studio hardware: cameras triggered by the simulated trigger box, with planned faults.
 
 :class:`SimulatedCamera` implements :class:`rig.drivers.base.CameraDriver`. It listens to one
-output of a :class:`~rig.sim.usb_triggerbox.SimTriggerBoxDevice` (line trigger), to
+output of a :class:`~rig.drivers.simulated.usb_triggerbox.SimTriggerBoxDevice` (line trigger), to
 ``trigger_software()`` or to its own clock (free-run); each camera has its own device clock
 (offset + drift) and raw frame-id counter (GigE 16-bit skipping 0, or 32-bit). Images come from a
 ``render(trigger_index)`` callback; the default test pattern encodes the trigger index so tests
-can check which pulse a frame belongs to (:mod:`rig.sim.index_pattern`).
+can check which pulse a frame belongs to (:mod:`rig.drivers.simulated.index_pattern`).
 
-Faults follow a seeded :class:`~rig.sim.faults.FaultPlan`; every decision is a pure function of
-the plan and the trigger index, so the same plan gives the same faults however the threads are
-scheduled. Every trigger the camera saw while acquiring (or while disconnected) is logged in
+Faults follow a seeded :class:`~rig.drivers.simulated.faults.FaultPlan`; every decision is a
+pure function of the plan and the trigger index, so the same plan gives the same faults however
+the threads are scheduled. Every trigger the camera saw while acquiring (or while disconnected) is logged in
 ``SimulatedCamera.log`` as ground truth.
 
 Disconnects: at the planned trigger the link drops for ``disconnect_duration_s``. Frames not yet
@@ -52,22 +52,22 @@ from rig.drivers.base import (
     OpenCloseContext,
     wrap_frame_id,
 )
-from rig.drivers.triggerbox_usb import UsbTriggerBox
-from rig.errors import ConfigError, ShapeError
-from rig.rig import Rig
-from rig.sim.faults import Fate, FaultPlan, SimFrameRecord, TriggerFaults
-from rig.sim.index_pattern import (
+from rig.drivers.simulated.faults import Fate, FaultPlan, SimFrameRecord, TriggerFaults
+from rig.drivers.simulated.index_pattern import (
     decode_test_pattern,
     pattern_background,
     render_test_pattern,
     write_test_code,
 )
-from rig.sim.usb_triggerbox import (
+from rig.drivers.simulated.usb_triggerbox import (
     SimTriggerBoxConfig,
     SimTriggerBoxDevice,
     SimUsbBackend,
     TriggerPulse,
 )
+from rig.drivers.triggerbox_usb import UsbTriggerBox
+from rig.errors import ConfigError, ShapeError
+from rig.rig import Rig
 
 
 @dataclass(frozen=True)

@@ -25,12 +25,16 @@ from rig.drivers.base import (
     FrameStatus,
     wrap_frame_id,
 )
+from rig.drivers.simulated.faults import Fate, FaultPlan
+from rig.drivers.simulated.hardware import (
+    SimCameraConfig,
+    SimulatedCamera,
+    make_simulated_studio_hardware,
+)
+from rig.drivers.simulated.index_pattern import decode_test_pattern, render_test_pattern
+from rig.drivers.simulated.studio_rig import StudioRigConfig, make_studio_rig
+from rig.drivers.simulated.usb_triggerbox import SimTriggerBoxConfig, SimTriggerBoxDevice
 from rig.errors import ConfigError, ShapeError
-from rig.sim.faults import Fate, FaultPlan
-from rig.sim.hardware import SimCameraConfig, SimulatedCamera, make_simulated_studio_hardware
-from rig.sim.index_pattern import decode_test_pattern, render_test_pattern
-from rig.sim.studio_rig import StudioRigConfig, make_studio_rig
-from rig.sim.usb_triggerbox import SimTriggerBoxConfig, SimTriggerBoxDevice
 
 RATE_HZ = 200.0
 IMAGE_SIZE = (64, 48)
@@ -360,8 +364,8 @@ def test_device_buffer_overflow_uses_up_ids():
     box = SimTriggerBoxDevice(rng=np.random.default_rng(0))
     cam = SimulatedCamera(SimCameraConfig("cam", image_size=IMAGE_SIZE, buffer_frames=4),
                           trigger_box=box)
+    from rig.drivers.simulated.usb_triggerbox import SimUsbBackend
     from rig.drivers.triggerbox_usb import UsbTriggerBox
-    from rig.sim.usb_triggerbox import SimUsbBackend
     with cam, UsbTriggerBox(backend=SimUsbBackend([box])) as tb:
         cam.start()
         tb.set_rate(RATE_HZ)
