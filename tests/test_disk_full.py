@@ -182,8 +182,8 @@ def test_session_export_stops_with_one_line_and_no_torn_image(tmp_path):
 
 @pytest.fixture(scope="module")
 def dataset_inputs(tmp_path_factory):
-    from capture.keypoints.format import write_keypoints
     from capture.keypoints.truth import TruthNoise, truth_detector
+    from rig.formats.keypoints import write_keypoints
     from tests.capture.keypoints.simsession import small_session
 
     session = small_session(tmp_path_factory)

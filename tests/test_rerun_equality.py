@@ -104,8 +104,8 @@ class Outcome:
 def inputs(tmp_path_factory) -> dict[str, Path]:
     """The small simulated session (4 cameras x 6 frames, 256 px) and its truth keypoints (1 px
     noise, seeded)."""
-    from capture.keypoints.format import write_keypoints
     from capture.keypoints.truth import TruthNoise, truth_detector
+    from rig.formats.keypoints import write_keypoints
     from tests.capture.keypoints.simsession import small_session
 
     session = small_session(tmp_path_factory)
@@ -121,7 +121,7 @@ def training_set(inputs) -> dict[str, Path]:
     """The training set built from ``inputs`` and a tiny training config (every phase in a few
     steps)."""
     from capture.dataset.build import DatasetConfig, build_dataset
-    from capture.keypoints.format import read_keypoints
+    from rig.formats.keypoints import read_keypoints
     from rig.formats.studio import read_calibration
     from rig.formats.yamlio import dump_yaml
     from tests.deepcap.train.conftest import tiny_config

@@ -27,11 +27,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from capture.keypoints.format import CONFIDENCE_THRESHOLD, LANDMARK_NAMES, N_LANDMARKS, Keypoints
 from rig.camera import Camera
 from rig.errors import ConfigError, FileFormatError
 from rig.fileio import atomic_dir, atomic_path, atomic_write_text, remove_temporaries, sha256_file
 from rig.formats.arrays import ArraySpec, read_npy
+from rig.formats.keypoints import CONFIDENCE_THRESHOLD, LANDMARK_NAMES, N_LANDMARKS, Keypoints
 from rig.formats.yamlio import dump_yaml, load_yaml
 from rig.geometry.crops import crop_camera, crop_padded
 from rig.geometry.distance_crops import distance_transform_crop

@@ -63,9 +63,9 @@ def dataset(
     from rich.console import Console
 
     from capture.dataset.build import DatasetConfig, build_dataset
-    from capture.keypoints.format import read_keypoints
     from rig.fileio import sha256_file
     from rig.formats.frames import open_frames
+    from rig.formats.keypoints import read_keypoints
     from rig.formats.studio import read_calibration
 
     if subject is None:

@@ -3,7 +3,7 @@ import, the simulator's truth), the keypoints.npz format, and the filters that c
 (confidence threshold, multi-view left/right swap fixing and consistency, gap filling, zero-phase
 temporal filtering)."""
 
-from capture.keypoints.format import (
+from rig.formats.keypoints import (
     CONFIDENCE_THRESHOLD,
     LANDMARK_NAMES,
     Keypoints,

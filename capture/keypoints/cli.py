@@ -28,7 +28,7 @@ def _summary(console, raw, filtered, report, truth: Path | None,
              image_px: dict[str, int] | None = None) -> None:
     from rich.table import Table
 
-    from capture.keypoints.format import SOURCE_INTERPOLATED, SOURCE_REPROJECTED
+    from rig.formats.keypoints import SOURCE_INTERPOLATED, SOURCE_REPROJECTED
 
     table = Table(title=f"keypoints: {len(filtered.cameras)} cameras x {filtered.n_frames} "
                         f"frames ({filtered.detector})")
@@ -123,7 +123,7 @@ def keypoints(
     """Detect the 21 studio landmarks in every camera and frame, fix left/right swaps and
     outliers across views, fill gaps and filter the tracks in time (docs/keypoints.md)."""
     from capture.keypoints.filtering import FilterConfig, filter_keypoints
-    from capture.keypoints.format import write_keypoints
+    from rig.formats.keypoints import write_keypoints
 
     _check_options(detector, json_dir, temporal, [output] + ([raw_output] if raw_output else []),
                    force, source, truth)

@@ -37,7 +37,9 @@ from typing import Literal
 
 import numpy as np
 
-from capture.keypoints.format import (
+from rig.camera import Camera
+from rig.errors import ConfigError
+from rig.formats.keypoints import (
     CONFIDENCE_THRESHOLD,
     LIMB_GROUPS,
     SOURCE_DETECTED,
@@ -46,8 +48,6 @@ from capture.keypoints.format import (
     SOURCE_REPROJECTED,
     Keypoints,
 )
-from rig.camera import Camera
-from rig.errors import ConfigError
 from rig.geometry.projection import project
 from rig.geometry.triangulation import dlt_terms, projection_matrices, solve_dlt, undistort_views
 from rig.rig import Rig

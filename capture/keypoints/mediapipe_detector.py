@@ -32,8 +32,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from capture.keypoints.format import N_LANDMARKS, Keypoints, apply_mapping
 from rig.errors import ConfigError, StudioError
+from rig.formats.keypoints import N_LANDMARKS, Keypoints, apply_mapping
 
 N_BLAZEPOSE = 33
 DETECTOR_NAME = "mediapipe-pose-full"

@@ -25,10 +25,10 @@ from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
-from capture.keypoints.format import N_LANDMARKS, Keypoints, apply_mapping
 from rig.errors import ConfigError, FileFormatError
 from rig.fileio import atomic_write_text
 from rig.formats.frames import natural_key
+from rig.formats.keypoints import N_LANDMARKS, Keypoints, apply_mapping
 from rig.rig import Rig
 from rig.skeleton import STUDIO_LANDMARK_BODY25_INDEX
 

@@ -13,15 +13,15 @@ from pathlib import Path
 
 import numpy as np
 
-from capture.keypoints.format import (
+from rig.errors import ConfigError, FileFormatError, ShapeError
+from rig.formats.arrays import ArraySpec, read_npz
+from rig.formats.keypoints import (
     CONFIDENCE_THRESHOLD,
     LANDMARK_NAMES,
     LIMB_GROUPS,
     N_LANDMARKS,
     Keypoints,
 )
-from rig.errors import ConfigError, FileFormatError, ShapeError
-from rig.formats.arrays import ArraySpec, read_npz
 
 
 @dataclass

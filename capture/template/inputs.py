@@ -60,9 +60,9 @@ def detect_keypoints(tpose_dir: str | Path, calibration: str | Path, out: str | 
                      frame: int = 0, workers: int = 1) -> Path:
     """MediaPipe keypoints of one frame of a T-pose set, multi-view filtered, into ``out``."""
     from capture.keypoints.filtering import FilterConfig, filter_keypoints
-    from capture.keypoints.format import write_keypoints
     from capture.keypoints.mediapipe_detector import MediapipeConfig, mediapipe_keypoints
     from rig.formats.frames import check_image_sizes, open_frames
+    from rig.formats.keypoints import write_keypoints
     from rig.formats.studio import read_calibration
 
     rig = read_calibration(calibration)

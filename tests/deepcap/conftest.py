@@ -44,8 +44,8 @@ def train_dataset(tmp_path_factory) -> Path:
     with 1 px noise, the simulator's masks (this builds the test's input; no command reads
     the truth)."""
     from capture.dataset.build import DatasetConfig, build_dataset
-    from capture.keypoints.format import write_keypoints
     from capture.keypoints.truth import TruthNoise, truth_detector
+    from rig.formats.keypoints import write_keypoints
     from rig.formats.studio import read_calibration
     from tests.capture.keypoints.simsession import small_session
 

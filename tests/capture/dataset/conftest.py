@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from capture.keypoints.format import write_keypoints
 from capture.keypoints.truth import TruthNoise, truth_detector
+from rig.formats.keypoints import write_keypoints
 from tests.capture.keypoints.simsession import small_session
 
 

@@ -12,9 +12,9 @@ import pytest
 
 from capture.dataset import build as build_mod
 from capture.dataset.build import DatasetConfig, build_dataset
-from capture.keypoints.format import Keypoints, read_keypoints
 from rig.cli.main import main
 from rig.errors import ConfigError, FileFormatError
+from rig.formats.keypoints import Keypoints, read_keypoints
 from rig.formats.studio import read_calibration
 from rig.formats.yamlio import load_yaml
 from rig.geometry import distance_crops as distance

@@ -12,7 +12,6 @@ import pytest
 import torch
 
 from capture.dataset.build import DatasetConfig, build_dataset
-from capture.keypoints.format import read_keypoints
 from deepcap.data.loader import (
     AugmentConfig,
     DatasetReader,
@@ -23,6 +22,7 @@ from deepcap.data.loader import (
     make_loader,
 )
 from rig.errors import ConfigError
+from rig.formats.keypoints import read_keypoints
 from rig.formats.studio import read_calibration
 from rig.geometry.distance_crops import CropParams
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from capture.keypoints.format import Keypoints
 from rig.drivers.simulated.studio_rig import StudioRigConfig, make_studio_rig
+from rig.formats.keypoints import Keypoints
 from rig.geometry.projection import project
 from rig.rig import Rig
 

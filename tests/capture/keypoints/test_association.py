@@ -15,7 +15,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from capture.keypoints.format import read_keypoints
 from capture.keypoints.openpose_json import (
     BODY25_TO_STUDIO,
     BODY25B_TO_STUDIO,
@@ -26,6 +25,7 @@ from capture.keypoints.openpose_json import (
 from capture.keypoints.truth import read_truth, truth_detector
 from rig.cli.main import main
 from rig.errors import ConfigError
+from rig.formats.keypoints import read_keypoints
 from rig.formats.studio import read_calibration
 from rig.geometry.projection import project
 from tests.capture.keypoints.synthetic import figure_world, synthetic_tracks

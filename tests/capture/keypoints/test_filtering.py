@@ -13,13 +13,13 @@ from capture.keypoints.filtering import (
     savgol_matrix,
     temporal_filter,
 )
-from capture.keypoints.format import (
+from rig.errors import ConfigError
+from rig.formats.keypoints import (
     SOURCE_DETECTED,
     SOURCE_INTERPOLATED,
     SOURCE_REPROJECTED,
     Keypoints,
 )
-from rig.errors import ConfigError
 from tests.capture.keypoints.synthetic import as_keypoints, mirror_views, synthetic_tracks
 
 F = 100

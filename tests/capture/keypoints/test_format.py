@@ -6,7 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from capture.keypoints.format import (
+from rig.errors import ConfigError, FileFormatError, ShapeError
+from rig.formats.keypoints import (
     KEYPOINTS_FORMAT,
     LANDMARK_NAMES,
     Keypoints,
@@ -14,7 +15,6 @@ from capture.keypoints.format import (
     read_keypoints,
     write_keypoints,
 )
-from rig.errors import ConfigError, FileFormatError, ShapeError
 
 # cam_10 sorts before cam_2 as a string: the file must keep the given order
 CAMERAS = [f"cam_{i}" for i in range(14)]

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from capture.keypoints.filtering import FilterConfig, filter_keypoints
-from capture.keypoints.format import SOURCE_REPROJECTED, Keypoints
+from rig.formats.keypoints import SOURCE_REPROJECTED, Keypoints
 from rig.geometry.triangulation import triangulate
 from tests.capture.keypoints.synthetic import as_keypoints, synthetic_tracks
 
@@ -112,8 +112,8 @@ def test_miscalibrated_camera_reported_not_rejected(four_cameras) -> None:
 def test_cli_reports_a_miscalibrated_camera(sim_session, tmp_path, capsys) -> None:
     """The true detections against a calibration whose cam01 looks 30 px off (its principal
     point moved): the offset is printed and recorded, opposite to the move."""
-    from capture.keypoints.format import read_keypoints
     from rig.cli.main import main
+    from rig.formats.keypoints import read_keypoints
     from rig.formats.studio import read_calibration, write_calibration
 
     rig = read_calibration(sim_session / "ground_truth" / "calibration.yaml")

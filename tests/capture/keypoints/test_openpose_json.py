@@ -8,7 +8,6 @@ import json
 import numpy as np
 import pytest
 
-from capture.keypoints.format import LANDMARK_NAMES, Keypoints
 from capture.keypoints.mediapipe_detector import BLAZEPOSE_TO_STUDIO
 from capture.keypoints.openpose_json import (
     BODY25_TO_STUDIO,
@@ -19,6 +18,7 @@ from capture.keypoints.openpose_json import (
     write_openpose_folder,
 )
 from rig.errors import ConfigError, FileFormatError
+from rig.formats.keypoints import LANDMARK_NAMES, Keypoints
 
 # the published keypoint orders, written out here independently of the code under test
 BODY_25 = ["Nose", "Neck", "RShoulder", "RElbow", "RWrist", "LShoulder", "LElbow", "LWrist",

@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 
 from capture.keypoints.association import select_subject, volume_centre
-from capture.keypoints.format import read_keypoints
 from capture.keypoints.mediapipe_detector import (
     MediapipeConfig,
     MediapipePoseDetector,
@@ -18,6 +17,7 @@ from rig.cli.main import main
 from rig.drivers.simulated.studio_rig import make_studio_rig
 from rig.errors import ConfigError
 from rig.formats.frames import open_frames
+from rig.formats.keypoints import read_keypoints
 from rig.formats.qualisys import write_qualisys
 from rig.formats.studio import read_calibration
 

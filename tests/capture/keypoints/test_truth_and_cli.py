@@ -6,11 +6,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from capture.keypoints.format import read_keypoints
 from capture.keypoints.openpose_json import write_openpose_folder
 from capture.keypoints.truth import TruthNoise, compare_to_truth, read_truth, truth_detector
 from rig.cli.main import main
 from rig.errors import ConfigError, FileFormatError
+from rig.formats.keypoints import read_keypoints
 
 NOISY = TruthNoise(noise_px=1.5, outlier_rate=0.03, dropout_rate=0.1, swap_rate=0.1,
                    confidence_range=(0.6, 1.0))

@@ -13,12 +13,12 @@ import pytest
 import torch
 
 from capture.dataset.build import DatasetConfig, build_dataset
-from capture.keypoints.format import write_keypoints
 from capture.keypoints.truth import TruthNoise, truth_detector
 from deepcap.track.mvbl import TrackConfig
 from deepcap.track.run import TrackJob, run_tracking
 from rig.cli.main import main
 from rig.errors import ConfigError
+from rig.formats.keypoints import write_keypoints
 from rig.formats.studio import read_calibration
 from rig.formats.yamlio import load_yaml
 from tests.capture.keypoints.simsession import small_session
