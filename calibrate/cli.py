@@ -1,4 +1,6 @@
-"""``studio calibrate CAPTURE --board board.yaml -o calibration.yaml``."""
+"""``studio calibrate CAPTURE --board board.yaml -o calibration.yaml`` (the board calibration)
+and ``studio calibrate refine CALIBRATION --keypoints KEYPOINTS.npz -o refined.yaml`` (the
+extrinsics refined from a subject's keypoints, :mod:`calibrate.subject_refine`)."""
 
 from __future__ import annotations
 
@@ -7,11 +9,36 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+from typer.core import TyperGroup
 
 from rig.errors import ConfigError, StudioError
 
+#: the sub-commands of ``studio calibrate`` besides the board calibration itself
+SUBCOMMANDS = ("refine",)
 
-def calibrate(
+
+class _BoardByDefault(TyperGroup):
+    """``studio calibrate ARGS`` is the board calibration unless ARGS start with a sub-command
+    name (``refine``) that is not also a folder or file here: ``studio calibrate CAPTURE``
+    keeps working as it always has."""
+
+    def parse_args(self, ctx, args: list[str]) -> list[str]:
+        if args and not (args[0] in SUBCOMMANDS and not Path(args[0]).exists()) and \
+                args[0] not in ctx.help_option_names:
+            args = ["board", *args]
+        return super().parse_args(ctx, args)
+
+
+calibrate = typer.Typer(
+    cls=_BoardByDefault, no_args_is_help=True, pretty_exceptions_enable=False,
+    context_settings={"help_option_names": ["-h", "--help"]},
+    help="Calibrate the studio: `studio calibrate CAPTURE --board board.yaml -o calibration.yaml` "
+         "(the board calibration; `studio calibrate CAPTURE --help` for its options), or refine "
+         "a calibration's extrinsics from a subject's keypoints (`studio calibrate refine`).")
+
+
+@calibrate.command("board", hidden=True)
+def calibrate_board(
     capture: Annotated[Path, typer.Argument(help="Capture folder CAPTURE/<camera>/<frame>.png|jpg, a recorded session, or videos CAPTURE/<camera>.mp4 (with an optional timestamps.csv).")],
     board: Annotated[Path, typer.Option("--board", help="board.yaml describing the board.")],
     output: Annotated[Path, typer.Option("-o", "--output", help="calibration.yaml to write.")],
@@ -90,6 +117,72 @@ def calibrate(
         resume.finish(state)  # a failed run ends here: nothing to continue
         raise
     resume.finish(state)
+    typer.echo(f"wrote {output}")
+
+
+@calibrate.command("refine")
+def refine(
+    calibration: Annotated[Path, typer.Argument(help="The board calibration: calibration.yaml or any format `studio rig` reads (a lab's .qca.txt, OpenCV, COLMAP, mrcal, Skeletool).")],
+    keypoints: Annotated[Path, typer.Option("--keypoints", help="keypoints.npz of a take (`studio keypoints` output; the filtered output is fine: only the detector's own points are used).")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="refined calibration.yaml to write.")],
+    report: Annotated[Path | None, typer.Option("--report", help="Write an HTML report here.")] = None,
+    min_confidence: Annotated[float, typer.Option("--min-confidence", help="Keypoints below this confidence are not used.")] = 0.5,
+    significance: Annotated[float, typer.Option("--significance", help="A camera's change is accepted when it exceeds this chi-square quantile (6 dof) of its covariance.")] = 0.999,
+    prior_deg: Annotated[float, typer.Option("--prior-deg", help="Prior standard deviation of each camera's rotation change, degrees (how far a camera may have moved); 0 = no prior.")] = 0.5,
+    prior_mm: Annotated[float, typer.Option("--prior-mm", help="Prior standard deviation of each camera's centre move, mm; 0 = no prior.")] = 20.0,
+    min_observations: Annotated[int, typer.Option("--min-observations", help="Keypoints a camera needs in the fitted frames for a change to be accepted.")] = 100,
+    block_frames: Annotated[int, typer.Option("--block-frames", help="Frames per block of the fit / held-out split.")] = 10,
+    held_out_every: Annotated[int, typer.Option("--held-out-every", help="Every N-th block is held out to score the fit (0 = none; default 2: alternate blocks).")] = 2,
+    truth: Annotated[Path | None, typer.Option("--truth", help="True calibration (simulated takes): print each camera's error before and after.")] = None,
+    force: Annotated[bool, typer.Option("--force", help="Overwrite existing outputs.")] = False,
+) -> None:
+    """Refine the extrinsics of a studio whose cameras moved a little since the board session
+    from a subject's 2D keypoints (a bundle adjustment over the joints; lenses held; the
+    cameras that did not move, or the board calibration's mean pose, hold the world frame and
+    scale). Prints each camera's rotation and centre change with its standard deviation and
+    keeps the board pose of every camera whose change the keypoints do not support."""
+    from calibrate.subject_refine import SubjectRefineConfig, refine_from_subject
+    from calibrate.subject_report import print_summary, record, write_report
+    from rig.formats.keypoints import read_keypoints
+    from rig.formats.registry import read_rig
+    from rig.formats.studio import write_calibration
+
+    for name, v, lo, hi in (("--min-confidence", min_confidence, 0.0, 1.0),
+                            ("--significance", significance, 0.5, 1.0 - 1e-12)):
+        if not lo <= v <= hi:
+            raise ConfigError(f"{name} must be in [{lo}, {hi}], got {v}")
+    if prior_deg < 0 or prior_mm < 0 or (prior_deg == 0) != (prior_mm == 0):
+        raise ConfigError(f"--prior-deg and --prior-mm must both be positive or both 0 (no "
+                          f"prior), got {prior_deg} and {prior_mm}")
+    if block_frames < 1 or held_out_every < 0 or held_out_every == 1 or min_observations < 1:
+        raise ConfigError("--block-frames and --min-observations must be at least 1 and "
+                          "--held-out-every 0 or at least 2")
+    for p in [output] + ([report] if report else []):
+        if p.exists() and not force:
+            raise ConfigError(f"{p} already exists; pass --force to overwrite")
+    rig = read_rig(calibration)
+    kp = read_keypoints(keypoints)
+    missing = [n for n in kp.cameras if n not in rig.names]
+    if missing:
+        raise ConfigError(f"{keypoints}: cameras {', '.join(missing)} are not in {calibration} "
+                          f"(its cameras: {', '.join(rig.names)}); expected keypoints of this "
+                          f"studio's cameras")
+    cfg = SubjectRefineConfig(
+        min_confidence=min_confidence, significance=significance,
+        prior_rotation_deg=prior_deg or None, prior_centre_mm=prior_mm or None,
+        min_observations=min_observations, block_frames=block_frames,
+        held_out_every=held_out_every)
+    t0 = time.perf_counter()
+    result = refine_from_subject(rig, kp, cfg)
+    elapsed = time.perf_counter() - t0
+    record(result, calibration, keypoints, cfg)
+    write_calibration(result.rig, output)
+    true_rig = read_rig(truth) if truth is not None else None
+    for line in print_summary(result, elapsed, rig, true_rig):
+        typer.echo(line)
+    if report:
+        write_report(report, result, cfg, calibration, keypoints, true_rig, rig)
+        typer.echo(f"report: {report}")
     typer.echo(f"wrote {output}")
 
 
