@@ -119,14 +119,15 @@ class SubjectRefineConfig:
     """Keypoints a camera needs in the fit for its change to be accepted."""
     min_frames: int = 10
     """Frames a camera needs in the fit for its change to be accepted."""
-    prior_rotation_deg: float | None = 0.5
+    prior_rotation_deg: float | None = 1.0
     """Standard deviation of a Gaussian prior on each camera's rotation change, degrees
     (with ``prior_centre_mm``): how far a camera may have moved since the board session;
-    ``None``: no prior (the data alone). A subject in a small volume leaves one motion of each
-    camera nearly free (orbiting the subject while turning to keep it in view): on the real
-    clip of docs/calibration.md the data alone moved the cameras 2-3 degrees and 80-150 mm
-    along it for the same held-out error as 1-1.5 degrees and 25-70 mm with this prior."""
-    prior_centre_mm: float | None = 20.0
+    ``None``: no prior (the data alone). A subject in a small volume leaves two motions of
+    each camera nearly free (orbiting the subject while turning to keep it in view): on the real
+    clip of docs/calibration.md the data alone moved the cameras by 1.6-3.0 degrees and
+    80-160 mm, this prior by 1.4-2.2 degrees and 65-110 mm, a prior of 0.5 degree and 20 mm by
+    0.7-1.3 degrees and 24-62 mm, for the same held-out error (17.0-17.6 px)."""
+    prior_centre_mm: float | None = 50.0
     """Standard deviation of the prior on each camera's centre move, mm."""
     max_gauge_rounds: int = 5
     """Rounds of (solve, test, hold the insignificant cameras)."""
@@ -154,10 +155,17 @@ class CameraChange:
     accepted: bool
     reason: str
     """Why it was accepted or refused."""
+    rotation_world_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """``phi``: the change as a world-frame rotation vector (module doc)."""
+    covariance: np.ndarray = field(default_factory=lambda: np.full((6, 6), np.nan))
+    """(6, 6) covariance of (phi rad, dC m) as tested (``sigma_inflation`` included); NaN for a
+    camera never solved."""
 
     def as_dict(self) -> dict[str, Any]:
         d = dict(self.__dict__)
         d["centre_change_world_mm"] = list(self.centre_change_world_mm)
+        d["rotation_world_rad"] = list(self.rotation_world_rad)
+        d["covariance"] = self.covariance.tolist()
         return d
 
 
@@ -730,7 +738,7 @@ def refine_from_subject(rig: Rig, kp: Keypoints, config: SubjectRefineConfig | N
             cam.name, float(np.degrees(np.linalg.norm(p))), float(np.degrees(s_r)),
             float(1000 * np.linalg.norm(m)), float(1000 * s_c),
             tuple(float(v) for v in 1000 * m), float(d), int(n_obs[c]), int(n_frames[c]),
-            ok, reason))
+            ok, reason, tuple(float(v) for v in p), cv * cfg.sigma_inflation**2))
     refined = _apply(rig, phi, dC, accepted)
     fit_before = reprojection_score(rig, uv_fit, w_fit)
     fit_after = reprojection_score(refined, uv_fit, w_fit)
