@@ -171,10 +171,13 @@ def _shade(rgb: np.ndarray, s: np.ndarray) -> np.ndarray:
 
 
 def surface_colors(points: np.ndarray, labels: np.ndarray, style: TextureStyle,
-                   noise: SolidNoise, face_landmarks: dict[str, np.ndarray]) -> np.ndarray:
+                   noise: SolidNoise, face_landmarks: dict[str, np.ndarray],
+                   degreen: bool = True) -> np.ndarray:
     """RGB in [0, 1] (P, 3) of rest-pose surface points (P, 3) with labels (P,).
 
     ``face_landmarks``: rest positions of 'Nose', 'REye', 'LEye' (3,) for the face pattern.
+    ``degreen``: clamp green to ``max(R, B)`` (False keeps green-tinted style colours: the
+    keying hard cases of :mod:`rig.sim.keying_cases`).
     """
     out = np.zeros((len(points), 3), dtype=np.float32)
     # one fractal detail layer (3 cm down to 2 mm features) shared by every material
@@ -223,7 +226,8 @@ def surface_colors(points: np.ndarray, labels: np.ndarray, style: TextureStyle,
             c[sole] = 0.88 if style.shoes.mean() < 0.5 else 0.12  # a contrasting sole
             c[noise.fbm(p + 2.0, 120.0, 1) > 0.55] *= 0.6
         out[sel] = c
-    return _degreen(np.clip(out, 0.0, 1.0))
+    out = np.clip(out, 0.0, 1.0)
+    return _degreen(out) if degreen else out
 
 
 def _face(p: np.ndarray, c: np.ndarray, style: TextureStyle,
@@ -253,10 +257,11 @@ def _face(p: np.ndarray, c: np.ndarray, style: TextureStyle,
 # baking
 def bake_texture(vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray, atlas: UVAtlas,
                  size_px: int, style: TextureStyle, noise: SolidNoise,
-                 face_landmarks: dict[str, np.ndarray]) -> np.ndarray:
+                 face_landmarks: dict[str, np.ndarray], degreen: bool = True) -> np.ndarray:
     """Texture image (size_px, size_px, 3) uint8 RGB: every UV triangle rasterised, each texel
     coloured at its rest-pose surface point; texels outside every chart take the colour of the
-    nearest chart texel (so bilinear/mip-mapped sampling never reads black)."""
+    nearest chart texel (so bilinear/mip-mapped sampling never reads black). ``degreen``: as
+    in :func:`surface_colors`."""
     W = H = int(size_px)
     corners = atlas.uv[atlas.faces_uv] * (W, H) - 0.5  # (F, 3, 2) pixel coordinates
     ids = np.zeros((H, W), dtype=np.int32)
@@ -278,7 +283,7 @@ def bake_texture(vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray, at
     tri = faces[fid]  # (P, 3)
     points = np.einsum("pk,pkc->pc", bary, vertices[tri])
     lab = labels[tri[np.arange(len(tri)), np.argmax(bary, axis=1)]]
-    rgb = surface_colors(points, lab, style, noise, face_landmarks)
+    rgb = surface_colors(points, lab, style, noise, face_landmarks, degreen)
     image = np.zeros((H, W, 3), dtype=np.float32)
     image[rows, cols] = rgb
     # fill the gaps between charts with the nearest chart texel

@@ -1,0 +1,252 @@
+"""Keying accuracy on the hard cases (issue 16): IoU per failure class, with and without plates.
+
+Renders (or reuses) a take of :mod:`rig.sim.keying_cases` (near-black and green-tinted clothing,
+hard and soft cast shadows, contact shadows, spill, uneven light, fast motion blur, supersampled
+optics, the Bayer round trip; truth at the 50 % coverage edge), keys it with ``studio key``'s
+library entry (:func:`capture.keying.cli.run_key`, which reads only the frames and the plates,
+never ``ground_truth/``) once with the take's empty-studio plates and once with the background
+estimated from the take (``--estimate``: what a take without plates gets), then scores the
+written masks against the truth.
+
+Every misclassified pixel is given to one failure class, the first that applies:
+``motion_blur`` (the motion smears the edge there: the truth's coverage differs by more than 0.1
+from the mid-exposure pose's), ``boundary`` (a pixel of the true outline or next to it: its 3x3
+neighbourhood holds both truth labels), ``dark_clothing`` (foreground on near-black clothing),
+``green_clothing`` (foreground on green-tinted clothing), ``shadow`` (background darker than the
+empty studio by 15 %: cast and contact shadows), ``other``. Per class: error pixels per frame
+(mean, worst) and the IoU lost to them (the frame's IoU with that class's errors corrected, less
+its IoU; mean, worst). Also: mean and worst IoU, the boundary error (misclassified pixels per
+pixel of the true outline) and the soft matte's mean absolute error against the true coverage on
+the pixels the edge crosses (0 < coverage < 1).
+
+    .venv/bin/python -m bench.bench_keying_cases [--take DIR] [--out bench/results] [--quick]
+        [--seed 0] [--markdown]
+
+Writes ``OUT/keying_cases.json`` (``--quick``: ``keying_cases_quick.json``) and prints a table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from rig.fileio import atomic_write_text
+
+CLASSES = ("motion_blur", "boundary", "dark_clothing", "green_clothing", "shadow", "other")
+MODES = {"plates": {"estimate": False}, "estimated": {"estimate": True}}
+
+
+def take_config(quick: bool):
+    from rig.sim.keying_cases import KeyingCasesConfig
+
+    if quick:
+        return KeyingCasesConfig(n_cameras=2, n_frames=2, image_size=(384, 384),
+                                 blur_subframes=4, n_vertices=3000, texture_size_px=512)
+    return KeyingCasesConfig()
+
+
+def ensure_take(take: Path, quick: bool, seed: int) -> Path:
+    """The hard-case take at ``take``, rendered unless one of the same config and seed is
+    there."""
+    from dataclasses import asdict
+
+    cfg = take_config(quick)
+    info = take / "ground_truth" / "cases.json"
+    if info.is_file():
+        have = json.loads(info.read_text())
+        if have.get("seed") == seed and have.get("config") == json.loads(json.dumps(asdict(cfg))):
+            return take
+    from rig.sim.keying_cases import write_keying_cases
+
+    t0 = time.perf_counter()
+    write_keying_cases(take, cfg, seed=seed, overwrite=True, progress=print)
+    print(f"rendered the take in {time.perf_counter() - t0:.0f} s")
+    return take
+
+
+def _read(path: Path, flags=cv2.IMREAD_UNCHANGED) -> np.ndarray:
+    img = cv2.imread(str(path), flags)
+    if img is None:
+        raise SystemExit(f"error: cannot read {path}")
+    return img
+
+
+def attribute_errors(pred: np.ndarray, truth: np.ndarray, classes: np.ndarray
+                     ) -> np.ndarray:
+    """(H, W) int8 class index into :data:`CLASSES` of every misclassified pixel (-1 where
+    ``pred`` (H, W) bool agrees with ``truth`` (H, W) bool); ``classes``: the take's bit flags."""
+    from rig.sim.keying_cases import BLUR, DARK, GREEN, SHADOW
+
+    k = np.ones((3, 3), np.uint8)
+    t8 = truth.astype(np.uint8)
+    edge = cv2.dilate(t8, k).astype(bool) & ~cv2.erode(t8, k).astype(bool)
+    out = np.full(truth.shape, -1, np.int8)
+    err = pred ^ truth
+    order = [(classes & BLUR) > 0, edge, (classes & DARK) > 0, (classes & GREEN) > 0,
+             (classes & SHADOW) > 0, np.ones_like(truth)]
+    todo = err.copy()
+    for i, region in enumerate(order):
+        sel = todo & region
+        out[sel] = i
+        todo &= ~sel
+    return out
+
+
+def score_frame(pred: np.ndarray, truth: np.ndarray, classes: np.ndarray,
+                alpha: np.ndarray | None, coverage: np.ndarray) -> dict:
+    """Scores of one frame (see the module docstring)."""
+    union = max(int((pred | truth).sum()), 1)
+    inter = int((pred & truth).sum())
+    iou = inter / union
+    cls = attribute_errors(pred, truth, classes)
+    cross = np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], np.uint8)
+    outline = truth & ~cv2.erode(truth.astype(np.uint8), cross).astype(bool)
+    row = {"iou": iou, "boundary_error_px": float((pred ^ truth).sum() / max(outline.sum(), 1)),
+           "errors": {}, "iou_loss": {}}
+    for i, name in enumerate(CLASSES):
+        sel = cls == i
+        n = int(sel.sum())
+        fixed = pred.copy()
+        fixed[sel] = truth[sel]
+        row["errors"][name] = n
+        row["iou_loss"][name] = float((fixed & truth).sum() / max((fixed | truth).sum(), 1)) - iou
+    if alpha is not None:
+        band = (coverage > 0) & (coverage < 1)
+        row["alpha_mae_edge"] = float(np.mean(np.abs(alpha[band] - coverage[band])))
+    return row
+
+
+def score_keyed(take: Path, keyed: Path) -> list[dict]:
+    """Score every frame of ``take`` keyed into ``keyed`` (masks and, if written, mattes)."""
+    info = json.loads((take / "ground_truth" / "cases.json").read_text())
+    rows = []
+    for cam in info["cameras"]:
+        for f in info["frames"]:
+            stem = f"{f:06d}.png"
+            gt = take / "ground_truth"
+            truth = _read(gt / "masks" / cam / stem, cv2.IMREAD_GRAYSCALE) > 127
+            classes = _read(gt / "classes" / cam / stem, cv2.IMREAD_GRAYSCALE)
+            coverage = _read(gt / "coverage" / cam / stem).astype(np.float32) / 65535.0
+            pred = _read(keyed / cam / stem, cv2.IMREAD_GRAYSCALE) > 127
+            alpha_png = keyed / "alpha" / cam / stem
+            alpha = (_read(alpha_png, cv2.IMREAD_GRAYSCALE).astype(np.float32) / 255.0
+                     if alpha_png.is_file() else None)
+            row = score_frame(pred, truth, classes, alpha, coverage)
+            row.update(camera=cam, frame=f)
+            rows.append(row)
+    return rows
+
+
+def summarise(rows: list[dict]) -> dict:
+    ious = np.array([r["iou"] for r in rows])
+    worst = rows[int(np.argmin(ious))]
+    out = {"frames": len(rows), "mean_iou": float(ious.mean()), "worst_iou": float(ious.min()),
+           "worst_frame": f"{worst['camera']}/{worst['frame']:06d}",
+           "boundary_error_px_mean": float(np.mean([r["boundary_error_px"] for r in rows])),
+           "classes": {}}
+    if all("alpha_mae_edge" in r for r in rows):
+        out["alpha_mae_edge"] = float(np.mean([r["alpha_mae_edge"] for r in rows]))
+    for name in CLASSES:
+        e = np.array([r["errors"][name] for r in rows])
+        loss = np.array([r["iou_loss"][name] for r in rows])
+        out["classes"][name] = {"errors_mean": float(e.mean()), "errors_worst": int(e.max()),
+                                "iou_loss_mean": float(loss.mean()),
+                                "iou_loss_worst": float(loss.max())}
+    return out
+
+
+def _commit() -> str | None:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return None
+
+
+def run(take: Path, quick: bool = False, seed: int = 0, keyed_root: Path | None = None
+        ) -> dict:
+    from capture.keying.cli import run_key
+
+    ensure_take(take, quick, seed)
+    keyed_root = keyed_root or take.parent / f"{take.name}_keyed"
+    res: dict = {"take": str(take), "seed": seed, "quick": quick, "commit": _commit(),
+                 "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
+                             "opencv": cv2.__version__},
+                 "modes": {}}
+    for mode, kw in MODES.items():
+        out = keyed_root / mode
+        if out.exists():
+            import shutil
+
+            shutil.rmtree(out)
+        t0 = time.perf_counter()
+        run_key(take, out, workers=1, soft=True, progress=False, **kw)
+        sec = time.perf_counter() - t0
+        rows = score_keyed(take, out)
+        res["modes"][mode] = {"summary": summarise(rows), "per_frame": rows,
+                              "key_s_per_frame": sec / len(rows)}
+    return res
+
+
+def print_table(res: dict) -> None:
+    print(f"keying hard cases: take {res['take']} (seed {res['seed']}), commit {res['commit']}")
+    for mode, m in res["modes"].items():
+        s = m["summary"]
+        print(f"\n{mode}: {s['frames']} frames, mean IoU {s['mean_iou']:.4f}, worst "
+              f"{s['worst_iou']:.4f} ({s['worst_frame']}), boundary error "
+              f"{s['boundary_error_px_mean']:.2f} px, matte MAE on the edge "
+              f"{s.get('alpha_mae_edge', float('nan')):.3f}")
+        print(f"  {'class':16s} {'err px mean':>12s} {'worst':>8s} {'IoU loss mean':>14s} "
+              f"{'worst':>8s}")
+        for name, c in s["classes"].items():
+            print(f"  {name:16s} {c['errors_mean']:12.0f} {c['errors_worst']:8d} "
+                  f"{c['iou_loss_mean']:14.4f} {c['iou_loss_worst']:8.4f}")
+
+
+def markdown(res: dict, label: str = "") -> str:
+    """The doc's table rows: one per mode."""
+    lines = ["| background | mean IoU | worst IoU | boundary err. | "
+             + " | ".join(CLASSES) + " |",
+             "|---" * (4 + len(CLASSES)) + "|"]
+    for mode, m in res["modes"].items():
+        s = m["summary"]
+        cells = [f"{c['errors_mean']:.0f} / {c['errors_worst']} ({c['iou_loss_mean']:.4f})"
+                 for c in s["classes"].values()]
+        lines.append(f"| {label}{mode} | {s['mean_iou']:.4f} | {s['worst_iou']:.4f} | "
+                     f"{s['boundary_error_px_mean']:.2f} px | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--take", type=Path, default=None,
+                    help="where the rendered take lives (default bench/results/keying_cases_take"
+                         "[_quick]); reused when its config and seed match")
+    ap.add_argument("--out", type=Path, default=Path("bench/results"), help="output folder")
+    ap.add_argument("--quick", action="store_true", help="2 cameras x 2 frames at 384 px")
+    ap.add_argument("--seed", type=int, default=0, help="the take's seed")
+    ap.add_argument("--markdown", action="store_true", help="also print the doc's table")
+    args = ap.parse_args(argv)
+    suffix = "_quick" if args.quick else ""
+    take = args.take or args.out / f"keying_cases_take{suffix}"
+    res = run(take, quick=args.quick, seed=args.seed)
+    out = args.out / f"keying_cases{suffix}.json"
+    atomic_write_text(out, json.dumps(res, indent=1) + "\n")
+    print_table(res)
+    if args.markdown:
+        print()
+        print(markdown(res))
+    print(f"wrote {out}")
+    return res
+
+
+if __name__ == "__main__":
+    main()
