@@ -47,7 +47,11 @@ weights ``W = rho'``; prior and gauge rows included) and ``sigma`` the robust pe
 residual scale. A camera's change is refused (the board pose kept) unless its Mahalanobis
 distance ``sqrt(x^T Sigma^-1 x)`` exceeds the square root of the chi-square quantile
 ``significance`` of 6 degrees of freedom (4.7 at 0.999), and unless it has
-``min_observations`` keypoints in ``min_frames`` frames of the fit. The Jacobian's sigma
+``min_observations`` keypoints in ``min_frames`` frames of the fit; and the held-out frames
+must agree: the camera's leave-one-out error there (its keypoints against the points
+triangulated from the other cameras) must be lower with its change than with its board pose
+back (the other cameras as refined); a camera they contradict is held and the rest solved
+again. The Jacobian's sigma
 treats every keypoint as independent; a detector's errors are correlated from frame to frame
 and from view to view (the same pose, the same bias), so it is optimistic: on the real clip of
 docs/calibration.md the changes found from different halves of the take differ by several of
@@ -568,24 +572,39 @@ def _apply(rig0: Rig, phi: np.ndarray, dC: np.ndarray, which: list[int]) -> Rig:
 
 # ----------------------------------------------------------------------------------------------
 # scoring
+def _views(uv: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(F, C, M, 2) / (F, C, M) -> (C, F M, 2) / (C, F M)."""
+    C = uv.shape[1]
+    return np.moveaxis(uv, 1, 0).reshape(C, -1, 2), np.moveaxis(w, 1, 0).reshape(C, -1)
+
+
+def _loo_errors(rig: Rig, uvv: np.ndarray, ww: np.ndarray, c: int) -> np.ndarray:
+    """Leave-one-out errors (n,) of camera c: its keypoints against the projection of the
+    point triangulated from the other cameras (2 or more), px; views (C, P, 2) / (C, P)."""
+    others = ww.copy()
+    others[c] = 0.0
+    ok = (ww[c] > 0) & ((others > 0).sum(axis=0) >= 2)
+    X = triangulate(uvv[:, ok], rig.cameras, others[:, ok],
+                    refine_iterations=SCORE_REFINE_ITERATIONS)
+    e = np.linalg.norm(project(X, rig[c]) - uvv[c, ok], axis=-1)
+    return e[np.isfinite(e)]
+
+
+def _loo_median(rig: Rig, uv: np.ndarray, w: np.ndarray, c: int) -> float:
+    e = _loo_errors(rig, *_views(uv, w), c)
+    return float(np.median(e)) if e.size else float("nan")
+
+
 def reprojection_score(rig: Rig, uv: np.ndarray, w: np.ndarray) -> ReprojectionScore:
     """Reprojection errors of keypoints (F, C, M, 2) / weights (F, C, M) (cameras in rig
     order) with points triangulated through ``rig`` (module doc, "Held out")."""
-    C = len(rig)
-    uvv = np.moveaxis(uv, 1, 0).reshape(C, -1, 2)  # (C, F M, 2)
-    ww = np.moveaxis(w, 1, 0).reshape(C, -1)
+    uvv, ww = _views(uv, w)  # (C, F M, 2), (C, F M)
     X = triangulate(uvv, rig.cameras, ww, refine_iterations=SCORE_REFINE_ITERATIONS)
     per, all_e, all_loo = {}, [], []
     for c, cam in enumerate(rig.cameras):
         seen = ww[c] > 0
         e = np.linalg.norm(project(X[seen], cam) - uvv[c, seen], axis=-1)
-        others = ww.copy()
-        others[c] = 0.0
-        loo_ok = seen & ((others > 0).sum(axis=0) >= 2)
-        Xo = triangulate(uvv[:, loo_ok], rig.cameras, others[:, loo_ok],
-                         refine_iterations=SCORE_REFINE_ITERATIONS)
-        eo = np.linalg.norm(project(Xo, cam) - uvv[c, loo_ok], axis=-1)
-        e, eo = e[np.isfinite(e)], eo[np.isfinite(eo)]
+        e, eo = e[np.isfinite(e)], _loo_errors(rig, uvv, ww, c)
         per[cam.name] = {"observations": int(e.size),
                          "rms_px": float(np.sqrt(np.mean(e**2))) if e.size else float("nan"),
                          "median_px": float(np.median(e)) if e.size else float("nan"),
@@ -668,38 +687,60 @@ def refine_from_subject(rig: Rig, kp: Keypoints, config: SubjectRefineConfig | N
                           f"{cfg.min_frames} frames seen by another camera: nothing to refine")
     chi2 = _chi2_6(cfg.significance)
     tested: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}  # last (phi, dC, cov)
-    for _round in range(cfg.max_gauge_rounds):
-        free = np.array(sorted(set(range(C)) - held), dtype=np.int64)
-        gauge_rows = "mean" if not held else "scale" if len(held) == 1 else "none"
-        sol, sig, n_out, obs = run(free, gauge_rows)
-        cov = _camera_covariance(sol, sig)
-        phi, dC = sol.problem.full(sol.p)
-        if gauge_rows == "mean":
-            # tested in the gauge of the board cameras that did not move: the solution aligned
-            # to the board poses by a least-median similarity (a moved camera drags no one)
-            R_s, o_s = sol.problem.poses(sol.p)
-            arm = float(np.median(np.linalg.norm(rig.centers_world() - np.median(sol.X, 0),
-                                                 axis=1)))
-            Rb, tb, sb, _ = _similarity_to_board(rig, R_s, o_s, arm)
-            # R_world_cam' = Rb R_world_cam, o' = sb Rb o + tb, against the board's
-            test_phi = matrix_to_rodrigues(np.einsum(
-                "ij,cjk,ckl->cil", Rb, np.swapaxes(R_s, 1, 2),
-                np.stack([c.R_cam_world for c in rig.cameras])))
-            test_dC = sb * o_s @ Rb.T + tb - rig.centers_world()
-        else:
-            test_phi, test_dC = phi, dC
-        new = set()
-        for k, c in enumerate(free):
-            tested[int(c)] = (test_phi[c], test_dC[c], cov[k])
-            if _significance(test_phi[c], test_dC[c], cov[k], cfg.sigma_inflation)[0] ** 2 \
-                    <= chi2:
-                new.add(int(c))
-        if not new or len(new) == len(free):
+    uv_h, w_h = _select(kp, rig, np.flatnonzero(held_rows), cfg)
+    no_gain: set[int] = set()  # refused by the held-out frames
+    for _check in range(2):
+        for _round in range(cfg.max_gauge_rounds):
+            free = np.array(sorted(set(range(C)) - held), dtype=np.int64)
+            gauge_rows = "mean" if not held else "scale" if len(held) == 1 else "none"
+            sol, sig, n_out, obs = run(free, gauge_rows)
+            cov = _camera_covariance(sol, sig)
+            phi, dC = sol.problem.full(sol.p)
+            if gauge_rows == "mean":
+                # tested in the gauge of the board cameras that did not move: the solution aligned
+                # to the board poses by a least-median similarity (a moved camera drags no one)
+                R_s, o_s = sol.problem.poses(sol.p)
+                arm = float(np.median(np.linalg.norm(rig.centers_world() - np.median(sol.X, 0),
+                                                     axis=1)))
+                Rb, tb, sb, _ = _similarity_to_board(rig, R_s, o_s, arm)
+                # R_world_cam' = Rb R_world_cam, o' = sb Rb o + tb, against the board's
+                test_phi = matrix_to_rodrigues(np.einsum(
+                    "ij,cjk,ckl->cil", Rb, np.swapaxes(R_s, 1, 2),
+                    np.stack([c.R_cam_world for c in rig.cameras])))
+                test_dC = sb * o_s @ Rb.T + tb - rig.centers_world()
+            else:
+                test_phi, test_dC = phi, dC
+            new = set()
+            for k, c in enumerate(free):
+                tested[int(c)] = (test_phi[c], test_dC[c], cov[k])
+                if _significance(test_phi[c], test_dC[c], cov[k], cfg.sigma_inflation)[0] ** 2 \
+                        <= chi2:
+                    new.add(int(c))
+            if not new or len(new) == len(free):
+                held |= new
+                if len(new) == len(free):  # nothing moved: every board pose kept
+                    sol = None
+                break
             held |= new
-            if len(new) == len(free):  # nothing moved: every board pose kept
-                sol = None
+        # the held-out frames must agree: each camera's leave-one-out error there with its
+        # change, against the same rig with its board pose back
+        if sol is None or not (w_h > 0).any():
             break
-        held |= new
+        candidates = [int(c) for c in sol.problem.free if int(c) not in held]
+        trial = _apply(rig, phi, dC, candidates)
+        worse = set()
+        for c in candidates:
+            back = trial.copy()
+            back.cameras[c] = rig[c].copy()
+            if not _loo_median(trial, uv_h, w_h, c) < _loo_median(back, uv_h, w_h, c):
+                worse.add(c)
+        if not worse:
+            break
+        no_gain |= worse
+        held |= worse
+        if len(held) == C:
+            sol = None
+            break
     held_names = [rig[c].name for c in sorted(held)]
     if not held:
         gauge_text = ("the mean pose and spread of all cameras' board poses (every camera's "
@@ -728,6 +769,9 @@ def refine_from_subject(rig: Rig, kp: Keypoints, config: SubjectRefineConfig | N
         elif not enough[c]:
             reason = (f"too little evidence ({n_obs[c]} keypoints in {n_frames[c]} frames; needs "
                       f"{cfg.min_observations} in {cfg.min_frames}): board pose kept")
+        elif c in no_gain:
+            reason = (f"the held-out frames do not support the change (its leave-one-out "
+                      f"error there does not fall; {d:.1f} sigma in the fit): board pose kept")
         elif not ok:
             reason = (f"change not significant ({d:.1f} sigma, below {chi:.1f}: chi-square "
                       f"6 dof at {cfg.significance}): board pose kept")
@@ -745,7 +789,6 @@ def refine_from_subject(rig: Rig, kp: Keypoints, config: SubjectRefineConfig | N
     ho_b = ho_a = None
     hrows = np.flatnonzero(held_rows)
     if len(hrows):
-        uv_h, w_h = _select(kp, rig, hrows, cfg)
         if (w_h > 0).any():
             ho_b, ho_a = reprojection_score(rig, uv_h, w_h), reprojection_score(refined, uv_h, w_h)
         else:

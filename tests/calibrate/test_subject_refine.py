@@ -27,6 +27,7 @@ from calibrate.subject_report import pose_error
 from rig.cli.main import main
 from rig.formats.keypoints import Keypoints, write_keypoints
 from rig.formats.studio import read_calibration, write_calibration
+from rig.geometry.projection import project
 from rig.geometry.rotations import matrix_to_rodrigues, rodrigues_to_matrix
 from tests.capture.keypoints.synthetic import synthetic_tracks
 
@@ -172,6 +173,27 @@ def test_too_little_evidence_is_refused(scene):
     assert not res.changes[c].accepted and "too little evidence" in res.changes[c].reason
     np.testing.assert_array_equal(res.rig[c].R_cam_world, board[c].R_cam_world)
     assert res.changes[MOVED[1]].accepted
+
+
+def test_a_change_the_held_out_frames_contradict_is_refused(scene):
+    """A camera that 'moved' only in the fitted frames (its keypoints there made through a pose
+    turned by 1 degree, in the held-out frames through its board pose): significant in the fit,
+    refused by the held-out frames."""
+    truth, _, kp = scene
+    c = MOVED[0]
+    cam = truth[c]
+    moved = cam.with_pose(*changed_pose(cam.R_cam_world, cam.center_world,
+                                        np.radians([1.0, 0.0, 0.0]), np.zeros(3)))
+    X = synthetic_tracks(kp.n_frames, n_cameras=8)[1]
+    fit = ~split_frames(kp.n_frames, 10, 2)
+    uv = kp.uv.copy()
+    rng = np.random.default_rng(9)
+    uv[fit, c] = project(X[fit], moved) + rng.normal(0.0, NOISE_PX, (int(fit.sum()), 21, 2))
+    res = refine_from_subject(truth, Keypoints(kp.cameras, kp.frames, uv, kp.confidence, "t"))
+    ch = res.changes[c]
+    assert not ch.accepted and "held-out frames do not support" in ch.reason
+    assert ch.mahalanobis > 4.7  # the fit alone would have taken it
+    np.testing.assert_array_equal(res.rig[c].R_cam_world, truth[c].R_cam_world)
 
 
 def test_split_frames():
