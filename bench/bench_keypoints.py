@@ -17,8 +17,19 @@ Writes ``OUT/keypoints.json`` (figures, per-camera offsets, the filter's and the
 reports, the commands), prints a table; ``--markdown`` renders the table of docs/keypoints.md
 from a result file. Asserts nothing about time.
 
+**The calibration refined from the subject** (issue 15, ``studio calibrate refine``): the lab
+calibration refined from the ``--people 3`` row's filtered keypoints (or, with
+``--refine-only``, from the copy in ``tests/data/pose2sim_multiperson_4cam/keypoints``), under
+the default settings and variants (no prior, a tighter prior, other fit / held-out splits),
+each scored by the same independent held-out check on the frames its fit did not use (the
+refined calibration written as a Qualisys file and read by ``bench/real_keypoints.py``'s own
+reader), before and after. Writes ``OUT/keypoints_refine.json``; ``--markdown-refine`` renders
+the tables of docs/calibration.md.
+
     .venv/bin/python -m bench.bench_keypoints [--out bench/results] [--quick]
     .venv/bin/python -m bench.bench_keypoints --markdown bench/results/keypoints.json
+    .venv/bin/python -m bench.bench_keypoints --refine-only [--out bench/results]
+    .venv/bin/python -m bench.bench_keypoints --markdown-refine bench/results/keypoints_refine.json
 """
 
 from __future__ import annotations
@@ -166,6 +177,135 @@ def markdown(res: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+#: the refinement rows: name -> (label, extra arguments of studio calibrate refine)
+REFINE_RUNS = {
+    "default": ("defaults (prior 1 deg / 50 mm, alternate 10-frame blocks held out)", []),
+    "no_prior": ("no prior", ["--prior-deg", "0", "--prior-mm", "0"]),
+    "tight_prior": ("prior 0.5 deg / 20 mm", ["--prior-deg", "0.5", "--prior-mm", "20"]),
+    "blocks20": ("alternate 20-frame blocks held out", ["--block-frames", "20"]),
+    "blocks10_every5": ("every 5th 10-frame block held out (frames 40-49, 90-99)",
+                        ["--held-out-every", "5"]),
+}
+#: the committed keypoints of the --people 3 row (tests/data/.../keypoints/README.md)
+REFINE_KEYPOINTS = REPO / "tests" / "data" / rk.SET / "keypoints"
+
+
+def _args(extra: list[str], name: str, default: int) -> int:
+    return int(extra[extra.index(name) + 1]) if name in extra else default
+
+
+def refine_row(calibration: Path, kp_path: Path, raw_path: Path, work: Path, name: str) -> dict:
+    """One refinement row: ``studio calibrate refine`` and the independent held-out check before
+    and after on the frames its fit did not use."""
+    from calibrate.subject_refine import split_frames
+    from rig.formats.registry import write_rig
+    from rig.formats.studio import read_calibration
+
+    work.mkdir(parents=True, exist_ok=True)
+    out = work / f"refined_{name}.yaml"
+    extra = REFINE_RUNS[name][1]
+    cmd = [sys.executable, "-m", "rig.cli.main", "calibrate", "refine", str(calibration),
+           "--keypoints", str(kp_path), "-o", str(out), "--force", *extra]
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, check=False)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise RuntimeError(f"studio calibrate refine failed (rc {proc.returncode}):\n"
+                           f"{proc.stderr[-3000:]}")
+    rig = read_calibration(out)
+    qca = work / f"refined_{name}.qca.txt"
+    write_rig(rig, qca, "qualisys")
+    before, after = rk.read_qca(calibration), rk.read_qca(qca)
+    kp, raw = rk.load_keypoints(kp_path), rk.load_keypoints(raw_path)
+    rows = split_frames(len(kp["frames"]), _args(extra, "--block-frames", 10),
+                        _args(extra, "--held-out-every", 2))
+
+    def frames(k: dict) -> dict:
+        return {**k, **{key: k[key][rows] for key in ("frames", "uv", "confidence", "source")}}
+
+    kp_h, raw_h = frames(kp), frames(raw)
+    score = {label: {"filtered": rk.held_out(kp_h, raw_h, cal), "raw": rk.held_out(raw_h, raw_h,
+                                                                                     cal)}
+             for label, cal in (("before", before), ("after", after))}
+    cams = {c.name: c.extra["refined_from_subject"] for c in rig.cameras}
+    shown = ["studio", *cmd[3:]]
+    return {"label": REFINE_RUNS[name][0], "command": shlex.join(shown), "wall_s": wall,
+            "held_out_frames": int(rows.sum()), "score": score, "cameras": cams,
+            "summary": rig.extra["subject_refinement"], "log": proc.stdout}
+
+
+def refine_rows(calibration: Path, kp_path: Path, raw_path: Path, out_dir: Path) -> dict:
+    rows = {}
+    for name in REFINE_RUNS:
+        rows[name] = refine_row(calibration, kp_path, raw_path, out_dir / "refine_real", name)
+        s = rows[name]["score"]
+        print(f"refine, {rows[name]['label']}: held-out median filtered "
+              f"{s['before']['filtered']['median_px']:.1f} -> "
+              f"{s['after']['filtered']['median_px']:.1f} px, raw "
+              f"{s['before']['raw']['median_px']:.1f} -> {s['after']['raw']['median_px']:.1f} px")
+    return {"calibration": str(calibration), "keypoints": str(kp_path), "raw": str(raw_path),
+            "rows": rows}
+
+
+def markdown_refine(res: dict) -> str:
+    """The tables of docs/calibration.md (refinement from the subject) from a result."""
+    r = res["refine"]
+    if "skipped" in r:
+        return f"Refinement: skipped ({r['skipped']}).\n"
+    lines = ["| settings | held-out frames | filtered keypoints: held-out median / p90 px, lab "
+             "-> refined | raw detections: median px, lab -> refined | cameras accepted | "
+             "rotation change deg | centre change mm |", "|---|---|---|---|---|---|---|"]
+    for row in r["rows"].values():
+        b, a = row["score"]["before"], row["score"]["after"]
+        cams = row["cameras"].values()
+        rot = [c["rotation_deg"] for c in cams if c["accepted"]]
+        cen = [c["centre_mm"] for c in cams if c["accepted"]]
+        lines.append(
+            f"| {row['label']} | {row['held_out_frames']} | {b['filtered']['median_px']:.1f} / "
+            f"{b['filtered']['p90_px']:.1f} -> {a['filtered']['median_px']:.1f} / "
+            f"{a['filtered']['p90_px']:.1f} | {b['raw']['median_px']:.1f} -> "
+            f"{a['raw']['median_px']:.1f} | {len(rot)} of {len(row['cameras'])} | "
+            + (f"{min(rot):.2f}-{max(rot):.2f} | {min(cen):.0f}-{max(cen):.0f} |" if rot
+               else "- | - |"))
+    d = r["rows"]["default"]
+    lines += ["", "Defaults, per camera (`" + d["command"] + "`):", "",
+              "| camera | rotation deg | centre mm | sigmas | keypoints | verdict | held-out "
+              "median px lab -> refined | held-out offset px lab -> refined |",
+              "|---|---|---|---|---|---|---|---|"]
+    for name, c in d["cameras"].items():
+        b = d["score"]["before"]["filtered"]["per_camera"][name]
+        a = d["score"]["after"]["filtered"]["per_camera"][name]
+        lines.append(
+            f"| {name} | {c['rotation_deg']:.3f} +- {c['rotation_sigma_deg']:.3f} | "
+            f"{c['centre_mm']:.1f} +- {c['centre_sigma_mm']:.1f} | {c['sigmas']:.1f} | "
+            f"{c['keypoints']} | {'accepted' if c['accepted'] else 'refused'} | "
+            f"{b['median_px']:.1f} -> {a['median_px']:.1f} | ({b['offset_px'][0]:+.1f}, "
+            f"{b['offset_px'][1]:+.1f}) -> ({a['offset_px'][0]:+.1f}, {a['offset_px'][1]:+.1f}) |")
+    return "\n".join(lines) + "\n"
+
+
+def main_refine(out_dir: Path | str = Path("bench/results"), kp_dir: Path = REFINE_KEYPOINTS,
+                name: str = "people3") -> dict:
+    """The refinement rows alone, from keypoints already made; ``OUT/keypoints_refine.json``."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    root = rk.find_data()
+    calibration = (root / "Calib.qca.txt") if root is not None else (
+        REPO / "tests" / "data" / rk.SET / "Calib.qca.txt")
+    kp, raw = kp_dir / f"{name}.npz", kp_dir / f"{name}_raw.npz"
+    load0 = list(os.getloadavg())
+    if kp.is_file() and raw.is_file() and calibration.is_file():
+        ref = refine_rows(calibration, kp, raw, out_dir)
+    else:
+        ref = {"skipped": f"{kp} or {raw} or {calibration} not found"}
+    res = {"machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
+                       "load_average_start": load0, "load_average_end": list(os.getloadavg())},
+           "refine": ref}
+    atomic_write_text(out_dir / "keypoints_refine.json", json.dumps(res, indent=2) + "\n")
+    print(markdown_refine(res), end="")
+    return res
+
+
 def main(out_dir: Path | str = Path("bench/results"), quick: bool = False) -> dict:
     """Run the benchmark; writes ``out_dir/keypoints.json`` and prints the table."""
     out_dir = Path(out_dir)
@@ -185,6 +325,8 @@ def main(out_dir: Path | str = Path("bench/results"), quick: bool = False) -> di
                           **{k: v for k, v in row["targets"].items() if k.endswith("met")}}
     atomic_write_text(out_dir / "keypoints.json", json.dumps(res, indent=2) + "\n")
     print(markdown(res), end="")
+    if "people3" in rows:  # the refinement from this run's own keypoints
+        main_refine(out_dir, out_dir / "keypoints_real", "people3")
     return res
 
 
@@ -194,8 +336,16 @@ if __name__ == "__main__":
     ap.add_argument("--quick", action="store_true", help="the --people 3 row only")
     ap.add_argument("--markdown", type=Path, default=None, metavar="RESULT_JSON",
                     help="print the docs table of a result file and exit")
+    ap.add_argument("--refine-only", action="store_true",
+                    help="only the calibration refined from the committed keypoints")
+    ap.add_argument("--markdown-refine", type=Path, default=None, metavar="RESULT_JSON",
+                    help="print the refinement tables of a keypoints_refine.json and exit")
     args = ap.parse_args()
     if args.markdown is not None:
         print(markdown(json.loads(args.markdown.read_text())), end="")
+    elif args.markdown_refine is not None:
+        print(markdown_refine(json.loads(args.markdown_refine.read_text())), end="")
+    elif args.refine_only:
+        main_refine(args.out)
     else:
         main(args.out, args.quick)
