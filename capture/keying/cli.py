@@ -213,6 +213,15 @@ def _plates_for(camera: str, src, opts: KeyJobOptions) -> list[np.ndarray]:
     return src.plates(camera)
 
 
+def unseen_message(background: dict[str, Any]) -> str:
+    """The line that says how much of a camera's estimated background the take never showed."""
+    return (f"camera {background['camera']}: {background['unseen_px']} pixels "
+            f"({100 * (1 - background['coverage']):.2f} %) were never seen as background in "
+            f"the {background['frames']} frames the background was estimated from; they are "
+            f"interpolated from the screen around them (an empty-studio plate, --background, "
+            f"keys them exactly)")
+
+
 def background_job(spec: SourceSpec, camera: str, opts: KeyJobOptions) -> dict[str, Any]:
     """Build (or reuse) ``OUT/background/<camera>.npz``; returns its summary."""
     import cv2
@@ -249,8 +258,11 @@ def background_job(spec: SourceSpec, camera: str, opts: KeyJobOptions) -> dict[s
                     corrupt.append({"camera": camera, "frame": f, "error": str(err)})
             model = estimate_background(camera, images, opts.key, raw_pattern=pattern)
         save_background(model, path)
+    w, h = model.image_size
     return {"camera": camera, "source": model.source, "frames": model.n_frames,
-            "coverage": round(model.coverage, 4), "cfa": model.cfa, "corrupt": corrupt}
+            "coverage": round(model.coverage, 4),
+            "unseen_px": int(round((1.0 - model.coverage) * w * h)), "cfa": model.cfa,
+            "corrupt": corrupt}
 
 
 def key_job(spec: SourceSpec, camera: str, frames: list[str], opts: KeyJobOptions
@@ -436,6 +448,9 @@ def key(
     cfa: Annotated[str, typer.Option("--cfa", help="Bayer pattern behind RGB frames: auto, "
                                      "none, RGGB, BGGR, GRBG, GBRG (also the pattern of "
                                      "--raw frames).")] = "auto",
+    sharp_edges: Annotated[bool, typer.Option("--sharp-edges", help="Point-sampled colour "
+                                              "(renders without anti-aliasing): the "
+                                              "sharp-edge rule of the matte.")] = False,
 ) -> None:
     """Key green-screen frames into masks (and soft mattes, DT crops, foregrounds).
 
@@ -447,7 +462,8 @@ def key(
     from capture.keying.matte import KeyConfig
 
     try:
-        kcfg = KeyConfig(tone=tone, cfa=cfa)  # type: ignore[arg-type]
+        kcfg = KeyConfig(tone=tone, cfa=cfa,  # type: ignore[arg-type]
+                         step_ratio=0.5 if sharp_edges else 0.0)
     except ConfigError as err:
         raise ConfigError(f"--tone/--cfa: {err}") from None
     if workers < 0:
@@ -461,6 +477,9 @@ def key(
     console.print(f"keyed {summary.keyed} frames of {len(summary.cameras)} cameras into {out} "
                   f"({summary.skipped} already there; backgrounds: "
                   f"{', '.join(sources) or 'reused'})", highlight=False)
+    for b in summary.backgrounds:
+        if b["source"] == "estimated" and b.get("unseen_px", 0) > 0:
+            console.print(unseen_message(b), highlight=False, markup=False)
     if summary.corrupt:
         console.print(f"[bold]{len(summary.corrupt)} corrupt images skipped:[/bold]")
         for c in summary.corrupt:

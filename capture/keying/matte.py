@@ -6,7 +6,14 @@ the subject adds light of the screen's colour. The steps (docs/keying.md has the
 
 1. **Where to look**: the frame downscaled to about 256 px (noise averaged away) against the
    downscaled background gives the subject's box; everything below runs inside it.
-2. **Coarse key**: the chroma distance to the background model
+2. **Plate test** (``plate_test``): the 3x3 mean of the pixel against its background
+   ``b``: ``s = p.b / b.b`` (brightness along the background's colour) and ``D``, the
+   distance of ``p`` from the line ``s b`` in noise sigmas. ``D > plate_fg_sigma`` (or, against
+   a plate, ``s > plate_bright``) is foreground whatever the chroma (near-black clothing, a
+   screen-green garment in more light); ``D < plate_bg_sigma`` and not brighter is shadow
+   (background), however dark. It raises or lowers the chroma distance below (both regions
+   eroded by a pixel: the edge is the matte's).
+3. **Coarse key**: the chroma distance to the background model
    ``d = |(R - kR G, B - kB G)| / (R + G + B + eps)`` with ``kR = Rb / Gb``,
    ``kB = Bb / Gb`` of the background at that pixel. The numerator vanishes for any multiple
    of the background colour, so shadows (any ``s``) and added screen-coloured spill leave it
@@ -16,23 +23,25 @@ the subject adds light of the screen's colour. The steps (docs/keying.md has the
    neighbours, across the silhouette where it matters: the coarse boundary is **peeled**
    where the measured channel agrees with the (shadow-scaled) background within
    ``peel_sigma`` noise sigmas.
-3. **Matte in the uncertain band** around the coarse boundary: least squares for ``a`` in
+4. **Matte in the uncertain band** around the coarse boundary: least squares for ``a`` in
    ``p - s b = a (F - s b)`` over the channels of the pixel and its 3x3 neighbours, weighted
    by noise and by whether the channel was measured (the colour filter array is that of raw
    input, or detected in RGB made by bilinear demosaicing, as OpenCV's and this suite's
    recorder make it). ``F`` is the local foreground colour (normalised convolution over the
    sure foreground, spill included), ``s`` the local shadow factor (the same over the sure
-   background). Two corrections for pure, point-sampled edges that unmixing against the
-   brighter interior undercounts: at a **sharp edge** (the contrast to the background halves
-   within one pixel outwards) the coverage is at least the contrast relative to the
-   strongest neighbour; a pixel that leaves the background (measured channel, or three of
-   its four neighbours) but misses the mixing line through ``F`` by ``offline_sigma`` is a
-   **spill-lit** dark surface (undersides of arms and hands lit by the green floor) and
-   foreground.
-4. **Clean-up** of ``alpha > 0.5``: connected components smaller than ``min_area_frac`` of the
-   image or without a sure-foreground core are dropped (sensor noise); components with a
-   core are kept however far from the body they are (a hand); holes smaller than
-   ``max_hole_frac`` are filled unless they are mostly clean screen (a real gap between an arm
+   background). A pixel that leaves the background (measured channel, or three of its four
+   neighbours), misses the mixing line through ``F`` by ``offline_sigma`` and is darker than
+   both the background and ``F`` (no mix of the two is) is a **spill-lit** dark surface
+   (undersides of arms and hands lit by the green floor) and foreground. For point-sampled
+   colour (``step_ratio`` > 0; the studio sessions of the simulator) a **sharp edge** (the
+   contrast to the background halves within one pixel outwards) takes the contrast relative
+   to the strongest neighbour as a lower bound of the coverage, and the spill-lit rule holds
+   there too; on area-sampled edges (real optics) this pulls the edge out by about a pixel,
+   so it is off by default.
+5. **Clean-up** of ``alpha > 0.5`` (the soft matte's 0.5 level is the mask edge):
+   connected components smaller than ``min_area_frac`` of the image or without a
+   sure-foreground core are dropped (sensor noise); components with a core are kept however
+   far from the body they are (a hand); holes smaller than ``max_hole_frac`` are filled unless they are mostly clean screen (a real gap between an arm
    and the body).
 
 Shapes: H, W image rows and columns; images are RGB (never BGR).
@@ -93,10 +102,16 @@ class KeyConfig:
     """Gaussian scale of the local shadow factor estimate."""
     interpolated_weight: float = 0.05
     """Weight of demosaiced (interpolated) channels relative to the measured one."""
-    step_ratio: float = 0.5
-    """A sharp edge: the contrast to the background falls below this ratio one pixel out."""
+    step_ratio: float = 0.0
+    """A sharp edge: the contrast to the background falls below this ratio one pixel out.
+    0 (the default) turns the sharp-edge rule off: made for point-sampled colour, it pulls an
+    area-sampled edge out by about a pixel (the contrast it reads includes the demosaic's
+    interpolated channels); 0.5 brings it back."""
     step_min_alpha: float = 0.25
     """Sharp-edge coverage is only considered where unmixing gives at least this alpha."""
+    bounce_dark_ratio: float = 0.7
+    """A band pixel is a dark surface (for ``offline_sigma``) only where its luminance is below
+    this fraction of both the background's and the local foreground's."""
     offline_sigma: float = 6.0
     """A band pixel whose measured channel misses the mixing line by more than this many noise
     sigmas, and leaves the background, is foreground (dark, spill-lit surfaces)."""
@@ -112,6 +127,23 @@ class KeyConfig:
     """Holes smaller than this fraction of the image are filled unless mostly clean screen."""
     eps: float = 0.01
     """Added to the intensity in the chroma distance: tames the noise of dark pixels."""
+    plate_test: bool = True
+    """Correct the chroma distance by the pixel's distance to its background model in noise
+    sigmas (:func:`plate_distance`): far from the plate's colour line is foreground whatever
+    the chroma (near-black clothing), on it and darker is shadow (background)."""
+    plate_fg_sigma: float = 5.0
+    """Off the plate's colour line by more than this many sigmas (3x3 mean): foreground."""
+    plate_bg_sigma: float = 3.0
+    """On the line within this many sigmas, and not brighter than ``plate_bright``: shadow."""
+    plate_bright: float = 1.25
+    """Brighter than the plate by this factor along its colour: foreground (a lit garment of
+    the screen's own chroma; the screen under the studio's lights never gets brighter)."""
+    plate_erode_px: int = 1
+    """The plate test's regions are eroded by this much (the 3x3 mean smears the silhouette
+    by one pixel)."""
+    plate_rel_error: float = 0.02
+    """Relative error of the background model's colour, added to the noise (plate smoothing,
+    light drift between plate and take)."""
 
     def __post_init__(self) -> None:
         if self.tone not in ("srgb", "gamma", "linear"):
@@ -309,6 +341,50 @@ def normalized_convolution(values: np.ndarray, weight: np.ndarray, sigma: float
     num = gaussian(values * (w[..., None] if values.ndim == 3 else w), sigma)
     inv = np.where(den > 1e-6, 1.0 / np.maximum(den, 1e-6), 0.0).astype(np.float32)
     return num * (inv[..., None] if values.ndim == 3 else inv), den
+
+
+# ------------------------------------------------------------------------- the plate test
+PLATE_NEFF = 4.0
+"""Independent samples behind a 3x3 mean of a bilinearly demosaiced channel (at least the
+photosites of the sparsest channel it reads): divides the noise variance."""
+
+
+def plate_distance(lin: np.ndarray, bg: np.ndarray, noise: tuple[float, float],
+                   rel_error: float) -> tuple[np.ndarray, np.ndarray]:
+    """(D (H, W), s (H, W)) float32 of the 3x3 mean of ``lin`` (H, W, 3) against the background
+    ``bg`` (H, W, 3): ``s = (p . b) / (b . b)`` the brightness along the background's colour
+    (a shadow's factor) and ``D`` the distance of ``p`` from that line, ``|p - s b|``, in noise
+    sigmas (variance ``(gain p + floor^2) / PLATE_NEFF + (rel_error s b)^2`` per channel).
+    Unlike the chroma distance no intensity is added to tame dark pixels: the noise model says
+    how far a dark pixel may stray."""
+    p = cv2.blur(lin, (3, 3), borderType=cv2.BORDER_REFLECT_101)
+    s = _rows_dot(p, bg) / (_rows_dot(bg, bg) + np.float32(1e-12))
+    sb = s[..., None] * bg
+    r = p - sb
+    var = (np.float32(noise[0]) * np.maximum(p, 0) + np.float32(noise[1] ** 2)) \
+        / np.float32(PLATE_NEFF) + (np.float32(rel_error) * sb) ** 2
+    return np.sqrt(np.sum(r * r / var, axis=-1)).astype(np.float32), s.astype(np.float32)
+
+
+def plate_corrected_distance(d: np.ndarray, lin: np.ndarray, bg: np.ndarray,
+                             noise: tuple[float, float], config: KeyConfig,
+                             bright_test: bool = True) -> np.ndarray:
+    """(H, W) the chroma distance ``d`` (H, W) corrected by the plate test: raised to
+    ``chroma_fg`` where the pixel is off the background's colour line by ``plate_fg_sigma``
+    or brighter than ``plate_bright`` times the background (foreground whatever its chroma:
+    near-black clothing, a screen-green garment in more light than the screen), lowered to 0
+    where it is on the line within ``plate_bg_sigma`` and not brighter (shadow: background).
+    Both regions are eroded by one pixel first: the 3x3 mean smears the silhouette by one,
+    and the edge itself is the matte's to place. ``bright_test`` False (a background estimated
+    from the take, which may hold a shadow that stayed for most frames): brightness alone
+    never makes foreground."""
+    cfg = config
+    D, s = plate_distance(lin, bg, noise, cfg.plate_rel_error)
+    bright = s > cfg.plate_bright if bright_test else np.zeros(s.shape, bool)
+    fg = erode((D > cfg.plate_fg_sigma) | bright, cfg.plate_erode_px)
+    shadow = erode((D < cfg.plate_bg_sigma) & ~bright, cfg.plate_erode_px)
+    out = np.where(fg, np.maximum(d, np.float32(cfg.chroma_fg * 1.001)), d)
+    return np.where(shadow & ~fg, np.float32(0.0), out).astype(np.float32)
 
 
 # -------------------------------------------------------------------------------- the matte
@@ -518,9 +594,9 @@ def _bounce_lit(t: _BandTerms, bi: np.ndarray, a: np.ndarray, c: np.ndarray, c_o
     """(B,) bool: band pixels on dark surfaces lit by the screen's bounce light (undersides of
     arms and hands), neither screen nor a mix of the screen with the brighter foreground next
     to them: the measured channel leaves the background (``nonbg``, or three of the four
-    neighbours do, when the measured channel happens to match) and the mixing line through F
-    (``off``). At sharp edges only: on a motion-blur ramp unmixing is right and F merely
-    imprecise."""
+    neighbours do, when the measured channel happens to match), the mixing line through F
+    (``off``), and the pixel is darker than both F and the background by
+    ``bounce_dark_ratio`` (a mix is not), or, with ``step_ratio`` > 0, sits at a sharp edge."""
     h, w = res.shape
     gain, floor2 = res.gain, res.floor2
     z2 = res.background_z2(t.near_set, t.r, t.sb)
@@ -535,8 +611,15 @@ def _bounce_lit(t: _BandTerms, bi: np.ndarray, a: np.ndarray, c: np.ndarray, c_o
     miss = t.r[j] - a[:, None] * (t.fg_col[j] - t.sb[j])
     chi2 = np.sum(miss * miss / (gain * (np.abs(t.fg_col[j]) + t.sb[j]) * np.float32(0.5)
                                  + floor2), axis=-1)
+    # a mix of the screen and F has a luminance between theirs: a pixel much darker than
+    # both is a surface, not a mix (the rule holds for area-sampled and point-sampled edges
+    # alike; the sharp-edge test it replaces pulled area-sampled edges out)
+    lum = np.array([0.2126, 0.7152, 0.0722], np.float32)
+    dark = (t.r[j] + t.sb[j]) @ lum < np.float32(cfg.bounce_dark_ratio) \
+        * np.minimum(t.fg_col[j] @ lum, t.sb[j] @ lum)
+    sharp = c_out < np.float32(cfg.step_ratio) * c  # the point-sampled rule (step_ratio > 0)
     return (chi2 > np.float32(cfg.offline_sigma ** 2)) & ((nonbg[bi] > 0) | (votes >= 3)) \
-        & (c_out < np.float32(cfg.step_ratio) * c)
+        & (dark | sharp)
 
 
 def clean_mask(alpha: np.ndarray, d: np.ndarray, config: KeyConfig,
@@ -583,7 +666,12 @@ def locate_subject(rgb: np.ndarray, background: BackgroundModel, config: KeyConf
     # block means over whole f x f blocks (what torch's avg_pool2d computes)
     small = cv2.resize(rgb[:h // f * f, :w // f * f], (w // f, h // f),
                        interpolation=cv2.INTER_AREA) if f > 1 else rgb
-    d = chroma_distance(linearize(small, config), background.lowres(f), config.eps)
+    lin, bg = linearize(small, config), background.lowres(f)
+    d = chroma_distance(lin, bg, config.eps)
+    if config.plate_test:  # block means: the noise variance over f * f pixels
+        noise = (background.noise[0] / f ** 2, background.noise[1] / f)
+        d = plate_corrected_distance(d, lin, bg, noise, config,
+                                     bright_test=background.source == "plates")
     return _bbox(d > config.chroma_key, context_margin(config) + f, f, (h, w))
 
 
@@ -623,6 +711,9 @@ def key_frame(image: np.ndarray, background: BackgroundModel, config: KeyConfig 
     lin = linearize(rgb[ys, xs], cfg)
     bg = background.linear[ys, xs]
     d = chroma_distance(lin, bg, cfg.eps)
+    if cfg.plate_test:
+        d = plate_corrected_distance(d, lin, bg, background.noise, cfg,
+                                     bright_test=background.source == "plates")
     weights = channel_weights((h, w), cfa, cfg.interpolated_weight)[ys, xs]
     alpha[ys, xs] = solve_matte(lin, bg, d, weights, background.noise, cfg)
     mask[ys, xs] = clean_mask(alpha[ys, xs], d, cfg, image_area=h * w)

@@ -26,6 +26,7 @@ from capture.keying.background import BackgroundModel
 from capture.keying.matte import (
     AGGREGATE_KERNEL,
     CROSS_KERNEL,
+    PLATE_NEFF,
     KeyConfig,
     channel_weights,
     clean_mask,
@@ -103,6 +104,28 @@ def chroma_distance(lin: torch.Tensor, bg: torch.Tensor, eps: float) -> torch.Te
     return torch.sqrt(q1 * q1 + q2 * q2) / (lin.sum(dim=1) + eps)
 
 
+def plate_corrected_distance(d: torch.Tensor, lin: torch.Tensor, bg: torch.Tensor,
+                             noise: torch.Tensor, config: KeyConfig,
+                             bright_test: torch.Tensor) -> torch.Tensor:
+    """(B, H, W) the chroma distance ``d`` (B, H, W) corrected by the plate test of
+    :func:`capture.keying.matte.plate_corrected_distance` (lin (B, 3, H, W), bg
+    (B|1, 3, H, W), noise (B|1, 2), bright_test (B|1,) bool: the background is a plate)."""
+    cfg = config
+    gain = noise[:, 0].view(-1, 1, 1, 1)
+    floor2 = (noise[:, 1] ** 2).view(-1, 1, 1, 1)
+    p = F.avg_pool2d(F.pad(lin, (1, 1, 1, 1), mode="reflect"), 3, stride=1)
+    s = (p * bg).sum(dim=1) / ((bg * bg).sum(dim=1) + 1e-12)
+    sb = s[:, None] * bg
+    r = p - sb
+    var = (gain * p.clamp_min(0) + floor2) / PLATE_NEFF + (cfg.plate_rel_error * sb) ** 2
+    D = torch.sqrt((r * r / var).sum(dim=1))
+    bright = (s > cfg.plate_bright) & bright_test.view(-1, 1, 1)
+    fg = erode((D > cfg.plate_fg_sigma) | bright, cfg.plate_erode_px)
+    shadow = erode((D < cfg.plate_bg_sigma) & ~bright, cfg.plate_erode_px)
+    out = torch.where(fg, d.clamp_min(cfg.chroma_fg * 1.001), d)
+    return torch.where(shadow & ~fg, torch.zeros_like(out), out)
+
+
 def _aggregate(x: torch.Tensor, kernel: np.ndarray = AGGREGATE_KERNEL) -> torch.Tensor:
     """3x3 correlation of (B, H, W) with ``kernel``, reflect-101 borders (cv2.filter2D)."""
     k = torch.as_tensor(kernel, device=x.device, dtype=x.dtype)
@@ -160,8 +183,12 @@ def solve_matte(lin: torch.Tensor, bg: torch.Tensor, d: torch.Tensor, weights: t
     votes = _aggregate(nonbg, CROSS_KERNEL)
     miss = resid - a[:, None] * contrast
     chi2 = (miss * miss / (gain * (fg_col.abs() + sb) * 0.5 + floor2)).sum(dim=1)
+    lum = torch.as_tensor([0.2126, 0.7152, 0.0722], device=lin.device, dtype=lin.dtype)
+    lum = lum.view(1, 3, 1, 1)
+    dark = (lin * lum).sum(dim=1) < cfg.bounce_dark_ratio * torch.minimum(
+        (fg_col * lum).sum(dim=1), (sb * lum).sum(dim=1))
     off = (chi2 > cfg.offline_sigma ** 2) & ((nonbg > 0) | (votes >= 3)) \
-        & (c_out < cfg.step_ratio * c)
+        & (dark | (c_out < cfg.step_ratio * c))
     a = torch.where(off, torch.ones_like(a), a)
     alpha = torch.where(band, a, alpha)
     return torch.where(fg_core, torch.ones_like(alpha), alpha)
@@ -212,6 +239,7 @@ class TorchKeyer:
         self.bg = as_t(np.stack([m.linear.transpose(2, 0, 1) for m in models]))
         self.bg_low = F.avg_pool2d(self.bg, self.factor) if self.factor > 1 else self.bg
         self.noise = as_t(np.array([m.noise for m in models], np.float64))
+        self.plates = torch.as_tensor([m.source == "plates" for m in models], device=device)
         self.weights = as_t(np.stack([channel_weights((h, w), m.cfa,
                                                       self.config.interpolated_weight)
                                       .transpose(2, 0, 1) for m in models]))
@@ -232,7 +260,12 @@ class TorchKeyer:
             small = torch.round(small).clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1)
         else:
             small = frames
-        d = chroma_distance(self.linearize(small), self.bg_low, self.config.eps)
+        lin = self.linearize(small)
+        d = chroma_distance(lin, self.bg_low, self.config.eps)
+        if self.config.plate_test:  # block means: the noise variance over f * f pixels
+            noise = self.noise / torch.as_tensor([f * f, f], device=self.device,
+                                                 dtype=self.noise.dtype)
+            d = plate_corrected_distance(d, lin, self.bg_low, noise, self.config, self.plates)
         hit = d > self.config.chroma_key
         rows, cols = hit.any(dim=2).cpu().numpy(), hit.any(dim=1).cpu().numpy()
         margin = context_margin(self.config) + f
@@ -266,6 +299,9 @@ class TorchKeyer:
         inside, boxes = self._boxes(frames)
         lin = self.linearize(frames)
         d = chroma_distance(lin, self.bg, self.config.eps)
+        if self.config.plate_test:
+            d = plate_corrected_distance(d, lin, self.bg, self.noise, self.config,
+                                         self.plates)
         alpha = solve_matte(lin, self.bg, d, self.weights, self.noise, self.config)
         alpha = torch.where(inside, alpha, torch.zeros_like(alpha))
         return TorchKeyResult(alpha=alpha, chroma=d, boxes=boxes)
@@ -285,4 +321,5 @@ class TorchKeyer:
         return out
 
 
-__all__ = ["TorchKeyResult", "TorchKeyer", "chroma_distance", "gaussian", "solve_matte"]
+__all__ = ["TorchKeyResult", "TorchKeyer", "chroma_distance", "gaussian",
+           "plate_corrected_distance", "solve_matte"]

@@ -149,3 +149,22 @@ def test_background_option(capture, keyed, tmp_path) -> None:
     assert [b["source"] for b in report["backgrounds"]] == ["plates"]
     for f in FRAMES:
         assert np.array_equal(read_mask(out / "cam01" / f), read_mask(keyed / "cam01" / f))
+
+
+def test_unseen_background_is_reported(capture, tmp_path, capsys) -> None:
+    """A background estimated from a take in which the subject hid some pixels in every frame
+    says so, per camera, with the pixel count of key.json (issue 16)."""
+    take = tmp_path / "take"
+    shutil.copytree(capture / "cam00", take / "cam00")
+    frames = sorted((take / "cam00").iterdir())
+    for p in frames[1:]:  # the subject never moves: what it covers is never seen
+        shutil.copy(frames[0], p)
+    out = tmp_path / "out"
+    assert main(["key", str(take), "-o", str(out), "--workers", "1"]) == 0
+    report = json.loads((out / "key.json").read_text())
+    (bg,) = report["backgrounds"]
+    assert bg["source"] == "estimated" and bg["unseen_px"] > 500
+    assert abs(bg["unseen_px"] - (1 - bg["coverage"]) * 384 * 384) <= 384 * 384 * 1e-4
+    printed = capsys.readouterr().out
+    assert f"camera cam00: {bg['unseen_px']} pixels" in printed
+    assert "never seen as background" in printed

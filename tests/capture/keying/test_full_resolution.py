@@ -12,6 +12,7 @@ from capture.keying.background import background_from_plates
 from capture.keying.matte import key_frame
 from tests.capture.keying.conftest import boundary_error_px, iou, read_mask, read_rgb
 from tests.capture.keying.simsession import FULL, render
+from tests.capture.keying.test_matte import POINT_SAMPLED
 
 pytestmark = pytest.mark.slow
 
@@ -29,7 +30,7 @@ def _key(session, cameras):
                                                       "000000.png")])
         for p in sorted((session / cam).iterdir()):
             truth = read_mask(session / "ground_truth" / "masks" / cam / p.name)
-            mask = key_frame(read_rgb(p), model).mask
+            mask = key_frame(read_rgb(p), model, POINT_SAMPLED).mask
             ious.append(iou(mask, truth))
             bnd.append(boundary_error_px(mask, truth))
     return np.array(ious), np.array(bnd)

@@ -44,6 +44,11 @@ HAND_MAX_BOUNDARY_PX = 0.6
 # exactly half the exposure have alpha 0.5 with the truth on either side (measured 0.29 / 0.39)
 BLUR_MEAN_BOUNDARY_PX = 0.4
 BLUR_MAX_BOUNDARY_PX = 0.55
+# The studio sessions point-sample their colour (one ray per pixel centre, the truth the same
+# ray): a pixel is either the subject's colour or the screen's, demosaicing apart. The key's
+# default is made for area-sampled edges (real lenses and sensors, rig.sim.keying_cases);
+# point-sampled edges take its sharp-edge rule, step_ratio=0.5 (docs/keying.md)
+POINT_SAMPLED = KeyConfig(step_ratio=0.5)
 
 
 def _cameras(session: Path) -> list[str]:
@@ -66,7 +71,7 @@ def _key_all(session: Path, raw: bool = False) -> list[dict]:
             else:
                 image = read_rgb(path)
             truth = read_mask(session / "ground_truth" / "masks" / cam / path.name)
-            res = key_frame(image, model, raw_pattern="RGGB" if raw else None)
+            res = key_frame(image, model, POINT_SAMPLED, raw_pattern="RGGB" if raw else None)
             out.append({"camera": cam, "frame": path.name, "mask": res.mask, "alpha": res.alpha,
                         "iou": iou(res.mask, truth),
                         "boundary": boundary_error_px(res.mask, truth)})
@@ -193,7 +198,7 @@ def test_clean_up_keeps_small_parts_drops_noise(small_session) -> None:
     lin[specks] *= (1.6, 1.0, 1.5)  # a few noise sigmas off the screen's chroma
     srgb = np.where(lin <= 0.0031308, 12.92 * lin, 1.055 * np.power(lin, 1 / 2.4) - 0.055)
     img = np.round(np.clip(srgb, 0, 1) * 255).astype(np.uint8)
-    mask = key_frame(img, model).mask
+    mask = key_frame(img, model, POINT_SAMPLED).mask
     assert (mask & hand).sum() >= 0.9 * hand.sum()
     assert not (mask & specks).any()
     gap = (uu - 190) ** 2 + (vv - 200) ** 2 <= 10 ** 2  # the gap minus its outline pixels
