@@ -247,8 +247,32 @@ def refine_rows(calibration: Path, kp_path: Path, raw_path: Path, out_dir: Path)
             "rows": rows}
 
 
+def markdown_refine_sim(sim: dict) -> str:
+    lines = ["| camera | moved | rotation error deg before -> after | centre error mm before -> "
+             "after | change found deg / mm | sigmas | verdict |", "|---|---|---|---|---|---|---|"]
+    for name, c in sim["cameras"].items():
+        lines.append(
+            f"| {name} | {'yes' if c['moved'] else 'no'} | {c['rotation_error_before_deg']:.3f} "
+            f"-> {c['rotation_error_after_deg']:.3f} | {c['centre_error_before_mm']:.1f} -> "
+            f"{c['centre_error_after_mm']:.1f} | {c['rotation_deg']:.3f} +- "
+            f"{c['rotation_sigma_deg']:.3f} / {c['centre_mm']:.1f} +- {c['centre_sigma_mm']:.1f} "
+            f"| {c['sigmas']:.1f} | {'accepted' if c['accepted'] else 'refused'} |")
+    t = sim["triangulation_rms_mm"]
+    lines += ["", f"Volume triangulated through the rig against the truth (gauge-free, "
+              f"`calibrate.evaluate.compare_to_truth`): {t['before']:.2f} -> {t['after']:.2f} mm "
+              f"RMS; held-out leave-one-camera-out median "
+              f"{sim['summary']['held_out_loo_median_px']['before']:.2f} -> "
+              f"{sim['summary']['held_out_loo_median_px']['after']:.2f} px."]
+    return "\n".join(lines) + "\n"
+
+
 def markdown_refine(res: dict) -> str:
     """The tables of docs/calibration.md (refinement from the subject) from a result."""
+    out = markdown_refine_sim(res["refine_sim"]) + "\n" if "refine_sim" in res else ""
+    return out + _markdown_refine_real(res)
+
+
+def _markdown_refine_real(res: dict) -> str:
     r = res["refine"]
     if "skipped" in r:
         return f"Refinement: skipped ({r['skipped']}).\n"
@@ -284,9 +308,79 @@ def markdown_refine(res: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+#: the simulated row: a take of the simulated ring, two of its cameras moved since the "board
+#: session" (the board calibration is the truth with them moved back)
+SIM_TAKE = ["--cameras", "8", "--frames", "60", "--size", "512", "--motion", "dance", "--seed",
+            "3", "--format", "images"]
+SIM_KEYPOINTS = ["--detector", "truth", "--noise-px", "2", "--outlier-rate", "0.02", "--seed",
+                 "1"]
+SIM_MOVED, SIM_MOVE_DEG, SIM_MOVE_MM, SIM_SEED = (2, 5), 1.0, 50.0, 11
+
+
+def _studio(args: list[str]) -> tuple[str, float, str]:
+    """Run ``studio ARGS``; (the command as shown, wall s, stdout)."""
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-m", "rig.cli.main", *args], cwd=REPO,
+                          capture_output=True, text=True, check=False,
+                          env={**os.environ, "COLUMNS": "160"})
+    if proc.returncode != 0:
+        raise RuntimeError(f"studio {args[0]} failed (rc {proc.returncode}):\n"
+                           f"{proc.stderr[-3000:]}")
+    return shlex.join(["studio", *args]), time.perf_counter() - t0, proc.stdout
+
+
+def sim_refine_row(work: Path) -> dict:
+    """The simulated row: render a take (once), move two cameras of its true calibration to
+    make the stale "board calibration", make keypoints with ``studio keypoints --detector
+    truth`` (filtered with the stale calibration, as a user's would be), refine, score against
+    the truth (the take's ``ground_truth/calibration.yaml``: where the cameras are now)."""
+    from calibrate.evaluate import compare_to_truth
+    from calibrate.subject_refine import changed_pose
+    from calibrate.subject_report import pose_error
+    from rig.formats.studio import read_calibration, write_calibration
+
+    work.mkdir(parents=True, exist_ok=True)
+    take = work / "take"
+    commands = []
+    if not (take / "ground_truth" / "landmarks2d.npz").is_file():
+        commands.append(_studio(["sim", "session", str(take), *SIM_TAKE, "--force"])[0])
+    truth = read_calibration(take / "ground_truth" / "calibration.yaml")
+    board = truth.copy()
+    rng = np.random.default_rng(SIM_SEED)
+    for c in SIM_MOVED:
+        phi, d = rng.normal(size=3), rng.normal(size=3)
+        phi *= np.radians(SIM_MOVE_DEG) / np.linalg.norm(phi)
+        d *= SIM_MOVE_MM / 1000.0 / np.linalg.norm(d)
+        cam = truth[c]
+        board.cameras[c] = cam.with_pose(*changed_pose(cam.R_cam_world, cam.center_world, phi,
+                                                       d))
+    write_calibration(board, work / "board.yaml")
+    kp = work / "kp.npz"
+    commands.append(_studio(["keypoints", str(take), *SIM_KEYPOINTS, "--truth",
+                             str(take / "ground_truth" / "landmarks2d.npz"), "--calibration",
+                             str(work / "board.yaml"), "-o", str(kp), "--force"])[0])
+    out = work / "refined.yaml"
+    cmd, wall, log = _studio(["calibrate", "refine", str(work / "board.yaml"), "--keypoints",
+                              str(kp), "-o", str(out), "--truth",
+                              str(take / "ground_truth" / "calibration.yaml"), "--force"])
+    commands.append(cmd)
+    refined = read_calibration(out)
+    before, after = pose_error(board, truth), pose_error(refined, truth)
+    cams = {}
+    for (name, rb, cb), (_, ra, ca) in zip(before, after):
+        cams[name] = {"moved": truth.index(name) in SIM_MOVED, "rotation_error_before_deg": rb,
+                      "rotation_error_after_deg": ra, "centre_error_before_mm": cb,
+                      "centre_error_after_mm": ca, **refined[name].extra["refined_from_subject"]}
+    return {"commands": commands, "wall_s": wall, "log": log, "cameras": cams,
+            "triangulation_rms_mm": {"before": compare_to_truth(board, truth).triangulation_rms_mm,
+                                     "after": compare_to_truth(refined, truth).triangulation_rms_mm},
+            "summary": refined.extra["subject_refinement"]}
+
+
 def main_refine(out_dir: Path | str = Path("bench/results"), kp_dir: Path = REFINE_KEYPOINTS,
                 name: str = "people3") -> dict:
-    """The refinement rows alone, from keypoints already made; ``OUT/keypoints_refine.json``."""
+    """The refinement rows alone (the real ones from keypoints already made, and the simulated
+    one); ``OUT/keypoints_refine.json``."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     root = rk.find_data()
@@ -298,9 +392,10 @@ def main_refine(out_dir: Path | str = Path("bench/results"), kp_dir: Path = REFI
         ref = refine_rows(calibration, kp, raw, out_dir)
     else:
         ref = {"skipped": f"{kp} or {raw} or {calibration} not found"}
+    sim = sim_refine_row(out_dir / "refine_sim")
     res = {"machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
                        "load_average_start": load0, "load_average_end": list(os.getloadavg())},
-           "refine": ref}
+           "refine": ref, "refine_sim": sim}
     atomic_write_text(out_dir / "keypoints_refine.json", json.dumps(res, indent=2) + "\n")
     print(markdown_refine(res), end="")
     return res

@@ -55,7 +55,10 @@ again. The Jacobian's sigma
 treats every keypoint as independent; a detector's errors are correlated from frame to frame
 and from view to view (the same pose, the same bias), so it is optimistic: on the real clip of
 docs/calibration.md the changes found from different halves of the take differ by several of
-its sigmas. ``sigma_inflation`` scales it.
+its sigmas. So the standard deviations are widened by ``sqrt((1 + rho) / (1 - rho))``
+(:func:`correlation_inflation`, the variance factor of the mean of an AR(1) series) with
+``rho`` the residuals' correlation from one frame to the next in each camera and landmark;
+``sigma_inflation`` sets the factor instead.
 
 **Held out.** Frames fall in blocks of ``block_frames``; every ``held_out_every``-th block is
 not used in the fit and scores it: per camera, the reprojection error of points triangulated
@@ -117,7 +120,7 @@ class SubjectRefineConfig:
     """Solves after the first one with outliers dropped."""
     significance: float = 0.999
     """A camera's change must exceed this chi-square quantile (6 dof) of its covariance."""
-    sigma_inflation: float = 1.0
+    sigma_inflation: float | None = None
     """Factor on the Jacobian's standard deviations (correlated keypoint errors)."""
     min_observations: int = 100
     """Keypoints a camera needs in the fit for its change to be accepted."""
@@ -127,10 +130,9 @@ class SubjectRefineConfig:
     """Standard deviation of a Gaussian prior on each camera's rotation change, degrees
     (with ``prior_centre_mm``): how far a camera may have moved since the board session;
     ``None``: no prior (the data alone). A subject in a small volume leaves two motions of
-    each camera nearly free (orbiting the subject while turning to keep it in view): on the real
-    clip of docs/calibration.md the data alone moved the cameras by 1.6-3.0 degrees and
-    80-160 mm, this prior by 1.4-2.2 degrees and 65-110 mm, a prior of 0.5 degree and 20 mm by
-    0.7-1.3 degrees and 24-62 mm, for the same held-out error (17.0-17.6 px)."""
+    each camera nearly free (orbiting the subject while turning to keep it in view); the prior
+    keeps them near the board pose where the keypoints say little (docs/calibration.md,
+    section 8, measures what it changes)."""
     prior_centre_mm: float | None = 50.0
     """Standard deviation of the prior on each camera's centre move, mm."""
     max_gauge_rounds: int = 5
@@ -206,6 +208,8 @@ class SubjectRefineResult:
     n_observations: int
     n_outliers: int
     notes: list[str] = field(default_factory=list)
+    sigma_inflation: float = 1.0
+    """The factor on the Jacobian's standard deviations used in the tests (module doc)."""
 
     @property
     def accepted(self) -> list[str]:
@@ -225,6 +229,8 @@ class _Observations:
     n_points: int
     point_frame: np.ndarray
     """(N,) row of the keypoints' frame of each point."""
+    point_landmark: np.ndarray
+    """(N,) landmark of each point."""
 
 
 def _select(kp: Keypoints, rig: Rig, frame_rows: np.ndarray, cfg: SubjectRefineConfig
@@ -263,8 +269,9 @@ def _observations(uv: np.ndarray, w: np.ndarray) -> _Observations:
     pid = np.full((F, M), -1, dtype=np.int64)
     pid[used] = np.arange(int(used.sum()))
     f, c, m = np.nonzero((w > 0) & used[:, None, :])
+    pf, pm = np.nonzero(used)
     return _Observations(c.astype(np.int64), pid[f, m], uv[f, c, m], w[f, c, m],
-                         int(used.sum()), np.nonzero(used)[0])
+                         int(used.sum()), pf, pm)
 
 
 def _to_views(obs: _Observations, n_cameras: int) -> tuple[np.ndarray, np.ndarray]:
@@ -663,6 +670,9 @@ def refine_from_subject(rig: Rig, kp: Keypoints, config: SubjectRefineConfig | N
     enough = (n_obs >= cfg.min_observations) & (n_frames >= cfg.min_frames)
     notes: list[str] = []
 
+    frame_numbers = kp.frames[fit_rows]
+    inflation = [cfg.sigma_inflation or 1.0]
+
     def run(free: np.ndarray, gauge_rows: str):
         obs, X = obs_all, X0
         n_out = 0
@@ -678,6 +688,8 @@ def refine_from_subject(rig: Rig, kp: Keypoints, config: SubjectRefineConfig | N
             obs, X = _compact(obs, sol.X, ~bad)
             n_out += int(bad.sum())
         sig = _robust_sigma(sol.residual_px)
+        if cfg.sigma_inflation is None:
+            inflation[0] = correlation_inflation(obs, sol.residual_px, frame_numbers, sig)
         return sol, sig, n_out, obs
 
     # rounds of (solve, test, hold the cameras that did not move): module doc, "Gauge"
@@ -713,7 +725,7 @@ def refine_from_subject(rig: Rig, kp: Keypoints, config: SubjectRefineConfig | N
             new = set()
             for k, c in enumerate(free):
                 tested[int(c)] = (test_phi[c], test_dC[c], cov[k])
-                if _significance(test_phi[c], test_dC[c], cov[k], cfg.sigma_inflation)[0] ** 2 \
+                if _significance(test_phi[c], test_dC[c], cov[k], inflation[0])[0] ** 2 \
                         <= chi2:
                     new.add(int(c))
             if not new or len(new) == len(free):
@@ -761,7 +773,7 @@ def refine_from_subject(rig: Rig, kp: Keypoints, config: SubjectRefineConfig | N
             p, m, cv = tested[c]
         else:
             p, m, cv = np.zeros(3), np.zeros(3), np.full((6, 6), np.nan)
-        d, s_r, s_c = (_significance(p, m, cv, cfg.sigma_inflation) if np.isfinite(cv).all()
+        d, s_r, s_c = (_significance(p, m, cv, inflation[0]) if np.isfinite(cv).all()
                        else (float("nan"),) * 3)
         ok = c not in held
         if cam.name not in kp.cameras:
@@ -782,7 +794,7 @@ def refine_from_subject(rig: Rig, kp: Keypoints, config: SubjectRefineConfig | N
             cam.name, float(np.degrees(np.linalg.norm(p))), float(np.degrees(s_r)),
             float(1000 * np.linalg.norm(m)), float(1000 * s_c),
             tuple(float(v) for v in 1000 * m), float(d), int(n_obs[c]), int(n_frames[c]),
-            ok, reason, tuple(float(v) for v in p), cv * cfg.sigma_inflation**2))
+            ok, reason, tuple(float(v) for v in p), cv * inflation[0] ** 2))
     refined = _apply(rig, phi, dC, accepted)
     fit_before = reprojection_score(rig, uv_fit, w_fit)
     fit_after = reprojection_score(refined, uv_fit, w_fit)
@@ -795,7 +807,38 @@ def refine_from_subject(rig: Rig, kp: Keypoints, config: SubjectRefineConfig | N
             notes.append("the held-out frames have no keypoint seen by 2 cameras")
     return SubjectRefineResult(refined, changes, sig, gauge_text, fit_before, fit_after, ho_b,
                                ho_a, kp.frames[fit_rows], kp.frames[hrows], obs_all.n_points,
-                               len(obs_all.cam), n_out, notes)
+                               len(obs_all.cam), n_out, notes, inflation[0])
+
+
+#: the frame-to-frame correlation is clipped here: 0.95 already inflates sigma 6.2 times
+MAX_CORRELATION = 0.95
+
+
+def correlation_inflation(obs: _Observations, residual_px: np.ndarray, frames: np.ndarray,
+                          sigma_px: float) -> float:
+    """How much correlated keypoint errors widen the Jacobian's standard deviations:
+    ``sqrt((1 + rho) / (1 - rho))``, the variance factor of a mean of an AR(1) series, with
+    ``rho`` the correlation of each (camera, landmark) residual with the next frame's (pooled
+    over both coordinates; residuals over 5 sigma left out), clipped to [0, MAX_CORRELATION].
+
+    Args:
+        obs: the observations; residual_px: (O, 2); frames: (F,) trigger index of each row of
+            ``obs.point_frame``; sigma_px: the residual scale.
+    """
+    f = frames[obs.point_frame[obs.point]]
+    m = obs.point_landmark[obs.point]
+    ok = np.linalg.norm(residual_px, axis=1) <= 5.0 * 1.1774 * sigma_px
+    key = (obs.cam * (obs.point_landmark.max(initial=0) + 1) + m)[ok]
+    f, r = f[ok], residual_px[ok]
+    order = np.lexsort((f, key))
+    key, f, r = key[order], f[order], r[order]
+    nxt = (key[1:] == key[:-1]) & (f[1:] == f[:-1] + 1)
+    if nxt.sum() < 10:
+        return 1.0
+    a, b = r[:-1][nxt], r[1:][nxt]
+    rho = float(np.sum(a * b) / max(np.sqrt(np.sum(a * a) * np.sum(b * b)), 1e-300))
+    rho = min(max(rho, 0.0), MAX_CORRELATION)
+    return float(np.sqrt((1.0 + rho) / (1.0 - rho)))
 
 
 def _compact(obs: _Observations, X: np.ndarray, keep: np.ndarray
@@ -809,7 +852,8 @@ def _compact(obs: _Observations, X: np.ndarray, keep: np.ndarray
     used[obs.point[keep]] = True
     new_id = np.cumsum(used) - 1
     return (_Observations(obs.cam[keep], new_id[obs.point[keep]], obs.uv[keep], obs.w[keep],
-                          int(used.sum()), obs.point_frame[used]), X[used])
+                          int(used.sum()), obs.point_frame[used], obs.point_landmark[used]),
+            X[used])
 
 
 def _residuals(rig: Rig, obs: _Observations, X: np.ndarray) -> np.ndarray:

@@ -42,6 +42,7 @@ def record(result: SubjectRefineResult, calibration: Path, keypoints: Path,
         "board_calibration": str(calibration), "board_calibration_sha256": sha256_file(calibration),
         "keypoints": str(keypoints), "keypoints_sha256": sha256_file(keypoints),
         "accepted": result.accepted, "gauge": result.gauge, "sigma_px": _r(result.sigma_px, 4),
+        "sigma_inflation": _r(result.sigma_inflation, 3),
         "prior": (None if cfg.prior_rotation_deg is None else
                   {"rotation_deg": cfg.prior_rotation_deg, "centre_mm": cfg.prior_centre_mm}),
         "significance": cfg.significance,
@@ -66,7 +67,9 @@ def print_summary(result: SubjectRefineResult, elapsed_s: float, board: Rig,
     """The lines ``studio calibrate refine`` prints."""
     lines = [f"refined from {result.n_observations} keypoints of {result.n_points} joint "
              f"positions in {len(result.fit_frames)} frames ({result.n_outliers} outliers) in "
-             f"{elapsed_s:.1f} s; residual sigma {result.sigma_px:.2f} px; world frame and scale "
+             f"{elapsed_s:.1f} s; residual sigma {result.sigma_px:.2f} px (standard deviations "
+             f"widened {result.sigma_inflation:.2f} x for frame-to-frame correlation); world "
+             f"frame and scale "
              f"held by {result.gauge}"]
     for ch in result.changes:
         lines.append(f"  {ch.name}: rotation {ch.rotation_deg:.3f} +- {ch.rotation_sigma_deg:.3f}"

@@ -93,7 +93,8 @@ def test_jacobian_matches_finite_differences(scene):
     uv = np.moveaxis(kp.uv[:F], 1, 0).reshape(len(truth), -1, 2)
     cam, point = np.nonzero(np.isfinite(uv[..., 0]))
     obs = _Observations(cam, point, uv[cam, point], rng.uniform(0.5, 1.0, len(cam)),
-                        uv.shape[1], np.zeros(uv.shape[1], dtype=np.int64))
+                        uv.shape[1], np.zeros(uv.shape[1], dtype=np.int64),
+                        np.zeros(uv.shape[1], dtype=np.int64))
     X = np.moveaxis(synthetic_tracks(F, n_cameras=8)[1], 0, 0).reshape(-1, 3)
     prob = _Problem(board, obs, np.array([0, 3, 5]), "mean")
     p = rng.normal(size=(3, 6)) * np.array([0.05] * 3 + [0.02] * 3)
