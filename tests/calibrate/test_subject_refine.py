@@ -19,6 +19,7 @@ from calibrate.subject_refine import (
     _Observations,
     _Problem,
     changed_pose,
+    correlation_inflation,
     left_jacobian,
     refine_from_subject,
     split_frames,
@@ -195,6 +196,30 @@ def test_a_change_the_held_out_frames_contradict_is_refused(scene):
     assert not ch.accepted and "held-out frames do not support" in ch.reason
     assert ch.mahalanobis > 4.7  # the fit alone would have taken it
     np.testing.assert_array_equal(res.rig[c].R_cam_world, truth[c].R_cam_world)
+
+
+@pytest.mark.parametrize("rho", [0.0, 0.6, 0.9])
+def test_correlation_inflation_of_an_ar1_series(rho):
+    """Residuals that follow an AR(1) series along each track widen sigma by
+    sqrt((1 + rho) / (1 - rho)) (1, 2 and 4.36); tracks are (camera, landmark), consecutive
+    trigger indices only."""
+    rng = np.random.default_rng(2)
+    C, M, F = 3, 21, 400
+    e = np.zeros((F, C, M, 2))
+    e[0] = rng.normal(size=(C, M, 2))
+    for t in range(1, F):
+        e[t] = rho * e[t - 1] + np.sqrt(1 - rho**2) * rng.normal(size=(C, M, 2))
+    f, c, m = np.meshgrid(np.arange(F), np.arange(C), np.arange(M), indexing="ij")
+    pid = (f * M + m).reshape(-1)
+    obs = _Observations(c.reshape(-1), pid, np.zeros((F * C * M, 2)), np.ones(F * C * M),
+                        F * M, np.repeat(np.arange(F), M), np.tile(np.arange(M), F))
+    frames = np.arange(F) * 2 if rho == 0.9 else np.arange(F)  # gaps: no pairs, no estimate
+    got = correlation_inflation(obs, e.reshape(-1, 2), frames, 1.0)
+    want = 1.0 if rho == 0.9 else np.sqrt((1 + rho) / (1 - rho))
+    assert got == pytest.approx(want, rel=0.05)
+    if rho == 0.9:
+        got = correlation_inflation(obs, e.reshape(-1, 2), np.arange(F), 1.0)
+        assert got == pytest.approx(np.sqrt(1.9 / 0.1), rel=0.1)
 
 
 def test_split_frames():
