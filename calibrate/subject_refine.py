@@ -25,10 +25,10 @@ the points eliminated by the Schur complement of their 3 x 3 blocks (:func:`_sol
 analytic Jacobian: ``X_cam = R_cam_world (X - o)``, ``d X_cam / d phi = R_cam_world
 [X - o]_x J_l(phi)`` with the SO(3) left Jacobian, ``d X_cam / d o = -R_cam_world``).
 ``scipy.optimize.least_squares`` (TRF, the same analytic Jacobian as a sparse matrix, LSMR)
-reached the same cameras (within 0.003 degrees and 0.2 mm) but took about 150 Jacobian
+reached the same changes (within 0.003 degrees and 0.2 mm) but took about 150 Jacobian
 evaluations a solve where this takes 6-10 (14 cameras x 80 frames of the simulated figure: 611
-against 30 for the 4 solves of a run; 87 against 3 s in them, under cProfile). Observations left beyond ``outlier_sigmas`` robust
-sigmas are dropped and the problem solved again.
+against 30 for the 4 solves of a run; 87 against 3 s in them, under cProfile). Observations
+left beyond ``outlier_sigmas`` robust sigmas are dropped and the problem solved again.
 
 **Gauge.** Keypoints fix the cameras only up to a similarity of the whole scene (7 degrees of
 freedom); the board calibration fixes them. The cameras that did not move define it: round 1
@@ -51,11 +51,12 @@ distance ``sqrt(x^T Sigma^-1 x)`` exceeds the square root of the chi-square quan
 must agree: the camera's leave-one-out error there (its keypoints against the points
 triangulated from the other cameras) must be lower with its change than with its board pose
 back (the other cameras as refined); a camera they contradict is held and the rest solved
-again. The Jacobian's sigma
-treats every keypoint as independent; a detector's errors are correlated from frame to frame
-and from view to view (the same pose, the same bias), so it is optimistic: on the real clip of
-docs/calibration.md the changes found from different halves of the take differ by several of
-its sigmas. So the standard deviations are widened by ``sqrt((1 + rho) / (1 - rho))``
+again. The Jacobian's sigma treats every keypoint as independent; a detector's errors are
+correlated from frame to frame and from view to view (the same pose, the same bias), so it is
+optimistic: on the real clip of docs/calibration.md, cam03's change fitted on two different
+splits of the take into fitted and held-out frames came out 1.3 and 3.0 degrees, each with a
+sigma of 0.08 (a prior of 0.5 degree and 20 mm, before the widening). So the standard
+deviations are widened by ``sqrt((1 + rho) / (1 - rho))``
 (:func:`correlation_inflation`, the variance factor of the mean of an AR(1) series) with
 ``rho`` the residuals' correlation from one frame to the next in each camera and landmark;
 ``sigma_inflation`` sets the factor instead.
