@@ -1,0 +1,110 @@
+"""The key on the simulator's hard cases (rig.sim.keying_cases; issue 16), against their truth at
+the 50 % coverage edge: near-black and green-tinted clothing, hard, soft and contact shadows,
+fast motion blur, uneven light, spill, area-sampled optics and the Bayer round trip; with the
+take's plates and with a background estimated from the take."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from bench.bench_keying_cases import CLASSES, attribute_errors, take_config
+from capture.keying.background import background_from_plates, estimate_background
+from capture.keying.matte import key_frame
+from rig.sim.keying_cases import DARK, SHADOW, write_keying_cases
+from tests.capture.keying.conftest import boundary_error_px, iou
+
+SIZE_PX = 384
+# the issue's target (mean IoU 0.99, no frame below 0.97 at 1024 px) scaled to 384 px as in
+# test_matte.py: 1 - IoU grows as the image shrinks (measured 0.977 mean, 0.974 worst)
+MEAN_IOU = 1 - 0.01 * 1024 / SIZE_PX
+MIN_IOU = 1 - 0.03 * 1024 / SIZE_PX
+# misclassified pixels per true-outline pixel: measured 0.30 (the keyer before the plate test
+# and with its sharp-edge rule: 0.56, a pixel out along most of the outline)
+MAX_BOUNDARY_PX = 0.4
+# outward minus inward boundary errors over all boundary errors: 0 is an unbiased edge
+# (measured about 0.1; 0.8 before)
+MAX_EDGE_BIAS = 0.4
+
+
+@pytest.fixture(scope="module")
+def take(tmp_path_factory):
+    cfg = take_config(quick=True)
+    assert cfg.image_size == (SIZE_PX, SIZE_PX)
+    return write_keying_cases(tmp_path_factory.mktemp("hard") / "take", cfg, seed=0)
+
+
+def _read(path, flags=cv2.IMREAD_UNCHANGED):
+    img = cv2.imread(str(path), flags)
+    assert img is not None, path
+    return img
+
+
+def _rgb(path):
+    return cv2.cvtColor(_read(path), cv2.COLOR_BGR2RGB)
+
+
+@pytest.fixture(scope="module", params=["plates", "estimated"])
+def keyed(request, take):
+    info = json.loads((take / "ground_truth" / "cases.json").read_text())
+    rows = []
+    for cam in info["cameras"]:
+        frames = [_rgb(take / cam / f"{f:06d}.png") for f in info["frames"]]
+        if request.param == "plates":
+            model = background_from_plates(cam, [_rgb(take / "background" / cam / "000000.png")])
+        else:
+            model = estimate_background(cam, frames)
+        for f, image in zip(info["frames"], frames):
+            gt = take / "ground_truth"
+            stem = f"{f:06d}.png"
+            res = key_frame(image, model)
+            rows.append({"result": res, "truth": _read(gt / "masks" / cam / stem, 0) > 127,
+                         "classes": _read(gt / "classes" / cam / stem, 0)})
+    return request.param, rows
+
+
+def test_iou_and_edge(keyed) -> None:
+    _, rows = keyed
+    ious = np.array([iou(r["result"].mask, r["truth"]) for r in rows])
+    bnd = np.array([boundary_error_px(r["result"].mask, r["truth"]) for r in rows])
+    assert ious.mean() >= MEAN_IOU and ious.min() >= MIN_IOU, ious
+    assert bnd.mean() <= MAX_BOUNDARY_PX, bnd
+    out = inward = 0
+    for r in rows:
+        cls = attribute_errors(r["result"].mask, r["truth"], r["classes"])
+        edge = cls == CLASSES.index("boundary")
+        out += int((edge & r["result"].mask).sum())
+        inward += int((edge & ~r["result"].mask).sum())
+    assert abs(out - inward) / max(out + inward, 1) <= MAX_EDGE_BIAS, (out, inward)
+
+
+def test_dark_clothing_and_shadows(keyed) -> None:
+    """Near-black clothing stays foreground, shadows (cast and contact, hard and soft) stay
+    background: at most 0.5 % of either class's pixels wrong (measured 0.1 %)."""
+    _, rows = keyed
+    dark_n = dark_wrong = shadow_n = shadow_wrong = 0
+    for r in rows:
+        mask, cls = r["result"].mask, r["classes"]
+        dark = (cls & DARK) > 0
+        # the class's interior: its edge pixels are the boundary's
+        dark &= cv2.erode(r["truth"].astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+        shadow = (cls & SHADOW) > 0
+        dark_n += int(dark.sum())
+        dark_wrong += int((dark & ~mask).sum())
+        shadow_n += int(shadow.sum())
+        shadow_wrong += int((shadow & mask).sum())
+    assert dark_n > 1000 and shadow_n > 1000
+    assert dark_wrong <= 0.005 * dark_n and shadow_wrong <= 0.005 * shadow_n, (
+        dark_wrong, dark_n, shadow_wrong, shadow_n)
+
+
+def test_the_mask_is_the_mattes_half_level(keyed) -> None:
+    """The mask is the soft matte's 0.5 level up to the clean-up (specks dropped, small holes
+    filled): they differ on at most 0.05 % of the image."""
+    _, rows = keyed
+    for r in rows:
+        res = r["result"]
+        assert np.mean(res.mask != (res.alpha > 0.5)) <= 5e-4
