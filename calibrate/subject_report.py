@@ -39,7 +39,9 @@ def record(result: SubjectRefineResult, calibration: Path, keypoints: Path,
             "centre_sigma_mm": _r(ch.centre_sigma_mm, 3), "sigmas": _r(ch.mahalanobis, 2),
             "keypoints": ch.observations, "reason": ch.reason}
     rig.extra["subject_refinement"] = {
-        "board_calibration": str(calibration), "board_calibration_sha256": sha256_file(calibration),
+        "board_calibration": str(calibration),
+        # a folder format (COLMAP, mrcal) has no one file to fingerprint
+        "board_calibration_sha256": sha256_file(calibration) if calibration.is_file() else None,
         "keypoints": str(keypoints), "keypoints_sha256": sha256_file(keypoints),
         "accepted": result.accepted, "gauge": result.gauge, "sigma_px": _r(result.sigma_px, 4),
         "sigma_inflation": _r(result.sigma_inflation, 3),
