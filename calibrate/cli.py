@@ -181,7 +181,7 @@ def refine(
     for line in print_summary(result, elapsed, rig, true_rig):
         typer.echo(line)
     if report:
-        write_report(report, result, cfg, calibration, keypoints, true_rig, rig)
+        write_report(report, result, cfg, calibration, keypoints, true_rig, rig, elapsed)
         typer.echo(f"report: {report}")
     typer.echo(f"wrote {output}")
 

@@ -97,7 +97,8 @@ def print_summary(result: SubjectRefineResult, elapsed_s: float, board: Rig,
 
 
 def write_report(path: Path, result: SubjectRefineResult, cfg: SubjectRefineConfig,
-                 calibration: Path, keypoints: Path, truth: Rig | None, board: Rig) -> None:
+                 calibration: Path, keypoints: Path, truth: Rig | None, board: Rig,
+                 elapsed_s: float = 0.0) -> None:
     """One self-contained HTML page: the summary, the per-camera table, the scores."""
     e = html.escape
     rows = []
@@ -112,7 +113,7 @@ def write_report(path: Path, result: SubjectRefineResult, cfg: SubjectRefineConf
             f"<td>{hb.get('loo_median_px', float('nan')):.2f} &rarr; "
             f"{ha.get('loo_median_px', float('nan')):.2f}</td>"
             f"<td>{'accepted' if ch.accepted else 'refused'}: {e(ch.reason)}</td></tr>")
-    summary = print_summary(result, 0.0, board, truth)
+    summary = print_summary(result, elapsed_s, board, truth)
     prior = ("none" if cfg.prior_rotation_deg is None else
              f"{cfg.prior_rotation_deg} deg, {cfg.prior_centre_mm} mm (1 sigma a camera)")
     page = f"""<!doctype html><html><head><meta charset="utf-8">
@@ -125,8 +126,9 @@ tr.kept{{background:#f5f5f5}}pre{{background:#f8f8f8;padding:1em;white-space:pre
 <p>Board calibration <code>{e(str(calibration))}</code>, keypoints <code>{e(str(keypoints))}</code>.
 Lenses held. World frame and scale held by {e(result.gauge)}. Prior on each camera's change:
 {e(prior)}. A change is accepted above the chi-square {cfg.significance} quantile of 6 degrees
-of freedom of its covariance (the Jacobian's, which treats keypoints as independent: an
-optimistic figure for a detector's correlated errors).</p>
+of freedom of its covariance (the Jacobian's, widened {result.sigma_inflation:.2f} times for
+the keypoints' frame-to-frame correlation), with enough keypoints, and when the held-out frames
+agree.</p>
 <table><tr><th>camera</th><th>rotation deg</th><th>centre mm</th><th>sigmas</th>
 <th>keypoints / frames</th><th>held-out leave-one-out median px</th><th>verdict</th></tr>
 {''.join(rows)}</table>
