@@ -161,7 +161,9 @@ class Board:
         """(width, height) of the printed pattern, margin excluded."""
         if self.kind == "aprilgrid":
             a, p = self.tag_size_m, self.tag_pitch_m
+            assert a is not None  # _validate: an aprilgrid has tag_size
             return (self.cols - 1) * p + a, (self.rows - 1) * p + a
+        assert self.square_size_m is not None  # _validate: charuco and chessboard have squares
         return self.cols * self.square_size_m, self.rows * self.square_size_m
 
     @property
@@ -170,7 +172,9 @@ class Board:
         if self.margin_m is not None:
             return float(self.margin_m)
         if self.kind == "aprilgrid":
+            assert self.tag_size_m is not None and self.tag_spacing is not None
             return self.tag_size_m * max(self.tag_spacing, 0.25)
+        assert self.square_size_m is not None
         return float(self.square_size_m)
 
     @property
@@ -282,6 +286,7 @@ class Board:
     def dictionary_name(self) -> str | None:
         """The cv2.aruco dictionary of the markers or tags; None for a chessboard."""
         if self.kind == "aprilgrid":
+            assert self.family is not None  # _validate: an aprilgrid has a family
             return APRILTAG_FAMILIES[self.family]
         return self.dictionary
 
@@ -306,11 +311,13 @@ class Board:
         self._check_face(face)
         ids = self.marker_ids(face).astype(np.int32)
         if self.kind == "charuco":
+            assert self.square_size_m is not None and self.marker_size_m is not None
             board = cv2.aruco.CharucoBoard((self.cols, self.rows), self.square_size_m,
                                            self.marker_size_m, self.cv2_dictionary(), ids)
             board.setLegacyPattern(self.legacy_pattern)
             return board
         if self.kind == "aprilgrid":
+            assert self.tag_size_m is not None and self.tag_spacing is not None
             return cv2.aruco.GridBoard((self.cols, self.rows), self.tag_size_m,
                                        self.tag_size_m * self.tag_spacing, self.cv2_dictionary(),
                                        ids)
@@ -321,13 +328,16 @@ class Board:
         """One line for people: type, layout, sizes in mm, plate size, corner count."""
         w, h = self.size_m
         if self.kind == "charuco":
+            assert self.square_size_m is not None and self.marker_size_m is not None
             what = (f"ChArUco {self.cols}x{self.rows} squares of {self.square_size_m * 1e3:g} mm, "
                     f"markers {self.marker_size_m * 1e3:g} mm ({self.dictionary}"
                     f"{', legacy layout' if self.legacy_pattern else ''})")
         elif self.kind == "aprilgrid":
+            assert self.tag_size_m is not None and self.tag_spacing is not None
             what = (f"AprilGrid {self.cols}x{self.rows} {self.family} tags of "
                     f"{self.tag_size_m * 1e3:g} mm, spacing {self.tag_spacing:g}")
         else:
+            assert self.square_size_m is not None
             what = (f"chessboard {self.cols}x{self.rows} squares of "
                     f"{self.square_size_m * 1e3:g} mm ({self.cols - 1}x{self.rows - 1} inner "
                     "corners)")
@@ -362,7 +372,7 @@ def _non_negative(value: Any, field: str) -> None:
         raise _Invalid(field, f"expected a non-negative length in metres, got {value!r}")
 
 
-def _dictionary_size(name: str, field: str) -> int:
+def _dictionary_size(name: str | None, field: str) -> int:
     import cv2
 
     if not isinstance(name, str) or not name.startswith("DICT_") or not hasattr(cv2.aruco, name):
@@ -396,6 +406,7 @@ def _validate(b: Board) -> None:
         available = None
     if b.kind == "charuco":
         _positive(b.marker_size_m, "marker_size", feature=True)
+        assert b.marker_size_m is not None and b.square_size_m is not None  # _positive checked
         if b.marker_size_m >= b.square_size_m:
             raise _Invalid("marker_size", f"{b.marker_size_m} m must be smaller than square_size "
                                           f"{b.square_size_m} m")
@@ -488,11 +499,14 @@ def board_to_dict(board: Board) -> dict[str, Any]:
     """The board.yaml mapping of ``board`` (inverse of :func:`board_from_dict`)."""
     d: dict[str, Any] = {"format": FORMAT, "type": board.kind}
     if board.kind == "aprilgrid":
+        assert board.tag_size_m is not None and board.tag_spacing is not None
         d |= {"tags": flow([board.cols, board.rows]), "tag_size": float(board.tag_size_m),
               "tag_spacing": float(board.tag_spacing), "family": board.family}
     else:
+        assert board.square_size_m is not None
         d |= {"squares": flow([board.cols, board.rows]), "square_size": float(board.square_size_m)}
     if board.kind == "charuco":
+        assert board.marker_size_m is not None
         d |= {"marker_size": float(board.marker_size_m), "dictionary": board.dictionary}
         if board.legacy_pattern:
             d["legacy_pattern"] = True

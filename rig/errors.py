@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import errno
 from pathlib import Path
+from typing import TypeGuard
 
 DISK_FULL_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
 """A full disk, a full quota, a file-size limit (RLIMIT_FSIZE): the same to a writer."""
@@ -62,7 +63,7 @@ class DiskFullError(StudioError):
                          f"or write elsewhere")
 
 
-def is_disk_full(err: BaseException) -> bool:
+def is_disk_full(err: BaseException) -> TypeGuard[OSError]:
     """Is ``err`` an OSError of a full disk (:data:`DISK_FULL_ERRNOS`)?"""
     return isinstance(err, OSError) and err.errno in DISK_FULL_ERRNOS
 

@@ -33,7 +33,9 @@ def standalone_context(require: int = 330) -> Any:
 
     _load_triton_first()
     try:
-        return moderngl.create_standalone_context(backend="egl", require=require)
+        # moderngl's stub types the keyword settings as one dict; backend is a string
+        return moderngl.create_standalone_context(backend="egl",  # type: ignore[arg-type]
+                                                  require=require)
     except Exception as err:  # moderngl raises plain Exception for EGL failures
         raise StudioError(f"cannot create a headless OpenGL (EGL) context: {err}; install "
                           "Mesa's EGL (libegl1, libgl1-mesa-dri) or a GPU driver") from err

@@ -239,9 +239,10 @@ def mesh_strip(images: Images, source, camera, frames: Sequence[int],
             continue
         img = source.read_rgb(camera.name, int(f))
         img = img[box[1]:box[3], box[0]:box[2]].copy()
-        if vertices[i] is not None and faces is not None:
+        v = vertices[i]
+        if v is not None and faces is not None:
             shifted = _shifted(camera, box[0], box[1], img.shape[1], img.shape[0])
-            draw_mesh(img, shifted, vertices[i], faces, colour)
+            draw_mesh(img, shifted, v, faces, colour)
         if dots is not None and dots[i] is not None:
             r = max(2, round(0.006 * max(camera.image_size)))
             for u, v in np.asarray(dots[i]).reshape(-1, 2):

@@ -127,7 +127,7 @@ def camera_from_result(path: Path, manifest: dict):
     :class:`rig.camera.Camera`."""
     from rig.camera import Camera
 
-    cam = manifest.get("camera")
+    cam: Any = manifest.get("camera")  # a TypeError below when missing
     try:
         return Camera(str(cam["name"]), tuple(cam["image_size"]), np.array(cam["K"], float),
                       np.array(cam.get("dist") or [0.0] * 5, float),

@@ -85,7 +85,7 @@ def section_tracking(demo: Demo) -> Section:
         body += '<p class="note">No metrics.json: studio track ran without --truth.</p>'
     rig, cam_name = demo.rig(), _strip_camera(demo)
     session = demo.p("session")
-    if rig is not None and cam_name in rig.names and session.exists():
+    if rig is not None and cam_name is not None and cam_name in rig.names and session.exists():
         from rig.formats.frames import open_frames
         from rig.formats.subject import read_subject
 

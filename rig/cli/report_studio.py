@@ -252,8 +252,7 @@ def section_keying(demo: Demo) -> Section:
               "</span> false negative (missed)</p>")
     examples = ""
     for cam in _key_cameras(masks.cameras):
-        fr = masks.frames()
-        fr = [int(f) for f in fr if masks.has(cam, int(f))]
+        fr = [int(f) for f in masks.frames() if masks.has(cam, int(f))]
         if not fr:
             continue
         f = fr[len(fr) // 2]
@@ -305,7 +304,9 @@ def _keying_table(masks, truth) -> str:
         scores = []
         for f in masks.frames():
             if masks.has(cam, int(f)) and truth.has(cam, int(f)):
-                scores.append(iou(*_mask_pair(masks, truth, cam, int(f))))
+                keyed, true = _mask_pair(masks, truth, cam, int(f))
+                assert true is not None  # truth.has() said so
+                scores.append(iou(keyed, true))
         if scores:
             every += scores
             rows.append([cam, len(scores), f"{np.mean(scores):.4f}", f"{np.min(scores):.4f}"])

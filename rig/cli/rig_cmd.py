@@ -11,7 +11,7 @@ from typing import Annotated
 
 import numpy as np
 import typer
-from rich.console import Console
+from rich.console import Console, JustifyMethod
 from rich.table import Table
 
 from rig.errors import ConfigError, StudioError
@@ -54,10 +54,11 @@ def show(file: FileArgument, from_: FromOption = None) -> None:
     centers = rig.centers_world()  # (C, 3)
     centroid = centers.mean(axis=0)
     table = Table(title=f"{file} ({fmt}, {len(rig)} cameras)")
-    for col, justify in (("#", "right"), ("name", "left"), ("size", "right"), ("fx", "right"),
-                         ("fy", "right"), ("cx", "right"), ("cy", "right"),
-                         ("distortion", "left"), ("centre (m)", "right"),
-                         ("to centroid (m)", "right"), ("serial", "left")):
+    columns: tuple[tuple[str, JustifyMethod], ...] = (
+        ("#", "right"), ("name", "left"), ("size", "right"), ("fx", "right"), ("fy", "right"),
+        ("cx", "right"), ("cy", "right"), ("distortion", "left"), ("centre (m)", "right"),
+        ("to centroid (m)", "right"), ("serial", "left"))
+    for col, justify in columns:
         table.add_column(col, justify=justify, no_wrap=col in ("name", "centre (m)"))
     for i, (cam, c) in enumerate(zip(rig, centers, strict=True)):
         dist = _dist_text(cam.dist) if cam.is_opencv else cam.model

@@ -203,12 +203,12 @@ class AravisCamera(StreamingCamera):
     def pixel_format(self) -> str:
         return self._pixel_format
 
-    @property
-    def frame_id_bits(self) -> int:
+    @property  # the device tells the width (read-only; the base declares the attribute)
+    def frame_id_bits(self) -> int:  # type: ignore[override]
         return self._bits
 
     @property
-    def frame_id_skips_zero(self) -> bool:
+    def frame_id_skips_zero(self) -> bool:  # type: ignore[override]
         return self._skips_zero
 
     @property
@@ -345,6 +345,7 @@ class AravisCamera(StreamingCamera):
         self._call("clearing the triggers", cam.clear_triggers)
         if settings.trigger_source == "free-run":
             bounds = cam.get_frame_rate_bounds()
+            assert settings.frame_rate_hz is not None  # CameraSettings: free-run needs a rate
             self._check_bounds("frame_rate_hz", settings.frame_rate_hz, bounds)
             self._call("setting the frame rate", cam.set_frame_rate, float(settings.frame_rate_hz))
             return

@@ -115,6 +115,10 @@ class Frame:
                              f"uint8/uint16 array, got {desc}")
 
 
+TriggerSource = Literal["line", "software", "free-run"]
+"""How a camera is triggered (:attr:`CameraSettings.trigger_source`)."""
+
+
 @dataclass
 class CameraSettings:
     """What the recorder sets on a camera before starting it."""
@@ -125,7 +129,7 @@ class CameraSettings:
     """Analogue gain in dB; ``None`` keeps the device's value."""
     pixel_format: str | None = None
     """GenICam / V4L2 pixel format name (see :data:`PIXEL_FORMATS`); ``None`` keeps the device's."""
-    trigger_source: Literal["line", "software", "free-run"] = "line"
+    trigger_source: TriggerSource = "line"
     """``line``: hardware trigger input (the trigger box); ``software``: one frame per
     ``trigger_software()`` call; ``free-run``: the camera's own clock at ``frame_rate_hz``."""
     trigger_line: str | None = "Line0"

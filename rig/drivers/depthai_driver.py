@@ -258,6 +258,7 @@ class DepthAICamera(StreamingCamera):
         if not self._configured:
             self.configure(self._settings)
         dai, s, opts = self._dai, self._settings, self.options
+        assert s.pixel_format is not None and s.frame_rate_hz is not None  # configure() set them
         frame_type = getattr(dai.ImgFrame.Type, FRAME_TYPES[s.pixel_format])
         try:
             if self.is_replay:

@@ -39,8 +39,9 @@ _READ_MODELS = {
     "SIMPLE_PINHOLE": 3, "PINHOLE": 4, "SIMPLE_RADIAL": 4, "RADIAL": 5, "OPENCV": 8,
     "FULL_OPENCV": 12,
 }
-_FIELDS = {"K": "PARAMS", "dist": "PARAMS", "R": "QW QX QY QZ", "t": "TX TY TZ",
-           "image_size": "WIDTH HEIGHT", "name": "NAME"}
+_FIELDS: dict[str | None, str] = {
+    "K": "PARAMS", "dist": "PARAMS", "R": "QW QX QY QZ", "t": "TX TY TZ",
+    "image_size": "WIDTH HEIGHT", "name": "NAME"}
 _PIXEL_SHIFT = 0.5  # COLMAP pixel centre (0.5, 0.5) minus ours (0, 0)
 
 
@@ -68,9 +69,9 @@ def matrix_to_quat_wxyz(R: np.ndarray) -> np.ndarray:
     else:
         s = 2.0 * np.sqrt(1.0 - R[0, 0] - R[1, 1] + R[2, 2])
         q = [(R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s]
-    q = np.array(q)
-    q /= np.linalg.norm(q)
-    return -q if q[0] < 0 else q
+    q_wxyz = np.array(q)
+    q_wxyz /= np.linalg.norm(q_wxyz)
+    return -q_wxyz if q_wxyz[0] < 0 else q_wxyz
 
 
 def quat_wxyz_to_matrix(q: np.ndarray) -> np.ndarray:
@@ -167,6 +168,7 @@ def write_colmap(rig: Rig, path: str | Path, *, binary: bool = False,
         if rec is not None:
             rec.write(str(tmp))
         else:
+            assert texts is not None  # written as text when not binary
             for name, text in texts.items():
                 (tmp / name).write_text(text, encoding="utf-8")
 

@@ -177,7 +177,8 @@ def write_keypoints(path: str | Path, kp: Keypoints) -> None:
     if kp.source is not None:
         arrays["source"] = kp.source.astype(np.uint8)
     with atomic_path(path, suffix=".npz") as tmp, open(tmp, "wb") as fh:
-        np.savez(fh, **arrays)
+        # numpy's stub matches **arrays against allow_pickle
+        np.savez(fh, **arrays)  # type: ignore[arg-type]
 
 
 _TEXT = ArraySpec((), kind="U")

@@ -39,8 +39,9 @@ LENSMODEL_OF_LENGTH = {4: "LENSMODEL_OPENCV4", 5: "LENSMODEL_OPENCV5", 8: "LENSM
                        12: "LENSMODEL_OPENCV12"}
 _LENGTH_OF_LENSMODEL = {v: k for k, v in LENSMODEL_OF_LENGTH.items()}
 _FILE_RE = re.compile(r"^(\d+)-(.+)\.cameramodel$")
-_FIELDS = {"K": "intrinsics", "dist": "intrinsics", "R": "rt_cam_ref", "t": "rt_cam_ref",
-           "image_size": "imagersize"}
+_FIELDS: dict[str | None, str] = {
+    "K": "intrinsics", "dist": "intrinsics", "R": "rt_cam_ref", "t": "rt_cam_ref",
+    "image_size": "imagersize"}
 
 
 def _mrcal():
@@ -186,9 +187,11 @@ def _ordered_files(folder: Path) -> list[Path]:
     files = [p for p in folder.iterdir() if p.suffix == SUFFIX and p.is_file()]
     if not files:
         raise FileFormatError(folder, "no .cameramodel files in this folder")
-    if all(_FILE_RE.match(p.name) for p in files):
-        indexed = sorted(files, key=lambda p: int(_FILE_RE.match(p.name).group(1)))
-        indices = [int(_FILE_RE.match(p.name).group(1)) for p in indexed]
+    matches = {p: _FILE_RE.match(p.name) for p in files}
+    if all(matches.values()):
+        number = {p: int(m.group(1)) for p, m in matches.items() if m is not None}
+        indexed = sorted(files, key=number.__getitem__)
+        indices = [number[p] for p in indexed]
         for a, b, file in zip(indices, indices[1:], indexed[1:], strict=False):
             if a == b:
                 raise FileFormatError(file, f"rig index {b} used by two files",

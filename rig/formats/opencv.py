@@ -27,7 +27,7 @@ OpenCV's own calibration sample (top-level ``camera_matrix``, ``distortion_coeff
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, overload
 
 import cv2
 import numpy as np
@@ -41,8 +41,9 @@ from rig.rig import Rig, TriggerConfig, WorldFrame
 FORMAT = "studio-opencv/1"
 SUFFIXES = (".yml", ".yaml", ".xml")
 #: calibration.yaml field -> this format's field, for error messages
-_FIELDS = {"K": "camera_matrix", "dist": "distortion_coefficients", "R": "R", "t": "T",
-           "image_size": "image_width/image_height", "name": "name"}
+_FIELDS: dict[str | None, str] = {
+    "K": "camera_matrix", "dist": "distortion_coefficients", "R": "R", "t": "T",
+    "image_size": "image_width/image_height", "name": "name"}
 _CV_ERRORS = (cv2.error, SystemError)  # cv2 sometimes wraps cv2.error in a SystemError
 
 
@@ -196,7 +197,7 @@ def _read_camera(node: cv2.FileNode, path: Path, index: int, default_name: str |
                               field=_FIELDS.get(err.field, err.field)) from None
 
 
-def _matrix(node: cv2.FileNode, path: Path, camera: str, field: str,
+def _matrix(node: cv2.FileNode, path: Path, camera: str | None, field: str,
             shape: tuple[int, ...] | None) -> np.ndarray:
     """A matrix node (``!!opencv-matrix`` or a plain sequence of numbers) as float64.
 
@@ -236,6 +237,12 @@ def _matrix(node: cv2.FileNode, path: Path, camera: str, field: str,
     return arr
 
 
+@overload
+def _string(node: cv2.FileNode, path: Path, camera: str | None, field: str,
+            required: Literal[True] = True) -> str: ...
+@overload
+def _string(node: cv2.FileNode, path: Path, camera: str | None, field: str,
+            required: bool) -> str | None: ...
 def _string(node: cv2.FileNode, path: Path, camera: str | None, field: str,
             required: bool = True) -> str | None:
     if node.empty():
@@ -247,7 +254,7 @@ def _string(node: cv2.FileNode, path: Path, camera: str | None, field: str,
     return node.string()
 
 
-def _integer(node: cv2.FileNode, path: Path, camera: str, field: str) -> int:
+def _integer(node: cv2.FileNode, path: Path, camera: str | None, field: str) -> int:
     if node.empty():
         raise FileFormatError(path, "missing required field", camera=camera, field=field)
     if not node.isInt() or node.real() <= 0:

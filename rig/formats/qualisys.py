@@ -57,6 +57,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from rig.camera import Camera
 from rig.errors import FileFormatError, StudioError
@@ -98,7 +99,7 @@ def looks_like_qualisys(head: str) -> bool:
 
 # ----------------------------------------------------------------------------------------------
 # the conventions, an exact-inverse pair
-def pose_from_qualisys(M: np.ndarray, center_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def pose_from_qualisys(M: np.ndarray, center_mm: npt.ArrayLike) -> tuple[np.ndarray, np.ndarray]:
     """QTM's ``transform`` -> ``(R_cam_world (3, 3), t_cam_world (3,) metres)``.
 
     Args:
@@ -289,7 +290,8 @@ def _read_camera(path: Path, index: int, el: ET.Element) -> Camera:
     try:
         cam = camera_from_dict(d, path, index)
     except FileFormatError as err:
-        field = {"K": "intrinsic", "R": "transform", "t": "transform"}.get(err.field, err.field)
+        renamed: dict[str | None, str] = {"K": "intrinsic", "R": "transform", "t": "transform"}
+        field = renamed.get(err.field, err.field)
         raise FileFormatError(err.path, err.detail, camera=err.camera, field=field) from None
     kept = {"camera": {k: v for k, v in el.attrib.items() if k not in ("serial", "viewrotation")},
             "fov_video": dict(fov_el.attrib),

@@ -40,7 +40,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, overload
 
 import numpy as np
 
@@ -79,8 +79,9 @@ STANDARD_KEYS = ("sensor", "size", "animated", "intrinsic", "extrinsic", "radial
 _KNOWN = (*STANDARD_KEYS, "distortion")
 #: Skeletool's fisheye lens fields: a different lens model, not supported
 _FISHEYE = ("polynomial", "polynomialC2W", "polynomialW2C", "affine", "imageCircleRadius")
-_FIELDS = {"K": "intrinsic", "R": "extrinsic", "t": "extrinsic", "dist": "distortion",
-           "image_size": "size"}
+_FIELDS: dict[str | None, str] = {
+    "K": "intrinsic", "R": "extrinsic", "t": "extrinsic", "dist": "distortion",
+    "image_size": "size"}
 
 
 def side_file_path(path: str | Path) -> Path:
@@ -307,6 +308,12 @@ def _first_difference(index: int, got: Camera, want: Camera) -> str | None:
     return None
 
 
+@overload
+def _numbers(path: Path, name: str, fields: dict, key: str, count: int | None,
+             required: Literal[True] = True) -> list[float]: ...
+@overload
+def _numbers(path: Path, name: str, fields: dict, key: str, count: int | None,
+             required: bool) -> list[float] | None: ...
 def _numbers(path: Path, name: str, fields: dict, key: str, count: int | None,
              required: bool = True) -> list[float] | None:
     if key not in fields:

@@ -129,7 +129,8 @@ def _skeleton_dict(skeleton: Any) -> Any:
     return skeleton if isinstance(skeleton, Mapping) else skeleton.to_dict()
 
 
-def _check_array(fail: _Fail, key: str, name: str, a: Any, shape: tuple, kind: str) -> np.ndarray:
+def _check_array(fail: _Fail, key: str, name: str | None, a: Any, shape: tuple, kind: str
+                 ) -> np.ndarray:
     """Shape (None = any) and dtype kind ('f' float, 'i' integer, 'u8' uint8) of one array."""
     if not isinstance(a, np.ndarray):
         raise fail(key, name, f"expected an array, got {type(a).__name__}")
@@ -565,7 +566,9 @@ def read_subject(folder: str | Path, *, skeleton_as: Literal["auto", "object", "
         node_skin_weights=skin["node_weights"], graph=graph, landmark_node=gr["landmark_node"],
         rigidity_table=table, vertex_labels=rg["vertex_labels"],
         vertex_rigidity=rg["vertex_rigidity"], node_rigidity=rg["node_rigidity"],
-        edge_weights=rg["edge_weights"], source=d.get("source"), frame_description=frame_desc,
+        edge_weights=rg["edge_weights"],
+        source=d.get("source"),  # type: ignore[arg-type]  # validate_subject checks it
+        frame_description=frame_desc,
         up=up, extra={k: v for k, v in d.items() if k not in _TOP_KEYS})
     validate_subject(subject, paths)
     _check_counts(ypath, d["counts"], subject_yaml_dict(subject)["counts"])

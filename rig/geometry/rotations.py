@@ -7,6 +7,7 @@ Euler angles follow the deepcap convention ``R = Rz(g) @ Ry(b) @ Rx(a)`` for ang
 from __future__ import annotations
 
 import numpy as np
+import numpy.typing as npt
 
 from rig.errors import check_shape
 
@@ -105,7 +106,8 @@ def is_rotation(R: np.ndarray, tol: float = 1e-6) -> bool:
     return bool(np.abs(R.T @ R - np.eye(3)).max() < tol and abs(np.linalg.det(R) - 1.0) < tol)
 
 
-def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = (0.0, 0.0, 1.0)) -> np.ndarray:
+def look_at(eye: npt.ArrayLike, target: npt.ArrayLike, up: npt.ArrayLike = (0.0, 0.0, 1.0)
+            ) -> np.ndarray:
     """``R_cam_world`` of a camera at ``eye`` looking at ``target`` (OpenCV: x right, y down, z forward)."""
     eye, target, up = (np.asarray(v, dtype=np.float64) for v in (eye, target, up))
     z = target - eye

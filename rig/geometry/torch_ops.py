@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Literal, overload
 
 import torch
 from torch import Tensor
@@ -186,6 +187,10 @@ def _tilt(dist: Tensor) -> tuple[Tensor, ...]:
     return ctx, -stx * sty, cty, sty, -cty * stx, cty * ctx
 
 
+@overload
+def _distort(xy: Tensor, dist: Tensor, jacobian: Literal[True]) -> tuple[Tensor, Tensor]: ...
+@overload
+def _distort(xy: Tensor, dist: Tensor, jacobian: Literal[False]) -> tuple[Tensor, None]: ...
 def _distort(xy: Tensor, dist: Tensor, jacobian: bool) -> tuple[Tensor, Tensor | None]:
     """Distortion (..., 2) and optionally its Jacobian d xy_d / d xy (..., 2, 2)."""
     x, y = xy[..., 0], xy[..., 1]

@@ -3,9 +3,8 @@ integer coordinates) and for square perspective views such as shadow maps."""
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-
 import numpy as np
+import numpy.typing as npt
 
 
 def opencv_clip_from_camera(K: np.ndarray, image_size: tuple[int, int], near_m: float,
@@ -27,8 +26,8 @@ def opencv_clip_from_camera(K: np.ndarray, image_size: tuple[int, int], near_m: 
     return P
 
 
-def perspective_look_at(eye: np.ndarray, target: np.ndarray, fov_rad: float, near_m: float,
-                        far_m: float, up: Sequence[float] = (0.0, 0.0, 1.0)) -> np.ndarray:
+def perspective_look_at(eye: npt.ArrayLike, target: npt.ArrayLike, fov_rad: float, near_m: float,
+                        far_m: float, up: npt.ArrayLike = (0.0, 0.0, 1.0)) -> np.ndarray:
     """(4, 4) clip-from-world matrix of a square perspective view (for shadow maps)."""
     eye, target = np.asarray(eye, dtype=np.float64), np.asarray(target, dtype=np.float64)
     fwd = target - eye

@@ -92,7 +92,7 @@ class Mesh:
                                      self.uv.reshape(-1, 2)], axis=1)  # (3 F, 3)
             keys, inverse = np.unique(corner, axis=0, return_inverse=True)
             src = keys[:, 0].astype(np.int64)
-            uv = keys[:, 1:]
+            uv: np.ndarray | None = keys[:, 1:]
             tris = inverse.reshape(-1, 3)
         else:
             src = np.arange(len(self.vertices))

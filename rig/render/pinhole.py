@@ -29,7 +29,7 @@ import zlib
 from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import moderngl
 import numpy as np
@@ -274,6 +274,7 @@ class PinholeRenderer:
                  self.ctx.renderbuffer(big, 2, dtype="f4")],
                 self.ctx.depth_renderbuffer(big))
             self._fbo_size = big
+        assert self._fbo is not None
         return self._fbo
 
     def _buffer(self, slot: int, mesh: Mesh,
@@ -365,7 +366,7 @@ class PinholeRenderer:
     def _set(prog: moderngl.Program, name: str, value: Any) -> None:
         if name not in prog:
             return
-        uniform = prog[name]
+        uniform = cast(moderngl.Uniform, prog[name])  # the shaders set only plain uniforms
         if isinstance(value, bytes):
             uniform.write(value)
         elif isinstance(value, np.ndarray):

@@ -142,8 +142,8 @@ class Renderer(PinholeRenderer):
         w, h, s = self.width, self.height, self.supersample
         u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
         uv = np.stack([u, v], axis=-1).reshape(-1, 2)  # (H W, 2) output pixel centres
-        xy = np.empty_like(uv)
-        valid = np.empty(len(uv), dtype=bool)
+        xy: np.ndarray = np.empty_like(uv)
+        valid: np.ndarray = np.empty(len(uv), dtype=bool)
         cam0 = camera.with_pose(np.eye(3), np.zeros(3))
         chunk = 1 << 14  # Newton runs until the slowest pixel of a batch converges
         for i in range(0, len(uv), chunk):

@@ -176,9 +176,9 @@ class CameraRays:
                 and c.image_size == camera.image_size
                 and c.model == camera.model and np.array_equal(c.K, camera.K)
                 and np.array_equal(c.dist, camera.dist)
-                and (c.mrcal_intrinsics is None) == (camera.mrcal_intrinsics is None)
-                and (c.mrcal_intrinsics is None
-                     or np.array_equal(c.mrcal_intrinsics, camera.mrcal_intrinsics)))
+                and (c.mrcal_intrinsics is None if camera.mrcal_intrinsics is None
+                     else c.mrcal_intrinsics is not None
+                     and np.array_equal(c.mrcal_intrinsics, camera.mrcal_intrinsics)))
 
     def sample_pixels(self, x0: int, x1: int, y0: int, y1: int) -> np.ndarray:
         """((y1 - y0) s, (x1 - x0) s, 2) pixel coordinates of the sub-samples of the pixels
@@ -313,6 +313,7 @@ def face_albedo(board: Board, x: np.ndarray, y: np.ndarray, face: int = 0) -> np
         a[on] = bits[j[on] * board.cols + i[on], cv, cu]
     else:
         s = board.square_size_m
+        assert s is not None  # a charuco board or chessboard has squares
         i, j = np.floor(x / s).astype(np.int64), np.floor(y / s).astype(np.int64)
         on = (i >= 0) & (i < board.cols) & (j >= 0) & (j < board.rows)
         ii, jj = i[on], j[on]
@@ -320,6 +321,7 @@ def face_albedo(board: Board, x: np.ndarray, y: np.ndarray, face: int = 0) -> np
         a_on[board.charuco_black_squares()[jj, ii]] = 0.0
         if board.kind == "charuco":
             m = board.marker_size_m
+            assert m is not None  # a charuco board has markers
             off = 0.5 * (s - m)
             u, v = x[on] - ii * s - off, y[on] - jj * s - off
             mid = _charuco_marker_index(board)[jj, ii]

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import numpy as np
 import typer
@@ -92,7 +92,8 @@ def sim_calibration(
     if frames < 1:
         raise ConfigError(f"--frames must be at least 1, got {frames}")
     _check_new_output(out, force)
-    kwargs = {"n_cameras": cameras, "n_frames": frames, "floor_board": floor_board}
+    kwargs: dict[str, Any] = {"n_cameras": cameras, "n_frames": frames,
+                              "floor_board": floor_board}
     if board is not None:
         kwargs["board"] = read_board(board)
     config = CalibrationCaptureConfig(**kwargs)

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import numpy.typing as npt
 
 from rig.boards import Board, write_board
 from rig.camera import Camera
@@ -67,7 +68,7 @@ class IntrinsicTakeConfig:
                               f"{self.board_width_fraction}")
 
 
-def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
+def _rotation(axis: npt.ArrayLike, angle: float) -> np.ndarray:
     return cv2.Rodrigues(np.asarray(axis, dtype=np.float64) * angle)[0]
 
 
@@ -88,7 +89,8 @@ def intrinsic_take_poses(camera: Camera, board: Board, config: IntrinsicTakeConf
         if not order:
             order = [cells[k] for k in rng.permutation(len(cells))]
         i, j = order.pop()
-        best, best_seen = None, -1
+        best: tuple[np.ndarray, np.ndarray] | None = None
+        best_seen = -1
         for _ in range(max_tries):
             r = config.reach
             u = (-r + (1 + 2 * r) * (i + rng.uniform()) / gx) * (w - 1)
@@ -110,6 +112,7 @@ def intrinsic_take_poses(camera: Camera, board: Board, config: IntrinsicTakeConf
         if best_seen < 6:
             raise StudioError(f"camera {camera.name!r}: no intrinsic-take pose shows the board "
                               f"in cell {(i, j)}; is the board far too large for the image?")
+        assert best is not None  # best_seen >= 6
         poses.append(best)
     return poses
 

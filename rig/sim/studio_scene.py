@@ -21,8 +21,9 @@ renderer, inputs and rng seed give the same bytes.
 from __future__ import annotations
 
 import zlib
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import cv2
 import numpy as np
@@ -578,11 +579,13 @@ def other_studio_look(**overrides) -> StudioSceneConfig:
     in-the-wild fine-tuning closes the gap to a new look): bluer, darker paint, one warm key
     light from the other side with a cool fill, stronger unevenness from another pattern,
     lower exposure and a slightly soft lens."""
-    look = dict(screen_srgb=(0.12, 0.50, 0.36), lights=_other_lights(), ambient=0.14,
-                unevenness=0.25, lighting_seed=7, exposure=0.65, lens_blur_sigma_px=0.7)
+    look: dict[str, Any] = dict(screen_srgb=(0.12, 0.50, 0.36), lights=_other_lights(),
+                                ambient=0.14, unevenness=0.25, lighting_seed=7, exposure=0.65,
+                                lens_blur_sigma_px=0.7)
     look.update(overrides)
     return StudioSceneConfig(**look)
 
 
-LOOKS = {"studio": StudioSceneConfig, "other": other_studio_look}
+LOOKS: dict[str, Callable[[], StudioSceneConfig]] = {"studio": StudioSceneConfig,
+                                                      "other": other_studio_look}
 """Named studio looks of ``studio sim session --look``."""

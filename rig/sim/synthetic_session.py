@@ -31,6 +31,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from rig.camera import Camera
 from rig.errors import ConfigError
 from rig.fileio import atomic_dir
 from rig.sim.studio_scene import StudioSceneConfig
@@ -121,7 +122,7 @@ def _noise_rng(seed: int, frame: int, camera: int, stream: int = 7) -> np.random
 @dataclass
 class _CameraJob:
     index: int
-    camera: object
+    camera: Camera
     frames: np.ndarray
     vertices: np.ndarray  # (F, U, 3) split at uv seams
     faces_uv: np.ndarray

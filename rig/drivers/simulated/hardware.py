@@ -108,6 +108,12 @@ class _Pending:
     epoch: int
     """Link epoch of the capture: +1 at every link loss."""
 
+    @property
+    def delivery_ns(self) -> int:
+        """Host time the frame reaches host memory (set before the frame is queued)."""
+        assert self.record.delivery_host_ns is not None
+        return self.record.delivery_host_ns
+
 
 class SimulatedCamera(OpenCloseContext):
     """A simulated camera driver; see the module docstring for triggers, faults and reconnects."""
@@ -308,7 +314,9 @@ class SimulatedCamera(OpenCloseContext):
 
     def _free_run_edge_ns(self, k: int) -> int:
         """Host time of free-run frame ``k``: the camera's oscillator sets the period."""
-        rate = self._settings.frame_rate_hz * (1.0 + self.fault_plan.clock_drift_ppm * 1e-6)
+        rate_hz = self._settings.frame_rate_hz
+        assert rate_hz is not None  # CameraSettings: free-run needs frame_rate_hz
+        rate = rate_hz * (1.0 + self.fault_plan.clock_drift_ppm * 1e-6)
         return self._free_run[0] + round(k * 1e9 / rate)
 
     def _run_free(self, now: int) -> None:
@@ -374,7 +382,7 @@ class SimulatedCamera(OpenCloseContext):
         self._epoch += 1
         kept: collections.deque[_Pending] = collections.deque()
         for p in self._pending:
-            if p.record.delivery_host_ns <= host_ns:
+            if p.delivery_ns <= host_ns:
                 kept.append(p)  # already in host memory
             else:
                 p.record.fate, p.record.delivery_host_ns = Fate.LOST_IN_DISCONNECT, None
@@ -429,8 +437,8 @@ class SimulatedCamera(OpenCloseContext):
                 self._recover(now)
                 self._run_free(now)
                 head = self._pending[0] if self._pending else None
-                delivered = head is not None and head.record.delivery_host_ns <= now
-                if delivered and head.epoch == self._reported_epoch:
+                delivered = head is not None and head.delivery_ns <= now
+                if head is not None and delivered and head.epoch == self._reported_epoch:
                     item = self._pending.popleft()  # frames from before a link loss come first
                     break
                 reconnecting = self.auto_reconnect and self._down_until_ns is not None
@@ -524,9 +532,11 @@ class SimulatedCamera(OpenCloseContext):
             top = h // 4 + int(item.faults.incomplete_row_fraction * (h - h // 4))
             image[top:min(h, top + max(1, h // 8))] = 0  # the packets of these rows never came
         # host_timestamp_ns: exposure start in the host clock, as DepthAI's timesync gives it
+        assert (rec.device_frame_id is not None and rec.device_timestamp_ns is not None
+                and rec.status is not None)  # a delivered frame's record is complete
         return Frame(image=image, camera=self.name, device_frame_id=rec.device_frame_id,
                      device_timestamp_ns=rec.device_timestamp_ns,
-                     host_monotonic_ns=max(rec.delivery_host_ns, item.ready_ns),
+                     host_monotonic_ns=max(item.delivery_ns, item.ready_ns),
                      status=rec.status, extra={"host_timestamp_ns": rec.trigger_host_ns})
 
 

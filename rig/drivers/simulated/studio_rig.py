@@ -67,7 +67,8 @@ def make_studio_rig(config: StudioRigConfig | None = None, *,
         dist = np.array([k1, rng.normal(0.0, 0.02),
                          rng.normal(0.0, 2e-4), rng.normal(0.0, 2e-4), rng.normal(0.0, 0.01)])
         cameras.append(Camera(
-            name=f"cam{i:02d}", image_size=(w, h), K=[[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]],
+            name=f"cam{i:02d}", image_size=(w, h),
+            K=np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]),
             dist=dist, R_cam_world=R, t_cam_world=t, serial=f"SIM{i:04d}",
             device=DeviceSettings(exposure_us=2000.0, gain_db=0.0, pixel_format="BayerRG8",
                                   trigger_line="Line0")))

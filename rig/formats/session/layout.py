@@ -68,8 +68,8 @@ FLAG_NAMES = {FLAG_UNMATCHED: "unmatched", FLAG_DUPLICATE: "duplicate",
 
 CODECS = {"none": 0, "zstd": 1, "zstd-bayer4": 2}
 CODEC_NAMES = {v: k for k, v in CODECS.items()}
-DTYPE_CODES = {np.dtype(np.uint8): 1, np.dtype(np.uint16): 2}
-DTYPE_FROM_CODE = {v: k for k, v in DTYPE_CODES.items()}
+DTYPE_CODES: dict[np.dtype, int] = {np.dtype(np.uint8): 1, np.dtype(np.uint16): 2}
+DTYPE_FROM_CODE: dict[int, np.dtype] = {v: k for k, v in DTYPE_CODES.items()}
 
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
 

@@ -203,7 +203,8 @@ class SessionWriter:
             self._specs[name] = c if isinstance(c, CameraInfo) else None
         self._writers: dict[str, CameraStreamWriter] = {}
         self._last: dict[str, int] = {}
-        self._options = {"chunk_bytes": chunk_bytes, "fsync_interval_s": fsync_interval_s}
+        self._options: dict[str, Any] = {"chunk_bytes": chunk_bytes,
+                                         "fsync_interval_s": fsync_interval_s}
         trigger = {"rate_hz": frame_rate_hz, "source": "session-writer"}
         self.manifest = create_part(
             self.path, host, list(self._specs), take=take, subject=subject,

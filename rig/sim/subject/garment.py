@@ -78,11 +78,15 @@ class _Subject(Protocol):
     garment: GarmentModel | None
 
 
-class _Motion(Protocol):
-    fps: float
-    theta: np.ndarray
-    root_rotation: np.ndarray
-    root_translation: np.ndarray
+class _Motion(Protocol):  # read-only: a Motion is frozen
+    @property
+    def fps(self) -> float: ...
+    @property
+    def theta(self) -> np.ndarray: ...
+    @property
+    def root_rotation(self) -> np.ndarray: ...
+    @property
+    def root_translation(self) -> np.ndarray: ...
 
 
 def _second_difference(x: np.ndarray, dt: float) -> np.ndarray:

@@ -70,7 +70,7 @@ def _smoothstep(x: np.ndarray) -> np.ndarray:
     return x * x * (3.0 - 2.0 * x)
 
 
-def _both(angles: dict[str, np.ndarray], name: str, right, left) -> None:
+def _both(angles: dict[str, np.ndarray | float], name: str, right, left) -> None:
     angles["r_" + name] = right
     angles["l_" + name] = left
 
@@ -81,13 +81,13 @@ def _tpose(t: np.ndarray, duration_s: float, rng: np.random.Generator | None) ->
     return _Spec({}, np.zeros((len(t), 3)), plant=False, xy_m=np.zeros((len(t), 2)))
 
 
-def _gait(t: np.ndarray, amp: np.ndarray) -> dict[str, np.ndarray]:
+def _gait(t: np.ndarray, amp: np.ndarray) -> dict[str, np.ndarray | float]:
     """Joint angles of a walking cycle (1.1 s), scaled by ``amp`` (F,) in [0, 1].
 
     Knees and ankles reach their full swing early (the feet lift even on the first short
     steps), so a swinging toe never drags along the floor.
     """
-    a: dict[str, np.ndarray] = {}
+    a: dict[str, np.ndarray | float] = {}
     lift = np.minimum(1.0, 3.0 * amp)
     phase = t / 1.1
     for side, ph in (("r", phase), ("l", phase + 0.5)):
@@ -126,7 +126,7 @@ def _turn(t: np.ndarray, duration_s: float, rng: np.random.Generator | None) -> 
     # a full turn to the left in 2.5 s, hold 0.5 s, back to the right, hold: 6 s period
     c = t % 6.0
     heading = 360.0 * (_smoothstep((c - 0.25) / 2.5) - _smoothstep((c - 3.25) / 2.5))
-    a: dict[str, np.ndarray] = {}
+    a: dict[str, np.ndarray | float] = {}
     _both(a, "shoulder_elev", -55.0, -55.0)
     _both(a, "elbow_flex", 20.0, 20.0)
     _both(a, "knee_flex", 8.0, 8.0)
@@ -138,7 +138,7 @@ def _turn(t: np.ndarray, duration_s: float, rng: np.random.Generator | None) -> 
 
 def _arm_swings(t: np.ndarray, duration_s: float, rng: np.random.Generator | None) -> _Spec:
     w = 2.0 * np.pi * t / 2.0
-    a: dict[str, np.ndarray] = {}
+    a: dict[str, np.ndarray | float] = {}
     _both(a, "shoulder_elev", -30.0 + 55.0 * np.sin(w), -30.0 + 55.0 * np.sin(w + 0.6))
     _both(a, "shoulder_fwd", 30.0 + 40.0 * np.sin(0.5 * w), 30.0 - 40.0 * np.sin(0.5 * w))
     _both(a, "shoulder_twist", 30.0 * np.sin(w + 1.0), 30.0 * np.sin(w + 1.0))
@@ -152,7 +152,7 @@ def _arm_swings(t: np.ndarray, duration_s: float, rng: np.random.Generator | Non
 def _squat(t: np.ndarray, duration_s: float, rng: np.random.Generator | None) -> _Spec:
     d = 0.5 - 0.5 * np.cos(2.0 * np.pi * t / 3.0)  # depth 0..1, 3 s period
     lean, hip, knee = 20.0 * d, 85.0 * d, 95.0 * d
-    a: dict[str, np.ndarray] = {}
+    a: dict[str, np.ndarray | float] = {}
     _both(a, "hip_flex", hip, hip)
     _both(a, "knee_flex", knee, knee)
     _both(a, "ankle_flex", lean - hip + knee, lean - hip + knee)  # keeps the feet flat
@@ -171,7 +171,7 @@ def _reach(t: np.ndarray, duration_s: float, rng: np.random.Generator | None) ->
     c = (t % 8.0) / 8.0
     up_r, up_l = _bump(c, 0.125, 0.06), _bump(c, 0.375, 0.06)
     low = _bump(c, 0.7, 0.08)
-    a: dict[str, np.ndarray] = {}
+    a: dict[str, np.ndarray | float] = {}
     _both(a, "shoulder_elev", -78.0 + 150.0 * up_r + 40.0 * low, -78.0 + 150.0 * up_l + 40.0 * low)
     _both(a, "shoulder_fwd", 10.0 + 30.0 * up_r + 60.0 * low, 10.0 + 30.0 * up_l + 60.0 * low)
     _both(a, "elbow_flex", 20.0 - 15.0 * up_r, 20.0 - 15.0 * up_l)
@@ -193,7 +193,7 @@ def _kick(t: np.ndarray, duration_s: float, rng: np.random.Generator | None) -> 
     c = (t % 2.0) / 2.0  # one kick with the right leg every 2 s
     chamber = _bump(c, 0.45, 0.1)
     snap = _bump(c, 0.55, 0.07)
-    a: dict[str, np.ndarray] = {}
+    a: dict[str, np.ndarray | float] = {}
     a["r_hip_flex"] = 75.0 * chamber
     a["r_knee_flex"] = np.maximum(90.0 * chamber - 85.0 * snap, 0.0)  # chamber, then extend
     a["r_ankle_flex"] = -30.0 * snap
@@ -213,7 +213,7 @@ def _kick(t: np.ndarray, duration_s: float, rng: np.random.Generator | None) -> 
 def _dance(t: np.ndarray, duration_s: float, rng: np.random.Generator | None) -> _Spec:
     beat = t / 0.5  # 120 bpm
     w = np.pi * beat  # one left-right step every two beats
-    a: dict[str, np.ndarray] = {}
+    a: dict[str, np.ndarray | float] = {}
     bounce = 12.0 + 10.0 * (0.5 - 0.5 * np.cos(2.0 * w))
     _both(a, "knee_flex", bounce + 10.0 * np.maximum(np.sin(w), 0.0),
           bounce + 10.0 * np.maximum(-np.sin(w), 0.0))
