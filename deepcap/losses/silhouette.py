@@ -35,6 +35,7 @@ gradient (a weight, like the boundary set).
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor
@@ -188,6 +189,114 @@ def silhouette_loss(dt: Tensor, uv: Tensor, boundary: Tensor, rho: Tensor | None
     D = sample_dt(dt, uv)  # (B, C, N)
     w = boundary.to(D.dtype) if rho is None else boundary.to(D.dtype) * rho
     return (w * D * D).sum(dim=(1, 2))
+
+
+CONTOUR_MAX_DT = 0.55
+"""DT pixels whose value is at most this (and not 0) are the mask's contour: the pixels beside
+the outline have |D| = 1/2 (rig.geometry.distance_crops), plus float16 storage rounding."""
+
+DATA_TO_MODEL_RADIUS_PX = 30.0
+"""How far (DT pixels of a 350-pixel crop, the paper's size; scaled with the crop) a mask
+contour pixel reaches for the nearest boundary vertex in the data-to-model term."""
+
+
+@torch.no_grad()
+def contour_pixels(dt: Tensor) -> Tensor:
+    """(B, C, H, W) bool: the mask contour of boundary, signed or outside DT images."""
+    a = dt.abs()
+    return (a > 0) & (a <= CONTOUR_MAX_DT)
+
+
+def data_to_model_loss(dt: Tensor, uv: Tensor, boundary: Tensor,
+                       radius_px: float | None = None) -> Tensor:
+    """The silhouette term's data-to-model half, per sample: every contour pixel of the mask
+    pulls the nearest boundary vertex of the same view within ``radius_px`` onto itself.
+
+    ``L_d2m = sum_c sum_{p in contour_c} ||pi_c(V_j(p)) - p||^2``, ``j(p)`` the boundary vertex of
+    camera c nearest to contour pixel ``p`` (chosen without gradient; pairs farther than the
+    radius do not count). Eq. 11 alone only moves boundary vertices onto the silhouette: a mesh
+    whose outline keeps few vertices, or misses a limb of the mask altogether, costs it nothing
+    more, so a network can lower Eq. 11 by shrinking its boundary set while the silhouettes
+    overlap less (docs/training.md "Measured"). This term charges the mask's outline that no
+    model outline covers. It is not in the paper's text; the lab's later implementation adds it
+    (public description, docs/implementation-notes.md).
+
+    Args:
+        dt: (B, C, H, W) DT images; uv: (B, C, N, 2) projected vertices, DT pixels;
+        boundary: (B, C, N) bool boundary set (views without a sample: all False).
+        radius_px: reach in DT pixels; None: ``DATA_TO_MODEL_RADIUS_PX`` scaled from 350
+            pixels to the DT's width.
+    Returns:
+        (B,) squared DT pixels.
+    """
+    B, C, H, W = dt.shape
+    N = uv.shape[-2]
+    check_tensor(boundary, (B, C, N), "boundary", floating=False)
+    r = DATA_TO_MODEL_RADIUS_PX * W / 350.0 if radius_px is None else float(radius_px)
+    vert, pix = _nearest_boundary_vertex(contour_pixels(dt), uv.detach(), boundary, r)
+    out = uv.new_zeros(B)
+    if len(vert) == 0:
+        return out + 0.0 * uv.sum()  # keeps the graph (and a zero gradient) for backward
+    picked = uv.reshape(-1, 2)[vert]  # (P, 2), differentiable
+    sq = ((picked - pix.to(uv.dtype)) ** 2).sum(-1)
+    return out.index_add(0, torch.div(vert, C * N, rounding_mode="floor"), sq)
+
+
+@torch.no_grad()
+def _nearest_boundary_vertex(contour: Tensor, uv: Tensor, boundary: Tensor, radius: float,
+                             method: str | None = None) -> tuple[Tensor, Tensor]:
+    """For every contour pixel (B, C, H, W) the nearest boundary vertex of its view within
+    ``radius``: flat indices into ``uv.reshape(-1, 2)`` (P,) and the pixels' (x, y) (P, 2).
+
+    ``method``: ``'kdtree'`` (scipy, one tree over every view, the views set apart along x by
+    more than their extent plus the radius), ``'cdist'`` (a distance matrix per view), or None:
+    the k-d tree on the CPU, the distance matrices elsewhere. Both give the exact nearest
+    neighbour (ties aside)."""
+    B, C, N = boundary.shape
+    H, W = contour.shape[-2:]
+    cp = contour.nonzero()  # (P, 4) b, c, y, x, in view order
+    bv = boundary.nonzero()  # (Q, 3) b, c, i, in view order
+    view_p = cp[:, 0] * C + cp[:, 1]
+    view_q = bv[:, 0] * C + bv[:, 1]
+    pix = cp[:, [3, 2]].to(uv.dtype)
+    flat_q = view_q * N + bv[:, 2]  # rows of uv.reshape(-1, 2)
+    pts = uv.reshape(-1, 2)[flat_q]
+    if len(pix) == 0 or len(pts) == 0:
+        return flat_q[:0], pix[:0]
+    if method is None:
+        method = "kdtree" if uv.device.type == "cpu" else "cdist"
+    if method == "kdtree":
+        from scipy.spatial import cKDTree
+
+        # points farther than the radius from [0, W) x [0, H) stay so when clipped to a margin
+        lo, span = -(radius + 1.0), max(W, H) + 2.0 * (radius + 1.0)
+        gap = 2.0 * span + radius + 1.0  # views this far apart in x never match across
+        q = np.nan_to_num(pts.double().cpu().numpy(), nan=lo, posinf=lo, neginf=lo)
+        q = np.clip(q, lo, lo + span)
+        q[:, 0] += view_q.cpu().numpy() * gap
+        x = pix.cpu().numpy().astype(np.float64)  # a copy: pix is returned
+        x[:, 0] += view_p.cpu().numpy() * gap
+        d, j = cKDTree(q).query(x, distance_upper_bound=radius)
+        keep = np.flatnonzero(np.isfinite(d))
+        return (flat_q[torch.from_numpy(j[keep]).to(flat_q.device)],
+                pix[torch.from_numpy(keep).to(pix.device)])
+    if method != "cdist":
+        raise ValueError(f"method must be kdtree, cdist or None, got {method!r}")
+    n_p = torch.bincount(view_p, minlength=B * C).tolist()
+    n_q = torch.bincount(view_q, minlength=B * C).tolist()
+    verts, pixs = [], []
+    p0 = q0 = 0
+    for v in range(B * C):
+        p1, q1 = p0 + n_p[v], q0 + n_q[v]
+        if p1 > p0 and q1 > q0:
+            d, j = torch.cdist(pix[p0:p1], pts[q0:q1]).min(-1)
+            keep = (d <= radius).nonzero()[:, 0]
+            verts.append(flat_q[q0 + j[keep]])
+            pixs.append(pix[p0 + keep])
+        p0, q0 = p1, q1
+    if not verts:
+        return flat_q[:0], pix[:0]
+    return torch.cat(verts), torch.cat(pixs)
 
 
 def silhouette_term(vertices: Tensor, faces: Tensor, cams: CameraTensors, dt: Tensor,

@@ -8,7 +8,10 @@ import pytest
 import torch
 
 from deepcap.losses.silhouette import (
+    _nearest_boundary_vertex,
+    contour_pixels,
     crop_affine,
+    data_to_model_loss,
     directional_weights,
     project_to_dt,
     projected_normals,
@@ -16,6 +19,7 @@ from deepcap.losses.silhouette import (
     silhouette_loss,
 )
 from rig.errors import ShapeError
+from rig.geometry.distance_crops import signed_distance
 from rig.geometry.projection import project
 
 RESIZE_TOL = 1e-3
@@ -172,3 +176,103 @@ def test_device_agreement(dts, device):
     got = silhouette_loss(torch.tensor(dts, device=device), torch.tensor(uv, device=device),
                           torch.tensor(b, device=device))
     np.testing.assert_allclose(got.cpu().numpy(), ref.numpy(), rtol=1e-12)
+
+
+def _d2m_loop(dt, uv, boundary, radius):
+    """Data-to-model term by plain loops: each contour pixel, its nearest boundary vertex."""
+    B, C, H, W = dt.shape
+    out = np.zeros(B)
+    for b in range(B):
+        for c in range(C):
+            idx = np.flatnonzero(boundary[b, c])
+            if not len(idx):
+                continue
+            for y in range(H):
+                for x in range(W):
+                    a = abs(dt[b, c, y, x])
+                    if not (0 < a <= 0.55):
+                        continue
+                    d = np.hypot(uv[b, c, idx, 0] - x, uv[b, c, idx, 1] - y)
+                    j = int(np.argmin(d))
+                    if d[j] <= radius:
+                        out[b] += d[j] ** 2
+    return out
+
+
+def test_data_to_model_matches_loop():
+    """Contour pixels of a signed DT of two discs, boundary vertices on one disc and scattered:
+    the loss equals the loop reference, with the radius cutting off far pairs."""
+    rng = np.random.default_rng(3)
+    B, C, S, N = 2, 2, 40, 60
+    yy, xx = np.mgrid[0:S, 0:S]
+    dts = np.zeros((B, C, S, S), np.float32)
+    for b in range(B):
+        for c in range(C):
+            m = ((xx - 12 - b) ** 2 + (yy - 14) ** 2 < 36) | ((xx - 28) ** 2 + (yy - 26 + c) ** 2 < 25)
+            dts[b, c] = signed_distance(m)
+    uv = np.stack([rng.uniform(0, S, (B, C, N)), rng.uniform(0, S, (B, C, N))], -1)
+    boundary = rng.uniform(size=(B, C, N)) < 0.4
+    boundary[1, 1] = False  # a view with no boundary vertex adds nothing
+    got = data_to_model_loss(torch.tensor(dts), torch.tensor(uv), torch.tensor(boundary),
+                             radius_px=8.0)
+    np.testing.assert_allclose(got.numpy(), _d2m_loop(dts, uv, boundary, 8.0), rtol=1e-10)
+    # the default radius is 30 px of a 350-px crop, scaled to this 40-px DT
+    np.testing.assert_allclose(
+        data_to_model_loss(torch.tensor(dts), torch.tensor(uv), torch.tensor(boundary)).numpy(),
+        _d2m_loop(dts, uv, boundary, 30 * S / 350), rtol=1e-10)
+
+
+def test_data_to_model_pulls_the_outline_onto_an_uncovered_limb():
+    """A model outline on a body's contour while the mask also has a limb the model misses:
+    Eq. 11 does not see the limb (the same value with and without it); the data-to-model term
+    does, and the extra gradient the limb brings moves the boundary vertices beside it out
+    toward the limb, and no others."""
+    S = 60
+    yy, xx = np.mgrid[0:S, 0:S]
+    body = (np.abs(xx - 25) <= 8) & (np.abs(yy - 30) <= 15)
+    limb = (xx > 33) & (xx <= 41) & (np.abs(yy - 30) <= 2)
+
+    def dt_of(m):
+        return torch.tensor(np.abs(signed_distance(m)), dtype=torch.float64)[None, None]
+
+    ys = np.array([y for y in np.arange(16.0, 45.0) if abs(y - 30) > 4])  # not at the joint
+    uv = np.concatenate([np.stack([np.full_like(ys, 16.5), ys], -1),  # the body's sides
+                         np.stack([np.full_like(ys, 33.5), ys], -1)])
+    boundary = torch.ones(1, 1, len(uv), dtype=torch.bool)
+    out = {}
+    for name, m in (("body", body), ("limb", body | limb)):
+        uv_t = torch.tensor(uv)[None, None].requires_grad_(True)
+        d2m = data_to_model_loss(dt_of(m), uv_t, boundary)
+        d2m.sum().backward()
+        out[name] = (float(silhouette_loss(dt_of(m), uv_t, boundary)[0]), float(d2m[0]),
+                     uv_t.grad[0, 0].numpy())
+    assert out["limb"][0] == pytest.approx(out["body"][0], abs=1e-9)
+    assert out["limb"][1] > out["body"][1] + 20  # the limb's ~20 contour pixels, 1-8 px away
+    g = out["limb"][2] - out["body"][2]
+    moved = np.flatnonzero(np.abs(g).sum(-1) > 1e-9)
+    assert len(moved) and np.all(uv[moved, 0] == 33.5)  # the side facing the limb
+    assert np.all(np.abs(uv[moved, 1] - 30) <= 12)  # beside the limb
+    assert g[moved, 0].sum() < 0  # descent moves them out (+x), toward the limb
+
+
+def test_data_to_model_kdtree_and_distance_matrix_agree():
+    """The CPU k-d tree over all views and the per-view distance matrices (the GPU path) pick
+    the same vertex for every contour pixel, including vertices far outside the crop and
+    non-finite projections, which never match."""
+    rng = np.random.default_rng(4)
+    B, C, S, N = 2, 3, 50, 200
+    yy, xx = np.mgrid[0:S, 0:S]
+    dts = np.stack([np.stack([np.abs(signed_distance((xx - rng.uniform(15, 35)) ** 2 + (yy - 25)
+                                                     ** 2 < rng.uniform(40, 150)))
+                              for _ in range(C)]) for _ in range(B)])
+    uv = np.stack([rng.uniform(-40, S + 40, (B, C, N)), rng.uniform(-40, S + 40, (B, C, N))], -1)
+    uv[0, 0, :5] = [1e7, -1e7]
+    uv[1, 2, :3] = np.nan
+    boundary = rng.uniform(size=(B, C, N)) < 0.5
+    boundary[0, 1] = False
+    args = (contour_pixels(torch.tensor(dts)), torch.tensor(uv), torch.tensor(boundary), 6.0)
+    v1, p1 = _nearest_boundary_vertex(*args, method="kdtree")
+    v2, p2 = _nearest_boundary_vertex(*args, method="cdist")
+    a = sorted(zip(p1.tolist(), v1.tolist()))
+    b = sorted(zip(p2.tolist(), v2.tolist()))
+    assert len(a) > 100 and a == b
