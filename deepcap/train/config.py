@@ -71,6 +71,11 @@ class DefNetTraining:
     """Weight of L_kpg, Eq. 12, squared pixels (paper: 0.05)."""
     w_arap: float = 1500.0
     """Weight of L_arap, Eq. 13, metres (paper: 1.5k)."""
+    data_to_model: bool = True
+    """Add the silhouette term's data-to-model half: every contour pixel of a keyed mask pulls
+    the nearest boundary vertex within 30 px of a 350-px crop (``deepcap.losses.silhouette.
+    data_to_model_loss``). Not in the paper's text, which states only the model-to-data half
+    (Eq. 11); false trains with Eq. 11 alone. Why it is on: docs/training.md "Measured"."""
     translation_scale_m: float = 0.1
     """DefNet's translation outputs in units of this many metres (an output scaling, not a
     loss weight; docs/training.md)."""

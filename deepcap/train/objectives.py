@@ -21,7 +21,12 @@ from deepcap.layers.character_model import CharacterModel
 from deepcap.layers.ops import camera_to_world, vertex_normals
 from deepcap.layers.visibility import boundary_vertices, coverage_mask
 from deepcap.losses import arap_loss, keypoint_graph_loss, keypoint_loss, limit_loss
-from deepcap.losses.silhouette import boundary_weights, project_to_dt, silhouette_loss
+from deepcap.losses.silhouette import (
+    boundary_weights,
+    data_to_model_loss,
+    project_to_dt,
+    silhouette_loss,
+)
 
 
 @dataclass
@@ -98,7 +103,7 @@ def defnet_objective(model: CharacterModel, pred: DeformedPrediction, A: Tensor,
                      keypoints: Tensor, confidence: Tensor, dt: Tensor, dt_scale: Tensor,
                      dt_offset: Tensor, views: Tensor, w_silhouette: float, w_kpgraph: float,
                      w_arap: float, front_only: bool = False, raster: str = "outline",
-                     mark: Callable[[str], None] | None = None
+                     mark: Callable[[str], None] | None = None, data_to_model: bool = True
                      ) -> tuple[Tensor, dict[str, Tensor]]:
     """DefNet's loss: (total (), {"silhouette", "kpgraph", "arap"} batch means).
 
@@ -125,7 +130,10 @@ def defnet_objective(model: CharacterModel, pred: DeformedPrediction, A: Tensor,
                                boundary)
         if mark:
             mark("rho")
-    sil = silhouette_loss(dt, uv, boundary, rho).mean()
+    sil = silhouette_loss(dt, uv, boundary, rho)
+    if data_to_model:
+        sil = sil + data_to_model_loss(dt, uv, boundary)
+    sil = sil.mean()
     kpg = keypoint_graph_loss(pred.deformed_landmarks, cams, keypoints, confidence,
                               model.min_confidence).mean()
     arap = arap_loss(A, T, c.nodes, c.edges, c.edge_weights).mean()

@@ -430,7 +430,8 @@ def step_objective(model: CharacterModel, posenet: torch.nn.Module, net: torch.n
     d = cfg.defnet
     return defnet_objective(model, deformed, A, T, kp, conf, b["dt"].to(torch.float32),
                             b["dt_scale"], b["dt_offset"], b["views"], d.w_silhouette,
-                            d.w_kpgraph, d.w_arap, front_only, mark=mark)
+                            d.w_kpgraph, d.w_arap, front_only, mark=mark,
+                            data_to_model=d.data_to_model)
 
 
 def _run_phase(job: TrainJob, dist: Dist, device: torch.device, phase: Phase, first: int,
