@@ -75,7 +75,8 @@ def record(
         if calibration is not None and not calibration.is_file():
             raise FileFormatError(studio, f"calibration file {calibration} not found",
                                   field="calibration")
-    cfg = RecordConfig(compress=compress, host=host, ring_seconds=ring_seconds)
+    cfg = RecordConfig(compress=compress,  # type: ignore[arg-type]  # RecordConfig checks it
+                       host=host, ring_seconds=ring_seconds)
     hw = build_studio_hardware(config)
     loose = sorted(n for n, s in hw.settings.items() if s.trigger_source != "line")
     if loose:

@@ -23,6 +23,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any, Literal
 
 import cv2
 import numpy as np
@@ -54,7 +55,7 @@ class DatasetConfig:
     """Width = height of the distance-transform crop (paper: 350)."""
     dt_margin_frac: float = 0.15
     """Margin of the DT crop (the paper's "conservative margin"), fraction of the mask box."""
-    dt_mode: str = "boundary"
+    dt_mode: Literal["boundary", "signed", "outside"] = "boundary"
     """DT flavour of rig.geometry.distance_crops: boundary (|signed|), signed or outside."""
     confidence_threshold: float = CONFIDENCE_THRESHOLD
     """Keypoints below this confidence count as missing (paper Eq. 2)."""
@@ -285,7 +286,7 @@ def check_subject(folder: Path) -> dict:
     d = load_yaml(ypath)
     if not isinstance(d, dict) or d.get("format") != "studio-subject/1":
         raise FileFormatError(ypath, "expected format 'studio-subject/1'", field="format")
-    files = d.get("files") if isinstance(d.get("files"), dict) else {}
+    files: dict[str, Any] = d["files"] if isinstance(d.get("files"), dict) else {}
     for key, name in files.items():
         if (problem := name_problem(name)) is not None:  # not a file outside the folder
             raise FileFormatError(ypath, f"expected a file name inside the folder, got "
@@ -390,10 +391,10 @@ def build_dataset(source: str | Path, rig: Rig, keypoints: Keypoints, masks: str
         if r is None:
             continue
         present[i] = True
-        for c, name in enumerate(cameras):
+        for j, name in enumerate(cameras):
             if name in keypoints.cameras:
                 k = keypoints.cameras.index(name)
-                kuv[i, c], kconf[i, c] = keypoints.uv[r, k], keypoints.confidence[r, k]
+                kuv[i, j], kconf[i, j] = keypoints.uv[r, k], keypoints.confidence[r, k]
     kp_hash = hashlib.sha256(np.ascontiguousarray(kuv).tobytes()
                              + np.ascontiguousarray(kconf).tobytes()).hexdigest()
     fingerprint = {"format": DATASET_FORMAT, "config": asdict(cfg), "source": str(source.resolve()),
@@ -481,7 +482,7 @@ def _finish(out_dir: Path, rig: Rig, cameras: list[str], jobs: list[ShardJob],
         np.save(tmp, index.astype(np.int64))
     cams = [rig[n] for n in cameras]
     with atomic_path(out_dir / "cameras.npz") as tmp, open(tmp, "wb") as fh:
-        np.savez(fh, **_camera_arrays(cams))
+        np.savez(fh, **_camera_arrays(cams))  # type: ignore[arg-type]  # the stub: allow_pickle
     write_calibration(rig.subset(cameras), out_dir / "calibration.yaml")
     if not (out_dir / "subject").is_dir():
         with atomic_dir(out_dir / "subject") as tmp:

@@ -210,7 +210,7 @@ def _search(people_uv, people_w, cams, cfg) -> list[tuple[np.ndarray, np.ndarray
     """Step 3's poses: (assignment (C,), pose (M, 3)) grown from every pair of candidates."""
     C = len(cams)
     found: list[tuple[np.ndarray, np.ndarray]] = []
-    used = [set() for _ in range(C)]
+    used: list[set[int]] = [set() for _ in range(C)]
     for c in range(C):
         for d in range(c + 1, C):
             for i in range(len(people_uv[c])):

@@ -7,7 +7,7 @@ prints one line and exits with code 2.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any, cast
 
 import numpy as np
 import typer
@@ -148,7 +148,8 @@ def keypoints(
     # COLMAP, ...) holds the default trigger rate, not the video's
     rate = fps or (frames_src.frame_rate_hz if frames_src is not None else None) or (
         rig.trigger.frame_rate_hz if rig is not None else None)
-    cfg = FilterConfig(temporal=temporal, frame_rate_hz=rate, multiview=not no_multiview)
+    cfg = FilterConfig(temporal=temporal,  # type: ignore[arg-type]  # _check_options checked it
+                       frame_rate_hz=rate, multiview=not no_multiview)
     filtered, report = filter_keypoints(raw, rig, cfg)
     if raw_output is not None:
         write_keypoints(raw_output, raw)
@@ -189,7 +190,7 @@ def _open_inputs(source: Path, only: list[str] | None, calibration: Path | None,
     frames_src = None if detector == "truth" else open_frames(source, only)
     cal_path = calibration or (frames_src.calibration_path if frames_src is not None else None)
     rig = read_rig(cal_path) if cal_path is not None else None
-    if rig is not None:
+    if rig is not None and cal_path is not None:
         src = frames_src or open_frames(source)
         try:
             check_image_sizes(src, rig, cal_path)
@@ -199,7 +200,7 @@ def _open_inputs(source: Path, only: list[str] | None, calibration: Path | None,
     return frames_src, rig
 
 
-def _truth_keypoints(truth: Path | None, seed: int, **noise: float):
+def _truth_keypoints(truth: Path | None, seed: int, **noise: Any):
     """The simulator's true landmarks with injected errors (:class:`capture.keypoints.truth.
     TruthNoise` fields in ``noise``, drawn from ``seed``); read only where the user names them."""
     from capture.keypoints.truth import TruthNoise, truth_detector
@@ -220,12 +221,13 @@ def _detect(detector: str, source: Path, frames_src, rig, *, json_dir: Path | No
     if rig is not None:
         cameras = [c for c in rig.names if c in frames_src.cameras] or cameras
     if detector == "openpose-json":
-        from capture.keypoints.openpose_json import read_openpose_folder
+        from capture.keypoints.openpose_json import PersonRule, read_openpose_folder
 
         # with a calibration, several people in a file: the subject is the one the views
         # agree on (capture.keypoints.association)
+        assert json_dir is not None  # _check_options: openpose-json needs --json
         return read_openpose_folder(json_dir, model=openpose_model, cameras=cameras, rig=rig,
-                                    person=person)
+                                    person=cast(PersonRule, person))  # checked by the reader
     from capture.keypoints.mediapipe_detector import MediapipeConfig, mediapipe_keypoints
 
     # several people an image: the subject is the one the views agree on, as for OpenPose

@@ -241,13 +241,13 @@ def _swap_gains(uv, p_loo, ok, cfg: FilterConfig, scale: np.ndarray) -> np.ndarr
         per_group[g] = (cost_id, cost_sw, n)
     out = np.full(ok.shape[:2] + (len(SWAP_HYPOTHESES),), -np.inf)
     for h, groups in enumerate(SWAP_HYPOTHESES):
-        cost_id = sum(per_group[g][0] for g in groups)
-        cost_sw = sum(per_group[g][1] for g in groups)
-        n = sum(per_group[g][2] for g in groups)
+        total_id = sum(per_group[g][0] for g in groups)
+        total_sw = sum(per_group[g][1] for g in groups)
+        total_n = sum(per_group[g][2] for g in groups)
         with np.errstate(invalid="ignore", divide="ignore"):
-            m_id, m_sw = cost_id / n, cost_sw / n
-            clear = (n > 0) & (m_sw < cfg.swap_ratio * m_id) & (m_id - m_sw > margin)
-        out[..., h] = np.where(clear, cost_id - cost_sw, -np.inf)
+            m_id, m_sw = total_id / total_n, total_sw / total_n
+            clear = (total_n > 0) & (m_sw < cfg.swap_ratio * m_id) & (m_id - m_sw > margin)
+        out[..., h] = np.where(clear, total_id - total_sw, -np.inf)
     return out
 
 

@@ -236,7 +236,7 @@ def _paint(image: np.ndarray, pts: np.ndarray, margin_frac: float, fill: np.ndar
     with ``fill`` (3,) in place."""
     import cv2
 
-    mask = np.zeros(image.shape[:2], np.uint8)
+    mask: np.ndarray = np.zeros(image.shape[:2], np.uint8)
     cv2.fillConvexPoly(mask, cv2.convexHull(np.round(pts).astype(np.int32)), 255)
     grow = int(round(margin_frac * float(np.linalg.norm(np.ptp(pts, axis=0)))))
     if grow > 0:

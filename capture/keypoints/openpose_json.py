@@ -21,7 +21,7 @@ import json
 import re
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
@@ -187,7 +187,7 @@ def read_openpose_folder(folder: str | Path, *, model: str = "BODY_25",
                                       f"(found {', '.join(sorted(dirs, key=natural_key))})")
     files: dict[str, dict[int, Path]] = {}
     for name in names:
-        per = {}
+        per: dict[int, Path] = {}
         for p in dirs[name].glob("*.json"):
             f = frame_number(p)
             if f in per:
@@ -209,8 +209,8 @@ def read_openpose_folder(folder: str | Path, *, model: str = "BODY_25",
     uv, conf, rule, report = select_subject(people, names, all_frames, rig, person, association,
                                             source=str(folder))
     key = model.upper().replace("-", "_")
-    info = {"detector": {"name": "openpose-json", "model": key, "folder": str(folder),
-                         "person": rule}}
+    info: dict[str, Any] = {"detector": {"name": "openpose-json", "model": key,
+                                         "folder": str(folder), "person": rule}}
     if report is not None:
         info["detector"]["association"] = report.to_dict()
     return Keypoints(names, all_frames, uv, conf, f"openpose-{key.lower().replace('_', '')}",

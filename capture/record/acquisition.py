@@ -49,7 +49,7 @@ class AcquisitionThread(threading.Thread):
         driver with ``read_into`` fills the next free slot in place; no copy, no allocation."""
         read_into = getattr(self.camera, "read_into", None)
         slot = self.ring.reserve() if read_into is not None else None
-        if slot is None:
+        if read_into is None or slot is None:
             return self.camera.read(timeout_s), None
         frame = read_into(self.ring.slots[slot], timeout_s)
         filled = frame is not None and self.ring.holds(frame.image, slot)

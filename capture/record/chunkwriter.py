@@ -61,7 +61,7 @@ def _write_all(fd: int, parts: Sequence[Payload]) -> int:
             if n:  # a short write stopped inside part i
                 parts[i] = parts[i][n:]
     except OSError as err:
-        err.bytes_done = done
+        err.bytes_done = done  # type: ignore[attr-defined]  # what the caller keeps
         raise
     return done
 
@@ -158,14 +158,15 @@ class ChunkStreamWriter:
         """
         if self._sync_error is not None:
             err, self._sync_error = self._sync_error, None
-            err.records_written = 0
+            err.records_written = 0  # type: ignore[attr-defined]
             raise err
         written = 0
         try:
             while written < len(items):
                 written += self._write_run(items, written)
         except OSError as err:
-            err.records_written = written + getattr(err, "run_records", 0)
+            done = written + getattr(err, "run_records", 0)
+            err.records_written = done  # type: ignore[attr-defined]
             raise
         if self.fsync_interval_s == 0:
             self.sync()
@@ -218,7 +219,7 @@ class ChunkStreamWriter:
             except OSError as err:
                 failure = err
         if failure is not None:
-            failure.run_records = done_records
+            failure.run_records = done_records  # type: ignore[attr-defined]
             raise failure
         return done_records
 

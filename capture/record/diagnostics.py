@@ -136,12 +136,13 @@ def _timing(rows: np.ndarray, pulses: np.ndarray | None, period_ns: float,
     else:
         lat -= lat.min()
         ref = "above the camera's minimum (box clock offset unknown)"
-    out = {"latency_ms": {"min": round(float(lat.min()) / 1e6, 3),
-                          "p50": round(float(np.percentile(lat, 50)) / 1e6, 3),
-                          "p95": round(float(np.percentile(lat, 95)) / 1e6, 3),
-                          "max": round(float(lat.max()) / 1e6, 3)},
-           "latency_reference": ref}
-    residuals, best = [], None
+    out: dict[str, Any] = {"latency_ms": {"min": round(float(lat.min()) / 1e6, 3),
+                                          "p50": round(float(np.percentile(lat, 50)) / 1e6, 3),
+                                          "p95": round(float(np.percentile(lat, 95)) / 1e6, 3),
+                                          "max": round(float(lat.max()) / 1e6, 3)},
+                           "latency_reference": ref}
+    residuals: list[np.ndarray] = []
+    best: tuple[int, float] | None = None
     for s in np.unique(rows["segment"]):
         m = rows["segment"] == s
         if m.sum() < 3:
@@ -156,6 +157,7 @@ def _timing(rows: np.ndarray, pulses: np.ndarray | None, period_ns: float,
         if best is None or m.sum() > best[0]:
             best = (int(m.sum()), slope)
     if residuals:
+        assert best is not None  # set with the first residuals
         r = np.concatenate(residuals)
         out["timestamp_jitter_us"] = {"std": round(float(r.std()) / 1e3, 4),
                                       "max": round(float(np.abs(r).max()) / 1e3, 4)}

@@ -25,11 +25,17 @@ import importlib
 import importlib.util
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
-from rig.drivers.base import CameraDriver, CameraSettings, DeviceError, TriggerBox
+from rig.drivers.base import (
+    CameraDriver,
+    CameraSettings,
+    DeviceError,
+    TriggerBox,
+    TriggerSource,
+)
 from rig.errors import ConfigError, StudioError
 from rig.studio_config import CameraEntry, StudioConfig
 
@@ -99,7 +105,7 @@ def camera_driver_class(driver: str, camera: str) -> type:
                                  f"{spec.cls}") from None
 
 
-def camera_trigger(entry: CameraEntry, box_driver: str) -> str:
+def camera_trigger(entry: CameraEntry, box_driver: str) -> TriggerSource:
     """``line``, ``software`` or ``free-run`` for one camera (see the module docstring);
     a ``ConfigError`` names the camera and the fix when the choice cannot work."""
     has_box = box_driver != "none"
@@ -134,11 +140,12 @@ def camera_trigger(entry: CameraEntry, box_driver: str) -> str:
         if entry.driver not in SOFTWARE_TRIGGER_DRIVERS:
             raise ConfigError(f"{cam}: driver {entry.driver!r} has no software trigger; use "
                               f"trigger: free-run")
-    return want
+    return cast(TriggerSource, want)  # one of TRIGGERS, checked above
 
 
 def camera_settings(entry: CameraEntry, pixel_format: str | None = None, *,
-                    trigger: str = "line", rate_hz: float | None = None) -> CameraSettings:
+                    trigger: TriggerSource = "line", rate_hz: float | None = None
+                    ) -> CameraSettings:
     """Settings from a STUDIO.yaml camera entry: ``trigger`` as :func:`camera_trigger` chose,
     free-running at ``rate_hz``."""
     return CameraSettings(exposure_us=entry.exposure_us, gain_db=entry.gain_db,
@@ -205,12 +212,13 @@ def _fault_plans(sim: dict[str, Any], names: list[str]):
         if bad:
             raise ConfigError(f"simulation.faults.{cam}: unknown fields {bad}; valid: "
                               f"{sorted(valid)}")
-        plans[cam] = FaultPlan(**{k: tuple(v) if isinstance(v, list) else v
-                                  for k, v in plan.items()})
+        fields: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v
+                                  for k, v in plan.items()}
+        plans[cam] = FaultPlan(**fields)
     return plans
 
 
-def _simulated(config: StudioConfig, triggers: dict[str, str]) -> StudioHardware:
+def _simulated(config: StudioConfig, triggers: dict[str, TriggerSource]) -> StudioHardware:
     from capture.record.softtrigger import HostTrigger
     from rig.drivers.simulated.hardware import make_simulated_studio_hardware
     from rig.drivers.simulated.studio_rig import StudioRigConfig, make_studio_rig

@@ -147,6 +147,7 @@ class PulseTable:
         c = min(cands, key=lambda c: abs(t_box - ts[c]))
         k = int(idx[c]) + round((t_box - float(ts[c])) / self.period_ns)
         t_k = self.time_of(k)
+        assert t_k is not None  # there are records
         return k, t_box - t_k
 
 
@@ -194,6 +195,7 @@ class AnchorCoordinator:
                     self._decide()
                     break
                 self._cond.wait(0.02)
+            assert self.reference_ns is not None  # _decide() set it
             return self.reference_ns
 
     @property
@@ -297,7 +299,7 @@ class CameraMatcher:
     # -------------------------------------------------------------------------- anchoring
     def _segment_frames(self, head: _Pending, final: bool) -> list[_Pending] | None:
         """The queued frames of ``head``'s segment used to anchor it, or ``None`` to wait."""
-        frames = []
+        frames: list[_Pending] = []
         for p in self._queue:
             if p.segment != head.segment or len(frames) == self.anchor_frames:
                 break
@@ -365,7 +367,7 @@ class CameraMatcher:
         times = [self.pulses.time_of(r) for _, r in offs]
         if any(t is None for t in times):
             return 0
-        latency0 = min(p.arrival - t for (p, _), t in zip(offs, times))
+        latency0 = min(p.arrival - t for (p, _), t in zip(offs, times) if t is not None)
         if not self._submitted:
             self.coordinator.submit(self.camera, latency0)
             self._submitted = True
@@ -390,6 +392,7 @@ class CameraMatcher:
 
     # -------------------------------------------------------------------------- matching
     def _assign(self, p: _Pending, final: bool) -> Assignment | None:
+        assert self._map is not None  # anchored before any frame is assigned
         d_ref, b_ref = self._map
         period = self.pulses.period_ns
         b = b_ref + (p.d - d_ref) * (1.0 + self._rho)
@@ -406,6 +409,7 @@ class CameraMatcher:
         if k <= self._k_last:
             return Assignment(-1, flags | FLAG_DUPLICATE, residual)
         b_k = self.pulses.time_of(k)
+        assert b_k is not None  # located among the records
         self._k_last = k
         self._map = (p.d, b_k)
         self._pairs.append((p.d, b_k))

@@ -15,6 +15,7 @@ from collections.abc import Callable
 
 from capture.record.freerun import OffsetTracker
 from capture.record.matching import PulseTable
+from capture.record.softtrigger import HostTrigger
 from capture.record.writer import DISK_FULL_ERRNOS
 from rig.drivers.base import DeviceError, TriggerBox
 from rig.formats.session import PulseLogWriter
@@ -62,6 +63,7 @@ class PulseLogger(threading.Thread):
             if self.offset is not None:
                 self.offset.update()
             for cam, table in self.call_tables.items():
+                assert isinstance(self.box, HostTrigger)  # call tables: the software trigger
                 calls = self.box.trigger_calls(cam, self._calls_seen[cam])
                 if calls:
                     table.extend(calls)

@@ -55,6 +55,7 @@ from rig.drivers.base import (
     DeviceError,
     FrameIdUnwrapper,
     TriggerBox,
+    TriggerSource,
 )
 from rig.errors import ConfigError, StudioError
 from rig.formats.session import (
@@ -239,8 +240,10 @@ class Recorder:
             raise ConfigError(f"the trigger rate must be positive, got {rate_hz}")
         self.box = trigger_box
         self.rate_hz = float(rate_hz)
-        self.software_trigger = isinstance(trigger_box, HostTrigger)
-        default = "software" if self.software_trigger else "line"
+        self.host_trigger = trigger_box if isinstance(trigger_box, HostTrigger) else None
+        """The box when it is the host software trigger (its trigger calls, stats)."""
+        self.software_trigger = self.host_trigger is not None
+        default: TriggerSource = "software" if self.software_trigger else "line"
         self.settings = {n: (settings or {}).get(n) or CameraSettings(trigger_source=default)
                          for n in names}
         self.sync_modes = {n: s.trigger_source for n, s in self.settings.items()}
@@ -295,8 +298,9 @@ class Recorder:
 
     def _camera_info(self, cam: CameraDriver) -> CameraInfo:
         s = self.settings[cam.name]
+        width, height = cam.image_size
         return CameraInfo(
-            name=cam.name, image_size=tuple(cam.image_size), pixel_format=cam.pixel_format,
+            name=cam.name, image_size=(width, height), pixel_format=cam.pixel_format,
             codec=codec_for(self.config.compress, cam.pixel_format, cam.image_size),
             host=self.host, serial=cam.serial,
             driver=self.drivers.get(cam.name, type(cam).__name__),
@@ -348,8 +352,8 @@ class Recorder:
             self.box.open()
             self.box.set_rate(self.rate_hz)
             offset = self._offset_tracker()
-            if self.software_trigger:
-                self.box.attach([c for c in self.cameras
+            if self.host_trigger is not None:
+                self.host_trigger.attach([c for c in self.cameras
                                  if self.sync_modes[c.name] == "software"])
             return self._record(frames, seconds, stop, on_status, offset)
         finally:
@@ -377,8 +381,8 @@ class Recorder:
     def synchronization(self) -> dict[str, Any]:
         """How the recording is synchronized (manifest and diagnostics)."""
         unsynced = sorted(n for n, m in self.sync_modes.items() if m != "line")
-        if self.software_trigger:
-            summary = self.box.synchronization
+        if self.host_trigger is not None:
+            summary = self.host_trigger.synchronization
         elif unsynced:
             summary = (f"trigger box; cameras {', '.join(unsynced)} free-run: not "
                        f"hardware-synchronized")
@@ -427,6 +431,7 @@ class Recorder:
         cfg = self.config
         mode = self.sync_modes[camera]
         if mode == "free-run":
+            assert offset is not None  # _offset_tracker: there are free-running cameras
             return HostTimeMatcher(camera, table, offset, tolerance=cfg.free_run_tolerance)
         if mode == "software":  # against its own trigger calls (host clock)
             return HostTimeMatcher(camera, self._call_tables[camera], lambda: 0.0,
@@ -452,8 +457,10 @@ class Recorder:
         pool = (ThreadPoolExecutor(cfg.compression_workers or os.cpu_count() or 2,
                                    thread_name_prefix="compress")
                 if cfg.compress != "none" else None)
-        self.rings, self.acquirers, self.writers = {}, {}, {}
-        self.pulse_logger = None
+        self.rings: dict[str, FrameRing] = {}
+        self.acquirers: dict[str, AcquisitionThread] = {}
+        self.writers: dict[str, CameraWriter] = {}
+        self.pulse_logger: PulseLogger | None = None
         streams: list[ChunkStreamWriter] = []
         try:
             # every camera's folder and camera.json (atomic) right after the manifest, before
@@ -551,8 +558,8 @@ class Recorder:
                  "pulses": table.total if table.total is not None else len(table),
                  "records_received": len(table),
                  "records_lost": getattr(self.box, "lost_records", None)},
-            sync={**take.sync, "software_trigger": self.box.stats() if self.software_trigger
-                  else None,
+            sync={**take.sync, "software_trigger": self.host_trigger.stats()
+                  if self.host_trigger is not None else None,
                   "box_offset_measurements": None if offset is None else offset.samples})
         text = diagnostics.report_text(report)
         try:
@@ -619,6 +626,7 @@ class Recorder:
             total = self.box.pulse_count()
         except DeviceError as err:
             problems.append(f"stopping the trigger box failed: {err}")
+        assert self.pulse_logger is not None  # the take started
         self.pulse_logger.stop()
         self.pulse_logger.poll()
         table.finish(total)
@@ -643,7 +651,9 @@ class Recorder:
             pulse_log.close()
         except OSError as err:
             problems.append(f"closing the pulse log failed: {err}")
-        for name, t in [*self.acquirers.items(), *self.writers.items()]:
+        threads: list[tuple[str, AcquisitionThread | CameraWriter]] = [
+            *self.acquirers.items(), *self.writers.items()]
+        for name, t in threads:
             if t.exception is not None:
                 problems.append(f"camera {name!r}: {type(t.exception).__name__}: "
                                 f"{t.exception}")

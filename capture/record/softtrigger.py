@@ -165,6 +165,7 @@ class HostTrigger(OpenCloseContext):
 
     # ------------------------------------------------------------------------- threads
     def _pulse_loop(self, t0: int) -> None:
+        assert self._rate_hz is not None  # start() refuses to run without a rate
         period = 1e9 / self._rate_hz
         i = 0
         while True:

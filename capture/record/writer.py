@@ -32,6 +32,7 @@ from rig.formats.session import FLAG_DUPLICATE, FLAG_ID_IRREGULAR, FrameRecord, 
 
 if TYPE_CHECKING:
     from capture.record.chunkwriter import ChunkStreamWriter
+    from capture.record.freerun import HostTimeMatcher
 
 DISK_FULL_ERRNOS = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
 
@@ -44,7 +45,8 @@ class CameraWriter(threading.Thread):
     once when writing fails.
     """
 
-    def __init__(self, ring: FrameRing, stream: ChunkStreamWriter, matcher: CameraMatcher,
+    def __init__(self, ring: FrameRing, stream: ChunkStreamWriter,
+                 matcher: CameraMatcher | HostTimeMatcher,
                  unwrapper: FrameIdUnwrapper, *, pool: Executor | None = None,
                  zstd_level: int = 1, max_trigger_index: int | None = None,
                  on_fatal: Callable[[str, OSError], None] | None = None,
@@ -191,7 +193,9 @@ class CameraWriter(threading.Thread):
             if not block and not fut.done():
                 break
             self._in_flight.popleft()
-            self._out.append((entry, rec, fut.result(), self.ring.pixels(entry).nbytes))
+            pixels = self.ring.pixels(entry)
+            assert pixels is not None  # an entry in flight holds its image
+            self._out.append((entry, rec, fut.result(), pixels.nbytes))
         if len(self._out) >= self.max_batch:
             self._write_out()
 

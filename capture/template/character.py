@@ -343,7 +343,7 @@ def _symmetric_bones(P: np.ndarray) -> np.ndarray:
     """Give each left/right pair of limb bones the mean of their lengths (directions kept)."""
     P = P.copy()
     index = {name: i for i, name in enumerate(JOINTS)}
-    parents = {name: parent for name, parent in STUDIO_JOINTS}
+    parents = {name: parent for name, parent in STUDIO_JOINTS if parent is not None}
     chains = (("shoulder", "elbow", "wrist", "hand"), ("hip", "knee", "ankle", "toe"))
     for chain in chains:
         for child_part in chain[1:]:

@@ -150,6 +150,7 @@ class UndistortedView:
 
 
 def _mrcal_k(camera: Camera) -> np.ndarray:
+    assert camera.mrcal_intrinsics is not None  # called for mrcal lenses only
     fx, fy, cx, cy = (float(v) for v in camera.mrcal_intrinsics[:4])
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
@@ -247,7 +248,7 @@ def sample_bilinear32(image: np.ndarray, uv: np.ndarray, border: float | None = 
     return out.reshape(-1)[:n]
 
 
-def _grid(lo: np.ndarray, h: float, shape: tuple[int, int, int]) -> np.ndarray:
+def _grid(lo: np.ndarray, h: float, shape: tuple[int, ...]) -> np.ndarray:
     axes = [lo[i] + h * np.arange(shape[i]) for i in range(3)]
     return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
 

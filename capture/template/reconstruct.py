@@ -25,6 +25,7 @@ from __future__ import annotations
 import shutil
 import tempfile
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -150,8 +151,9 @@ def check_masks(photos: PhotoSet) -> None:
     Masks that disagree with each other (another frame, a wrong camera) are found later, when
     the hull is projected back (``capture.template.hull.check_silhouettes``).
     """
-    for cam, img, mask, path in zip(photos.cameras, photos.images, photos.masks,
-                                    photos.mask_paths or [None] * len(photos), strict=True):
+    mask_paths: Sequence[Path | None] = photos.mask_paths or [None] * len(photos)
+    for cam, img, mask, path in zip(photos.cameras, photos.images, photos.masks, mask_paths,
+                                    strict=True):
         area = float(np.mean(mask))
         if area < 1e-4:
             raise FileFormatError(path, "the mask is empty: the subject is not visible in this "
@@ -274,8 +276,9 @@ def opencv_sift(image: np.ndarray, mask: np.ndarray, max_features: int, *,
     grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) * keep
     # precise upscaling: the default 2x upsampling shifts keypoints by +0.25 px (measured here
     # as points 0.1 mm deeper than the true surface)
-    sift = cv2.SIFT_create(nfeatures=max_features, contrastThreshold=contrast_threshold,
-                           enable_precise_upscale=True)
+    sift = cv2.SIFT_create(  # type: ignore[attr-defined]  # missing from cv2's stubs
+        nfeatures=max_features, contrastThreshold=contrast_threshold,
+        enable_precise_upscale=True)
     kps, desc = sift.detectAndCompute(grey, keep.astype(np.uint8) * 255)
     if desc is None or len(kps) == 0:
         return np.zeros((0, 4), np.float32), np.zeros((0, 128), np.uint8)

@@ -227,7 +227,7 @@ def render_report(subject, vertex_colors: np.ndarray, *, size: tuple[int, int] =
             axes[row, 2].plot(*uvn.T, ".", color="tab:red", ms=1.5)
     fig.tight_layout()
     fig.canvas.draw()
-    out = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+    out = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()  # type: ignore[attr-defined]  # Agg
     plt.close(fig)
     return out
 

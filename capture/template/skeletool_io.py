@@ -334,7 +334,9 @@ def _to_studio(path: Path, joints, markers, dof_names, dof_joint, limits, units_
     for g, jj in enumerate(out_joints):
         if stems.count(jj.name) > 1:
             jj.name = joints[members[g][0]].name
-    root_dofs, theta_dofs, dofs = [None] * 6, [], []
+    root_dofs: list[int | None] = [None] * 6
+    theta_dofs: list[int] = []
+    dofs: list[Dof] = []
     root_slot = {chain[0]: 0, chain[1]: 1, chain[2]: 2, chain[5]: 3, chain[4]: 4, chain[3]: 5}
     for d, (name, jidx, lim) in enumerate(zip(dof_names, dof_joint, limits, strict=True)):
         if jidx in root_slot:
@@ -342,7 +344,8 @@ def _to_studio(path: Path, joints, markers, dof_names, dof_joint, limits, units_
             continue
         theta_dofs.append(d)
         dofs.append(Dof(name, group[jidx], joints[jidx].axis, lim[0], lim[1]))
-    if any(r is None for r in root_dofs):
+    roots = [r for r in root_dofs if r is not None]
+    if len(roots) != len(root_dofs):
         raise FileFormatError(path, "every root joint needs its own DOF", field="dofs")
     # the DOFs of a studio joint compose in list order, which must be the chain order
     for g in {d.joint for d in dofs}:
@@ -354,7 +357,7 @@ def _to_studio(path: Path, joints, markers, dof_names, dof_joint, limits, units_
     landmarks = [Landmark(name, group[parent], off / units_per_m)
                  for name, parent, off in markers]
     skeleton = Skeleton(out_joints, dofs, landmarks)
-    return SkeletoolSkeleton(joints, dof_names, dof_joint, skeleton, group, list(root_dofs),
+    return SkeletoolSkeleton(joints, dof_names, dof_joint, skeleton, group, roots,
                              theta_dofs, joints[chain[0]].offset / units_per_m, units_per_m)
 
 
