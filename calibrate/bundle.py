@@ -342,7 +342,7 @@ class BundleAdjuster:
             G = dUdX @ Rc  # d uv / d Y
             w = wm[idx][:, :, None, None]  # (n, Pm, 1, 1)
             # left rotation steps: d X_cam / d w_cam = -[Z]_x, d Y / d w_board = -[Q]_x
-            Ji = J[..., 6:6 + nI]
+            Ji: np.ndarray = J[..., 6:6 + nI]
             if self.cfg.fix_aspect_ratio is not None:  # one focal: d/dfx + ratio d/dfy
                 Ji = Ji.copy()
                 Ji[..., 0] += Ji[..., 1] * self.cfg.fix_aspect_ratio
@@ -479,8 +479,8 @@ class BundleAdjuster:
                                                        W[:, c, :nI]) for c in range(C)])
         out /= max(float(result.sigma_px), 1e-12) ** 2
         _mean, inv_sigma = self._prior(state)
-        k = np.arange(nI)
-        out[:, k, k] += (inv_sigma * free[:, :nI]) ** 2
+        diag = np.arange(nI)
+        out[:, diag, diag] += (inv_sigma * free[:, :nI]) ** 2
         for c, _m, info in self._full_prior(state):
             out[c] += info * np.outer(free[c, :nI], free[c, :nI])
         return 0.5 * (out + out.transpose(0, 2, 1))

@@ -125,7 +125,10 @@ def find_session_capture(root: str | Path, camera_order: list[str] | None = None
         for c in names:
             for ti in session.trigger_indices(c).tolist():
                 images[(c, f"{ti:06d}")] = SessionFrame(root, c, int(ti))
-        sizes = {c: tuple(session.camera_info(c).image_size) for c in names}
+        sizes: dict[str, tuple[int, int]] = {}
+        for c in names:
+            width, height = session.camera_info(c).image_size
+            sizes[c] = (width, height)
     if not images:
         raise StudioError(f"{root}: the session holds no frames with a trigger index")
     frames = sorted({f for _c, f in images}, key=natural_key)
@@ -252,5 +255,6 @@ def find_capture(root: str | Path, camera_order: list[str] | None = None) -> Cap
                               f"named in the rig file")
         names = list(camera_order)
     frames = sorted({f for c in names for f in cams[c]}, key=natural_key)
-    images = {(c, f): p for c in names for f, p in cams[c].items()}
+    images: dict[tuple[str, str], Path | SessionFrame] = {
+        (c, f): p for c in names for f, p in cams[c].items()}
     return Capture(root=root, cameras=names, frames=frames, images=images)

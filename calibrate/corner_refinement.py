@@ -148,7 +148,7 @@ def _smoothed_crop(img: np.ndarray, c0: np.ndarray, margin: int, cfg: SymmetryRe
     y_lo = int(max(0, np.floor(c0[:, 1].min()) - margin))
     x_hi = int(min(w_img, np.ceil(c0[:, 0].max()) + margin + 1))
     y_hi = int(min(h_img, np.ceil(c0[:, 1].max()) + margin + 1))
-    crop = img[y_lo:y_hi, x_lo:x_hi].astype(np.float32)
+    crop: np.ndarray = img[y_lo:y_hi, x_lo:x_hi].astype(np.float32)
     if cfg.smoothing_sigma_px > 0:
         crop = cv2.GaussianBlur(crop, (0, 0), cfg.smoothing_sigma_px, borderType=cv2.BORDER_REFLECT)
     return crop, x_lo, y_lo

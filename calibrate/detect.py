@@ -24,11 +24,13 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -167,6 +169,7 @@ def symmetry_radius(board: Board, config: SymmetryRefineConfig) -> float:
     if board.kind == "charuco":
         bits = int(board.cv2_dictionary().markerSize)
         s, m = board.square_size_m, board.marker_size_m
+        assert s is not None and m is not None  # a charuco board has both
         zone = ((s - m) / 2.0 + m / (bits + 2.0)) / s
         return float(min(config.radius_fraction, 1.35 * zone))
     return config.radius_fraction
@@ -382,7 +385,7 @@ def _detect_charuco(gray: np.ndarray, board: Board, windows: tuple[int, ...] | N
     return np.concatenate(ids_all), np.concatenate(uv_all)
 
 
-_APRIL = {}
+_APRIL: dict[str, Any] = {}
 
 
 def _detect_aprilgrid(gray: np.ndarray, board: Board) -> tuple[np.ndarray, np.ndarray]:
@@ -393,7 +396,8 @@ def _detect_aprilgrid(gray: np.ndarray, board: Board) -> tuple[np.ndarray, np.nd
         _APRIL[fam] = pupil_apriltags.Detector(families=fam, quad_decimate=1.0, refine_edges=1)
     dets = _APRIL[fam].detect(gray)
     per_face = board.n_markers_per_face
-    ids, uv = [], []
+    ids: list[int] = []
+    uv: list[np.ndarray] = []
     for d in dets:
         tag = int(d.tag_id)
         if tag >= per_face * board.n_faces:
@@ -453,13 +457,14 @@ def detect_board(image: np.ndarray, board: Board, camera: str = "", frame: str =
     """Detect ``board`` in one image; ``None`` when fewer than ``min_corners`` corners survive."""
     cfg = config or DetectionConfig()
     gray = _gray(image)
-    finder = {"charuco": partial(_detect_charuco, windows=cfg.aruco_threshold_windows_px,
-                                 cascade=cfg.aruco_cascade,
-                                 min_candidates=cfg.min_marker_candidates,
-                                 coarse_window=cfg.aruco_coarse_window_px,
-                                 last_windows=cfg.aruco_last_windows_px,
-                                 as_recorded=cfg.aruco_inverted_as_recorded),
-              "aprilgrid": _detect_aprilgrid, "chessboard": _detect_chessboard}[board.kind]
+    finders: dict[str, Callable[[np.ndarray, Board], tuple[np.ndarray, np.ndarray]]] = {
+        "charuco": partial(_detect_charuco, windows=cfg.aruco_threshold_windows_px,
+                           cascade=cfg.aruco_cascade, min_candidates=cfg.min_marker_candidates,
+                           coarse_window=cfg.aruco_coarse_window_px,
+                           last_windows=cfg.aruco_last_windows_px,
+                           as_recorded=cfg.aruco_inverted_as_recorded),
+        "aprilgrid": _detect_aprilgrid, "chessboard": _detect_chessboard}
+    finder = finders[board.kind]
     if board.inverted:
         gray = 255 - gray  # a white-on-black print seen as the detectors expect it
     # (no second pass with the other polarity: it doubled the cost of every image without the
@@ -530,7 +535,7 @@ def read_gray_image(path) -> np.ndarray | None:
         try:
             import imagecodecs
         except ImportError:
-            imagecodecs = None
+            imagecodecs = None  # type: ignore[assignment]  # cv2.imread below
         if imagecodecs is not None:
             try:
                 img = imagecodecs.png_decode(Path(path).read_bytes())

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+import numpy.typing as npt
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components, minimum_spanning_tree
 
@@ -37,7 +38,7 @@ def _rt(T: np.ndarray) -> np.ndarray:
     return np.concatenate([matrix_to_rodrigues(T[:3, :3]), T[:3, 3]])
 
 
-def average_transforms(Ts: list[np.ndarray], weights: np.ndarray | None = None) -> np.ndarray:
+def average_transforms(Ts: npt.ArrayLike, weights: np.ndarray | None = None) -> np.ndarray:
     """Robust average of rigid transforms: chordal L2 mean of rotations, then a second pass that
     drops members more than 3x the median rotation deviation; translation = weighted median-ish
     (mean of the inliers)."""
@@ -124,6 +125,7 @@ def init_intrinsics(object_points: np.ndarray, observations: list[Observation], 
         if K is None:
             raise StudioError(f"camera {camera_names[c]!r}: the intrinsics seed failed; check "
                               f"the board description and add varied board views")
+        assert dist is not None  # solved with K
         d = np.zeros(n_dist)
         dist = dist.reshape(-1)
         d[: min(n_dist, dist.size)] = dist[: min(n_dist, dist.size)]
@@ -220,33 +222,39 @@ def init_extrinsics(object_points: np.ndarray, observations: list[Observation],
         Ts, ws = [], []
         for _f, i, j in edges[key]:
             Ti, Tj = T_cam_board[i], T_cam_board[j]
+            assert Ti is not None and Tj is not None  # the graph joins usable views only
             T_lo_hi = Ti @ np.linalg.inv(Tj)  # lo camera <- hi camera
             Ts.append(T_lo_hi)
             ws.append(min(len(observations[i].point_ids), len(observations[j].point_ids)))
         T = average_transforms(Ts, np.asarray(ws, dtype=np.float64))
         return T if a == key[0] else np.linalg.inv(T)
 
-    T_cam_ref = [None] * C
+    T_cam_ref: list[np.ndarray | None] = [None] * C
     T_cam_ref[ref_camera] = np.eye(4)
     stack = [ref_camera]
     while stack:
         a = stack.pop()
         for b in adj[a]:
-            if T_cam_ref[b] is None:
+            T_a_ref = T_cam_ref[a]
+            if T_cam_ref[b] is None and T_a_ref is not None:  # a is on the stack: reached
                 # T_b_ref = T_b_a @ T_a_ref
-                T_cam_ref[b] = relative(b, a) @ T_cam_ref[a]
+                T_cam_ref[b] = relative(b, a) @ T_a_ref
                 stack.append(b)
+    # every camera is reached: the view graph is connected (checked above)
+    T_reached = [T for T in T_cam_ref if T is not None]
+    assert len(T_reached) == C
     # board poses in the reference frame: average over the cameras that saw each frame
     per_frame: dict[int, list[tuple[np.ndarray, float]]] = defaultdict(list)
     for i, o in enumerate(observations):
         if usable[i]:
-            per_frame[o.frame].append((np.linalg.inv(T_cam_ref[o.camera]) @ T_cam_board[i],
+            per_frame[o.frame].append((np.linalg.inv(T_reached[o.camera]) @ T_cam_board[i],
                                        float(len(o.point_ids))))
     rt_ref_board = np.zeros((n_frames, 6))
     rt_ref_board[:, 5] = 1.0
-    for f, items in per_frame.items():
-        rt_ref_board[f] = _rt(average_transforms([T for T, _ in items], np.array([w for _, w in items])))
-    rt_cam_ref = np.stack([_rt(T) for T in T_cam_ref])
+    for f, poses in per_frame.items():
+        rt_ref_board[f] = _rt(average_transforms([T for T, _ in poses],
+                                                 np.array([w for _, w in poses])))
+    rt_cam_ref = np.stack([_rt(T) for T in T_reached])
     rt_cam_ref[ref_camera] = 0.0
     state = BundleState(intrinsics.copy(), rt_cam_ref, rt_ref_board, ref_camera)
     return InitResult(state=state, board_pose_ok=usable, tree_edges=tree_edges)

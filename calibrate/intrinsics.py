@@ -132,7 +132,8 @@ def detect_take(take: IntrinsicTake, board: Board, config: CalibrationConfig,
 def _one_camera_result(lens_intr: np.ndarray, camera: str, size: tuple[int, int], board: Board,
                        detections, observations, frames, bundle) -> CalibrationResult:
     """The take's solve as a one-camera :class:`CalibrationResult` (for the quality figures)."""
-    K = [[lens_intr[0], 0.0, lens_intr[2]], [0.0, lens_intr[1], lens_intr[3]], [0.0, 0.0, 1.0]]
+    K = np.array([[lens_intr[0], 0.0, lens_intr[2]], [0.0, lens_intr[1], lens_intr[3]],
+                  [0.0, 0.0, 1.0]])
     cam = Camera(name=camera, image_size=size, K=K, dist=lens_intr[4:], R_cam_world=np.eye(3),
                  t_cam_world=np.zeros(3))
     world = WorldFrame(kind="first-camera", description=f"camera {camera}'s frame")
@@ -184,7 +185,8 @@ def calibrate_take(detections: list[Detection], board: Board, camera: str,
             mrcal_uncertainty(one, [quality])
         except StudioError as err:
             warnings.append(f"{where}: {err}")
-    return Lens(camera=camera, image_size=tuple(image_size), intrinsics=intr, source=source,
+    return Lens(camera=camera, image_size=(image_size[0], image_size[1]), intrinsics=intr,
+                source=source,
                 kind="take", information=info, quality=quality, sigma_px=bundle.sigma_px,
                 warnings=warnings)
 

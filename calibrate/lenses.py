@@ -102,7 +102,8 @@ def read_lenses(path: str | Path, n_dist: int) -> dict[str, Lens]:
         if not np.all(np.isfinite(intr)) or intr[0] <= 0 or intr[1] <= 0:
             raise FileFormatError(path, f"the lens is not finite or has a focal length <= 0 "
                                         f"(fx {intr[0]}, fy {intr[1]})", camera=cam.name)
-        out[cam.name] = Lens(cam.name, tuple(int(v) for v in cam.image_size), intr, str(path))
+        out[cam.name] = Lens(cam.name, (int(cam.image_size[0]), int(cam.image_size[1])), intr,
+                             str(path))
     if not out:
         raise FileFormatError(path, "no cameras")
     return out

@@ -60,8 +60,9 @@ def _rig_from_solution(cameras: list[str], image_sizes: dict[str, tuple[int, int
     cams = []
     for c, name in enumerate(cameras):
         fx, fy, cx, cy = intrinsics[c][:4]
-        cams.append(Camera(name=name, image_size=tuple(image_sizes[name]),
-                           K=[[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]],
+        width, height = image_sizes[name]
+        cams.append(Camera(name=name, image_size=(width, height),
+                           K=np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]),
                            dist=np.asarray(intrinsics[c][4:], dtype=np.float64),
                            R_cam_world=R_cam_ref[c], t_cam_world=t_cam_ref[c]))
     world = WorldFrame(kind="first-camera", up="-y",
@@ -148,6 +149,7 @@ def solve_mrcal(detections: list[Detection], board: Board, cameras: list[str],
     obs, idx_fc, _frames = mrcal_problem(detections, board, cameras, weights)
     sizes = np.array([image_sizes[c] for c in cameras], dtype=np.int32)
     focal = [_focal_seed(board, per_cam[c], image_sizes[c]) for c in cameras]
+    assert board.square_size_m is not None  # a chessboard or charuco board
     spacing = float(board.square_size_m)
     idx3 = np.column_stack([idx_fc, idx_fc[:, 1] - 1]).astype(np.int32)
     try:
@@ -239,7 +241,7 @@ def solve_cv2_multiview(detections: list[Detection], board: Board, cameras: list
     sizes = [tuple(int(v) for v in image_sizes[c]) for c in cameras]
     models = np.full(C, cv2.CALIB_MODEL_PINHOLE, dtype=np.uint8)
     try:
-        rms, Ks, dists, Rs, Ts = cv2.calibrateMultiview(
+        rms, Ks, dists, Rs, Ts = cv2.calibrateMultiview(  # type: ignore[call-overload]  # stub
             [obj] * F, list(image_points), sizes, mask, models, Ks, dists, None, None,
             flagsForIntrinsics=np.zeros(C, dtype=int), flags=cv2.CALIB_USE_INTRINSIC_GUESS)
     except cv2.error as err:

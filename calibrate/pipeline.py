@@ -176,7 +176,7 @@ def calibrate_detections(detections: list[Detection], board: Board, cameras: lis
         intr = state.intrinsics[c]
         T_cam_world = _T_from_rt(state.rt_cam_ref[c]) @ T_ref_world
         cams.append(Camera(name=name, image_size=sizes[c],
-                           K=[[intr[0], 0, intr[2]], [0, intr[1], intr[3]], [0, 0, 1]],
+                           K=np.array([[intr[0], 0, intr[2]], [0, intr[1], intr[3]], [0, 0, 1]]),
                            dist=intr[4:], R_cam_world=T_cam_world[:3, :3],
                            t_cam_world=T_cam_world[:3, 3]))
     rig = Rig(cams, TriggerConfig(), world)

@@ -9,6 +9,7 @@ sqrt(mean(dx^2 + dy^2)) = sqrt(2) x per coordinate).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -19,6 +20,9 @@ from rig.errors import StudioError
 from rig.geometry.alignment import align_points
 from rig.geometry.rotations import rodrigues_to_matrix
 from rig.geometry.triangulation import triangulate
+
+if TYPE_CHECKING:
+    from calibrate.stages import StageSummary  # calibrate.stages imports this module
 
 
 @dataclass
@@ -67,7 +71,7 @@ class QualityReport:
     residuals: list[np.ndarray] = field(repr=False, default_factory=list)
     verdict: str = "unknown"
     reasons: list[str] = field(default_factory=list)
-    stages: object = None
+    stages: StageSummary | None = None
     """With lenses calibrated beforehand (``result.lenses``): the
     :class:`calibrate.stages.StageSummary` of the two stages, and which one limits."""
 
@@ -128,6 +132,7 @@ def _triangulate_frame(cams: list[Camera], obs_list, n_points: int, f: int
 
 def held_out_check(result: CalibrationResult) -> HeldOutCheck | None:
     """Two-fold check: solve on even frames, test on odd ones, and vice versa."""
+    assert result.board is not None  # a board calibration
     obj = result.board.corner_points()
     obs = result.observations
     errs, scales = [], []
@@ -201,9 +206,10 @@ def mrcal_uncertainty(result: CalibrationResult, quality: list[CameraQuality]) -
     for o, m in pairs:
         g = np.zeros((rows, cols, 3))
         g[..., 2] = -1.0
-        r, c = np.divmod(o.point_ids, cols)
-        g[r, c, :2] = o.uv
-        g[r, c, 2] = np.where(m, o.weight, -1.0)
+        row, col = np.divmod(o.point_ids, cols)
+        g[row, col, :2] = o.uv
+        assert o.weight is not None  # the solve weighted every observation
+        g[row, col, 2] = np.where(m, o.weight, -1.0)
         obs_b.append(g)
         idx.append((fmap[o.frame], intr_index[o.camera], ext_index[o.camera]))
     rt_ref_frame = np.zeros((len(frames_used), 6))

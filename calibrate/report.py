@@ -6,6 +6,7 @@ import base64
 import html
 import io
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -37,6 +38,7 @@ def _layout_plot(result: CalibrationResult):
     del a, b
     # board positions in world
     T_w_r = result.T_world_ref
+    assert result.board is not None  # a board calibration
     centres = []
     for rt in result.state_ref.rt_ref_board:
         from rig.geometry.rotations import rodrigues_to_matrix
@@ -44,9 +46,9 @@ def _layout_plot(result: CalibrationResult):
         Rb = rodrigues_to_matrix(rt[:3])
         p = Rb @ result.board.center_board + rt[3:]
         centres.append(T_w_r[:3, :3] @ p + T_w_r[:3, 3])
-    centres = np.asarray(centres)
+    centres_w = np.asarray(centres)
     for ax, (title, (i, j)) in zip(axes, views):
-        ax.scatter(centres[:, i], centres[:, j], s=8, c="#999", label="board poses")
+        ax.scatter(centres_w[:, i], centres_w[:, j], s=8, c="#999", label="board poses")
         for cam, c in zip(rig.cameras, C):
             d = cam.R_cam_world[2] * 0.4
             ax.plot([c[i], c[i] + d[i]], [c[j], c[j] + d[j]], "-", color="#d62728")
@@ -106,7 +108,7 @@ def _residual_plot(result: CalibrationResult, quality: QualityReport):
     return fig
 
 
-def _coverage_plot(quality: QualityReport, title: str | None = None):
+def _coverage_plot(quality: QualityReport | SimpleNamespace, title: str | None = None):
     import matplotlib.pyplot as plt
 
     n = len(quality.cameras)
@@ -130,7 +132,6 @@ def _coverage_plot(quality: QualityReport, title: str | None = None):
 
 def _lens_section(result: CalibrationResult, quality: QualityReport) -> str:
     """Stage 1 of a two-stage calibration: each lens, from its own take or a file."""
-    from types import SimpleNamespace
 
     from calibrate.stages import lens_mode_of
 
@@ -197,6 +198,7 @@ def write_report(path: str | Path, result: CalibrationResult, quality: QualityRe
                f"points; board scale error {ho.scale_ppm:+.0f} ppm.</p>")
     reasons = "".join(f"<li>{html.escape(r)}</li>" for r in quality.reasons)
     warn = "".join(f"<li>{html.escape(w)}</li>" for w in result.warnings)
+    assert result.board is not None  # a board calibration
     page = f"""<!doctype html><html><head><meta charset="utf-8"><title>Calibration report</title>
 <style>body{{font-family:sans-serif;max-width:1200px;margin:2em auto;color:#222}}
 table{{border-collapse:collapse;font-size:12px}}td,th{{border:1px solid #ccc;padding:3px 6px;text-align:right}}

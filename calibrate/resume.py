@@ -167,7 +167,7 @@ class DetectionCache:
         path = self.folder / f"detections-{self._next:05d}.npz"
         self._next += 1
         with atomic_path(path) as tmp, open(tmp, "wb") as fh:
-            np.savez(fh, **arrays)
+            np.savez(fh, **arrays)  # type: ignore[arg-type]  # the stub: allow_pickle
 
 
 def _read_chunk(path: Path) -> dict[str, np.ndarray]:

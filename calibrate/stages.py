@@ -137,13 +137,13 @@ def stage_summary(result, quality) -> StageSummary:
                 "the held-out check.")
     elif not finite:
         limiting = None
-        worst = max(ext_px, key=ext_px.get)
+        worst = max(ext_px, key=ext_px.__getitem__)
         text = (f"The lenses come from {_sources(lenses)} and carry no uncertainty here, so which "
                 f"stage limits cannot be told. The extrinsic stage: held-out triangulation "
                 f"{ho.rms_mm:.3f} mm RMS, up to {ext_px[worst]:.3f} px per coordinate in "
                 f"{worst} at its board distance.")
     else:
-        lw, ew = max(finite, key=finite.get), max(ext_px, key=ext_px.get)
+        lw, ew = max(finite, key=finite.__getitem__), max(ext_px, key=ext_px.__getitem__)
         limiting = "intrinsic" if finite[lw] > ext_px[ew] else "extrinsic"
         bound = (", an upper bound: the extrinsic views refine a lens taken as a prior"
                  if lens_from[lw] == "take" and lens_mode_of(result, lw) == "prior" else "")
