@@ -20,7 +20,7 @@ pixel of the true outline) and the soft matte's mean absolute error against the 
 the pixels the edge crosses (0 < coverage < 1).
 
     .venv/bin/python -m bench.bench_keying_cases [--take DIR] [--out bench/results] [--quick]
-        [--seed 0] [--markdown]
+        [--seed 0] [--markdown] [--before OTHER.json]
 
 Writes ``OUT/keying_cases.json`` (``--quick``: ``keying_cases_quick.json``) and prints a table.
 """
@@ -234,6 +234,9 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--quick", action="store_true", help="2 cameras x 2 frames at 384 px")
     ap.add_argument("--seed", type=int, default=0, help="the take's seed")
     ap.add_argument("--markdown", action="store_true", help="also print the doc's table")
+    ap.add_argument("--before", type=Path, default=None,
+                    help="a keying_cases.json of another keyer on the same take: its rows "
+                         "head the table, labelled 'before'")
     args = ap.parse_args(argv)
     suffix = "_quick" if args.quick else ""
     take = args.take or args.out / f"keying_cases_take{suffix}"
@@ -243,7 +246,12 @@ def main(argv: list[str] | None = None) -> dict:
     print_table(res)
     if args.markdown:
         print()
-        print(markdown(res))
+        table = markdown(res, "after: " if args.before else "")
+        if args.before:
+            before = markdown(json.loads(args.before.read_text()), "before: ").splitlines()[2:]
+            head = table.splitlines()
+            table = "\n".join(head[:2] + before + head[2:])
+        print(table)
     print(f"wrote {out}")
     return res
 

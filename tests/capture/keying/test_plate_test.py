@@ -81,8 +81,7 @@ def test_classes(frame) -> None:
     bg = _model().linear
     d = chroma_distance(lin, bg, cfg.eps)
     out = plate_corrected_distance(d, lin, bg, (GAIN, FLOOR), cfg)
-    # without the plate test the shadow's chroma distance rises with the noise of dark pixels
-    # and the bright garment has none
+    # the bright garment has the screen's chroma: only the plate test sees it
     assert np.all(out[_inner(SHADOW)] == 0.0)
     assert np.all(out[_inner(BLACK)] > cfg.chroma_fg)
     assert np.all(out[_inner(BRIGHT)] > cfg.chroma_fg)
