@@ -168,3 +168,13 @@ def test_unseen_background_is_reported(capture, tmp_path, capsys) -> None:
     printed = capsys.readouterr().out
     assert f"camera cam00: {bg['unseen_px']} pixels" in printed
     assert "never seen as background" in printed
+
+
+def test_sharp_edges_option(capture, tmp_path) -> None:
+    """--sharp-edges keys point-sampled renders with the matte's sharp-edge rule."""
+    out = tmp_path / "out"
+    assert main(["key", str(capture), "-o", str(out), "--workers", "1", "--cameras", "cam01",
+                 "--sharp-edges"]) == 0
+    report = json.loads((out / "key.json").read_text())
+    assert report["config"]["step_ratio"] == 0.5 and report["config"]["plate_test"]
+    assert report["keyed"] == len(FRAMES)

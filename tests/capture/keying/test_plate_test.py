@@ -107,3 +107,19 @@ def test_key_frame(frame, source) -> None:
     assert np.mean(res.mask[edge] != truth[edge]) < 0.25
     old = key_frame(rgb, _model(source), KeyConfig(cfa="none", plate_test=False))
     assert not old.mask[_inner(BRIGHT)].any()  # the chroma key alone cannot see it
+
+
+@pytest.mark.parametrize("source", ["plates", "estimated"])
+def test_torch_keyer_agrees(frame, source) -> None:
+    """The torch path runs the same plate test (the brightness test only against plates)."""
+    torch = pytest.importorskip("torch")
+    from capture.keying.torch_key import TorchKeyer
+
+    rgb, _ = frame
+    cfg = KeyConfig(cfa="none")
+    ref = key_frame(rgb, _model(source), cfg)
+    keyer = TorchKeyer(_model(source), cfg)
+    res = keyer.key(torch.from_numpy(rgb[None]))
+    assert res.boxes[0] == ref.box
+    np.testing.assert_allclose(res.alpha[0].numpy(), ref.alpha, atol=1e-4)
+    assert np.array_equal(keyer.masks(res)[0], ref.mask)
