@@ -56,10 +56,10 @@ correlated from frame to frame and from view to view (the same pose, the same bi
 optimistic: on the real clip of docs/calibration.md, cam03's change fitted on two different
 splits of the take into fitted and held-out frames came out 1.3 and 3.0 degrees, each with a
 sigma of 0.08 (a prior of 0.5 degree and 20 mm, before the widening). So the standard
-deviations are widened by ``sqrt((1 + rho) / (1 - rho))``
-(:func:`correlation_inflation`, the variance factor of the mean of an AR(1) series) with
-``rho`` the residuals' correlation from one frame to the next in each camera and landmark;
-``sigma_inflation`` sets the factor instead.
+deviations are widened by ``sqrt(1 + 2 sum_k rho_k)`` (:func:`correlation_inflation`, the
+variance factor of the mean of a correlated series) with ``rho_k`` the residuals' correlation
+with those k frames later in each camera and landmark; ``sigma_inflation`` sets the factor
+instead.
 
 **Held out.** Frames fall in blocks of ``block_frames``; every ``held_out_every``-th block is
 not used in the fit and scores it: per camera, the reprojection error of points triangulated
@@ -523,22 +523,30 @@ def _camera_covariance(sol: _Solve, sigma_px: float) -> np.ndarray:
 
 def _similarity_to_board(rig0: Rig, R: np.ndarray, o: np.ndarray, arm_m: float
                          ) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
-    """Least-median similarity mapping solved poses (R_cam_world (C, 3, 3), centres (C, 3)) onto
-    the board calibration's: each camera is its centre and 3 points ``arm_m`` along its axes; every
-    pair of cameras proposes a similarity, the one with the smallest median camera error wins,
-    refitted on the cameras within 3 x that median. Returns R_board_solved, t, scale and the
-    per-camera errors (C,) after it (m)."""
-    def frame_points(Rs, os_):
-        return np.concatenate([os_[:, None], os_[:, None] + arm_m * Rs], axis=1)  # (C, 4, 3)
-
-    src = frame_points(R, o)
-    dst = frame_points(np.stack([c.R_cam_world for c in rig0.cameras]), rig0.centers_world())
+    """Least-median similarity ``X_board = s R_b X + t`` mapping solved poses (R_cam_world
+    (C, 3, 3), centres (C, 3)) onto the board calibration's: the rotation from the cameras'
+    axes (Kabsch on each camera's 3 axis directions and their negatives, so no translation),
+    then scale and translation from the centres by least squares. Every pair of cameras
+    proposes one; the one with the smallest median camera error (centre error plus ``arm_m``
+    times the rotation error) wins and is refitted on the cameras within 3 x that median.
+    Returns R_b (3, 3), t (3,), s and the per-camera errors (C,) after it (m)."""
+    axes = np.concatenate([R, -R], axis=1)  # (C, 6, 3): rows of R_cam_world = camera axes
+    R0 = np.stack([c.R_cam_world for c in rig0.cameras])
+    axes0 = np.concatenate([R0, -R0], axis=1)
+    o0 = rig0.centers_world()
     C = len(rig0)
 
     def fit(idx):
-        Rs, t, s = align_points(src[idx].reshape(-1, 3), dst[idx].reshape(-1, 3), scale=True)
-        err = np.sqrt(np.mean(np.sum((s * src @ Rs.T + t - dst) ** 2, axis=-1), axis=-1))
-        return Rs, t, float(s), err
+        Rb = align_points(axes[idx].reshape(-1, 3), axes0[idx].reshape(-1, 3))[0]
+        a = o[idx] @ Rb.T
+        da, d0 = a - a.mean(0), o0[idx] - o0[idx].mean(0)
+        den = float(np.sum(da * da))
+        sc = float(np.sum(da * d0) / den) if len(idx) >= 2 and den > 0 else 1.0
+        t = o0[idx].mean(0) - sc * a.mean(0)
+        dR = np.einsum("ij,cjk,ckl->cil", Rb, np.swapaxes(R, 1, 2), R0)  # R_b R_wc R0_cw
+        ang = np.arccos(np.clip((np.trace(dR, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0))
+        err = np.linalg.norm(sc * o @ Rb.T + t - o0, axis=1) + arm_m * ang
+        return Rb, t, sc, err
 
     best = fit(np.arange(C))
     if C >= 3:
@@ -811,35 +819,48 @@ def refine_from_subject(rig: Rig, kp: Keypoints, config: SubjectRefineConfig | N
                                len(obs_all.cam), n_out, notes, inflation[0])
 
 
-#: the frame-to-frame correlation is clipped here: 0.95 already inflates sigma 6.2 times
-MAX_CORRELATION = 0.95
+#: lags summed at most (frames), and the correlation below which the sum stops
+MAX_LAG, MIN_CORRELATION = 50, 0.05
+#: the widening is capped here
+MAX_INFLATION = 10.0
 
 
 def correlation_inflation(obs: _Observations, residual_px: np.ndarray, frames: np.ndarray,
                           sigma_px: float) -> float:
     """How much correlated keypoint errors widen the Jacobian's standard deviations:
-    ``sqrt((1 + rho) / (1 - rho))``, the variance factor of a mean of an AR(1) series, with
-    ``rho`` the correlation of each (camera, landmark) residual with the next frame's (pooled
-    over both coordinates; residuals over 5 sigma left out), clipped to [0, MAX_CORRELATION].
+    ``sqrt(1 + 2 sum_k rho_k)``, the variance factor of the mean of a correlated series, with
+    ``rho_k`` the correlation of each (camera, landmark) residual with the one k frames later
+    (pooled over tracks and both coordinates; residuals over 5 sigma left out), summed from
+    k = 1 while it stays above :data:`MIN_CORRELATION` (Geyer's initial positive sequence,
+    at most :data:`MAX_LAG` lags), capped at :data:`MAX_INFLATION`. For an AR(1) series this is
+    ``sqrt((1 + rho) / (1 - rho))``; for white noise smoothed by an n-tap moving average,
+    sqrt(n).
 
     Args:
         obs: the observations; residual_px: (O, 2); frames: (F,) trigger index of each row of
             ``obs.point_frame``; sigma_px: the residual scale.
     """
     f = frames[obs.point_frame[obs.point]]
-    m = obs.point_landmark[obs.point]
     ok = np.linalg.norm(residual_px, axis=1) <= 5.0 * 1.1774 * sigma_px
-    key = (obs.cam * (obs.point_landmark.max(initial=0) + 1) + m)[ok]
-    f, r = f[ok], residual_px[ok]
-    order = np.lexsort((f, key))
-    key, f, r = key[order], f[order], r[order]
-    nxt = (key[1:] == key[:-1]) & (f[1:] == f[:-1] + 1)
-    if nxt.sum() < 10:
+    n_lm = int(obs.point_landmark.max(initial=0)) + 1
+    key = (obs.cam * n_lm + obs.point_landmark[obs.point])[ok]
+    if not ok.any():
         return 1.0
-    a, b = r[:-1][nxt], r[1:][nxt]
-    rho = float(np.sum(a * b) / max(np.sqrt(np.sum(a * a) * np.sum(b * b)), 1e-300))
-    rho = min(max(rho, 0.0), MAX_CORRELATION)
-    return float(np.sqrt((1.0 + rho) / (1.0 - rho)))
+    f = f[ok] - f[ok].min()
+    tracks = np.full((int(key.max()) + 1, int(f.max()) + 1 + MAX_LAG, 2), np.nan)
+    tracks[key, f] = residual_px[ok]  # (tracks, frames + MAX_LAG, 2), NaN where none
+    total = 0.0
+    for k in range(1, MAX_LAG + 1):
+        a, b = tracks[:, :-MAX_LAG], tracks[:, k: tracks.shape[1] - MAX_LAG + k]
+        both = np.isfinite(a[..., 0]) & np.isfinite(b[..., 0])
+        if both.sum() < 10:
+            break
+        a, b = a[both], b[both]
+        rho = float(np.sum(a * b) / max(np.sqrt(np.sum(a * a) * np.sum(b * b)), 1e-300))
+        if rho < MIN_CORRELATION:
+            break
+        total += rho
+    return float(min(np.sqrt(1.0 + 2.0 * total), MAX_INFLATION))
 
 
 def _compact(obs: _Observations, X: np.ndarray, keep: np.ndarray

@@ -198,28 +198,38 @@ def test_a_change_the_held_out_frames_contradict_is_refused(scene):
     np.testing.assert_array_equal(res.rig[c].R_cam_world, truth[c].R_cam_world)
 
 
+def _tracks_obs(F: int, C: int = 3, M: int = 21) -> _Observations:
+    f, c, m = np.meshgrid(np.arange(F), np.arange(C), np.arange(M), indexing="ij")
+    return _Observations(c.reshape(-1), (f * M + m).reshape(-1), np.zeros((F * C * M, 2)),
+                         np.ones(F * C * M), F * M, np.repeat(np.arange(F), M),
+                         np.tile(np.arange(M), F))
+
+
 @pytest.mark.parametrize("rho", [0.0, 0.6, 0.9])
 def test_correlation_inflation_of_an_ar1_series(rho):
-    """Residuals that follow an AR(1) series along each track widen sigma by
-    sqrt((1 + rho) / (1 - rho)) (1, 2 and 4.36); tracks are (camera, landmark), consecutive
-    trigger indices only."""
+    """Residuals that follow an AR(1) series along each (camera, landmark) track widen sigma by
+    sqrt((1 + rho) / (1 - rho)) (1, 2 and 4.36; the sum stops where rho^k < 0.05, 3 % low at
+    0.9); frames 100 apart give no pairs within 50 lags: no widening."""
     rng = np.random.default_rng(2)
     C, M, F = 3, 21, 400
     e = np.zeros((F, C, M, 2))
     e[0] = rng.normal(size=(C, M, 2))
     for t in range(1, F):
         e[t] = rho * e[t - 1] + np.sqrt(1 - rho**2) * rng.normal(size=(C, M, 2))
-    f, c, m = np.meshgrid(np.arange(F), np.arange(C), np.arange(M), indexing="ij")
-    pid = (f * M + m).reshape(-1)
-    obs = _Observations(c.reshape(-1), pid, np.zeros((F * C * M, 2)), np.ones(F * C * M),
-                        F * M, np.repeat(np.arange(F), M), np.tile(np.arange(M), F))
-    frames = np.arange(F) * 2 if rho == 0.9 else np.arange(F)  # gaps: no pairs, no estimate
-    got = correlation_inflation(obs, e.reshape(-1, 2), frames, 1.0)
-    want = 1.0 if rho == 0.9 else np.sqrt((1 + rho) / (1 - rho))
-    assert got == pytest.approx(want, rel=0.05)
-    if rho == 0.9:
-        got = correlation_inflation(obs, e.reshape(-1, 2), np.arange(F), 1.0)
-        assert got == pytest.approx(np.sqrt(1.9 / 0.1), rel=0.1)
+    obs = _tracks_obs(F, C, M)
+    got = correlation_inflation(obs, e.reshape(-1, 2), np.arange(F), 1.0)
+    assert got == pytest.approx(np.sqrt((1 + rho) / (1 - rho)), rel=0.06)
+    assert correlation_inflation(obs, e.reshape(-1, 2), 100 * np.arange(F), 1.0) == 1.0
+
+
+def test_correlation_inflation_of_smoothed_noise():
+    """White noise through an 11-tap moving average (as a keypoint filter smooths): sqrt(11)."""
+    rng = np.random.default_rng(3)
+    C, M, F, n = 3, 21, 600, 11
+    w = rng.normal(size=(F + n - 1, C, M, 2))
+    e = np.stack([w[t: t + n].mean(axis=0) for t in range(F)])
+    got = correlation_inflation(_tracks_obs(F, C, M), e.reshape(-1, 2), np.arange(F), 1.0)
+    assert got == pytest.approx(np.sqrt(n), rel=0.06)
 
 
 def test_split_frames():
