@@ -34,6 +34,7 @@ import platform
 import subprocess
 import time
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -41,7 +42,8 @@ import numpy as np
 from rig.fileio import atomic_write_text
 
 CLASSES = ("motion_blur", "boundary", "dark_clothing", "green_clothing", "shadow", "other")
-MODES = {"plates": {"estimate": False}, "estimated": {"estimate": True}}
+MODES = {"plates": False, "estimated": True}
+"""Mode -> ``estimate`` (``studio key --estimate``: the background estimated from the take)."""
 
 
 def take_config(quick: bool):
@@ -109,7 +111,7 @@ def score_frame(pred: np.ndarray, truth: np.ndarray, classes: np.ndarray,
     cls = attribute_errors(pred, truth, classes)
     cross = np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], np.uint8)
     outline = truth & ~cv2.erode(truth.astype(np.uint8), cross).astype(bool)
-    row = {"iou": iou, "boundary_error_px": float((pred ^ truth).sum() / max(outline.sum(), 1)),
+    row: dict[str, Any] = {"iou": iou, "boundary_error_px": float((pred ^ truth).sum() / max(outline.sum(), 1)),
            "errors": {}, "iou_loss": {}}
     for i, name in enumerate(CLASSES):
         sel = cls == i
@@ -148,7 +150,7 @@ def score_keyed(take: Path, keyed: Path) -> list[dict]:
 def summarise(rows: list[dict]) -> dict:
     ious = np.array([r["iou"] for r in rows])
     worst = rows[int(np.argmin(ious))]
-    out = {"frames": len(rows), "mean_iou": float(ious.mean()), "worst_iou": float(ious.min()),
+    out: dict[str, Any] = {"frames": len(rows), "mean_iou": float(ious.mean()), "worst_iou": float(ious.min()),
            "worst_frame": f"{worst['camera']}/{worst['frame']:06d}",
            "boundary_error_px_mean": float(np.mean([r["boundary_error_px"] for r in rows])),
            "classes": {}}
@@ -181,14 +183,14 @@ def run(take: Path, quick: bool = False, seed: int = 0, keyed_root: Path | None 
                  "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
                              "opencv": cv2.__version__},
                  "modes": {}}
-    for mode, kw in MODES.items():
+    for mode, estimate in MODES.items():
         out = keyed_root / mode
         if out.exists():
             import shutil
 
             shutil.rmtree(out)
         t0 = time.perf_counter()
-        run_key(take, out, workers=1, soft=True, progress=False, **kw)
+        run_key(take, out, workers=1, soft=True, progress=False, estimate=estimate)
         sec = time.perf_counter() - t0
         rows = score_keyed(take, out)
         res["modes"][mode] = {"summary": summarise(rows), "per_frame": rows,
