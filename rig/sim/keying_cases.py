@@ -331,10 +331,8 @@ def _floor_points(renderer: Renderer, camera, scene: StudioSceneConfig) -> np.nd
 
 def _studio_rig(n_cameras: int, image_size: tuple[int, int], fps: float,
                 rng: np.random.Generator):
-    try:  # the simulated driver's home (the simulator builds on it)
-        from rig.drivers.simulated.studio_rig import StudioRigConfig, make_studio_rig
-    except ModuleNotFoundError:  # pragma: no cover - before the driver moved out of rig.sim
-        from rig.sim.studio_rig import StudioRigConfig, make_studio_rig
+    from rig.drivers.simulated.studio_rig import StudioRigConfig, make_studio_rig
+
     return make_studio_rig(StudioRigConfig(n_cameras=n_cameras, image_size=image_size,
                                            frame_rate_hz=fps), rng=rng)
 
