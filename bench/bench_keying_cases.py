@@ -32,6 +32,7 @@ import json
 import os
 import platform
 import subprocess
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -75,9 +76,11 @@ def ensure_take(take: Path, quick: bool, seed: int) -> Path:
 
 
 def _read(path: Path, flags=cv2.IMREAD_UNCHANGED) -> np.ndarray:
-    img = cv2.imread(str(path), flags)
+    img = cv2.imread(str(path), flags) if path.is_file() else None
     if img is None:
-        raise SystemExit(f"error: cannot read {path}")
+        print(f"error: {path}: cannot read the image (a take of rig.sim.keying_cases has "
+              f"every frame, mask, coverage and class image)", file=sys.stderr)
+        raise SystemExit(2)
     return img
 
 
