@@ -122,7 +122,8 @@ class SubjectRefineConfig:
     significance: float = 0.999
     """A camera's change must exceed this chi-square quantile (6 dof) of its covariance."""
     sigma_inflation: float | None = None
-    """Factor on the Jacobian's standard deviations (correlated keypoint errors)."""
+    """Factor on the Jacobian's standard deviations for correlated keypoint errors; ``None``:
+    measured from the residuals (:func:`correlation_inflation`)."""
     min_observations: int = 100
     """Keypoints a camera needs in the fit for its change to be accepted."""
     min_frames: int = 10
