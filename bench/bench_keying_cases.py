@@ -261,5 +261,10 @@ def main(argv: list[str] | None = None) -> dict:
     return res
 
 
+def bench(out_dir: Path | str = Path("bench/results"), quick: bool = False) -> dict:
+    """``make bench``'s entry (bench/run_all.py): the take rendered and keyed into ``out_dir``."""
+    return main(["--out", str(out_dir)] + (["--quick"] if quick else []))
+
+
 if __name__ == "__main__":
     main()
