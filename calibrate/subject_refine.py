@@ -28,7 +28,8 @@ analytic Jacobian: ``X_cam = R_cam_world (X - o)``, ``d X_cam / d phi = R_cam_wo
 reached the same changes (within 0.003 degrees and 0.2 mm) but took about 150 Jacobian
 evaluations a solve where this takes 6-10 (14 cameras x 80 frames of the simulated figure: 611
 against 30 for the 4 solves of a run; 87 against 3 s in them, under cProfile). Observations
-left beyond ``outlier_sigmas`` robust sigmas are dropped and the problem solved again.
+left beyond ``outlier_sigmas`` times the median residual are dropped and the problem solved
+again.
 
 **Gauge.** Keypoints fix the cameras only up to a similarity of the whole scene (7 degrees of
 freedom); the board calibration fixes them. The cameras that did not move define it: round 1
@@ -115,7 +116,8 @@ class SubjectRefineConfig:
     loss_scale_px: float | None = None
     """Soft-L1 scale, px; ``None``: twice the robust residual scale with the board poses."""
     outlier_sigmas: float = 5.0
-    """Observations whose residual exceeds this many robust sigmas are dropped, then solved
+    """Observations whose residual (the 2-vector's length) exceeds this many times the median
+    residual length are dropped (5: 5.9 per-coordinate sigmas of Gaussian noise), then solved
     again."""
     outlier_rounds: int = 2
     """Solves after the first one with outliers dropped."""
