@@ -191,7 +191,7 @@ def paper_profile() -> TrainConfig:
 def small_profile() -> TrainConfig:
     """A CPU-sized run (2 cores, minutes): ResNet-18 at 128 px with GroupNorm from scratch,
     the paper's three PoseNet stages and DefNet scaled to a few hundred steps at batch 8 / 4,
-    learning rates raised for the short schedule. Not the paper's model: a smoke-sized one
+    PoseNet's learning rates raised for the short schedule (DefNet keeps the paper's). Not the paper's model: a smoke-sized one
     that exercises every part of the training."""
     net = NetworkConfig(backbone="resnet18", input_size_px=128, norm="group")
     return TrainConfig(
@@ -201,7 +201,9 @@ def small_profile() -> TrainConfig:
             PoseStageConfig(240, 1e-3, 0.01, [list(b) for b in PAPER_LIMIT_SCHEDULE]),
             PoseStageConfig(80, 2e-4, 1e-4),
             PoseStageConfig(80, 1e-4, 1e-5)], batch_size=8),
-        defnet=DefNetTraining(iterations=120, batch_size=4, learning_rate=1e-4),
+        # DefNet keeps the paper's 1e-5: at 1e-4 its zero-initialised head jumps to one large
+        # deformation for every sample (docs/training.md "Measured")
+        defnet=DefNetTraining(iterations=120, batch_size=4, learning_rate=1e-5),
         workers=0, validation_every=100, checkpoint_every=50, log_every=5, image_every=100,
         validation_samples=16)
 
