@@ -420,8 +420,8 @@ def main(out_dir: Path | str = Path("bench/results"), quick: bool = False) -> di
                           **{k: v for k, v in row["targets"].items() if k.endswith("met")}}
     atomic_write_text(out_dir / "keypoints.json", json.dumps(res, indent=2) + "\n")
     print(markdown(res), end="")
-    if "people3" in rows:  # the refinement from this run's own keypoints
-        main_refine(out_dir, out_dir / "keypoints_real", "people3")
+    # the refinement from the subject: from this run's own keypoints, else the committed copy
+    main_refine(out_dir, out_dir / "keypoints_real" if "people3" in rows else REFINE_KEYPOINTS)
     return res
 
 
