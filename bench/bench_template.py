@@ -12,10 +12,17 @@ most, and the skirt by its true clothing label), the joint errors (mm), and the 
 time of every step. Writes bench/results/template.json and prints a table; asserts nothing.
 
     .venv/bin/python -m bench.bench_template [--quick] [--seed N] [--out DIR]
+        [--steps limbs,hems,photo,sparse,fit | none] [--ablation]
     .venv/bin/python -m bench.bench_template --tpose DIR --calibration FILE
 
 ``--tpose`` reuses a set written by ``studio sim tpose`` (its ``ground_truth`` scores);
 ``--calibration`` is then that studio's calibration from ``studio calibrate``.
+
+``--steps`` builds with only the listed steps after the visual hull (:data:`STEPS`; the
+remeshing always runs). ``--ablation`` also builds once for each leading part of
+:data:`STEPS` (none, the limb prior, then the hems, ...) on the same inputs and prints the
+table of docs/character-builder.md ("Steps and what each contributes"), written to the JSON as
+``ablation``.
 """
 
 from __future__ import annotations
@@ -42,6 +49,46 @@ REGIONS = {
     "feet": ("r_ankle", "l_ankle", "r_toe", "l_toe"),
 }
 """Body regions by the joint with the largest skinning weight (plus ``skirt`` by label)."""
+
+STEPS = ("limbs", "hems", "photo", "sparse", "fit")
+"""The builder's steps after the visual hull, in the order they run: the limb prior, the hem
+closing, the photo-consistency offsets, the sparse COLMAP points (``RefineConfig`` and
+``TemplateConfig.use_colmap``) and, after the remeshing, the fit of the remeshed template to the
+refined surface (``TemplateConfig.fit_remeshed``)."""
+
+STEP_LABELS = {"limbs": "limb prior (arms, hands, legs)",
+               "hems": "hem closing at the silhouettes' hem height (skirt)",
+               "photo": "gated photo-consistency (curvature-bent patches)",
+               "sparse": "sparse COLMAP points",
+               "fit": "fitting the remeshed template to the refined surface"}
+
+
+def parse_steps(text: str) -> tuple[str, ...]:
+    """``--steps``: comma-separated names of :data:`STEPS` (``all``, ``none``), in
+    :data:`STEPS` order."""
+    if text.strip() in ("all", ""):
+        return STEPS
+    if text.strip() == "none":
+        return ()
+    names = [t.strip() for t in text.split(",") if t.strip()]
+    unknown = [n for n in names if n not in STEPS]
+    if unknown:
+        raise argparse.ArgumentTypeError(f"unknown step {', '.join(unknown)}: the steps are "
+                                         f"{', '.join(STEPS)} (or all, none)")
+    return tuple(n for n in STEPS if n in names)
+
+
+def template_config(steps=STEPS):
+    """The builder's default ``TemplateConfig`` with only ``steps`` (of :data:`STEPS`) on."""
+    from dataclasses import replace
+
+    from capture.template.cli import TemplateConfig
+
+    cfg = TemplateConfig()
+    return replace(cfg, use_colmap="sparse" in steps, fit_remeshed="fit" in steps,
+                   refine=replace(cfg.refine, limb_prior="limbs" in steps,
+                                  hem_closing="hems" in steps,
+                                  photo_consistency="photo" in steps))
 
 
 def vertex_regions(truth) -> tuple[list[str], np.ndarray]:
@@ -111,10 +158,11 @@ def _calibrate(work: Path, n_cam: int, px: int, seed: int):
 
 def main(out_dir: str | Path = "bench/results", quick: bool = False,
          tpose: str | Path | None = None, seed: int = 0,
-         calibration: str | Path | None = None) -> dict:
+         calibration: str | Path | None = None, steps: tuple[str, ...] = STEPS,
+         ablation: bool = False) -> dict:
     import tempfile
 
-    from capture.template.cli import TemplateConfig, build_template
+    from capture.template.cli import build_template
     from capture.template.hull import visual_hull
     from capture.template.inputs import prepare_inputs
     from capture.template.reconstruct import load_photo_set
@@ -125,6 +173,9 @@ def main(out_dir: str | Path = "bench/results", quick: bool = False,
     if (tpose is None) != (calibration is None):
         raise SystemExit("--tpose and --calibration go together (a simulated set and its "
                          "studio's calibration from `studio calibrate`)")
+    if ablation and tuple(steps) != STEPS:
+        raise SystemExit("--ablation builds with every leading part of all the steps; leave "
+                         "out --steps")
     n_cam, px = (8, 512) if quick else (14, 1024)
     work = Path(tempfile.mkdtemp(prefix="bench-template-"))
     t0 = time.perf_counter()
@@ -149,7 +200,16 @@ def main(out_dir: str | Path = "bench/results", quick: bool = False,
     photos = load_photo_set(tpose, rig, inputs.masks_dir)
     hull = visual_hull(photos.cameras, photos.masks)
     hull_stats = chamfer_by_region(hull.vertices, hull.faces, truth, rng=rng)
-    cfg = TemplateConfig()
+    rows = []
+    for k in range(len(STEPS)) if ablation else ():
+        row_dir = work / f"ablation_{k}"
+        build_template(tpose, calibration, row_dir, masks_dir=inputs.masks_dir,
+                       keypoints=inputs.keypoints, config=template_config(STEPS[:k]))
+        row = read_subject(row_dir)
+        c = chamfer_by_region(row.vertices, row.faces, truth,
+                              rng=np.random.default_rng([seed, k]))
+        rows.append({"steps": list(STEPS[:k]), "mean_mm": c["mean_mm"], "p95_mm": c["p95_mm"]})
+    cfg = template_config(steps)
     load0 = os.getloadavg()
     c0 = time.process_time()
     report = build_template(tpose, calibration, work / "subject", masks_dir=inputs.masks_dir,
@@ -159,8 +219,11 @@ def main(out_dir: str | Path = "bench/results", quick: bool = False,
     final = chamfer_by_region(built.vertices, built.faces, truth, rng=rng)
     joint_mm = 1000 * np.linalg.norm(built.skeleton.rest_joint_positions()
                                      - truth.skeleton.rest_joint_positions(), axis=1)
+    if ablation:
+        rows.append({"steps": list(steps), "mean_mm": final["mean_mm"], "p95_mm": final["p95_mm"]})
     result = {
-        "cameras": n_cam, "image_px": px, "seed": seed, "cpu_count": os.cpu_count(),
+        "cameras": n_cam, "image_px": px, "seed": seed, "steps": list(steps),
+        "cpu_count": os.cpu_count(),
         "inputs": {"calibration": "studio calibrate of a simulated capture" if calibrate_s
                    else str(calibration), "masks": inputs.masks_source,
                    "keypoints": inputs.keypoints_source, "labels": "none"},
@@ -176,6 +239,10 @@ def main(out_dir: str | Path = "bench/results", quick: bool = False,
         "cpu_s": round(cpu_s, 1), "cpu_timings_s": report.cpu_timings_s,
         "refine": report.refine, "n_sparse_points": report.n_sparse_points,
     }
+    table = {"hull": {"mean_mm": hull_stats["mean_mm"], "p95_mm": hull_stats["p95_mm"]},
+             "rows": rows}
+    if ablation:
+        result["ablation"] = table
     shutil.rmtree(work, ignore_errors=True)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -199,7 +266,24 @@ def main(out_dir: str | Path = "bench/results", quick: bool = False,
         print(f"  {k:24s} {v:7.1f} {report.cpu_timings_s.get(k, float('nan')):7.1f}")
     print(f"  {'total':24s} {report.total_s:7.1f} {cpu_s:7.1f}  (load average "
           f"{load0[0]:.1f} before, {os.getloadavg()[0]:.1f} after, {os.cpu_count()} cores)")
+    if ablation:
+        print(ablation_markdown(table, seed))
     return result
+
+
+def ablation_markdown(ablation: dict, seed: int) -> str:
+    """The ablation table (docs/character-builder.md) from the JSON's ``ablation`` entry: the
+    hull alone, then one row per leading part of :data:`STEPS` (each remeshed)."""
+    lines = ["| steps after the visual hull | Chamfer mean / p95 (mm) |", "|---|---|",
+             f"| none: distance-based visual hull, 10 mm voxels, marching cubes (not remeshed) "
+             f"| {ablation['hull']['mean_mm']:.2f} / {ablation['hull']['p95_mm']:.2f} |"]
+    for row in ablation["rows"]:
+        steps = row["steps"]
+        label = ("remeshed hull, no refinement" if not steps
+                 else "+ " + STEP_LABELS[steps[-1]])
+        lines.append(f"| {label} | {row['mean_mm']:.2f} / {row['p95_mm']:.2f} |")
+    lines.append(f"\n(`python -m bench.bench_template --seed {seed} --ablation`)")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":
@@ -210,6 +294,13 @@ if __name__ == "__main__":
     ap.add_argument("--tpose", default=None, help="reuse this simulated T-pose set")
     ap.add_argument("--calibration", default=None, help="with --tpose: its studio's "
                     "calibration from `studio calibrate`")
+    ap.add_argument("--steps", type=parse_steps, default=STEPS,
+                    help=f"the steps after the visual hull to run, comma-separated, of "
+                    f"{', '.join(STEPS)} (or all, none); default all")
+    ap.add_argument("--ablation", action="store_true",
+                    help="also build with each leading part of the steps and print the "
+                    "ablation table")
     ap.add_argument("--out", default="bench/results")
     args = ap.parse_args()
-    main(args.out, args.quick, args.tpose, args.seed, args.calibration)
+    main(args.out, args.quick, args.tpose, args.seed, args.calibration, args.steps,
+         args.ablation)

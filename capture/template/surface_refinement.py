@@ -90,6 +90,13 @@ class RefineConfig:
     the hull's position; ``None`` refines everywhere."""
     min_observing_cameras: int = 2
     """A vertex seen by fewer cameras (within the view angle) counts as unobserved."""
+    limb_prior: bool = True
+    """Step 1, the limb prior. The three switches are on in every build; they are there to
+    measure what each step contributes (``bench/bench_template.py --steps``)."""
+    hem_closing: bool = True
+    """Step 2, the hem closing."""
+    photo_consistency: bool = True
+    """Step 3, the photo-consistency offsets; off, only sparse points (step 4) move the surface."""
 
 
 @dataclass
@@ -190,12 +197,14 @@ def refine_surface(vertices: np.ndarray, faces: np.ndarray, stack: ImageStack,
     hull = np.asarray(vertices, dtype=np.float64)
     v = hull.copy()
     n_limb = 0
-    if limb_axes:
+    if limb_axes and cfg.limb_prior:
         v, n_limb = limb_prior(v, hull, limb_axes)
     n = vertex_normals(v, faces)
     vis = stack.visibility(v, n, faces, cfg.max_view_angle_deg)
     unobserved = np.sum(vis > 0, axis=0) < cfg.min_observing_cameras
-    v, n_hem = close_hems(v, faces, unobserved, n, field=field)
+    n_hem = 0
+    if cfg.hem_closing:
+        v, n_hem = close_hems(v, faces, unobserved, n, field=field)
     locked = np.linalg.norm(v - hull, axis=1) > 1e-4
     if cfg.max_photo_curvature is not None:
         # thin parts (fingers, hands, toes): the patches are as wide as the part itself and
@@ -205,7 +214,8 @@ def refine_surface(vertices: np.ndarray, faces: np.ndarray, stack: ImageStack,
     L = mesh_laplacian(len(v), faces)
     total = np.zeros(len(v))
     n_acc = n_sp = 0
-    for it in range(cfg.iterations):
+    has_sparse = sparse_points is not None and len(sparse_points) > 0
+    for it in range(cfg.iterations if cfg.photo_consistency or has_sparse else 0):
         n = vertex_normals(v, faces)
         vis = stack.visibility(v, n, faces, cfg.max_view_angle_deg)
         if it == 0:
@@ -215,7 +225,10 @@ def refine_surface(vertices: np.ndarray, faces: np.ndarray, stack: ImageStack,
                                                cfg.search_out_m - total.min())
         k = np.arange(np.floor(lo / cfg.step_m), np.ceil(hi / cfg.step_m) + 1) * cfg.step_m
         curv = mean_curvature(v, faces, n) if cfg.bend_patches else None
-        d, w = photo_offsets(stack, v, n, vis, k, cfg, curvature=curv, active=~locked)
+        if cfg.photo_consistency:
+            d, w = photo_offsets(stack, v, n, vis, k, cfg, curvature=curv, active=~locked)
+        else:
+            d, w = np.zeros(len(v)), np.zeros(len(v))
         if sparse_points is not None and len(sparse_points):
             ds, cnt = sparse_offsets(np.asarray(sparse_points), v, n, cfg)
             has = cnt > 0
