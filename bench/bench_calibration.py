@@ -2,7 +2,7 @@
 images of a simulated 12-camera ring, with ablations that say where the gain comes from.
 
 One capture (12 cameras at 1024 x 1024, 40 board poses of a ChArUco 9x7 board of 0.11 m
-squares, ``rig.sim.calibration_capture``, fixed seed; rendered once into ``OUT/cache``) is
+squares, ``rig.sim.calibration_capture``, seed 7 or ``--seed``; rendered once into ``OUT/cache``) is
 detected with our point-symmetry corners and with OpenCV's ChArUco corners (OpenCV's default
 marker search; once more with our two-pass marker search, for a like-for-like time). Then
 
@@ -17,7 +17,7 @@ triangulation RMS of volume points, worst camera centre and rotation after rigid
 focal %, principal point), with its outlier fraction and its detection + solve time (same
 machine, same run: the ratios are what to read). The corners of each detector are compared
 with the true corners. Times are CPU seconds (detection worker processes included), the
-measure a shared machine does not distort much; wall times are recorded beside them. A scale run (14 cameras x 2,000 board poses; 200 in quick mode) times
+measure a shared machine does not distort much; wall times are recorded beside them. A scale run (14 cameras x 2,000 board poses; 200 in quick mode; seed 7 whatever ``--seed``) times
 the solvers on detections synthesised from the true corners with the noise measured above:
 rendering and detecting 28,000 images does not fit a benchmark run, so the detection time
 there is projected from the measured per-image costs, for image folders (PNG decoding) and for
@@ -34,7 +34,7 @@ independent board-geometry check of ``bench/real_caliscope.py`` (shared with
 ``tests/calibrate/test_real_caliscope.py``); skipped where the recording is not installed.
 ``--real-only`` runs that row alone (``OUT/calibration_real.json``).
 
-    .venv/bin/python -m bench.bench_calibration [--quick] [--real-only] [--out bench/results]
+    .venv/bin/python -m bench.bench_calibration [--quick] [--seed N] [--real-only] [--out bench/results]
 
 Per-image costs are measured on one OpenCV thread, as the detection workers run. Writes ``OUT/calibration.json`` and prints a table; asserts nothing about time.
 """
@@ -80,17 +80,18 @@ TARGET_ERROR_RATIO = 0.5
 
 # ----------------------------------------------------------------------------------------------
 # the capture
-def capture_dir(out_dir: Path, spec: dict) -> Path:
-    """Render the benchmark capture into ``out_dir/cache`` unless it is there already."""
+def capture_dir(out_dir: Path, spec: dict, seed: int = SEED) -> Path:
+    """Render the benchmark capture of ``seed`` into ``out_dir/cache`` unless it is there
+    already."""
     from rig.sim.calibration_capture import CalibrationCaptureConfig, simulate_calibration_capture
 
     w, h = spec["image_size"]
-    path = out_dir / "cache" / f"ring{spec['n_cameras']}_f{spec['n_frames']}_{w}px_seed{SEED}"
+    path = out_dir / "cache" / f"ring{spec['n_cameras']}_f{spec['n_frames']}_{w}px_seed{seed}"
     if not (path / "ground_truth" / "corners.npz").exists():
         cfg = CalibrationCaptureConfig(n_cameras=spec["n_cameras"], n_frames=spec["n_frames"],
                                        image_size=spec["image_size"])
         print(f"rendering the benchmark capture into {path} (once)")
-        summary = simulate_calibration_capture(path, cfg, np.random.default_rng(SEED),
+        summary = simulate_calibration_capture(path, cfg, np.random.default_rng(seed),
                                                overwrite=True, progress=False)
         print(f"  {summary}")
     return path
@@ -548,10 +549,23 @@ def targets(methods: dict) -> dict:
     return out
 
 
+def summary(res: dict) -> dict:
+    """The figures ``make bench`` tabulates (``bench/run_all.py``): our errors, the ratios to
+    the better peer and whether the targets are met, and the real recording's board RMS."""
+    out = {"ours_triangulation_rms_mm": res["methods"]["ours"].get("triangulation_rms_mm"),
+           "ours_center_error_max_mm": res["methods"]["ours"].get("center_error_max_mm"),
+           **{k: v for k, v in res["targets"].items() if k.endswith(("ratio", "met"))}}
+    if "ours" in res.get("real_data", {}):
+        out["real_board_rms_mm"] = res["real_data"]["ours"]["rms_mm"]
+        out["real_board_rms_ratio_to_peer"] = (res["real_data"]["ours"]["rms_mm"]
+                                               / res["real_data"]["peer"]["rms_mm"])
+    return out
+
+
 def print_table(res: dict) -> None:
     s = res["setup"]
     print(f"\ncalibration benchmark: {s['cameras']} cameras x {s['frames']} frames, "
-          f"{s['image_size'][0]} px, {s['board']}; seed {SEED}; {res['machine']['cpus']} CPUs, "
+          f"{s['image_size'][0]} px, {s['board']}; seed {s['seed']}; {res['machine']['cpus']} CPUs, "
           f"load {res['machine']['load_average_start'][0]:.1f} -> "
           f"{res['machine']['load_average_end'][0]:.1f}")
     print(f"{'corners':22s} {'n':>6s} {'found':>6s} {'rms x':>7s} {'rms y':>7s} {'robust':>7s} "
@@ -690,12 +704,14 @@ def markdown_tables(res: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def main(out_dir: Path | str = Path("bench/results"), quick: bool = False) -> dict:
-    """Run the benchmark; writes ``out_dir/calibration.json`` and prints the table."""
+def main(out_dir: Path | str = Path("bench/results"), quick: bool = False,
+         seed: int = SEED) -> dict:
+    """Run the benchmark on the capture of ``seed``; writes ``out_dir/calibration.json`` and
+    prints the table."""
     out_dir = Path(out_dir)
     spec = QUICK if quick else FULL
     load0 = list(os.getloadavg())
-    root = capture_dir(out_dir, spec)
+    root = capture_dir(out_dir, spec, seed)
     board = read_board(root / "board.yaml")
     truth = read_calibration(root / "ground_truth" / "calibration.yaml")
     with np.load(root / "ground_truth" / "corners.npz", allow_pickle=False) as z:
@@ -715,7 +731,7 @@ def main(out_dir: Path | str = Path("bench/results"), quick: bool = False) -> di
     res = {
         "setup": {"cameras": spec["n_cameras"], "frames": spec["n_frames"],
                   "image_size": list(spec["image_size"]), "board": board.describe(),
-                  "seed": SEED, "quick": quick, "capture": str(root),
+                  "seed": seed, "quick": quick, "capture": str(root),
                   "session": f"{session} (BayerRG8, zstd; raw red/blue gains "
                              f"{BAYER_RAW_GAINS[(0, 0)]}/{BAYER_RAW_GAINS[(1, 1)]})"},
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
@@ -725,13 +741,7 @@ def main(out_dir: Path | str = Path("bench/results"), quick: bool = False) -> di
         "targets": targets(methods), "per_image_cpu_ms": costs, "scale": scale,
     }
     res["real_data"] = real_data_row(workers)
-    res["summary"] = {"ours_triangulation_rms_mm": methods["ours"].get("triangulation_rms_mm"),
-                      "ours_center_error_max_mm": methods["ours"].get("center_error_max_mm"),
-                      **{k: v for k, v in res["targets"].items() if k.endswith(("ratio", "met"))}}
-    if "ours" in res["real_data"]:
-        res["summary"]["real_board_rms_mm"] = res["real_data"]["ours"]["rms_mm"]
-        res["summary"]["real_board_rms_ratio_to_peer"] = (res["real_data"]["ours"]["rms_mm"]
-                                                          / res["real_data"]["peer"]["rms_mm"])
+    res["summary"] = summary(res)
     atomic_write_text(out_dir / "calibration.json", json.dumps(res, indent=2) + "\n")
     print_table(res)
     return res
@@ -741,6 +751,8 @@ if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("bench/results"), help="output folder")
     ap.add_argument("--quick", action="store_true", help="small capture and scale run")
+    ap.add_argument("--seed", type=int, default=SEED, help="seed of the simulated capture "
+                    f"(default {SEED}, the capture of docs/calibration.md's tables)")
     ap.add_argument("--markdown", type=Path, default=None, metavar="RESULT_JSON",
                     help="print the docs tables of a result file and exit")
     ap.add_argument("--real-only", action="store_true",
@@ -757,4 +769,4 @@ if __name__ == "__main__":
         atomic_write_text(args.out / "calibration_real.json", json.dumps(real, indent=2) + "\n")
         print_real(real["real_data"])
     else:
-        main(args.out, args.quick)
+        main(args.out, args.quick, args.seed)
