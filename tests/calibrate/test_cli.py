@@ -5,6 +5,7 @@ messages of the ways it can fail (with no output file left behind)."""
 from __future__ import annotations
 
 import shutil
+from html.parser import HTMLParser
 
 import numpy as np
 import pytest
@@ -53,9 +54,79 @@ def test_calibrates_a_capture_with_report_and_exports(capture, tmp_path, capsys)
     assert acc.triangulation_rms_mm < CLI_TRI_MM and acc.center_error_max_mm < CLI_CENTRE_MM
     assert rig.extra["calibration"]["verdict"] in ("good", "check")
     assert "rms_px" in rig[0].extra
-    assert "<html" in report.read_text()[:300].lower()
+    check_report(report.read_text(), rig)
     assert (tmp_path / "calibration.opencv.yml").is_file()
     assert (tmp_path / "calibration_colmap").is_dir()
+
+
+class _Page(HTMLParser):
+    """The parts of the report a reader looks at: the verdict, the section headings, every
+    table's rows of cell texts, the held-out RMS in bold, the embedded pictures."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.verdict, self.h2, self.bold = "", [], []
+        self.tables: list[list[list[str]]] = []
+        self.images: list[str] = []
+        self._open: str | None = None
+        self._text = ""
+
+    def handle_starttag(self, tag, attrs):
+        attrs = dict(attrs)
+        if tag == "table":
+            self.tables.append([])
+        elif tag == "tr" and self.tables:
+            self.tables[-1].append([])
+        elif tag == "img":
+            self.images.append(attrs.get("src") or "")
+        if tag in ("td", "th", "h2", "b") or (tag == "div" and attrs.get("class") == "verdict"):
+            self._open, self._text = tag, ""
+
+    def handle_data(self, data):
+        if self._open:
+            self._text += data
+
+    def handle_endtag(self, tag):
+        if tag != self._open:
+            return
+        text = self._text.strip()
+        if tag in ("td", "th"):
+            self.tables[-1][-1].append(text)
+        elif tag == "h2":
+            self.h2.append(text)
+        elif tag == "b":
+            self.bold.append(text)
+        else:
+            self.verdict = text
+        self._open = None
+
+
+def check_report(page_html: str, rig) -> None:
+    """The report says what the calibration it reports says: its verdict, per camera (in the
+    rig's order) the views, RMS and focal lengths written to calibration.yaml, the held-out RMS,
+    and every section with its picture."""
+    page = _Page()
+    page.feed(page_html)
+    info = rig.extra["calibration"]
+    assert page.verdict == info["verdict"].upper()
+    for section in ("Per camera", "Reprojection error", "Corner coverage", "Camera layout",
+                    "Held-out triangulation check (extrinsics)"):
+        assert section in page.h2, (section, page.h2)
+    # RMS, residuals, coverage, layout (and the lenses' coverage with a lens stage)
+    assert len(page.images) >= 4 and all(s.startswith("data:image/png;base64,")
+                                         for s in page.images)
+    (table,) = [t for t in page.tables if t and t[0][:5] == ["camera", "views", "corners",
+                                                             "outliers", "RMS/coord px"]]
+    head, rows = table[0], table[1:]
+    col = {name: i for i, name in enumerate(head)}
+    assert [r[col["camera"]] for r in rows] == rig.names
+    for cam, r in zip(rig.cameras, rows, strict=True):
+        assert int(r[col["views"]]) == cam.extra["views"]
+        assert r[col["RMS/coord px"]] == f"{cam.extra['rms_px']:.3f}"
+        assert float(r[col["RMS/point px"]]) >= float(r[col["RMS/coord px"]])
+        assert r[col["fx"]] == f"{cam.fx:.2f}" and r[col["cy"]] == f"{cam.cy:.2f}"
+    if info["held_out_rms_mm"] is not None:
+        assert f"{info['held_out_rms_mm']:.3f} mm" in page.bold
 
 
 def test_a_floor_frame_nobody_saw_fails_without_output(capture, tmp_path, capsys):
