@@ -156,14 +156,14 @@ def test_accepts_plain_np_savez_and_other_int_dtypes(folder, subject):
     assert np.array_equal(back.graph.edges, subject.graph.edges)
 
 
-def test_skeleton_object_when_available(folder):
-    skeleton_module = pytest.importorskip("rig.skeleton")
-    try:
-        expected = skeleton_module.Skeleton.from_dict(SKELETON, None)
-    except FileFormatError as err:  # the test skeleton may lack fields the real schema needs
-        pytest.skip(f"test skeleton is not a valid rig.skeleton.Skeleton: {err}")
+def test_skeleton_object(folder):
+    """The test skeleton is a valid ``studio-skeleton/1`` (a schema change that rejects it fails
+    here), and ``skeleton_as="object"`` reads it as that :class:`rig.skeleton.Skeleton`."""
+    from rig.skeleton import Skeleton
+
+    expected = Skeleton.from_dict(SKELETON, None)
     back = read_subject(folder, skeleton_as="object")
-    assert isinstance(back.skeleton, skeleton_module.Skeleton)
+    assert isinstance(back.skeleton, Skeleton)
     assert back.skeleton.to_dict() == expected.to_dict()
 
 
