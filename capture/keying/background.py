@@ -140,14 +140,14 @@ def background_from_plates(camera: str, plates: Sequence[np.ndarray], key: KeyCo
     cfg = config or BackgroundConfig()
     if not plates:
         raise ConfigError(f"camera {camera!r}: no background plates")
-    lins = []
+    lins: list[np.ndarray] = []
     cfa = None
     for p in plates:
         lin, cfa = prepare_frame(p, key, raw_pattern)
         if lins and lin.shape != lins[0].shape:
             raise ShapeError(f"camera {camera!r}: background plates differ in size")
         lins.append(lin)
-    mean = np.mean(lins, axis=0, dtype=np.float32) if len(lins) > 1 else lins[0]
+    mean = np.asarray(np.mean(lins, axis=0, dtype=np.float32)) if len(lins) > 1 else lins[0]
     smooth = gaussian(mean, cfg.smooth_sigma_px)
     noise = fit_noise(lins[0], smooth, cfa)
     return BackgroundModel(camera=camera, linear=smooth.astype(np.float32), noise=noise,
@@ -260,7 +260,7 @@ def estimate_background(camera: str, frames: Iterable[np.ndarray], key: KeyConfi
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             med = np.nanmedian(masked, axis=0).astype(np.float32)
-    seen = screen.any(axis=0)
+    seen = np.asarray(screen.any(axis=0))  # (H, W)
     med = np.where(seen[..., None], med, 0.0).astype(np.float32)
     filled = fill_unseen(med, seen)
     smooth = gaussian(filled, cfg.smooth_sigma_px)

@@ -267,7 +267,7 @@ def detect_cfa(rgb: np.ndarray, min_match: float = 0.9) -> str | None:
             pred = (win[ys, xs - 1, c] + win[ys, xs + 1, c]) / 2.0
             rates.append(float(np.mean(np.abs(v - pred) <= 0.5)))
         scores[pattern] = min(rates)
-    ranked = sorted(scores, key=scores.get, reverse=True)
+    ranked = sorted(scores, key=scores.__getitem__, reverse=True)
     best, second = scores[ranked[0]], scores[ranked[1]]
     if best < min_match or best - second < 0.2:
         return None
@@ -631,6 +631,7 @@ def clean_mask(alpha: np.ndarray, d: np.ndarray, config: KeyConfig,
     h, w = alpha.shape
     area_px = float(image_area or h * w)
     mask = alpha > 0.5
+    # labels: (h, w) int32; cv2's stub says int or float, hence the two index ignores below
     n, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
     if n <= 1:
         return mask
@@ -639,7 +640,7 @@ def clean_mask(alpha: np.ndarray, d: np.ndarray, config: KeyConfig,
                          minlength=n)[1:]
     min_area = max(1.0, config.min_area_frac * area_px)
     keep = (area >= min_area) & ((strong >= config.core_frac * area) | (area >= 10 * min_area))
-    mask = np.concatenate([[False], keep])[labels]
+    mask = np.concatenate([[False], keep])[labels]  # type: ignore[index]  # int32 labels
     # holes: background components that do not touch the image border
     inv = (~mask).astype(np.uint8)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(inv, connectivity=4)
@@ -652,7 +653,7 @@ def clean_mask(alpha: np.ndarray, d: np.ndarray, config: KeyConfig,
     clean = np.bincount(labels.ravel(), weights=(d < config.chroma_bg).ravel(), minlength=n)[1:]
     fill = inner & (area <= config.max_hole_frac * area_px) & (clean < 0.5 * area)
     if fill.any():
-        mask |= np.concatenate([[False], fill])[labels]
+        mask |= np.concatenate([[False], fill])[labels]  # type: ignore[index]  # int32 labels
     return mask
 
 
