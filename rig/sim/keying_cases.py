@@ -269,10 +269,10 @@ def render_case_frame(renderer: Renderer, camera, vertices: np.ndarray, previous
                       borderValue=0)
         contact = np.where(on_floor, 1.0 - config.contact_strength * o, 1.0).astype(np.float32)
     n_sub = config.blur_subframes
-    acc = None
-    cov = None
-    mid_cov = None
-    mid_face = None
+    acc: np.ndarray | None = None
+    cov: np.ndarray | None = None
+    mid_cov: np.ndarray | None = None
+    mid_face: np.ndarray | None = None
     times = [0.0] if n_sub == 1 else \
         [((k + 0.5) / n_sub - 0.5) * config.shutter_fraction for k in range(n_sub)]
     for t in [None] + times:  # None: the mid-exposure pose, for the truth classes
@@ -294,6 +294,8 @@ def render_case_frame(renderer: Renderer, camera, vertices: np.ndarray, previous
         rgb = layers.rgb[..., :3] * np.where(on_subject > 0, 1.0, contact)[..., None]
         acc = rgb if acc is None else acc + rgb
         cov = on_subject if cov is None else cov + on_subject
+    # times is never empty, and t=None (first) set the mid-exposure layers
+    assert acc is not None and cov is not None and mid_cov is not None and mid_face is not None
     linear = renderer.resample_color(view, acc / np.float32(len(times)))
     coverage = np.clip(_box_remap(renderer, view, cov / np.float32(len(times))), 0.0, 1.0)
     linear = linear * _exposure_gain(renderer, camera, scene)
