@@ -15,7 +15,9 @@ Result folder::
 The names of the motion arrays are those of the simulator's ``ground_truth/motion.npz``.
 While tracking, ``RESULT/.partial.npz`` (rewritten atomically every ``checkpoint_every``
 frames) and ``RESULT/.partial.json`` (the settings) hold the frames done; running the same
-command again continues after the last of them.
+command again continues after the last of them. They are removed after ``track.yaml`` is
+written, the settings record last; a run killed in between left a complete result, and the
+same command run again only removes them.
 """
 
 from __future__ import annotations
@@ -226,6 +228,29 @@ def evaluate_against_truth(arrays: dict, truth: Path, joint_names) -> dict:
     return out
 
 
+def _finish_leftovers(out: Path, settings: dict) -> dict:
+    """``track.yaml`` is there and so is ``.partial.json``: a run killed after writing its
+    result (the last file) and before removing its partial files. With the same settings the
+    result is that run's, complete: the leftovers are removed and its manifest returned (what
+    an uninterrupted run leaves). Other settings: the result is someone else's, refused."""
+    from rig.formats.yamlio import load_yaml
+
+    try:
+        same = json.loads((out / ".partial.json").read_text()) == settings
+    except (OSError, ValueError):
+        same = False
+    if not same:
+        raise ConfigError(f"{out} already holds a tracking result; pass --force to replace it")
+    manifest = load_yaml(out / "track.yaml")
+    if not isinstance(manifest, dict) or manifest.get("format") != TRACK_FORMAT:
+        raise FileFormatError(out / "track.yaml", f"expected a {TRACK_FORMAT} manifest "
+                                                  f"(docs/tracking.md); pass --force to replace it")
+    remove_temporaries(out)
+    (out / ".partial.npz").unlink(missing_ok=True)
+    (out / ".partial.json").unlink(missing_ok=True)  # last: a kill before it comes back here
+    return manifest
+
+
 def run_tracking(job: TrackJob, cfg: TrackConfig | None = None,
                  progress: Callable[[int, int, FramePose | None], None] | None = None) -> dict:
     """Track ``job.dataset`` and write the result folder; returns the manifest.
@@ -235,7 +260,9 @@ def run_tracking(job: TrackJob, cfg: TrackConfig | None = None,
     """
     cfg = cfg or TrackConfig()
     out = job.output
-    if (out / "track.yaml").is_file() and not job.overwrite:
+    partial, partial_json = out / ".partial.npz", out / ".partial.json"
+    finished = (out / "track.yaml").is_file() and not job.overwrite
+    if finished and not partial_json.is_file():
         raise ConfigError(f"{out} already holds a tracking result; pass --force to replace it")
     if not job.dataset.is_dir():
         raise ConfigError(f"{job.dataset} not found (expected a training set from "
@@ -258,9 +285,10 @@ def run_tracking(job: TrackJob, cfg: TrackConfig | None = None,
         raise ConfigError(f"{job.dataset}: no frame in the range {lo}:{hi} (the dataset has "
                           f"frames {int(reader.frames[0])}..{int(reader.frames[-1])})")
     settings = _settings(job, cfg, subject)
+    if finished:
+        return _finish_leftovers(out, settings)
     out.mkdir(parents=True, exist_ok=True)
     remove_temporaries(out)  # a killed run's half-written checkpoint
-    partial, partial_json = out / ".partial.npz", out / ".partial.json"
     done: list[FramePose] = []
     if partial.is_file() and partial_json.is_file():
         try:
@@ -322,6 +350,7 @@ def run_tracking(job: TrackJob, cfg: TrackConfig | None = None,
         "truth": None if truth is None else str(truth),
     }
     atomic_write_text(out / "track.yaml", dump_yaml(manifest))
+    # the settings record goes last: while it is there, a rerun finishes this (_finish_leftovers)
     partial.unlink(missing_ok=True)
     partial_json.unlink(missing_ok=True)
     return manifest

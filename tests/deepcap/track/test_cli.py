@@ -22,6 +22,7 @@ from rig.formats.keypoints import write_keypoints
 from rig.formats.studio import read_calibration
 from rig.formats.yamlio import load_yaml
 from tests.capture.keypoints.simsession import small_session
+from tests.crashkill import compare_trees
 
 FAST = TrackConfig(first_iterations=60, iterations=20, init_3d_iterations=300,
                    refit_3d_iterations=60)
@@ -122,3 +123,41 @@ def test_cuda_matches_the_cpu(dataset, truth, tmp_path):
     gpu = run_tracking(TrackJob(dataset, tmp_path / "gpu", truth=truth, frames=(0, 2),
                                 device="cuda"), FAST)
     assert abs(cpu["metrics"]["GLE_mm"] - gpu["metrics"]["GLE_mm"]) < 1.0
+
+
+class _Killed(BaseException):
+    """Stands for SIGKILL: nothing in the command catches it."""
+
+
+def test_killed_after_its_result_before_removing_the_partial_files(dataset, tmp_path,
+                                                                  monkeypatch, capsys):
+    """A kill between ``track.yaml`` and the removal of ``.partial.*`` (tests/
+    test_rerun_equality.py kills the command there): the rerun removes the leftovers and leaves
+    the folder an uninterrupted run leaves; other settings are still refused."""
+    argv = ["track", str(dataset), "--frames", "0:2", "--iterations", "3",
+            "--first-iterations", "5", "--device", "cpu"]
+    straight, out = tmp_path / "straight", tmp_path / "killed"
+    assert main([*argv, "-o", str(straight)]) == 0, capsys.readouterr().err
+    real = Path.unlink
+    for stop_at in (".partial.npz", ".partial.json"):
+        shutil.rmtree(out, ignore_errors=True)
+
+        def killed(path, *a, stop_at=stop_at, **k):
+            if path.name == stop_at:
+                raise _Killed  # the process dies here
+            return real(path, *a, **k)
+
+        monkeypatch.setattr(Path, "unlink", killed)
+        with pytest.raises(_Killed):
+            main([*argv, "-o", str(out)])
+        monkeypatch.setattr(Path, "unlink", real)
+        assert (out / "track.yaml").is_file() and (out / ".partial.json").is_file()
+        assert main([*argv, "-o", str(out), "--iterations", "4"]) == 2  # not this run's
+        assert "already holds a tracking result" in capsys.readouterr().err
+        assert main([*argv, "-o", str(out)]) == 0, capsys.readouterr().err
+        diffs = compare_trees(out, straight, volatile={
+            "track.npz": ("seconds",), "track.yaml": ("residuals.seconds_per_frame",)})
+        assert not diffs, (stop_at, diffs)
+        # finished and clean: the next rerun refuses as before
+        assert main([*argv, "-o", str(out)]) == 2
+        assert "--force" in capsys.readouterr().err
