@@ -106,10 +106,11 @@ def calibrate_board(
     resume.begin(state, settings)
     try:
         t0 = time.perf_counter()
+        cache = resume.DetectionCache(state)  # the takes' and the capture's detections
         lenses = lenses_for(capture, order, intrinsic_capture, intrinsics, b, cfg,
-                            workers or None)
+                            workers or None, cache=cache)
         result = calibrate_capture(capture, b, cfg, camera_order=order, workers=workers or None,
-                                   cache=resume.DetectionCache(state), lenses=lenses)
+                                   cache=cache, lenses=lenses)
         t_solve = time.perf_counter() - t0
         _write_outputs(result, b, output, report, exports, model, refine, force or interrupted,
                        t_solve, truth)

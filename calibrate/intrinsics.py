@@ -109,19 +109,23 @@ def find_intrinsic_takes(root: str | Path) -> dict[str, IntrinsicTake]:
 
 
 def detect_take(take: IntrinsicTake, board: Board, config: CalibrationConfig,
-                workers: int = 1, progress: bool = False
+                workers: int = 1, progress: bool = False, cache=None
                 ) -> tuple[list[Detection], list[str], tuple[int, int] | None, int]:
-    """Detect the board in one take: (detections, warnings, image size, frames searched)."""
+    """Detect the board in one take: (detections, warnings, image size, frames searched).
+    ``cache``: a :class:`calibrate.resume.DetectionCache` (resuming an interrupted run; its
+    keys hold the image or video file, so the takes and the extrinsic capture share one)."""
     if take.kind == "images":
         items = [(p, take.camera, p.stem) for p in _files(take.path, IMAGE_SUFFIXES)]
-        dets, warnings, sizes = detect_capture(items, board, config.detection, workers, progress)
+        dets, warnings, sizes = detect_capture(items, board, config.detection, workers, progress,
+                                               cache=cache)
         return dets, warnings, sizes.get(take.camera), len(items)
     from calibrate.video import detect_video
     from rig.formats.frames import VideoSource
 
     src = VideoSource(take.path)
     try:
-        vd = detect_video(src, board, config.detection, config.sampling, workers, progress)
+        vd = detect_video(src, board, config.detection, config.sampling, workers, progress,
+                          cache=cache)
         size = vd.image_sizes.get(src.cameras[0])
     finally:
         src.close()
@@ -193,10 +197,10 @@ def calibrate_take(detections: list[Detection], board: Board, camera: str,
 
 def calibrate_takes(root: str | Path, board: Board, config: CalibrationConfig | None = None,
                     workers: int | None = None, progress: bool = False,
-                    cameras: list[str] | None = None) -> dict[str, Lens]:
+                    cameras: list[str] | None = None, cache=None) -> dict[str, Lens]:
     """Every take of ``root`` (:func:`find_intrinsic_takes`), detected and solved. ``cameras``:
     the extrinsic capture's cameras; a take of another camera is an error, found before any
-    detection."""
+    detection. ``cache``: as :func:`detect_take`."""
     cfg = config or CalibrationConfig()
     takes = find_intrinsic_takes(root)
     if cameras is not None:
@@ -208,7 +212,7 @@ def calibrate_takes(root: str | Path, board: Board, config: CalibrationConfig | 
     workers = workers or max(1, os.cpu_count() or 1)
     lenses = {}
     for cam, take in takes.items():
-        dets, warnings, size, n = detect_take(take, board, cfg, workers, progress)
+        dets, warnings, size, n = detect_take(take, board, cfg, workers, progress, cache)
         if size is None:
             raise FileFormatError(take.path, "no readable frame", camera=cam)
         if not dets:
@@ -260,11 +264,12 @@ def lens_settings(intrinsic_capture: Path | None, intrinsics: Path | None,
 def lenses_for(capture: str | Path, camera_order: list[str] | None,
                intrinsic_capture: str | Path | None, intrinsics: str | Path | None, board: Board,
                config: CalibrationConfig, workers: int | None = None,
-               progress: bool = True) -> dict[str, Lens]:
+               progress: bool = True, cache=None) -> dict[str, Lens]:
     """The lenses ``studio calibrate`` holds or takes as priors: those of the intrinsic takes
     (:func:`calibrate_takes`) and of a previous calibration
     (:func:`calibrate.lenses.read_lenses`), checked against the capture's cameras before the
-    extrinsic take is detected. Empty when neither is given."""
+    extrinsic take is detected. Empty when neither is given. ``cache``: the takes' detections
+    for resuming (:func:`detect_take`)."""
     from calibrate.lenses import merge_lenses, read_lenses
 
     if intrinsic_capture is None and intrinsics is None:
@@ -277,5 +282,5 @@ def lenses_for(capture: str | Path, camera_order: list[str] | None,
     # a file of the whole rig serves a capture of some of its cameras
     files = {c: lens for c, lens in files.items() if c in cameras}
     takes = {} if intrinsic_capture is None else calibrate_takes(
-        intrinsic_capture, board, config, workers, progress, cameras)
+        intrinsic_capture, board, config, workers, progress, cameras, cache)
     return merge_lenses(takes, files)

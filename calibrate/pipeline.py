@@ -195,8 +195,8 @@ def calibrate_capture(capture: str | Path, board: Board, config: CalibrationConf
     """Detect the board in every image of a capture folder, every frame of a recorded
     session, or the moving frames of videos (:func:`calibrate.capture_io.open_capture`,
     :mod:`calibrate.video`) and calibrate. ``cache``: a
-    :class:`calibrate.resume.DetectionCache` (image folders and sessions; videos are detected
-    afresh), for resuming an interrupted run. ``lenses``: as :func:`calibrate_detections`."""
+    :class:`calibrate.resume.DetectionCache` (image folders, sessions and videos), for resuming
+    an interrupted run. ``lenses``: as :func:`calibrate_detections`."""
     cfg = config or CalibrationConfig()
     cap = open_capture(capture, camera_order)
     notes: list[str] = []
@@ -205,7 +205,7 @@ def calibrate_capture(capture: str | Path, board: Board, config: CalibrationConf
 
         try:
             vd = detect_video(cap.source, board, cfg.detection, cfg.sampling,
-                              workers or max(1, os.cpu_count() or 1), progress)
+                              workers or max(1, os.cpu_count() or 1), progress, cache=cache)
         finally:
             cap.source.close()
         detections, warnings, sizes = vd.detections, vd.warnings, vd.image_sizes

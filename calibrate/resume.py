@@ -11,7 +11,11 @@ takes seconds. While ``studio calibrate ... -o OUT/calibration.yaml`` runs, the 
 Run again with the same settings, the command takes every image's result from the chunks and
 detects the rest, so its detections (and therefore its calibration) equal those of an
 uninterrupted run bit for bit. An image is taken from a chunk only if its source (path, size
-and modification time, or the session frame) is unchanged. Other settings start over; a run
+and modification time, or the session frame) is unchanged. The same holds for the frames of
+videos (:func:`calibrate.video.video_ids`: the video file and its ``timestamps.csv``; the
+videos are decoded again, the kept frames not detected again) and for the per-camera takes of
+``--intrinsic-capture`` (images or videos), all in one folder: the keys name the file, so the
+takes' and the capture's results never mix. Other settings start over; a run
 that ends, with its outputs written or with an error, removes the folder. No pickle: the chunks
 are plain arrays (read through :func:`rig.formats.arrays.read_npz`).
 """

@@ -21,6 +21,7 @@ anywhere (a person walking) keeps a frame: the rule errs on the side of detectin
 from __future__ import annotations
 
 from collections import deque
+from concurrent.futures import Future
 from dataclasses import dataclass
 
 import cv2
@@ -81,18 +82,36 @@ def _detect_job(args: tuple) -> tuple[str, str, Detection | None, str | None]:
                                     f"({err.msg.strip()})"
 
 
+def video_ids(source) -> dict[str, str]:
+    """What identifies each camera's video for resuming (:func:`calibrate.resume.source_id` of
+    the file, and of the ``timestamps.csv`` that numbers its frames, if any)."""
+    from calibrate.resume import source_id
+
+    ts = source.timestamps_path
+    extra = "" if ts is None else f"|{source_id(ts)}"
+    return {c: f"video:{source_id(source.video_path(c))}{extra}" for c in source.cameras}
+
+
 def detect_video(source, board: Board, config: DetectionConfig | None = None,
                  sampling: FrameSampling | None = None, workers: int = 1,
-                 progress: bool = True) -> VideoDetections:
+                 progress: bool = True, cache=None) -> VideoDetections:
     """Detect ``board`` in the frames of a :class:`rig.formats.frames.VideoSource`, streamed
     and subsampled (module docstring). Frame names are the frame (or sync) indices as
     ``000026``. A camera whose video stops decoding part-way gets a warning and no further
-    frames; its earlier frames count."""
+    frames; its earlier frames count.
+
+    ``cache``: a :class:`calibrate.resume.DetectionCache`. Every frame is still decoded (the
+    motion rule needs it, and decoding is the cheap part), but a kept frame whose result the
+    cache holds (same camera, frame and video, :func:`video_ids`) is not detected again, and
+    every new result is added to it: an interrupted run resumed gives the same results in the
+    same order."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
 
     cfg = config or DetectionConfig()
     samp = sampling or FrameSampling()
     frames = source.frames()
+    ids = video_ids(source) if cache is not None else {}
+    done = cache.load() if cache is not None else {}
     last: dict[str, np.ndarray] = {}  # camera -> motion image at the last detected set
     dead: dict[str, str] = {}  # camera -> the warning that stopped it
     results: list[tuple] = []
@@ -130,15 +149,19 @@ def detect_video(source, board: Board, config: DetectionConfig | None = None,
             last.update(small)
             name = f"{f:06d}"
             for c, g in grays.items():
-                job = (g, c, name, board, cfg)
-                if pool is None:
-                    results.append(_detect_job(job))
-                    continue
-                pending.append(pool.submit(_detect_job, job))
-                while len(pending) > limit:
-                    results.append(pending.popleft().result())
+                key = (c, name, ids.get(c, ""))
+                if key in done:  # detected by an interrupted run
+                    pending.append((key, done[key][:4], False))
+                else:
+                    job = (g, c, name, board, cfg)
+                    pending.append((key, _detect_job(job) if pool is None else
+                                    pool.submit(_detect_job, job), True))
+                while len(pending) > (limit if pool is not None else 0):
+                    results.append(_collect(pending.popleft(), cache))
         while pending:
-            results.append(pending.popleft().result())
+            results.append(_collect(pending.popleft(), cache))
+        if cache is not None:
+            cache.flush()
     warnings = list(dead.values())
     detections = []
     for _c, _f, det, warn in results:
@@ -149,6 +172,17 @@ def detect_video(source, board: Board, config: DetectionConfig | None = None,
     for c in source.cameras:
         sizes.setdefault(c, tuple(source.image_size(c)))
     return VideoDetections(detections, warnings, sizes, len(frames), kept)
+
+
+def _collect(item: tuple, cache) -> tuple:
+    """One frame's ``(camera, frame, detection, warning)``, waited for; a new one is added to
+    the cache (in the order of the frames, as the results)."""
+    key, r, new = item
+    if isinstance(r, Future):
+        r = r.result()
+    if new and cache is not None:
+        cache.add(key[2], (*r, None))
+    return r
 
 
 class _pool_or_none:

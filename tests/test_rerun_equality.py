@@ -29,6 +29,7 @@ moments; ``-s`` prints the counts (docs/reliability.md).
 
 from __future__ import annotations
 
+import fnmatch
 import signal
 from collections import Counter
 from collections.abc import Callable
@@ -82,6 +83,8 @@ class Job:
     """The file the job writes last."""
     refuses_when_done: str | None = None
     """The one-line message of a rerun of a finished job, if it refuses (exit 2)."""
+    kill_commit: Callable[[list[tuple[int, str, str]]], int] | None = None
+    """The change the default tier kills at (default: the middle commit)."""
 
 
 @dataclass
@@ -142,6 +145,35 @@ def capture(tmp_path_factory) -> Path:
     return render_capture(tmp_path_factory.mktemp("rerun-cal") / "capture", 512)
 
 
+@pytest.fixture(scope="module")
+def video_capture(capture, tmp_path_factory) -> Path:
+    """``capture`` as videos CAPTURE/<camera>.mp4 (lossless luma, each frame once: every frame
+    set has the board moved, all 20 are detected), with its board.yaml."""
+    pytest.importorskip("av")
+    from tests.calibrate.test_video_input import capture_frames, write_video
+
+    root = tmp_path_factory.mktemp("rerun-video") / "capture"
+    root.mkdir()
+    for cam in sorted(p.name for p in capture.iterdir() if p.is_dir() and p.name != "ground_truth"):
+        write_video(root / f"{cam}.mp4", capture_frames(capture, cam))
+    (root.parent / "board.yaml").write_bytes((capture / "board.yaml").read_bytes())
+    return root
+
+
+@pytest.fixture(scope="module")
+def takes(capture, tmp_path_factory) -> Path:
+    """One intrinsic take per camera of ``capture`` (12 images each, seed 5)."""
+    from rig.boards import read_board
+    from rig.formats.studio import read_calibration
+    from rig.sim.intrinsic_takes import IntrinsicTakeConfig, simulate_intrinsic_takes
+
+    root = tmp_path_factory.mktemp("rerun-takes") / "takes"
+    simulate_intrinsic_takes(root, read_calibration(capture / "ground_truth" / "calibration.yaml"),
+                             read_board(capture / "board.yaml"), IntrinsicTakeConfig(n_frames=12),
+                             np.random.default_rng(5))
+    return root
+
+
 def _checkpoint_reads(rel: str, path: Path) -> str | None:
     if not matches(rel, ("checkpoints/step_*.safetensors",)):
         return "not in an uninterrupted run's output"
@@ -157,7 +189,30 @@ def _checkpoint_reads(rel: str, path: Path) -> str | None:
     return None
 
 
-def make_job(name: str, inputs: dict[str, Path], capture: Path | None = None) -> Job:
+def chunk_commits(events: list[tuple[int, str, str]]) -> list[int]:
+    """The change indices of the commits of calibrate's saved detections."""
+    return [k for k, event, path in events if event in ("os.rename", "os.replace")
+            and fnmatch.fnmatch(Path(path).name, "detections-*.npz")]
+
+
+def middle_chunk(events: list[tuple[int, str, str]]) -> int:
+    """The middle commit of calibrate's saved detections (the video capture's 120 frames: 4
+    chunks of at most 32): one chunk complete, not yet renamed, those before it saved."""
+    chunks = chunk_commits(events)
+    assert len(chunks) == 4, f"the video capture's detections in {len(chunks)} chunks, not 4"
+    return chunks[len(chunks) // 2]
+
+
+def third_take_chunk(events: list[tuple[int, str, str]]) -> int:
+    """The third intrinsic take's chunk: each of the 6 takes (12 images) is saved as one
+    chunk before the capture's 120 images (4 chunks) are detected."""
+    chunks = chunk_commits(events)
+    assert len(chunks) == 6 + 4, f"{len(chunks)} chunks of detections, not 6 takes + 4"
+    return chunks[2]
+
+
+def make_job(name: str, inputs: dict[str, Path], capture: Path | None = None,
+             takes: Path | None = None) -> Job:
     s = inputs["session"]
     gt = s / "ground_truth"
     if name == "dataset":
@@ -184,6 +239,19 @@ def make_job(name: str, inputs: dict[str, Path], capture: Path | None = None) ->
             "--workers", "1"],
             volatile={"report.html": (r"re:took [0-9.]+ s",)}, done="report.html",
             refuses_when_done="already exists; pass --force")
+    if name in ("calibrate-video", "calibrate-takes"):
+        # the video capture, or the image capture with per-camera intrinsic takes (detected
+        # first: the kill falls among the takes' chunks)
+        assert capture is not None
+        board = capture.parent / "board.yaml" if name == "calibrate-video" else \
+            capture / "board.yaml"
+        extra = ["--intrinsic-capture", takes] if name == "calibrate-takes" else []
+        return Job(name, lambda out: [
+            "calibrate", capture, "--board", board, "-o", out / "calibration.yaml",
+            "--report", out / "report.html", "--workers", "1", *extra],
+            volatile={"report.html": (r"re:took [0-9.]+ s",)}, done="report.html",
+            refuses_when_done="already exists; pass --force",
+            kill_commit=middle_chunk if name == "calibrate-video" else third_take_chunk)
     if name == "train":
         return Job(name, lambda out: [
             "train", inputs["dataset"], "-o", out, "--config", inputs["train_config"],
@@ -243,11 +311,17 @@ def kill_and_rerun(job: Job, ref: tuple[Run, Path], case: Path, *, kill_at: int 
     and compare with the reference; returns what happened."""
     ref_run, ref_out = ref
     out = case / "out"
+    # the folder above exists, as the reference's does: the command's first mkdir is then one
+    # change, as there (a missing parent makes it two, and every kill one change early)
+    case.mkdir(parents=True, exist_ok=True)
     committed = None
     if kill_at is not None:
         k = run(job.argv(out), root=out, kill_at=kill_at)
         committed = len(renames(k.events))
         assert k.returncode == -signal.SIGKILL and k.killed, k.describe()
+        _, want_event, want_path = ref_run.events[kill_at]
+        assert (k.killed[0], _shown_name(k.killed[1])) == (want_event, _shown_name(want_path)), \
+            f"killed at {k.killed}, not at the reference's change {kill_at}: {want_event} {want_path}"
         at = f"{k.killed[0]} {Path(k.killed[1]).relative_to(out.parent).as_posix()}"
     else:
         k = run_killed_after(job.argv(out), delay_s, started=out)
@@ -269,6 +343,14 @@ def kill_and_rerun(job: Job, ref: tuple[Run, Path], case: Path, *, kill_at: int 
               len(renames(again.events)) - (len(renames(ref_run.events)) - committed))
     return Outcome(at, k.killed[0] if k.killed else "timed", visible,
                    "refused (finished)" if refused else "resumed", redone)
+
+
+def _shown_name(path: str) -> str:
+    """A changed path's name, temporaries (random names) as ``<temporary>``."""
+    from rig.fileio import is_temporary
+
+    name = Path(path).name
+    return "<temporary>" if is_temporary(name) or ".tmp" in name else name
 
 
 def renames(events: list[tuple[int, str, str]]) -> list[int]:
@@ -293,13 +375,15 @@ def report(job: Job, ref: Run, outcomes: list[Outcome]) -> None:
               + ("" if o.redone is None else f", {o.redone} commits redone"))
 
 
-JOBS = ("dataset", "key", "track", "calibrate", "train")
+JOBS = ("dataset", "key", "track", "calibrate", "calibrate-video", "calibrate-takes", "train")
 
 
 def _job(name: str, request) -> Job:
     inputs = request.getfixturevalue("training_set" if name in ("track", "train") else "inputs")
-    cap = request.getfixturevalue("capture") if name == "calibrate" else None
-    return make_job(name, inputs, cap)
+    cap = {"calibrate": "capture", "calibrate-takes": "capture",
+           "calibrate-video": "video_capture"}.get(name)
+    takes = request.getfixturevalue("takes") if name == "calibrate-takes" else None
+    return make_job(name, inputs, request.getfixturevalue(cap) if cap else None, takes)
 
 
 # ------------------------------------------------------------------------------- tests
@@ -311,7 +395,8 @@ def test_killed_before_its_middle_commit_a_rerun_equals_an_uninterrupted_run(
         name, request, tmp_path, tmp_path_factory):
     job = _job(name, request)
     ref = reference(job, tmp_path_factory)
-    outcome = kill_and_rerun(job, ref, tmp_path, kill_at=middle_commit(ref[0].events))
+    outcome = kill_and_rerun(job, ref, tmp_path,
+                             kill_at=(job.kill_commit or middle_commit)(ref[0].events))
     assert outcome.rerun == "resumed"
     # it continued from the killed run's work: only bookkeeping files are written again
     assert outcome.redone is not None and outcome.redone <= REDONE_COMMITS, outcome
@@ -331,6 +416,30 @@ def test_killed_anywhere_a_rerun_equals_an_uninterrupted_run(name, request, tmp_
     outcomes = [kill_and_rerun(job, ref, tmp_path / f"at{k}", kill_at=k) for k in points]
     outcomes += [kill_and_rerun(job, ref, tmp_path / f"t{i}", delay_s=float(d))
                  for i, d in enumerate(delays)]
+    report(job, ref[0], outcomes)
+
+
+def after_the_last_file(job: Job, events: list[tuple[int, str, str]]) -> list[int]:
+    """The changes after the commit of the job's last file (``job.done``): its clean-up (track
+    removes its partial files, calibrate its saved detections), where a kill leaves a complete
+    result beside the leftovers."""
+    last = [k for k, event, path in events if event in ("os.rename", "os.replace")
+            and Path(path).name == job.done]
+    assert last, f"studio {job.name} never committed {job.done}"
+    return [k for k, _, _ in events if k > last[-1]]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", JOBS)
+def test_killed_after_its_last_file_a_rerun_equals_an_uninterrupted_run(
+        name, request, tmp_path, tmp_path_factory):
+    """Every change after the last file (the milliseconds a seeded sample seldom hits): a
+    kill there leaves a finished result and the job's leftovers; the rerun clears them.
+    (``track``'s in-process variant is default-tier: tests/deepcap/track/test_cli.py.)"""
+    job = _job(name, request)
+    ref = reference(job, tmp_path_factory)
+    points = after_the_last_file(job, ref[0].events)
+    outcomes = [kill_and_rerun(job, ref, tmp_path / f"at{k}", kill_at=k) for k in points]
     report(job, ref[0], outcomes)
 
 

@@ -318,6 +318,10 @@ class VideoSource:
             sync = read_sync_timestamps(ts, sorted(files, key=natural_key), counts)
             self._sync = {c: sync[c] for c in names}
 
+    def video_path(self, camera: str) -> Path:
+        """The video file of ``camera``."""
+        return self._files[camera]
+
     @property
     def timestamps_path(self) -> Path | None:
         """The folder's ``timestamps.csv``, if any (a single video file has none)."""

@@ -87,3 +87,54 @@ def test_a_changed_image_and_a_broken_chunk_are_detected_again(items, capture512
     assert seen == [touched] + [p for p, _, _ in items[32:]]
     assert resume.begin(state, {"x": 2}) is False  # other settings start over
     assert not list(state.glob("detections-*.npz"))
+
+
+@pytest.fixture(scope="module")
+def videos(capture512, tmp_path_factory):
+    """Two cameras of the capture as videos (20 frames each, the board moving in every one)."""
+    pytest.importorskip("av")
+    from tests.calibrate.test_video_input import capture_frames, write_video
+
+    root = tmp_path_factory.mktemp("resume-video")
+    for cam in ("cam00", "cam01"):
+        write_video(root / f"{cam}.mp4", capture_frames(capture512, cam))
+    return root
+
+
+def test_video_detections_come_back_bit_for_bit_without_detecting(videos, capture512,
+                                                                  tmp_path, monkeypatch):
+    from calibrate import video as video_mod
+    from rig.formats.frames import VideoSource
+
+    board = read_board(capture512 / "board.yaml")
+    copy = tmp_path / "videos"  # the shared videos stay untouched
+    shutil.copytree(videos, copy)
+
+    def detect(cache=None, workers=1):
+        src = VideoSource(copy)
+        try:
+            vd = video_mod.detect_video(src, board, workers=workers, progress=False, cache=cache)
+        finally:
+            src.close()
+        return vd.detections, vd.warnings, vd.image_sizes
+
+    fresh = detect()
+    assert fresh[0], "no board found in the videos"
+    state = tmp_path / ".calibration.yaml.partial"
+    resume.begin(state, {"x": 1})
+    _same(detect(resume.DetectionCache(state), workers=2), fresh)  # the pool's order too
+    assert len(list(state.glob("detections-*.npz"))) == 2  # 40 frames: 32 + 8
+
+    def no_detection(_job):
+        raise AssertionError("detected again")
+
+    real = video_mod._detect_job
+    monkeypatch.setattr(video_mod, "_detect_job", no_detection)
+    _same(detect(resume.DetectionCache(state)), fresh)
+    # a video changed since (its modification time) is detected again, the other not
+    st = os.stat(copy / "cam01.mp4")
+    os.utime(copy / "cam01.mp4", ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000))
+    seen = []
+    monkeypatch.setattr(video_mod, "_detect_job", lambda job: seen.append(job[1]) or real(job))
+    _same(detect(resume.DetectionCache(state)), fresh)
+    assert seen == ["cam01"] * 20
