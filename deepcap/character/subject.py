@@ -84,8 +84,9 @@ class SkeletonTensors:
 
     def apply(self, fn: Callable[[Tensor], Tensor]) -> SkeletonTensors:
         """A copy with ``fn`` applied to every tensor field (see :meth:`Character.to`)."""
-        return replace(self, **{f.name: fn(getattr(self, f.name)) for f in fields(self)
-                                if isinstance(getattr(self, f.name), Tensor)})
+        values: dict[str, Any] = {f.name: fn(getattr(self, f.name)) for f in fields(self)
+                                  if isinstance(getattr(self, f.name), Tensor)}
+        return replace(self, **values)
 
     @classmethod
     def from_dict(cls, d: Any, path: str | Path | None = None, *,
@@ -256,8 +257,8 @@ class Character:
     # --- conversion -------------------------------------------------------------------------
     def apply(self, fn: Callable[[Tensor], Tensor]) -> Character:
         """A copy with ``fn`` applied to every tensor (also those of the skeleton)."""
-        values = {f.name: fn(getattr(self, f.name)) for f in fields(self)
-                  if isinstance(getattr(self, f.name), Tensor)}
+        values: dict[str, Any] = {f.name: fn(getattr(self, f.name)) for f in fields(self)
+                                  if isinstance(getattr(self, f.name), Tensor)}
         return replace(self, skeleton=self.skeleton.apply(fn), **values)
 
     def to(self, device: torch.device | str | None = None,
@@ -499,7 +500,9 @@ def load_character(folder: str | Path, dtype: torch.dtype = torch.float32,
     _check_rows(gp, "vertex_node_weights", w)
     _check_rows(sp, "vertex_weights", vsw)
     _check_rows(sp, "node_weights", nsw)
-    counts = head.get("counts") if isinstance(head.get("counts"), Mapping) else {}
+    counts = head.get("counts")
+    if not isinstance(counts, Mapping):
+        counts = {}
     for key, value in (("vertices", n), ("faces", len(faces)), ("nodes", k),
                        ("edges", len(edges)), ("joints", j), ("landmarks", m)):
         if key in counts and counts[key] != value:
