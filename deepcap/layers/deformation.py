@@ -240,7 +240,7 @@ class DeformationLayer:
         B, K = R_sk.shape[0], c.n_nodes
         if (A is None) != (T is None):
             raise ShapeError("give both A and T, or neither")
-        if A is None:
+        if A is None or T is None:  # both (checked above)
             A = T = R_sk.new_zeros(B, K, 3)
         _check_node_params(A, T, K, c.vertices)
         check_batch("A", A, B)

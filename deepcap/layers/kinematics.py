@@ -63,7 +63,7 @@ class KinematicsLayer:
              torch.tensor([parents[j] for j in range(len(parents)) if depth[j] == lv], device=dev))
             for lv in range(1, max(depth) + 1)]
         # (J, S) DOF indices of each joint in product order, padded with D (an identity slot)
-        joint_dofs = [[] for _ in parents]
+        joint_dofs: list[list[int]] = [[] for _ in parents]
         for d, j in enumerate(skeleton.dof_joints.tolist()):
             joint_dofs[j].append(d)
         slots = max([len(x) for x in joint_dofs] + [1])
