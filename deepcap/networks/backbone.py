@@ -74,6 +74,12 @@ class FrozenBatchNorm2d(nn.Module):
     """BatchNorm2d with fixed statistics and affine parameters: ``y = (x - mean) / sqrt(var +
     eps) * weight + bias``, the same in training and evaluation."""
 
+    # buffers (register_buffer), declared for the type checker
+    weight: torch.Tensor
+    bias: torch.Tensor
+    running_mean: torch.Tensor
+    running_var: torch.Tensor
+
     def __init__(self, bn: nn.BatchNorm2d) -> None:
         super().__init__()
         self.eps = bn.eps
@@ -133,6 +139,10 @@ def load_state_file(path: Path) -> dict[str, torch.Tensor]:
 class Backbone(nn.Module):
     """ImageNet normalisation, resize to the configured input, torchvision ResNet trunk; returns
     (B, F) pooled features."""
+
+    # (1, 3, 1, 1) buffers (register_buffer), declared for the type checker
+    mean: torch.Tensor
+    std: torch.Tensor
 
     def __init__(self, cfg: NetworkConfig) -> None:
         super().__init__()
