@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from deepcap.character.subject import load_character
-from deepcap.infer.inputs import open_inputs
+from deepcap.infer.inputs import MonocularInputs, open_inputs
 from deepcap.infer.run import MIN_LANDMARKS
 from deepcap.layers.character_model import CharacterModel
 from deepcap.networks.model import check_subject, crop_size, load_model, save_weights
@@ -91,7 +91,8 @@ class FinetuneJob:
     force: bool = False
 
 
-def _targets(job: FinetuneJob, size: int, min_conf: float) -> tuple[dict, object]:
+def _targets(job: FinetuneJob, size: int, min_conf: float
+             ) -> tuple[dict, MonocularInputs]:
     """The target frames as tensors: image (F, 3, S, S), keypoints (F, 1, M, 2), confidence
     (F, 1, M), and with masks dt (F, 1, D, D), dt_scale / dt_offset (F, 1, 2)."""
     inputs = open_inputs(job.source, job.output, camera=job.camera,
@@ -194,6 +195,7 @@ def finetune(job: FinetuneJob, progress: Callable[[str, int, int, float], None] 
         stages.append(("defnet", st.defnet_iterations))
     for name, iterations in stages:
         net = posenet if name == "posenet" else defnet
+        assert net is not None  # a defnet stage only with a DefNet (above)
         posenet.train(name == "posenet").requires_grad_(name == "posenet")
         if defnet is not None:
             defnet.train(name == "defnet").requires_grad_(name == "defnet")
@@ -217,6 +219,7 @@ def finetune(job: FinetuneJob, progress: Callable[[str, int, int, float], None] 
                     theta, alpha = posenet(b["image"])
                     pred = pose_prediction(layers, theta, alpha, b["camera"], b["keypoints"],
                                            b["confidence"])
+                assert defnet is not None  # as net, above
                 A, T = defnet(b["image"])
                 views = torch.ones(len(A), 1, dtype=torch.bool, device=A.device)
                 loss, _ = defnet_objective(layers, deformed_prediction(layers, pred, A, T), A, T,

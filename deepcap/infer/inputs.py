@@ -29,7 +29,7 @@ import numpy as np
 
 from rig.camera import Camera
 from rig.errors import ConfigError, FileFormatError, StudioError
-from rig.formats.frames import ImageFolderSource, open_frames
+from rig.formats.frames import FrameSource, ImageFolderSource, open_frames
 from rig.formats.keypoints import read_keypoints
 
 DEFAULT_FOV_DEG = 60.0
@@ -40,7 +40,7 @@ DEFAULT_FOV_DEG = 60.0
 class MonocularInputs:
     """One camera's frames and what comes with them."""
 
-    source: object
+    source: FrameSource
     """The frame source (``read_rgb(camera, frame)``)."""
     camera: Camera
     camera_known: bool

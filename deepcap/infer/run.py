@@ -132,7 +132,8 @@ def run_inference(job: InferJob, progress: Callable[[int, int], None] | None = N
                                     job.device)
             skipped += sk
             with atomic_path(path) as tmp, open(tmp, "wb") as fh:
-                np.savez(fh, **part, skipped=np.array(json.dumps(sk)))
+                np.savez(fh, **part,  # type: ignore[arg-type]  # the stub: allow_pickle
+                         skipped=np.array(json.dumps(sk)))
         if progress:
             progress(min(len(frames), (bi + 1) * B), len(frames))
     parts = [read_npz(chunks / f"chunk_{bi:06d}.npz") for bi in range(n_batches)]
@@ -146,7 +147,7 @@ def run_inference(job: InferJob, progress: Callable[[int, int], None] | None = N
             arrays[k] = smooth_sequence(arrays[k], arrays["frames"])
     arrays["faces"] = character.faces.cpu().numpy().astype(np.int64)
     with atomic_path(out / "result.npz") as tmp, open(tmp, "wb") as fh:
-        np.savez(fh, **arrays)
+        np.savez(fh, **arrays)  # type: ignore[arg-type]  # the stub: allow_pickle
     cam = inputs.camera
     manifest = {
         "format": RESULT_FORMAT, "model": str(job.model.resolve()),
@@ -222,6 +223,7 @@ def _infer_batch(model: SubjectModel, layers: CharacterModel, inputs: MonocularI
     pred = pose_prediction(layers, theta, alpha, cam_index, kp, cf)
     A = T = None
     if use_def:
+        assert model.defnet is not None  # use_def: the model has a DefNet (run_inference)
         A, T = model.defnet(x)
     d = deformed_prediction(layers, pred, A, T)
     K = layers.character.n_nodes
