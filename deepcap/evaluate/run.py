@@ -105,6 +105,7 @@ def silhouette_metrics(pred: Prediction, truth: Truth, rows: list[int], trows: l
     from rig.formats.studio import read_calibration
     from rig.geometry.torch_ops import cameras_to_tensors, project_points
 
+    assert truth.masks is not None and truth.calibration is not None  # evaluate() checks
     rig = read_calibration(truth.calibration)
     masks = ImageFolderSource(truth.masks)
     names = [c for c in rig.names if c in masks.cameras]
