@@ -5,12 +5,12 @@ from __future__ import annotations
 import pytest
 
 # the issue's targets (mean <= 1.5 mm, p95 <= 5 mm), on the suite's own inputs (estimated
-# calibration, keyed masks, MediaPipe keypoints): measured 0.91 / 3.08 mm on this subject
-# (docs/character-builder.md)
+# calibration, keyed masks, MediaPipe keypoints): measured 1.26 / 4.10 mm on this subject
+# (seed 0, docs/character-builder.md: `python -m bench.bench_template --seed 0`)
 MAX_MEAN_MM = 1.5
 MAX_P95_MM = 5.0
 MAX_JOINT_MEDIAN_MM = 20.0
-"""Measured 15.1 mm (seed 0): the skeleton follows MediaPipe's landmarks, whose wrists, hips and
+"""Measured 17.8 mm (seed 0): the skeleton follows MediaPipe's landmarks, whose wrists, hips and
 ankles are not the simulator's joints (2.4 mm with the simulator's exact landmarks)."""
 
 
