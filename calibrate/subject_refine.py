@@ -74,7 +74,7 @@ Shapes: C cameras, F frames, M landmarks, N points (frame, landmark), O observat
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal, overload
 
 import cv2
 import numpy as np
@@ -204,6 +204,7 @@ class SubjectRefineResult:
     fit_after: ReprojectionScore
     held_out_before: ReprojectionScore | None
     held_out_after: ReprojectionScore | None
+    """Both ``None`` when no frame is held out or none has a keypoint seen by 2 cameras."""
     fit_frames: np.ndarray
     """(F_fit,) trigger indices fitted."""
     held_out_frames: np.ndarray
@@ -353,9 +354,23 @@ class _Problem:
         phi, dC = self.full(p)
         return np.einsum("cij,ckj->cik", self.R0, rodrigues_to_matrix(phi)), self.o0 + dC
 
-    def evaluate(self, p: np.ndarray, X: np.ndarray, jacobian: bool = True):
+    @overload
+    def evaluate(self, p: np.ndarray, X: np.ndarray, jacobian: Literal[True] = ...
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
+
+    @overload
+    def evaluate(self, p: np.ndarray, X: np.ndarray, jacobian: Literal[False]
+                 ) -> tuple[np.ndarray, None, None]: ...
+
+    @overload
+    def evaluate(self, p: np.ndarray, X: np.ndarray, jacobian: bool
+                 ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]: ...
+
+    def evaluate(self, p: np.ndarray, X: np.ndarray, jacobian: bool = True
+                 ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
         """Weighted residuals r (O, 2) and, with ``jacobian``, d r / d X (O, 2, 3) and
-        d r / d (phi, dC) of the observation's camera (O, 2, 6) (zero for held cameras)."""
+        d r / d (phi, dC) of the observation's camera (O, 2, 6) (zero for held cameras);
+        without, ``None`` for both."""
         R, o = self.poses(p)
         obs = self.obs
         O = len(obs.cam)
@@ -369,7 +384,7 @@ class _Problem:
             d = X[obs.point[idx]] - o[c]  # (n, 3)
             uv, A = _project_cam(d @ R[c].T, self.rig[c])
             r[idx] = (uv - obs.uv[idx]) * self.sqw[idx, None]
-            if not jacobian:
+            if JX is None or Jc is None or Jl is None:  # not jacobian
                 continue
             Jx = (A * self.sqw[idx, None, None]) @ R[c]  # X_cam = R (X - o)
             JX[idx] = Jx
@@ -512,6 +527,12 @@ def _solve(rig: Rig, obs: _Observations, free: np.ndarray, gauge_rows: str, loss
             if mu > 1e6:
                 break
     return _Solve(p, X, prob, ne.r / prob.sqw[:, None], ne.reduced(0.0)[0], it)
+
+
+def _xyz(v: np.ndarray) -> tuple[float, float, float]:
+    """A (3,) vector as a tuple of floats."""
+    x, y, z = (float(c) for c in v)
+    return x, y, z
 
 
 def _camera_covariance(sol: _Solve, sigma_px: float) -> np.ndarray:
@@ -685,10 +706,10 @@ def refine_from_subject(rig: Rig, kp: Keypoints, config: SubjectRefineConfig | N
     frame_numbers = kp.frames[fit_rows]
     inflation = [cfg.sigma_inflation or 1.0]
 
-    def run(free: np.ndarray, gauge_rows: str):
+    def run(free: np.ndarray, gauge_rows: str) -> tuple[_Solve, float, int, _Observations]:
         obs, X = obs_all, X0
         n_out = 0
-        sol = None
+        sol: _Solve | None = None
         for k in range(cfg.outlier_rounds + 1):
             sol = _solve(rig, obs, free, gauge_rows, loss_scale, cfg, X, sigma0)
             sig = _robust_sigma(sol.residual_px)
@@ -699,6 +720,7 @@ def refine_from_subject(rig: Rig, kp: Keypoints, config: SubjectRefineConfig | N
                 break
             obs, X = _compact(obs, sol.X, ~bad)
             n_out += int(bad.sum())
+        assert sol is not None  # outlier_rounds >= 0: one solve at least
         sig = _robust_sigma(sol.residual_px)
         if cfg.sigma_inflation is None:
             inflation[0] = correlation_inflation(obs, sol.residual_px, frame_numbers, sig)
@@ -713,6 +735,7 @@ def refine_from_subject(rig: Rig, kp: Keypoints, config: SubjectRefineConfig | N
     tested: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}  # last (phi, dC, cov)
     uv_h, w_h = _select(kp, rig, np.flatnonzero(held_rows), cfg)
     no_gain: set[int] = set()  # refused by the held-out frames
+    sol: _Solve | None  # the last solve; None when every board pose is kept
     for _check in range(2):
         for _round in range(cfg.max_gauge_rounds):
             free = np.array(sorted(set(range(C)) - held), dtype=np.int64)
@@ -805,8 +828,8 @@ def refine_from_subject(rig: Rig, kp: Keypoints, config: SubjectRefineConfig | N
         changes.append(CameraChange(
             cam.name, float(np.degrees(np.linalg.norm(p))), float(np.degrees(s_r)),
             float(1000 * np.linalg.norm(m)), float(1000 * s_c),
-            tuple(float(v) for v in 1000 * m), float(d), int(n_obs[c]), int(n_frames[c]),
-            ok, reason, tuple(float(v) for v in p), cv * inflation[0] ** 2))
+            _xyz(1000 * m), float(d), int(n_obs[c]), int(n_frames[c]), ok, reason, _xyz(p),
+            cv * inflation[0] ** 2))
     refined = _apply(rig, phi, dC, accepted)
     fit_before = reprojection_score(rig, uv_fit, w_fit)
     fit_after = reprojection_score(refined, uv_fit, w_fit)

@@ -32,6 +32,11 @@ def record(result: SubjectRefineResult, calibration: Path, keypoints: Path,
     """Write the refinement into the refined rig: ``extra["refined_from_subject"]`` per camera
     and at the top (``rig.extra["subject_refinement"]``)."""
     rig = result.rig
+    held_out = None
+    if result.held_out_before is not None:
+        assert result.held_out_after is not None  # both or neither (SubjectRefineResult)
+        held_out = {"before": _r(result.held_out_before.loo_median_px, 3),
+                    "after": _r(result.held_out_after.loo_median_px, 3)}
     for cam, ch in zip(rig.cameras, result.changes):
         cam.extra["refined_from_subject"] = {
             "accepted": ch.accepted, "rotation_deg": _r(ch.rotation_deg, 5),
@@ -49,9 +54,7 @@ def record(result: SubjectRefineResult, calibration: Path, keypoints: Path,
                   {"rotation_deg": cfg.prior_rotation_deg, "centre_mm": cfg.prior_centre_mm}),
         "significance": cfg.significance,
         "fit_frames": int(len(result.fit_frames)), "held_out_frames": int(len(result.held_out_frames)),
-        "held_out_loo_median_px": None if result.held_out_before is None else {
-            "before": _r(result.held_out_before.loo_median_px, 3),
-            "after": _r(result.held_out_after.loo_median_px, 3)}}
+        "held_out_loo_median_px": held_out}
 
 
 def _r(v: float, n: int) -> float | None:
@@ -80,6 +83,7 @@ def print_summary(result: SubjectRefineResult, elapsed_s: float, board: Rig,
                      + ("ACCEPTED, " if ch.accepted else "refused, ") + ch.reason)
     lines.append(_score_line("fitted frames", result.fit_before, result.fit_after))
     if result.held_out_before is not None:
+        assert result.held_out_after is not None  # both or neither (SubjectRefineResult)
         lines.append(_score_line(f"held-out frames ({len(result.held_out_frames)})",
                                  result.held_out_before, result.held_out_after))
     lines += [f"note: {n}" for n in result.notes]
