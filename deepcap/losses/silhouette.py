@@ -41,7 +41,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from deepcap.layers.ops import check_tensor, mat_vec, vertex_normals
-from deepcap.layers.visibility import boundary_vertices, coverage_mask
+from deepcap.layers.visibility import RasterMethod, boundary_vertices, coverage_mask
 from rig.errors import ShapeError
 from rig.geometry.torch_ops import CameraTensors, project_points, world_to_camera
 
@@ -277,9 +277,9 @@ def _nearest_boundary_vertex(contour: Tensor, uv: Tensor, boundary: Tensor, radi
         x = pix.cpu().numpy().astype(np.float64)  # a copy: pix is returned
         x[:, 0] += view_p.cpu().numpy() * gap
         d, j = cKDTree(q).query(x, distance_upper_bound=radius)
-        keep = np.flatnonzero(np.isfinite(d))
-        return (flat_q[torch.from_numpy(j[keep]).to(flat_q.device)],
-                pix[torch.from_numpy(keep).to(pix.device)])
+        hit = np.flatnonzero(np.isfinite(d))
+        return (flat_q[torch.from_numpy(j[hit]).to(flat_q.device)],
+                pix[torch.from_numpy(hit).to(pix.device)])
     if method != "cdist":
         raise ValueError(f"method must be kdtree, cdist or None, got {method!r}")
     n_p = torch.bincount(view_p, minlength=B * C).tolist()
@@ -301,7 +301,7 @@ def _nearest_boundary_vertex(contour: Tensor, uv: Tensor, boundary: Tensor, radi
 
 def silhouette_term(vertices: Tensor, faces: Tensor, cams: CameraTensors, dt: Tensor,
                     scale: Tensor, offset: Tensor, *, directional: bool = True,
-                    opposing_weight: float = OPPOSING_WEIGHT, raster: str = "outline",
+                    opposing_weight: float = OPPOSING_WEIGHT, raster: RasterMethod = "outline",
                     front_only: bool = False) -> tuple[Tensor, Tensor]:
     """Eq. 11 from the mesh: project, rasterise, find boundary vertices, weight, sample.
 

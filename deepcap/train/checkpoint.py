@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import re
+from collections.abc import Mapping
 from pathlib import Path
 
 import torch
@@ -51,8 +52,8 @@ def _optimizer_tensors(name: str, opt: torch.optim.Optimizer) -> tuple[dict, dic
     return tensors, {"param_groups": groups, "scalars": scalars}
 
 
-def save_checkpoint(path: Path, nets: dict[str, nn.Module],
-                    optimizers: dict[str, torch.optim.Optimizer], meta: dict) -> None:
+def save_checkpoint(path: Path, nets: Mapping[str, nn.Module],
+                    optimizers: Mapping[str, torch.optim.Optimizer], meta: dict) -> None:
     """Write a checkpoint atomically (a crash leaves the previous one intact)."""
     from safetensors.torch import save_file
 
@@ -90,8 +91,8 @@ def read_checkpoint_meta(path: Path) -> dict:
     return record
 
 
-def load_checkpoint(path: Path, nets: dict[str, nn.Module],
-                    optimizers: dict[str, torch.optim.Optimizer],
+def load_checkpoint(path: Path, nets: Mapping[str, nn.Module],
+                    optimizers: Mapping[str, torch.optim.Optimizer],
                     device: torch.device | str = "cpu") -> dict:
     """Restore networks, optimisers and generator states from ``path``; returns the metadata."""
     from safetensors.torch import load_file
@@ -103,9 +104,9 @@ def load_checkpoint(path: Path, nets: dict[str, nn.Module],
         raise FileFormatError(path, f"cannot read the checkpoint's tensors ({err})") from None
     for name, net in nets.items():
         prefix = f"net.{name}."
-        state = {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
+        weights = {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
         try:
-            net.load_state_dict(state)
+            net.load_state_dict(weights)
         except RuntimeError as err:
             raise FileFormatError(path, f"network {name!r} does not match this run's "
                                         f"architecture: {str(err).splitlines()[0]}") from None
@@ -113,7 +114,7 @@ def load_checkpoint(path: Path, nets: dict[str, nn.Module],
         m = record["optimizers"].get(name)
         if m is None:
             raise FileFormatError(path, f"no state of optimiser {name!r}")
-        state: dict = {}
+        state: dict[int, dict] = {}
         prefix = f"optim.{name}.state."
         for k, v in tensors.items():
             if k.startswith(prefix):

@@ -213,7 +213,7 @@ PROFILES = {"paper": paper_profile, "small": small_profile}
 
 def _build(cls: type, data: Any, where: str) -> Any:
     """A dataclass ``cls`` from ``data`` (a dict; unknown keys refused)."""
-    if dataclasses.is_dataclass(data):
+    if dataclasses.is_dataclass(data) and not isinstance(data, type):
         data = dataclasses.asdict(data)
     if not isinstance(data, dict):
         raise ConfigError(f"{where}: expected a mapping, got {type(data).__name__}")
@@ -234,7 +234,7 @@ def _build(cls: type, data: Any, where: str) -> Any:
 
 def _value(hint: Any, value: Any, where: str) -> Any:
     origin = typing.get_origin(hint)
-    if dataclasses.is_dataclass(hint):
+    if isinstance(hint, type) and dataclasses.is_dataclass(hint):
         return _build(hint, value, where)
     if origin is list:
         (item,) = typing.get_args(hint) or (Any,)

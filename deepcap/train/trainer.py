@@ -510,8 +510,8 @@ def _run_phase(job: TrainJob, dist: Dist, device: torch.device, phase: Phase, fi
             if on_step is not None:
                 on_step(done, total, phase, rec)
         end_of_phase = local + 1 == phase.iterations
-        if len(val_samples) and dist.main and (done % cfg.validation_every == 0
-                                               or end_of_phase):
+        if len(val_samples) and logs is not None and (done % cfg.validation_every == 0
+                                                      or end_of_phase):
             v = validate(model, posenet, defnet if phase.network == "defnet" else None,
                          val_set, val_samples, truth=truth, front_only=front_only)
             last_val[phase.network] = v.metrics
@@ -536,7 +536,9 @@ def cfg_norm(cfg: TrainConfig, phase: Phase) -> str:
 
 
 def _bare(net: torch.nn.Module) -> torch.nn.Module:
-    return net.module if hasattr(net, "module") else net
+    """The network inside a DDP wrapper (or ``net`` itself)."""
+    inner = getattr(net, "module", net)
+    return inner if isinstance(inner, torch.nn.Module) else net
 
 
 def _write_model(job: TrainJob, reader: DatasetReader, character, subject: Path, record: dict,
