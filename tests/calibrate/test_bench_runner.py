@@ -17,6 +17,23 @@ def test_has_main_wants_out_dir_and_quick(tmp_path):
     assert discover(tmp_path) == [("bench_a", True), ("bench_b", False), ("bench_c", False)]
 
 
+def _fake_benchmarks(tmp_path, monkeypatch, sources: dict[str, str]):
+    """A ``bench`` package of the given modules (name -> source) where the runner looks, and
+    the empty results folder it writes to."""
+    import bench.run_all as ra
+
+    pkg = tmp_path / "bench"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    for name, source in sources.items():
+        (pkg / f"{name}.py").write_text(source)
+    monkeypatch.setattr(ra, "BENCH_DIR", pkg)
+    monkeypatch.setattr(ra, "REPO", tmp_path)
+    out = tmp_path / "results"
+    out.mkdir()
+    return out
+
+
 DOC_METHODS = {"ours": (0.023, 0.51, 12.7), "mrcal": (0.057, 2.09, 15.4),
                "cv2_multiview": (0.347, 9.97, 15.3)}
 """Triangulation RMS (mm), worst camera centre (mm) and detection + solve CPU time (s) of the
@@ -53,17 +70,11 @@ def test_the_calibration_benchmark_is_runnable(tmp_path, monkeypatch, capsys):
                             "real_board_rms_ratio_to_peer"}
     assert summary["real_board_rms_ratio_to_peer"] == pytest.approx(0.5)
     # the benchmark's file, collected by the runner as `make bench` does
-    pkg = tmp_path / "bench"
-    pkg.mkdir()
-    (pkg / "__init__.py").write_text("")
-    (pkg / "bench_calibration.py").write_text(
+    out = _fake_benchmarks(tmp_path, monkeypatch, {"bench_calibration": (
         "from pathlib import Path\n"
         "def main(out_dir, quick=False):\n"
-        f"    (Path(out_dir) / 'calibration.json').write_text({json.dumps({**res, 'summary': summary})!r})\n")
-    monkeypatch.setattr(ra, "BENCH_DIR", pkg)
-    monkeypatch.setattr(ra, "REPO", tmp_path)
-    out = tmp_path / "results"
-    out.mkdir()
+        f"    (Path(out_dir) / 'calibration.json').write_text("
+        f"{json.dumps({**res, 'summary': summary})!r})\n")})
     run = ra.run_one("bench_calibration", out, True, 60)
     assert run.status == "ok" and run.files == ["calibration.json"]
     assert run.summary == summary
@@ -94,19 +105,12 @@ def test_each_run_collects_only_what_it_wrote(tmp_path, monkeypatch):
     figures, not the first's written a moment before."""
     import bench.run_all as ra
 
-    pkg = tmp_path / "bench"
-    pkg.mkdir()
-    (pkg / "__init__.py").write_text("")
-    for name, fig in (("bench_x", 1), ("bench_y", 2)):
-        (pkg / f"{name}.py").write_text(
-            "import json\nfrom pathlib import Path\n"
-            "def main(out_dir, quick=False):\n"
-            f"    (Path(out_dir) / '{name}.json').write_text(json.dumps("
-            f"{{'summary': {{'{name} figure': {fig}}}}}))\n")
-    monkeypatch.setattr(ra, "BENCH_DIR", pkg)
-    monkeypatch.setattr(ra, "REPO", tmp_path)
-    out = tmp_path / "results"
-    out.mkdir()
+    out = _fake_benchmarks(tmp_path, monkeypatch, {
+        name: ("import json\nfrom pathlib import Path\n"
+               "def main(out_dir, quick=False):\n"
+               f"    (Path(out_dir) / '{name}.json').write_text(json.dumps("
+               f"{{'summary': {{'{name} figure': {fig}}}}}))\n")
+        for name, fig in (("bench_x", 1), ("bench_y", 2))})
     a = ra.run_one("bench_x", out, True, 60)
     b = ra.run_one("bench_y", out, True, 60)
     assert a.status == b.status == "ok"
