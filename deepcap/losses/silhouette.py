@@ -276,7 +276,10 @@ def _nearest_boundary_vertex(contour: Tensor, uv: Tensor, boundary: Tensor, radi
         q[:, 0] += view_q.cpu().numpy() * gap
         x = pix.cpu().numpy().astype(np.float64)  # a copy: pix is returned
         x[:, 0] += view_p.cpu().numpy() * gap
-        d, j = cKDTree(q).query(x, distance_upper_bound=radius)
+        # the sliding-midpoint tree builds in half the time of the balanced one and answers
+        # these queries faster; the query uses torch's CPU threads, idle meanwhile
+        tree = cKDTree(q, balanced_tree=False, compact_nodes=False)
+        d, j = tree.query(x, distance_upper_bound=radius, workers=max(1, torch.get_num_threads()))
         hit = np.flatnonzero(np.isfinite(d))
         return (flat_q[torch.from_numpy(j[hit]).to(flat_q.device)],
                 pix[torch.from_numpy(hit).to(pix.device)])
