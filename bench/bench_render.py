@@ -4,8 +4,8 @@ Measures, for a ~7k-vertex capsule person stand-in at 1024 x 1024 in the simulat
 rig: the one-time costs (GL context, per-camera lens maps), an unlit ``render_mesh``, the
 full studio frame (shadow maps, lighting, spill, vignetting, Bayer noise, tone curve),
 supersampled and motion-blurred variants, and a reference measured in the same run: the
-``cv2.fillConvexPoly``-per-triangle rasteriser of the same mesh (mask only; field notes: about
-48 ms for 11k triangles at 1024 px). Projects a 100-frame session. Writes JSON and prints a
+``cv2.fillConvexPoly``-per-triangle rasteriser of the same mesh (mask only; docs/implementation-notes.md
+Sec. 3: about 48 ms for 11k triangles at 1024 px). Projects a 100-frame session. Writes JSON and prints a
 table; asserts nothing about time.
 
     .venv/bin/python -m bench.bench_render [--size 1024] [--cameras 14] [--frames 3]

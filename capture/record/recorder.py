@@ -109,7 +109,7 @@ class RecordConfig:
     compress: Literal["none", "zstd"] = "none"
     """Lossless compression of the frame payloads; ``zstd`` splits Bayer planes first."""
     zstd_level: int = 1
-    """zstd level (1: 300-400 frames/s per core at 1024 px, field notes)."""
+    """zstd level (1: 300-400 frames/s per core at 1024 px, docs/implementation-notes.md Sec. 3)."""
     compression_workers: int = 0
     """Threads of the shared compression pool; 0: one per CPU core."""
     ring_seconds: float = 4.0

@@ -2,8 +2,8 @@
 
 The visual hull is an outer bound: the true surface lies on or inside it, and is far inside
 where no silhouette touches it (across the top and bottom of horizontal arms, in concavities,
-under a skirt). The steps, each used only where it is reliable (field notes Sec. 4: ungated
-photo-consistency made things worse):
+under a skirt). The steps, each used only where it is reliable (docs/implementation-notes.md
+Sec. 3: ungated photo-consistency made things worse):
 
 1. **Limb prior** (:mod:`capture.template.limb_prior`): limbs keep uncarved corners in their
    hull cross-sections (arms and hands seen side-on by a horizontal ring, the legs between each

@@ -31,7 +31,7 @@ from rig.geometry.torch_ops import CameraTensors, rays_world
 MIN_CONFIDENCE = 0.4
 """Detections with a lower confidence are ignored (paper Eq. 2)."""
 SINGULAR_DIAGONAL = 1e-5
-"""Added to the diagonal of W when it is near singular (field notes Sec. 3)."""
+"""Added to the diagonal of W when it is near singular (docs/implementation-notes.md Sec. 2)."""
 SINGULAR_RCOND = 1e-6
 """W counts as near singular when its smallest eigenvalue is below this fraction of its largest
 (or it is zero): beyond a condition number of 1e6 a float32 solve loses all digits."""

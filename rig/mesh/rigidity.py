@@ -39,7 +39,7 @@ DEFAULT_RIGIDITY: dict[str, float] = {
     "scarf": 50.0,
     "socks": 50.0,
 }
-"""Rigidity per clothing label (field notes Sec. 3); label index = position in this order."""
+"""Rigidity per clothing label (docs/implementation-notes.md Sec. 2); label index = position in this order."""
 
 
 @dataclass(frozen=True)

@@ -29,7 +29,8 @@ BOARDS = {
 # RMS per axis of our corners on default renders (2x2 box filter, blur 0.6 px, noise 2 grey
 # levels) at 2.5-3.5 m (squares ~40-60 px), tilted up to 0.6 rad, measured over 8 poses:
 # charuco 0.021 px, chessboard 0.018 px (OpenCV: 0.076 and 0.040); AprilTag outline corners
-# from pupil-apriltags 0.05-0.08 px (field notes). Bounds: about 2x the measured values.
+# from pupil-apriltags 0.05-0.08 px (docs/implementation-notes.md Sec. 1). Bounds: about 2x the
+# measured values.
 RMS_BOUND_PX = {"charuco": 0.045, "chessboard": 0.04, "aprilgrid": 0.16}
 #: a detector may miss corners at the image border or behind a steep angle, not more
 MIN_FOUND_FRACTION = 0.9

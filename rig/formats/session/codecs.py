@@ -39,7 +39,7 @@ def is_bayer(pixel_format: str) -> bool:
 
 def codec_for(compress: str, pixel_format: str, image_size: tuple[int, int]) -> str:
     """The codec ``compress`` ('none' | 'zstd') means for a stream: zstd on the 4 Bayer planes
-    (split first: the field notes measured it fastest and smallest) when the frame is Bayer
+    (split first: measured fastest and smallest, docs/implementation-notes.md Sec. 3) when the frame is Bayer
     with even width and height, plain zstd otherwise."""
     if compress == "none":
         return "none"

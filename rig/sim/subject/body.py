@@ -25,7 +25,7 @@ from rig.skeleton import STUDIO_JOINTS, STUDIO_LANDMARKS
 LABEL_NAMES: tuple[str, ...] = ("skin", "face", "hair", "shirt", "skirt", "pants", "shoes")
 """Clothing labels; a vertex's label is an index into this tuple."""
 LABEL_RIGIDITY: tuple[float, ...] = (200.0, 200.0, 200.0, 10.0, 10.0, 15.0, 200.0)
-"""ARAP rigidity per label (field notes 3: loose cloth 10, pants 15, skin/face/shoes 200; short
+"""ARAP rigidity per label (docs/implementation-notes.md Sec. 2: loose cloth 10, pants 15, skin/face/shoes 200; short
 hair moves with the head and counts as skin)."""
 
 _J = {name: i for i, (name, _) in enumerate(STUDIO_JOINTS)}

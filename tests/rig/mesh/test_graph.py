@@ -273,7 +273,7 @@ def test_node_skin_weights_are_those_of_the_node_vertex(sphere_graph):
 
 # ----------------------------------------------------------------------------------------------
 # rigidity
-def test_default_table_follows_field_notes():
+def test_default_table_follows_implementation_notes():
     t = RigidityTable.default()
     assert t.as_dict() == {"skin": 200.0, "face": 200.0, "shoes": 200.0, "pants": 15.0,
                            "loose_cloth": 10.0, "scarf": 50.0, "socks": 50.0}

@@ -335,7 +335,8 @@ def test_pupil_apriltags_corners_on_aprilgrid(tmp_path):
     assert run.returncode == 0, run.stderr
     E = np.load(out)
     assert len(E) >= MIN_FOUND_FRACTION * 4 * 36 * 2
-    # measured 0.061-0.068 px per axis (field notes: AprilTag outline corners 0.044-0.081 px)
+    # measured 0.061-0.068 px per axis (docs/implementation-notes.md Sec. 1: AprilTag outline
+    # corners 0.044-0.081 px)
     assert np.all(np.sqrt((E ** 2).mean(axis=0)) < 0.1)
     assert np.all(np.abs(E.mean(axis=0)) < 0.02)  # no offset: the renderer's convention is exact
 
@@ -357,7 +358,8 @@ def test_back_print_of_double_sided_board(rig14):
     assert ids_front is None or len(ids_front) == 0
 
 
-# A renderer scale error (field notes: a truncated texture size gave 400 ppm) shows up here; the
+# A renderer scale error (docs/implementation-notes.md Sec. 1: a truncated texture size gave
+# 400 ppm) shows up here; the
 # detector's own error (~0.025 px at 4x4 sub-samples) leaves 1-35 ppm per pose (measured over 4
 # poses: 15, -1, 35, 1 ppm), so the mean of two poses stays within 50 ppm.
 SCALE_TOL_PPM = 50.0

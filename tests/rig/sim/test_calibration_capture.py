@@ -158,9 +158,10 @@ def test_default_board_fits():
 
 
 @pytest.mark.slow
-def test_full_size_ring_capture_detects_like_the_field_notes(tmp_path, capsys):
+def test_full_size_ring_capture_detects_like_the_implementation_notes(tmp_path, capsys):
     """14 cameras at 1024 px, 12 frames: OpenCV's ChArUco corners on the written images err by
-    about 0.1-0.2 px RMS per axis (field notes: 0.11-0.14 px, p99 0.7 px on such renders);
+    about 0.1-0.2 px RMS per axis (docs/implementation-notes.md Sec. 1: 0.11-0.14 px, p99 0.7 px on
+    such renders);
     every camera gets full-board views; no corner is reported where the truth says invisible."""
     out = tmp_path / "ring"
     cfg = CalibrationCaptureConfig(n_frames=12)

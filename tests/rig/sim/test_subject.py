@@ -69,7 +69,7 @@ def test_mesh_closed_single_component(which, request):
 
 def test_labels_and_rigidity(subject, pants_subject):
     rigidity = dict(zip(LABEL_NAMES, subject.label_rigidity, strict=True))
-    # field notes 3: loose cloth 10, pants 15, skin/face/shoes 200
+    # docs/implementation-notes.md Sec. 2: loose cloth 10, pants 15, skin/face/shoes 200
     assert rigidity["skirt"] == 10 and rigidity["shirt"] == 10 and rigidity["pants"] == 15
     assert rigidity["skin"] == rigidity["face"] == rigidity["shoes"] == 200
     np.testing.assert_array_equal(subject.vertex_rigidity, subject.label_rigidity[subject.labels])
