@@ -25,7 +25,6 @@ from __future__ import annotations
 import multiprocessing
 import os
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from functools import partial
@@ -37,6 +36,7 @@ import numpy as np
 
 from calibrate.corner_refinement import SymmetryRefineConfig, refine_corners_symmetry
 from rig.boards import Board
+from rig.workers import process_pool
 
 
 @dataclass
@@ -579,8 +579,8 @@ def _worker_pool(workers: int):
     if fork:
         cv2.setNumThreads(1)
     try:
-        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
-                                 initializer=None if fork else _init_worker) as pool:
+        # the workers die with this process (rig.workers): no orphan detects on after a kill
+        with process_pool(workers, ctx, None if fork else _init_worker) as pool:
             yield pool
     finally:
         if fork:

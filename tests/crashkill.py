@@ -29,7 +29,8 @@ import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -54,6 +55,8 @@ class Run:
     """Seconds from the first change under the watched folder to the last."""
     killed: tuple[str, str] | None = None
     """``(event, path)`` the hook killed the process at."""
+    orphans: list[str] = field(default_factory=list)
+    """Processes of the command still alive ``LINGER_S`` after only its parent was killed."""
 
     def describe(self) -> str:
         return (f"studio {' '.join(self.argv)}: exit {self.returncode} after "
@@ -75,9 +78,11 @@ def studio(argv: list[str]) -> list[str]:
 
 
 def run(argv: list, *, root: Path | None = None, kill_at: int | None = None,
-        timeout_s: float = 600.0) -> Run:
+        timeout_s: float = 600.0, parent_only: bool = False) -> Run:
     """Run ``studio argv`` in its own process group; with ``root``, list its changes under
-    ``root`` and (``kill_at``) SIGKILL it just before change number ``kill_at``."""
+    ``root`` and (``kill_at``) SIGKILL it just before change number ``kill_at`` (its whole
+    process group, or with ``parent_only`` the command's own process: then :attr:`Run.orphans`
+    lists the processes of the group still alive ``LINGER_S`` later, which are killed)."""
     argv = [str(a) for a in argv]
     with tempfile.TemporaryDirectory(prefix="crashkill-") as tmp:
         log = Path(tmp) / "events.log"
@@ -87,9 +92,20 @@ def run(argv: list, *, root: Path | None = None, kill_at: int | None = None,
                      PYTHONPATH=os.pathsep.join([str(SITE), *filter(None, [e.get("PYTHONPATH")])]))
             if kill_at is not None:
                 e["STUDIO_CRASH_AT"] = str(kill_at)
+            if parent_only:
+                e["STUDIO_CRASH_PARENT_ONLY"] = "1"
         t0 = time.monotonic()
-        proc = subprocess.run(studio(argv), env=e, cwd=REPO, capture_output=True, text=True,
-                              timeout=timeout_s, start_new_session=True, check=False)
+        # files, not pipes: workers that outlive a killed parent may hold them open
+        with open(Path(tmp) / "out", "w+") as out, open(Path(tmp) / "err", "w+") as err:
+            proc = subprocess.Popen(studio(argv), env=e, cwd=REPO, stdout=out, stderr=err,
+                                    text=True, start_new_session=True)
+            try:
+                proc.wait(timeout=timeout_s)
+            finally:
+                orphans = reap_group(proc.pid) if parent_only else []
+            out.seek(0)
+            err.seek(0)
+            stdout, stderr = out.read(), err.read()
         seconds = time.monotonic() - t0
         events, killed, times = [], None, []
         if log.is_file():
@@ -102,7 +118,65 @@ def run(argv: list, *, root: Path | None = None, kill_at: int | None = None,
                     events.append((int(k), event, path))
                     times.append(float(t))
     active = times[-1] - times[0] if times else 0.0
-    return Run(argv, proc.returncode, proc.stdout, proc.stderr, seconds, events, active, killed)
+    return Run(argv, proc.returncode, stdout, stderr, seconds, events, active, killed, orphans)
+
+
+LINGER_S = 5.0
+"""How long the processes of a command whose parent was killed may take to end."""
+
+
+def group_alive(pgid: int) -> list[str]:
+    """The live (not zombie) processes of process group ``pgid``: ``pid command`` each."""
+    alive = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
+            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if int(fields[2]) == pgid and fields[0] != "Z":  # fields: state, ppid, pgrp, ...
+            alive.append(f"{d.name} {cmd.strip()[:160]}")
+    return alive
+
+
+def reap_group(pgid: int, linger_s: float = LINGER_S) -> list[str]:
+    """Wait up to ``linger_s`` for process group ``pgid`` (a killed command's workers) to end;
+    returns what was still alive then (and kills it, so that it disturbs nothing after)."""
+    t0 = time.monotonic()
+    while True:
+        alive = group_alive(pgid)
+        if not alive or time.monotonic() - t0 > linger_s:
+            break
+        time.sleep(0.05)
+    if alive:
+        try:
+            os.killpg(pgid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    return alive
+
+
+def run_parent_killed(argv: list, started: Callable[[], bool], *, timeout_s: float = 600.0
+                      ) -> Run:
+    """Start ``studio argv``, SIGKILL its own process (not its workers) once ``started()`` is
+    true (polled every 5 ms; e.g. a worker's first output is there), if it is still running;
+    :attr:`Run.orphans` lists its processes still alive ``LINGER_S`` later."""
+    argv = [str(a) for a in argv]
+    t0 = time.monotonic()
+    with tempfile.TemporaryFile("w+") as err:  # a file, not a pipe: orphans may hold it
+        proc = subprocess.Popen(studio(argv), env=env(), cwd=REPO, stdout=subprocess.DEVNULL,
+                                stderr=err, text=True, start_new_session=True)
+        while not started() and proc.poll() is None and time.monotonic() - t0 < timeout_s:
+            time.sleep(0.005)
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=timeout_s)
+        orphans = reap_group(proc.pid)
+        err.seek(0)
+        return Run(argv, proc.returncode, "", err.read(), time.monotonic() - t0, [],
+                   orphans=orphans)
 
 
 def run_killed_after(argv: list, delay_s: float, *, started: Path | None = None,

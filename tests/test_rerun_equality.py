@@ -40,6 +40,7 @@ import numpy as np
 import pytest
 
 from tests.crashkill import (
+    LINGER_S,
     Run,
     canonical,
     compare_trees,
@@ -50,6 +51,7 @@ from tests.crashkill import (
     matches,
     run,
     run_killed_after,
+    run_parent_killed,
     temporaries,
 )
 
@@ -252,6 +254,13 @@ def make_job(name: str, inputs: dict[str, Path], capture: Path | None = None,
             volatile={"report.html": (r"re:took [0-9.]+ s",)}, done="report.html",
             refuses_when_done="already exists; pass --force",
             kill_commit=middle_chunk if name == "calibrate-video" else third_take_chunk)
+    if name.endswith("-workers"):  # the same job with 2 worker processes
+        job = make_job(name.removesuffix("-workers"), inputs, capture, takes)
+        base = job.argv
+        job.name = name
+        job.argv = lambda out: [*base(out)[:base(out).index("--workers")], "--workers", "2",
+                                *base(out)[base(out).index("--workers") + 2:]]
+        return job
     if name == "train":
         return Job(name, lambda out: [
             "train", inputs["dataset"], "-o", out, "--config", inputs["train_config"],
@@ -380,7 +389,7 @@ JOBS = ("dataset", "key", "track", "calibrate", "calibrate-video", "calibrate-ta
 
 def _job(name: str, request) -> Job:
     inputs = request.getfixturevalue("training_set" if name in ("track", "train") else "inputs")
-    cap = {"calibrate": "capture", "calibrate-takes": "capture",
+    cap = {"calibrate": "capture", "calibrate-takes": "capture", "calibrate-workers": "capture",
            "calibrate-video": "video_capture"}.get(name)
     takes = request.getfixturevalue("takes") if name == "calibrate-takes" else None
     return make_job(name, inputs, request.getfixturevalue(cap) if cap else None, takes)
@@ -441,6 +450,64 @@ def test_killed_after_its_last_file_a_rerun_equals_an_uninterrupted_run(
     points = after_the_last_file(job, ref[0].events)
     outcomes = [kill_and_rerun(job, ref, tmp_path / f"at{k}", kill_at=k) for k in points]
     report(job, ref[0], outcomes)
+
+
+# ------------------------------------------------------------------ several processes
+def _first_output(job: Job, out: Path) -> Callable[[], bool]:
+    """The moment to kill the parent of a job with workers: its workers' first result is on
+    disk (dataset: a shard the workers wrote; key: a PNG), while they work on the next."""
+    pattern = {"dataset-workers": "shards/shard_*/shard.json",
+               "key-workers": "*/*.png"}[job.name]
+    return lambda: any(out.glob(pattern))
+
+
+def kill_parent_and_rerun(job: Job, ref: tuple[Run, Path], case: Path) -> Outcome:
+    """SIGKILL the parent of ``job`` alone while its workers run (at its middle commit, the
+    hook told to spare the workers; for jobs whose workers write the files, once the first is
+    there), then as :func:`kill_and_rerun`: no half-written visible file, the rerun equals
+    the uninterrupted run. And the workers end with their parent (rig.workers): none is left
+    writing into the folder while the rerun runs."""
+    ref_run, ref_out = ref
+    out = case / "out"
+    case.mkdir(parents=True, exist_ok=True)
+    if job.name in ("dataset-workers", "key-workers"):  # the workers write: timed
+        k = run_parent_killed(job.argv(out), _first_output(job, out))
+        at = "first output"
+    else:
+        at_k = (job.kill_commit or middle_commit)(ref_run.events)
+        k = run(job.argv(out), root=out, kill_at=at_k, parent_only=True)
+        at = f"{k.killed[0]} {Path(k.killed[1]).name}" if k.killed else "?"
+    assert k.returncode == -signal.SIGKILL, k.describe()
+    problems = left_behind(job, out, ref_out)
+    assert not problems, f"studio {job.name}, parent killed at {at}, left: {problems}"
+    visible = sum(not hidden(r) for r in files(out))
+    again = run(job.argv(out) + list(job.rerun), root=out)
+    assert again.returncode == 0, f"parent killed at {at}; rerun: {again.describe()}"
+    assert not temporaries(out), temporaries(out)
+    diffs = compare_trees(out, ref_out, volatile=job.volatile, skip=job.skip)
+    assert not diffs, f"studio {job.name}, parent killed at {at}, rerun: differs from the " \
+                      f"uninterrupted run: {diffs[:12]}"
+    # checked last (reap_group killed them before the rerun): the folder is checked either way
+    assert not k.orphans, f"studio {job.name}: {len(k.orphans)} processes outlived their " \
+                          f"killed parent by {LINGER_S} s: {k.orphans}"
+    return Outcome(at, "parent", visible, "resumed", None)
+
+
+WORKER_JOBS = ("dataset-workers", "calibrate-workers", "key-workers")
+
+
+@pytest.mark.parametrize("name", [
+    "dataset-workers", pytest.param("calibrate-workers", marks=pytest.mark.slow),
+    # capture/keying/cli.py's _pool is a plain ProcessPoolExecutor (not this session's to
+    # change): its workers outlive a killed parent. The fix: rig.workers.process_pool there.
+    pytest.param("key-workers", marks=[pytest.mark.slow, pytest.mark.xfail(
+        strict=True, raises=AssertionError, reason="studio key's workers outlive a killed "
+        "parent until capture/keying/cli.py's _pool uses rig.workers.process_pool")])])
+def test_parent_killed_while_workers_run_a_rerun_equals_an_uninterrupted_run(
+        name, request, tmp_path, tmp_path_factory):
+    job = _job(name, request)
+    ref = reference(job, tmp_path_factory)
+    report(job, ref[0], [kill_parent_and_rerun(job, ref, tmp_path)])
 
 
 def test_the_kill_hook_kills_where_it_is_told(tmp_path):

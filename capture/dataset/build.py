@@ -38,6 +38,7 @@ from rig.geometry.crops import crop_camera, crop_padded
 from rig.geometry.distance_crops import distance_transform_crop
 from rig.names import name_problem
 from rig.rig import Rig
+from rig.workers import manager, process_pool
 
 DATASET_FORMAT = "studio-dataset/1"
 SHARD_FORMAT = "studio-dataset-shard/1"
@@ -427,7 +428,6 @@ def _run_jobs(todo: list[ShardJob], summaries: dict[int, dict], workers: int, pr
               n_cameras: int) -> None:
     import multiprocessing as mp
     import queue as queue_mod
-    from concurrent.futures import ProcessPoolExecutor
 
     from rich.progress import (
         BarColumn,
@@ -447,9 +447,10 @@ def _run_jobs(todo: list[ShardJob], summaries: dict[int, dict], workers: int, pr
                 summaries[job.index] = build_shard(job, lambda k: bar.advance(task, k))
             return
         ctx = mp.get_context("spawn")
-        with ctx.Manager() as manager, ProcessPoolExecutor(min(workers, len(todo)),
-                                                           mp_context=ctx) as pool:
-            ticks = manager.Queue()
+        # the workers write the shards: they die with this process (rig.workers), so none
+        # renames a shard into the folder after a kill, while a rerun writes it
+        with manager(ctx) as mgr, process_pool(min(workers, len(todo)), ctx) as pool:
+            ticks = mgr.Queue()
             pending = {pool.submit(_shard_worker, (job, ticks)): job.index for job in todo}
             while pending:
                 try:

@@ -21,7 +21,7 @@ import multiprocessing
 import os
 import queue
 import time
-from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures import Future
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -45,6 +45,7 @@ from rig.sim.boards import (
     camera_rays,
     render_board,
 )
+from rig.workers import manager, process_pool
 
 POSES_FORMAT = "studio-board-poses/1"
 #: face_seen codes in corners.npz
@@ -244,8 +245,8 @@ def _run_jobs(jobs: list[_CameraJob], workers: int | None, show: bool) -> list[t
                 bar.advance(task, len(job.poses))
             return results
         ctx = multiprocessing.get_context("spawn")  # no fork of a threaded parent
-        with ctx.Manager() as manager, ProcessPoolExecutor(workers, mp_context=ctx) as pool:
-            ticks = manager.Queue()
+        with manager(ctx) as mgr, process_pool(workers, ctx) as pool:  # die with this one
+            ticks = mgr.Queue()
             futures: list[Future] = [pool.submit(_render_camera, job, ticks) for job in jobs]
             done = 0
             while done < n_images:

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -36,6 +35,7 @@ from rig.errors import ConfigError
 from rig.fileio import atomic_dir
 from rig.sim.studio_scene import StudioSceneConfig
 from rig.sim.subject.subject import SimSubjectConfig
+from rig.workers import process_pool
 
 TRUTH_README = """# Ground truth of a simulated session
 
@@ -344,7 +344,7 @@ def simulate_session(out_dir: str | Path, config: SimSessionConfig | None = None
             else:
                 import multiprocessing as mp
 
-                with ProcessPoolExecutor(n_workers, mp_context=mp.get_context("spawn")) as pool:
+                with process_pool(n_workers, mp.get_context("spawn")) as pool:  # die with us
                     results = []
                     for r in pool.map(_render_camera, jobs):
                         results.append(r)

@@ -1,7 +1,8 @@
 """Loaded by a Python process started with this folder on ``PYTHONPATH`` (tests/crashkill.py):
 counts the file-system changes the process makes under ``$STUDIO_CRASH_ROOT`` and, with
 ``$STUDIO_CRASH_AT=k``, kills itself (its whole process group) with SIGKILL just before the
-k-th one happens.
+k-th one happens (with ``$STUDIO_CRASH_PARENT_ONLY``, itself alone: its worker processes
+live on, unless they see to dying with it).
 
 A change is a Python audit event: ``open`` for writing (``open()``, ``os.open``,
 ``tempfile.mkstemp``), ``os.rename``, ``os.replace``, ``os.remove``, ``os.rmdir``,
@@ -32,6 +33,7 @@ def _install(root: str, log_path: str, at: int | None) -> None:
     root = os.path.abspath(root)
     fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
     count = [0]
+    parent_only = bool(os.environ.get("STUDIO_CRASH_PARENT_ONLY"))
 
     def under_root(target) -> str | None:
         if target is None or isinstance(target, int):
@@ -60,7 +62,9 @@ def _install(root: str, log_path: str, at: int | None) -> None:
         count[0] += 1
         if at is not None and k == at:
             os.write(fd, f"kill\t{event}\t{paths[-1]}\n".encode("utf-8", "surrogateescape"))
-            if os.getpgrp() == os.getpid():  # a session leader: its workers die with it
+            # a session leader: its workers die with it, unless only the parent is to die
+            # ($STUDIO_CRASH_PARENT_ONLY: its workers must then end themselves, rig.workers)
+            if os.getpgrp() == os.getpid() and not parent_only:
                 os.killpg(os.getpgrp(), signal.SIGKILL)
             os.kill(os.getpid(), signal.SIGKILL)
         os.write(fd, f"{k}\t{event}\t{time.monotonic():.6f}\t{paths[-1]}\n".encode(
