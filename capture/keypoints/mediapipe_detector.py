@@ -34,6 +34,7 @@ import numpy as np
 
 from rig.errors import ConfigError, StudioError
 from rig.formats.keypoints import N_LANDMARKS, Keypoints, apply_mapping
+from rig.workers import manager, process_pool
 
 N_BLAZEPOSE = 33
 DETECTOR_NAME = "mediapipe-pose-full"
@@ -333,7 +334,6 @@ def mediapipe_keypoints(path, cameras: list[str], frames: np.ndarray,
     """
     import multiprocessing as mp
     import queue as queue_mod
-    from concurrent.futures import ProcessPoolExecutor
 
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
 
@@ -351,9 +351,8 @@ def mediapipe_keypoints(path, cameras: list[str], frames: np.ndarray,
                                          lambda: bar.advance(task))
         else:
             ctx = mp.get_context("spawn")
-            with ctx.Manager() as manager, ProcessPoolExecutor(min(workers, C),
-                                                               mp_context=ctx) as pool:
-                ticks = manager.Queue()
+            with manager(ctx) as mgr, process_pool(min(workers, C), ctx) as pool:
+                ticks = mgr.Queue()  # the workers die with this process (rig.workers)
                 pending = {pool.submit(_camera_job, (path, cameras, c, frames, cfg, ticks))
                            for c in range(C)}
                 while pending:
