@@ -24,7 +24,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from deepcap.layers.ops import check_batch, check_tensor, mat_vec
+from deepcap.layers.checks import check_batch, check_tensor
+from deepcap.layers.tensor_geometry import mat_vec
 from rig.errors import ShapeError
 from rig.geometry.torch_ops import CameraTensors, rays_world
 

@@ -20,9 +20,10 @@ from torch import Tensor
 
 from deepcap.character.subject import Character
 from deepcap.layers.alignment import MIN_CONFIDENCE, GlobalAlignmentLayer
+from deepcap.layers.checks import check_batch, check_tensor
 from deepcap.layers.deformation import DeformationLayer
 from deepcap.layers.kinematics import KinematicsLayer
-from deepcap.layers.ops import camera_to_world, check_batch, check_tensor
+from deepcap.layers.tensor_geometry import camera_to_world
 from rig.geometry.torch_ops import CameraTensors
 
 

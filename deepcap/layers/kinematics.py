@@ -8,7 +8,7 @@ Forward kinematics exactly as ``rig.skeleton.Skeleton.forward_kinematics`` (docs
 In the paper's use ``t = 0``: the skeleton is posed *camera-root-relative* (``alpha`` is the root
 rotation relative to the input camera c', the root at the origin), and the global alignment layer
 brings it to the world with ``P_m = R_c'^T P_c',m + t``
-(:func:`deepcap.layers.ops.camera_to_world`).
+(:func:`deepcap.layers.tensor_geometry.camera_to_world`).
 Joints at the same depth of the tree are composed together, so a batch costs one step per tree
 level (7 for the studio skeleton), not one per joint.
 """
@@ -21,9 +21,8 @@ import torch
 from torch import Tensor
 
 from deepcap.character.subject import SkeletonTensors
-from deepcap.layers.ops import (
-    check_batch,
-    check_tensor,
+from deepcap.layers.checks import check_batch, check_tensor
+from deepcap.layers.tensor_geometry import (
     mat_mul,
     mat_vec,
     rigid_compose,

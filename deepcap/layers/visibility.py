@@ -57,7 +57,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from deepcap.layers.ops import check_tensor
+from deepcap.layers.checks import check_tensor
 from rig.errors import ShapeError
 
 RasterMethod = Literal["torch", "outline", "cv2"]

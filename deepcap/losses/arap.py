@@ -11,7 +11,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from deepcap.layers.ops import check_batch, check_tensor, mat_vec
+from deepcap.layers.checks import check_batch, check_tensor
+from deepcap.layers.tensor_geometry import mat_vec
 from rig.geometry.torch_ops import euler_xyz_to_matrix
 
 

@@ -14,7 +14,7 @@ import torch
 from torch import Tensor
 
 from deepcap.layers.alignment import MIN_CONFIDENCE, effective_confidence
-from deepcap.layers.ops import check_tensor
+from deepcap.layers.checks import check_tensor
 from rig.geometry.torch_ops import CameraTensors, project_points
 
 TORSO_LANDMARKS: tuple[str, ...] = ("Neck", "RShoulder", "LShoulder", "MidHip", "RHip", "LHip")

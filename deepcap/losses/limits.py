@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from deepcap.layers.ops import check_tensor
+from deepcap.layers.checks import check_tensor
 
 
 def limit_loss(theta: Tensor, limits: Tensor) -> Tensor:

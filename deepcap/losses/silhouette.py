@@ -40,7 +40,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from deepcap.layers.ops import check_tensor, mat_vec, vertex_normals
+from deepcap.layers.checks import check_tensor
+from deepcap.layers.tensor_geometry import mat_vec, vertex_normals
 from deepcap.layers.visibility import RasterMethod, boundary_vertices, coverage_mask
 from rig.errors import ShapeError
 from rig.geometry.torch_ops import CameraTensors, project_points, world_to_camera

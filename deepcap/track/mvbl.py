@@ -41,7 +41,7 @@ from torch import Tensor
 from deepcap.character.subject import Character
 from deepcap.layers.alignment import MIN_CONFIDENCE
 from deepcap.layers.character_model import CharacterModel
-from deepcap.layers.ops import vertex_normals
+from deepcap.layers.tensor_geometry import vertex_normals
 from deepcap.layers.visibility import boundary_vertices, coverage_mask
 from deepcap.losses.arap import arap_loss
 from deepcap.losses.keypoints import TORSO_LANDMARKS, hierarchical_weights, keypoint_loss

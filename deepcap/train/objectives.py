@@ -18,7 +18,7 @@ import torch
 from torch import Tensor
 
 from deepcap.layers.character_model import CharacterModel
-from deepcap.layers.ops import camera_to_world, vertex_normals
+from deepcap.layers.tensor_geometry import camera_to_world, vertex_normals
 from deepcap.layers.visibility import boundary_vertices, coverage_mask
 from deepcap.losses import arap_loss, keypoint_graph_loss, keypoint_loss, limit_loss
 from deepcap.losses.silhouette import (
