@@ -16,7 +16,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from rig.errors import ConfigError, FileFormatError, StudioError
+from rig.errors import ConfigError, DiskFullError, FileFormatError, StudioError
 
 EXIT_PROBLEMS = 1
 EXIT_INTERRUPTED = 130
@@ -58,7 +58,7 @@ def record(
     the recording runs until Ctrl-C. Prints live status, then the diagnostics summary.
     """
     from capture.record.drivers import build_studio_hardware
-    from capture.record.recorder import DiskFullError, RecordConfig, Recorder
+    from capture.record.recorder import RecordConfig, Recorder
     from capture.record.status import StatusDisplay
     from rig.studio_config import read_studio_config
 
@@ -102,8 +102,8 @@ def record(
         typer.echo(f"warning: {p}", err=True)
     kept = result.report["totals"]["frames"]
     if result.state == "disk-full":
-        raise DiskFullError(f"{result.reason}; the session keeps the {kept} frames written "
-                            f"before ({session})")
+        raise DiskFullError(session, f"{result.reason}; the session keeps the {kept} frames "
+                                     f"written before ({session})")
     if result.state == "interrupted":
         typer.echo(f"interrupted ({result.reason}); {kept} frames kept in {session}", err=True)
         raise typer.Exit(EXIT_INTERRUPTED)

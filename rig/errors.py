@@ -54,10 +54,16 @@ class ConfigError(StudioError):
 
 class DiskFullError(StudioError):
     """A file could not be written: its disk (or quota, or file-size limit) is full. What was
-    written before is intact (atomic writes); the half-written file was removed."""
+    written before is intact (atomic writes); the half-written file was removed.
 
-    def __init__(self, path: str | Path | None, err: OSError) -> None:
+    ``err`` is the write's ``OSError``, or, for a writer that stopped itself (the recorder, on a
+    full disk or its byte budget), the whole message, saying what was kept."""
+
+    def __init__(self, path: str | Path | None, err: OSError | str) -> None:
         self.path = None if path is None else Path(path)
+        if isinstance(err, str):
+            super().__init__(err)
+            return
         where = f"{path}: " if path is not None else ""
         super().__init__(f"{where}the disk is full ({err.strerror or err}); free some space "
                          f"or write elsewhere")

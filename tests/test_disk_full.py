@@ -249,3 +249,17 @@ def test_a_disk_full_anywhere_is_one_line_and_other_os_errors_stay_bugs(capsys):
                        f"some space or write elsewhere", line
     with pytest.raises(PermissionError):
         run_app(app_raising(PermissionError(errno.EACCES, "Permission denied", "/x")), [])
+
+
+def test_a_writer_that_stopped_itself_raises_the_one_disk_full_error_with_its_message():
+    """The recorder's stop on a full disk is rig.errors.DiskFullError too (one class), with the
+    message it wrote (what the session kept), not the atomic writers' sentence."""
+    from rig.errors import DiskFullError, StudioError
+
+    msg = "disk full while writing camera 'cam0'; the session keeps the 7 frames written before (S)"
+    err = DiskFullError("S", msg)
+    assert isinstance(err, StudioError) and str(err) == msg and err.path == Path("S")
+    import capture.record
+    import capture.record.recorder
+    assert not hasattr(capture.record, "DiskFullError")
+    assert not hasattr(capture.record.recorder, "DiskFullError")

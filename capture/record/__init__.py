@@ -1,7 +1,7 @@
 """Synchronized recording (docs/recording.md): the recorder, its ring buffers, writers,
 trigger-index matching, live status, diagnostics and the driver factory."""
 
-from capture.record.recorder import DiskFullError, RecordConfig, Recorder, RecordResult
+from capture.record.recorder import RecordConfig, Recorder, RecordResult
 from capture.record.softtrigger import HostTrigger
 
-__all__ = ["DiskFullError", "HostTrigger", "RecordConfig", "RecordResult", "Recorder"]
+__all__ = ["HostTrigger", "RecordConfig", "RecordResult", "Recorder"]

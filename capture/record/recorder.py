@@ -57,7 +57,7 @@ from rig.drivers.base import (
     TriggerBox,
     TriggerSource,
 )
-from rig.errors import ConfigError, StudioError
+from rig.errors import ConfigError
 from rig.formats.session import (
     CameraInfo,
     DiskBudget,
@@ -69,12 +69,6 @@ from rig.formats.session import (
     utc_now,
     write_part_manifest,
 )
-
-
-class DiskFullError(StudioError):
-    """The recording stopped because the disk (or the byte budget) is full; what was written
-    before is kept and valid."""
-
 
 RESERVE_NAME = ".reserve"
 RESERVE_BYTES = 256 * 1024
