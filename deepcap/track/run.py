@@ -33,7 +33,7 @@ import torch
 
 from deepcap.character.subject import load_character
 from deepcap.data.loader import DatasetReader, crop_affine_of, frame_views
-from deepcap.evaluate.metrics import pose_metrics, vertex_error_mm
+from deepcap.evaluate.metrics import mask_iou, pose_metrics, vertex_error_mm
 from deepcap.track.mvbl import FrameObservation, FramePose, MultiViewTracker, TrackConfig
 from rig.errors import ConfigError, FileFormatError
 from rig.fileio import atomic_path, atomic_write_text, remove_temporaries, sha256_file
@@ -113,10 +113,7 @@ def silhouette_iou(tracker: MultiViewTracker, pose: FramePose, reader: DatasetRe
     uv = project_to_dt(V, tracker.cams, scale, offset)[0, idx]  # (V, N, 2)
     cover = coverage_mask(uv, tracker.character.faces, (size, size), method=tracker.cfg.raster,
                           front_only=tracker.front_only).cpu().numpy()
-    for k, (c, s) in enumerate(zip(cams, samples)):
-        mask = s["mask"] > 127
-        union = np.logical_or(mask, cover[k]).sum()
-        out[c] = np.logical_and(mask, cover[k]).sum() / union if union else 1.0
+    out[cams] = mask_iou(cover, np.stack([s["mask"] > 127 for s in samples]))
     return out
 
 

@@ -24,7 +24,7 @@ import torch
 
 from deepcap.data.loader import DatasetReader, StudioTrainingDataset
 from deepcap.evaluate.bones import rescale_bones
-from deepcap.evaluate.metrics import pose_metrics
+from deepcap.evaluate.metrics import mask_iou, pose_metrics
 from deepcap.evaluate.silhouettes import crop_coverage, crop_masks, iou_summary
 from deepcap.layers.character_model import CharacterModel
 from deepcap.losses.keypoints import reprojection_residuals
@@ -134,9 +134,7 @@ def validate(model: CharacterModel, posenet: PoseNet, defnet: DefNet | None,
 
 
 def _iou(cover: np.ndarray, masks: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    inter = np.logical_and(cover, masks).sum((-1, -2))
-    union = np.logical_or(cover, masks).sum((-1, -2))
-    return np.where(valid, np.where(union > 0, inter / np.maximum(union, 1), 1.0), np.nan)
+    return np.where(valid, mask_iou(cover, masks), np.nan)
 
 
 def _overlay(image: np.ndarray, cover: np.ndarray, mask: np.ndarray) -> np.ndarray:
