@@ -1,8 +1,19 @@
-"""Atomic file output: write to a temporary sibling, fsync, rename. Never half-written files."""
+"""Atomic file output: write to a temporary sibling, fsync, rename, fsync the folder. Never
+half-written files, and none lost by a power cut once the writer has returned.
+
+The order is what makes a power cut safe (the kernel writes dirty pages and directory entries
+back in any order): every byte of the temporary is fsynced before the rename, so the name
+never points at data still in the page cache (after a cut: the old file or the new, complete);
+then the folder holding the new name is fsynced, so a returned write is on the disk, name
+included. Folders the writer creates are made durable the same way (each new folder's parent
+fsynced). :func:`atomic_dir` fsyncs every file and folder inside the temporary folder before its
+rename. ``tests/rig/test_fsync_order.py`` checks the order by recording the calls.
+"""
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import os
 import re
@@ -14,6 +25,52 @@ from pathlib import Path
 from rig.errors import DiskFullError, is_disk_full
 
 
+def fsync_dir(folder: str | Path) -> None:
+    """fsync a folder: its entries (files created, renamed or removed in it) reach the disk.
+    A file system that cannot fsync a folder (EINVAL, ENOTSUP: some network and FUSE ones)
+    is let be: there is nothing more to ask of it."""
+    try:
+        fd = os.open(folder, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    except OSError:
+        return  # no such folder (removed meanwhile) or not openable: nothing to sync
+    try:
+        os.fsync(fd)
+    except OSError as err:
+        if err.errno not in (errno.EINVAL, errno.ENOTSUP, errno.EBADF):
+            raise
+    finally:
+        os.close(fd)
+
+
+def make_dirs(folder: str | Path) -> Path:
+    """``folder`` and any missing parents, each new one's entry fsynced into its parent (a
+    power cut does not take a folder away whose files were reported written)."""
+    folder = Path(folder)
+    if folder.is_dir():
+        return folder
+    missing = []
+    p = folder
+    while not p.exists() and p != p.parent:
+        missing.append(p)
+        p = p.parent
+    folder.mkdir(parents=True, exist_ok=True)
+    for d in reversed(missing):
+        fsync_dir(d.parent)
+    return folder
+
+
+def fsync_tree(folder: str | Path) -> None:
+    """fsync every file and folder under ``folder`` (files first, then their folder)."""
+    for root, _dirs, names in os.walk(folder, topdown=False):
+        for name in names:
+            fd = os.open(os.path.join(root, name), os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+        fsync_dir(root)
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | Path, *, suffix: str | None = None) -> Iterator[Path]:
     """Yield a temporary path next to ``path``; rename it onto ``path`` if the block succeeds.
@@ -23,7 +80,7 @@ def atomic_path(path: str | Path, *, suffix: str | None = None) -> Iterator[Path
     and ``path`` is left untouched.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    make_dirs(path.parent)
     fd, tmp = tempfile.mkstemp(
         prefix=f".{path.name}.", suffix=".tmp" + (suffix if suffix is not None else path.suffix),
         dir=path.parent,
@@ -37,8 +94,9 @@ def atomic_path(path: str | Path, *, suffix: str | None = None) -> Iterator[Path
     try:
         yield tmp_path
         with open(tmp_path, "rb") as fh:
-            os.fsync(fh.fileno())
+            os.fsync(fh.fileno())  # the data first: the name never points at unsynced pages
         os.replace(tmp_path, path)
+        fsync_dir(path.parent)  # then the name: returned means on the disk
     except BaseException as err:
         with contextlib.suppress(FileNotFoundError):
             tmp_path.unlink()
@@ -68,13 +126,15 @@ def atomic_dir(path: str | Path, *, overwrite: bool = False) -> Iterator[Path]:
     path = Path(path)
     if path.exists() and not overwrite:
         raise FileExistsError(f"{path} already exists")
-    path.parent.mkdir(parents=True, exist_ok=True)
+    make_dirs(path.parent)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
     try:
         yield tmp
+        fsync_tree(tmp)  # every file and folder inside, before the name appears
         if path.exists():
             shutil.rmtree(path)
         os.replace(tmp, path)
+        fsync_dir(path.parent)
     except BaseException as err:
         shutil.rmtree(tmp, ignore_errors=True)
         if is_disk_full(err):

@@ -9,7 +9,10 @@ payloads are memoryviews of the ring slots: no copy, no allocation per frame in 
 thread fsyncs the chunk and the index every ``fsync_interval_s`` (and the chunk a rollover
 retired), then drops the synced pages from the page cache. Durability is the same as
 ``CameraStreamWriter``'s: a killed process loses nothing written; a power loss loses at most the
-last ``fsync_interval_s`` plus one fsync. A sync error (EIO, or ENOSPC from delayed allocation)
+last ``fsync_interval_s`` plus one fsync. Each sync round fsyncs the chunks' data, then (when a
+chunk was created since) the camera's folder, then the index, so an index record on the disk
+never points into a chunk whose data or name is not; the camera's folder and the names of its
+files are fsynced when they are created. A sync error (EIO, or ENOSPC from delayed allocation)
 is raised by the next :meth:`ChunkStreamWriter.write_batch`.
 """
 
@@ -100,13 +103,17 @@ class ChunkStreamWriter:
         self._closed = False
         self._wake = threading.Event()
         self._stop = threading.Event()
-        self.folder.mkdir(parents=True, exist_ok=False)
-        from rig.fileio import atomic_write_text
+        self._dir_dirty = False  # a chunk was created since the folder's last fsync
+        from rig.fileio import atomic_write_text, fsync_dir, make_dirs
 
+        make_dirs(self.folder.parent)
+        self.folder.mkdir(exist_ok=False)
+        fsync_dir(self.folder.parent)  # the camera's folder survives a power cut
         atomic_write_text(self.folder / "camera.json", json.dumps(info.to_dict(), indent=2))
         self._index_fd = os.open(self.folder / "index.bin",
                                  os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
         self._events = open(self.folder / "events.jsonl", "a", encoding="utf-8")  # noqa: SIM115
+        fsync_dir(self.folder)  # and the names of its index and events files
         self._syncer: threading.Thread | None = None
         if fsync_interval_s:
             self._syncer = threading.Thread(target=self._sync_loop, daemon=True,
@@ -138,6 +145,7 @@ class ChunkStreamWriter:
             old = self._chunk_fd
             self._chunk_fd, self._chunk_no = fd, number
             self._chunk_size, self._dropped_to = len(head), 0
+            self._dir_dirty = True  # its name is synced after its data (_sync_dir)
             if old >= 0:
                 self._retired.append(old)
         self.bytes_written += len(head)
@@ -248,6 +256,24 @@ class ChunkStreamWriter:
                     os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
             finally:
                 os.close(fd)
+        if retired:
+            self._sync_dir()
+
+    def _sync_dir(self) -> None:
+        """fsync the camera's folder if a chunk was created since it last was: after the
+        chunks' data, before the index that points into them (a power cut never leaves index
+        records on the disk whose chunk's name is not)."""
+        from rig.fileio import fsync_dir
+
+        with self._lock:
+            dirty, self._dir_dirty = self._dir_dirty, False
+        if dirty:
+            try:
+                fsync_dir(self.folder)
+            except OSError:
+                with self._lock:
+                    self._dir_dirty = True
+                raise
 
     def sync(self) -> None:
         """fsync retired chunks, the current chunk and the index; drop synced pages."""
@@ -268,6 +294,7 @@ class ChunkStreamWriter:
                 with self._lock:
                     if self._chunk_no == number:
                         self._dropped_to = max(self._dropped_to, size)
+            self._sync_dir()
             os.fsync(index_fd)
         finally:
             if fd >= 0:

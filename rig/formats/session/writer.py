@@ -21,7 +21,7 @@ from typing import Any, Self
 import numpy as np
 
 from rig.errors import ConfigError, ShapeError
-from rig.fileio import atomic_write_text
+from rig.fileio import atomic_write_text, fsync_dir, make_dirs
 from rig.formats.session.codecs import codec_for, encode
 from rig.formats.session.layout import (
     CHUNK_HEADER_SIZE,
@@ -79,11 +79,15 @@ class CameraStreamWriter:
         self._chunk_size = 0
         self._synced_size = 0
         self._last_sync = time.monotonic()
-        self.folder.mkdir(parents=True, exist_ok=False)
+        self._dir_dirty = False  # a chunk was created since the folder's last fsync
+        make_dirs(self.folder.parent)
+        self.folder.mkdir(exist_ok=False)
+        fsync_dir(self.folder.parent)  # the camera's folder survives a power cut
         atomic_write_text(self.folder / "camera.json", json.dumps(info.to_dict(), indent=2))
         self._index_fd = os.open(self.folder / "index.bin",
                                  os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
         self._events = open(self.folder / "events.jsonl", "a", encoding="utf-8")  # noqa: SIM115
+        fsync_dir(self.folder)  # and the names of its index and events files
 
     # -- files
     def _open_chunk(self) -> None:
@@ -91,6 +95,7 @@ class CameraStreamWriter:
         self._chunk_no += 1
         path = self.folder / chunk_name(self._chunk_no)
         self._chunk_fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        self._dir_dirty = True  # its name is synced after its data (_sync)
         self._chunk_size = self._synced_size = 0
         head = pack_chunk_header(self._chunk_no, self.info.name, self.info.pixel_format,
                                  self.info.host)
@@ -129,6 +134,9 @@ class CameraStreamWriter:
                 # written frames are not read back: keep the page cache for the ring buffers
                 os.posix_fadvise(self._chunk_fd, 0, self._chunk_size, os.POSIX_FADV_DONTNEED)
             self._synced_size = self._chunk_size
+        if self._dir_dirty:  # the new chunk's name, after its data, before the index
+            fsync_dir(self.folder)
+            self._dir_dirty = False
         os.fsync(self._index_fd)
         self._last_sync = time.monotonic()
 
