@@ -34,7 +34,7 @@ from rig.fileio import atomic_dir, atomic_path, atomic_write_text, remove_tempor
 from rig.formats.arrays import ArraySpec, read_npy
 from rig.formats.keypoints import CONFIDENCE_THRESHOLD, LANDMARK_NAMES, N_LANDMARKS, Keypoints
 from rig.formats.yamlio import dump_yaml, load_yaml
-from rig.geometry.crops import crop_camera, crop_padded
+from rig.geometry.crops import crop_camera, crop_padded, input_box
 from rig.geometry.distance_crops import distance_transform_crop
 from rig.names import name_problem
 from rig.rig import Rig
@@ -94,27 +94,6 @@ def field_specs(cfg: DatasetConfig) -> dict[str, FieldSpec]:
 
 
 # ------------------------------------------------------------------------------ one sample
-
-
-def input_box(mask: np.ndarray, uv: np.ndarray, margin_frac: float) -> tuple[int, int, int]:
-    """Square box (x0, y0, side) in image pixels around the mask's bounding box and the given
-    keypoints (M', 2) that lie in the image, ``margin_frac`` of its longer side wider on every
-    side; it may reach beyond the image."""
-    h, w = mask.shape
-    ys = np.flatnonzero(mask.any(axis=1))
-    xs = np.flatnonzero(mask.any(axis=0))
-    lo = np.array([xs[0], ys[0]], np.float64)
-    hi = np.array([xs[-1], ys[-1]], np.float64)
-    inside = uv[np.all((uv >= -0.5) & (uv <= np.array([w, h]) - 0.5), axis=-1)]
-    if inside.size:
-        lo = np.minimum(lo, np.floor(inside.min(axis=0)))
-        hi = np.maximum(hi, np.ceil(inside.max(axis=0)))
-    extent = float(np.max(hi - lo + 1))
-    side = int(np.ceil(extent * (1 + 2 * margin_frac)))
-    centre2 = lo + hi  # twice the centre
-    x0 = int(np.floor((centre2[0] + 1 - side) / 2))
-    y0 = int(np.floor((centre2[1] + 1 - side) / 2))
-    return x0, y0, side
 
 
 @dataclass

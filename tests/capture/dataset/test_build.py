@@ -276,3 +276,28 @@ def test_a_folder_that_is_not_a_dataset_is_never_replaced(sim_session, sim_keypo
     assert main(_cli(sim_session, sim_keypoints, keep, "--overwrite")) == 2
     assert "not a dataset build" in capsys.readouterr().err
     assert (keep / "notes.txt").read_text() == "keep me"
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_sample_box_is_rig_input_box_by_definition(seed) -> None:
+    """The training set's input crop is the box of rig.geometry.crops.input_box (its one
+    home), checked against the box written from the definition: a dataset-side copy that
+    drifted (margin, rounding, which keypoints count) would change these integers."""
+    from rig.camera import Camera
+    from tests.rig.geometry.test_crops import reference_box
+
+    rng = np.random.default_rng(seed)
+    w, h = 120, 90
+    mask = np.zeros((h, w), bool)
+    x0, y0 = int(rng.integers(5, 60)), int(rng.integers(5, 40))
+    mask[y0:y0 + int(rng.integers(10, 40)), x0:x0 + int(rng.integers(5, 50))] = True
+    uv = rng.uniform([-10.0, -10.0], [w + 10.0, h + 10.0], size=(21, 2))
+    confidence = rng.uniform(0.5, 1.0, 21)
+    image = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+    cam = Camera("c", (w, h), np.array([[100.0, 0, w / 2], [0, 100.0, h / 2], [0, 0, 1]]))
+    cfg = DatasetConfig()
+    sample = build_mod.make_sample(image, mask, uv, confidence, cam, cfg)
+    assert not isinstance(sample, str), sample
+    bx, by, side = reference_box(mask, uv, cfg.input_margin_frac, (w, h))
+    S = cfg.input_size_px
+    np.testing.assert_array_equal(sample.arrays["input_crop"], [bx, by, S / side, S / side, S])
