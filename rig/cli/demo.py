@@ -118,7 +118,9 @@ def train_settings(quick: bool) -> dict:
              "limit_schedule": [[0.0, 1.0], [1.0 / 3.0, 0.1], [0.5, 0.0]]},
             {"iterations": 40, "learning_rate": 2e-4, "w_keypoints": 1e-4},
             {"iterations": 40, "learning_rate": 1e-4, "w_keypoints": 1e-5}]}
-        cfg["defnet"] = {"iterations": 60, "batch_size": 4, "learning_rate": 1e-4}
+        # DefNet keeps the profile's (the paper's) learning rate: at 1e-4 it learned one
+        # large deformation for every frame (docs/training.md "DefNet, diagnosed")
+        cfg["defnet"] = {"iterations": 60, "batch_size": 4}
         cfg.update(validation_every=100, checkpoint_every=50)
     return cfg
 
