@@ -67,6 +67,7 @@ from calibrate.pipeline import CalibrationConfig, calibrate_detections
 from rig.boards import Board, read_board
 from rig.errors import StudioError
 from rig.fileio import atomic_write_text
+from rig.formats.arrays import read_npz
 from rig.formats.studio import read_calibration
 from rig.rig import Rig
 
@@ -714,8 +715,8 @@ def main(out_dir: Path | str = Path("bench/results"), quick: bool = False,
     root = capture_dir(out_dir, spec, seed)
     board = read_board(root / "board.yaml")
     truth = read_calibration(root / "ground_truth" / "calibration.yaml")
-    with np.load(root / "ground_truth" / "corners.npz", allow_pickle=False) as z:
-        truth_npz = {k: z[k] for k in ("corners_px", "visible", "camera_names")}
+    truth_npz = read_npz(root / "ground_truth" / "corners.npz",
+                         ("corners_px", "visible", "camera_names"))
     workers = os.cpu_count() or 1
     dets, det_time, corner_acc = {}, {}, {}
     session = session_dir(root)

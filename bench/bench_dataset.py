@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from rig.fileio import atomic_write_text
+from rig.formats.arrays import read_npy
 
 
 def _session(scratch: Path, quick: bool) -> tuple[Path, dict]:
@@ -94,7 +95,7 @@ def run(out_dir: Path, quick: bool, session: Path | None = None) -> dict:
                 "samples_per_s": round(res.samples / res.elapsed_s, 2)}
             ds_dir = out
         shard = next((ds_dir / "shards").iterdir())
-        n = len(np.load(shard / "frame.npy", mmap_mode="r"))
+        n = len(read_npy(shard / "frame.npy", mmap_mode="r"))
         per_sample = sum(f.stat().st_size for f in shard.glob("*.npy")) / max(n, 1)
         result["storage"] = {"bytes_per_sample": round(per_sample),
                              "gb_for_14_cameras_x_30000_frames":
@@ -120,7 +121,7 @@ def run(out_dir: Path, quick: bool, session: Path | None = None) -> dict:
                     "samples_per_s": round(rate, 2),
                     "samples_per_s_per_worker": round(rate / max(workers, 1), 2)}
         # the physical limit of one worker: copying a multi-view sample's DT bytes in memory
-        dt = np.load(shard / "dt.npy", mmap_mode="r")
+        dt = read_npy(shard / "dt.npy", mmap_mode="r")
         block = np.asarray(dt[: len(kp.cameras)]).copy()
         dst = np.empty_like(block)
         t0 = time.perf_counter()

@@ -40,6 +40,7 @@ import numpy as np
 import torch
 
 from rig.fileio import atomic_write_text
+from rig.formats.arrays import read_npz
 
 CAMERA = "cam05"
 
@@ -116,8 +117,7 @@ def main(out_dir: str | Path = "bench/results", quick: bool = False,
                              f"{2 * batch}")
         startup_s = 2 * t_one - t_two
         times = [t_two - t_one]
-        with np.load(tmp / f"run{2 * batch}" / "result.npz") as z:
-            crops = z["crops"]
+        crops = read_npz(tmp / f"run{2 * batch}" / "result.npz", ("crops",))["crops"]
         from deepcap.infer.inputs import open_inputs
         from rig.geometry.crops import person_crop
 

@@ -36,6 +36,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from rig.formats.arrays import read_npz
+
 SET = "pose2sim_multiperson_4cam"
 ROOTS = [Path(__file__).resolve().parents[1] / "tests" / "data",
          Path(__file__).resolve().parents[1] / "tests" / "data" / "real",
@@ -154,10 +156,9 @@ def dlt(xn: np.ndarray, P: np.ndarray, use: np.ndarray) -> np.ndarray:
 def load_keypoints(path: str | Path) -> dict[str, np.ndarray]:
     """``cameras, frames, uv (F, C, M, 2), confidence (F, C, M), source (F, C, M)`` of a
     keypoints.npz (``source`` all detected when the file has none)."""
-    with np.load(path, allow_pickle=False) as z:
-        out = {k: z[k] for k in ("cameras", "frames", "uv", "confidence")}
-        out["source"] = (z["source"] if "source" in z.files
-                         else np.zeros(out["confidence"].shape, np.uint8))
+    out: dict = read_npz(path, ("cameras", "frames", "uv", "confidence"), ("source",))
+    if "source" not in out:
+        out["source"] = np.zeros(out["confidence"].shape, np.uint8)
     out["cameras"] = [str(c) for c in out["cameras"]]
     out["uv"] = out["uv"].astype(np.float64)
     out["confidence"] = out["confidence"].astype(np.float64)
