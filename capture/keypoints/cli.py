@@ -115,6 +115,11 @@ def keypoints(
                                                "them.")] = None,
     raw_output: Annotated[Path | None, typer.Option("--raw", help="Also write the unfiltered "
                                                     "detections here.")] = None,
+    candidates: Annotated[Path | None, typer.Option("--candidates", help="mediapipe with "
+                                                    "--people > 1: every person found, written "
+                                                    "here; read instead of detecting when it "
+                                                    "exists and was made from the same "
+                                                    "cameras, frames and settings.")] = None,
     force: Annotated[bool, typer.Option("--force", help="Overwrite existing outputs.")] = False,
     cameras_opt: Annotated[str | None, typer.Option("--cameras", help="Comma-separated camera "
                                                     "names to detect in (default: all).")]
@@ -140,7 +145,7 @@ def keypoints(
     else:
         raw = _detect(detector, source, frames_src, rig, json_dir=json_dir,
                       openpose_model=openpose_model, person=person, static=static,
-                      workers=workers, people=people)
+                      workers=workers, people=people, candidates=candidates)
     if rig is not None:
         order = [c for c in rig.names if c in raw.cameras]
         raw = raw.subset_cameras(order)
@@ -212,7 +217,8 @@ def _truth_keypoints(truth: Path | None, seed: int, **noise: Any):
 
 
 def _detect(detector: str, source: Path, frames_src, rig, *, json_dir: Path | None,
-            openpose_model: str, person: str, static: bool, workers: int, people: int = 1):
+            openpose_model: str, person: str, static: bool, workers: int, people: int = 1,
+            candidates: Path | None = None):
     """Raw 2-D keypoints of every camera (in rig order where there is a calibration) from
     OpenPose JSON or MediaPipe."""
     import os
@@ -233,4 +239,5 @@ def _detect(detector: str, source: Path, frames_src, rig, *, json_dir: Path | No
     # several people an image: the subject is the one the views agree on, as for OpenPose
     return mediapipe_keypoints(source, cameras, frames_src.frames(),
                                MediapipeConfig(static_image_mode=static, max_people=people),
-                               workers=workers or os.cpu_count() or 1, rig=rig, person=person)
+                               workers=workers or os.cpu_count() or 1, rig=rig, person=person,
+                               candidates=candidates)

@@ -320,17 +320,35 @@ def _camera_job(args):
     return c, _detect_one(path, cameras, c, frames, config, lambda: queue.put(1))
 
 
+def _cached_people(path, cameras: list[str], frames: np.ndarray, settings: dict):
+    """``people[f][c]`` from the candidates file at ``path`` when it holds these cameras, frames
+    and settings; None where there is none (or it was made otherwise: detect again)."""
+    from pathlib import Path
+
+    from capture.keypoints.candidates import read_candidates
+
+    if path is None or not Path(path).is_file():
+        return None
+    cams, frs, people, found = read_candidates(path)
+    if cams != list(cameras) or not np.array_equal(frs, frames) or found != settings:
+        return None
+    return people
+
+
 def mediapipe_keypoints(path, cameras: list[str], frames: np.ndarray,
                         config: MediapipeConfig | None = None, workers: int = 1,
                         progress: bool = True, *, rig=None, person: str = "auto",
-                        association=None) -> Keypoints:
+                        association=None, candidates=None) -> Keypoints:
     """MediaPipe keypoints of every camera of the frame source at ``path`` (an image folder, a
     recorder session or videos), one detector per camera, cameras in parallel processes.
 
     With ``config.max_people`` > 1 every person found is a candidate and the subject is chosen
     by :func:`capture.keypoints.association.select_subject` (``person``, ``rig``,
     ``association``: as for OpenPose files); its report goes to
-    ``info["detector"]["association"]``.
+    ``info["detector"]["association"]``. ``candidates`` (a path, with ``max_people`` > 1): every
+    person found is written there, and read from there instead of detecting when the file
+    exists and was made from the same cameras, frames and settings
+    (:mod:`capture.keypoints.candidates`).
     """
     import multiprocessing as mp
     import queue as queue_mod
@@ -342,10 +360,19 @@ def mediapipe_keypoints(path, cameras: list[str], frames: np.ndarray,
     frames = np.asarray(frames, dtype=np.int64)
     F, C = len(frames), len(cameras)
     results: list = [None] * C
+    settings = {"name": DETECTOR_NAME, "model_complexity": cfg.model_complexity,
+                "min_detection_confidence": cfg.min_detection_confidence,
+                "max_people": cfg.max_people, "mask_margin_frac": cfg.mask_margin_frac,
+                "track_margin_frac": cfg.track_margin_frac}
+    cached = _cached_people(candidates, cameras, frames, settings) if cfg.max_people > 1 else None
+    if cached is not None:
+        results = [[cached[i][c] for i in range(F)] for c in range(C)]
     with Progress("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(),
                   TimeRemainingColumn(), disable=not progress, transient=True) as bar:
         task = bar.add_task(f"mediapipe: {C} cameras x {F} frames", total=F * C)
-        if workers <= 1 or C == 1:
+        if cached is not None:
+            pass
+        elif workers <= 1 or C == 1:
             for c in range(C):
                 results[c] = _detect_one(path, cameras, c, frames, cfg,
                                          lambda: bar.advance(task))
@@ -374,9 +401,14 @@ def mediapipe_keypoints(path, cameras: list[str], frames: np.ndarray,
         from capture.keypoints.association import select_subject
 
         people = [[results[c][i] for c in range(C)] for i in range(F)]
+        if candidates is not None and cached is None:
+            from capture.keypoints.candidates import write_candidates
+
+            write_candidates(candidates, cameras, frames, people, settings)
         uv, conf, rule, report = select_subject(people, cameras, frames, rig, person,
                                                 association, source=str(path))
-        info.update(person=rule, mask_margin_frac=cfg.mask_margin_frac,
+        info.update(person=rule, candidates_reused=cached is not None,
+                    mask_margin_frac=cfg.mask_margin_frac,
                     people_found=[int(sum(len(results[c][i][1]) for i in range(F)))
                                   for c in range(C)])
         if report is not None:
