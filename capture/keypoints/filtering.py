@@ -119,6 +119,10 @@ class FilterConfig:
     swap_min_views: int = 3
     """Other views a landmark needs before its left/right labels are judged (with two, one
     wrong view can outvote the right one)."""
+    swap_temporal: bool = True
+    """Also test each camera's left/right labels against the previous frames' triangulated
+    landmarks, frame by frame (:func:`_temporal_swaps`): with views split two against two the
+    other views have no majority, the subject's last pose has."""
     swap_rounds: int = 16
     """Rounds of (fix the most contradicted view's swap, triangulate again) at most."""
     irls_iterations: int = 6
@@ -139,6 +143,8 @@ class FilterReport:
     swaps: dict[str, int] = field(default_factory=dict)
     """Swapped (frame, camera) groups per limb group."""
     swaps_per_camera: dict[str, int] = field(default_factory=dict)
+    swaps_temporal: int = 0
+    """(frame, camera) views swapped by the test against the previous frames."""
     downweighted_to_missing: int = 0
     """Detections the other views contradicted (made missing)."""
     downweighted_per_camera: dict[str, int] = field(default_factory=dict)
@@ -259,6 +265,97 @@ def _permute(arr: np.ndarray, mask: np.ndarray, pairs) -> None:
         arr[:, :, b][mask] = tmp
 
 
+def _frame_cost(uv_t, ok_t, X_t, cams, cap) -> float:
+    """Mean capped pixel distance (C, M) of a frame's detections to its triangulation X_t."""
+    r = np.linalg.norm(_project_all(X_t[None], cams)[0] - uv_t, axis=-1)
+    use = ok_t & np.isfinite(r)
+    return float(np.minimum(r, cap[:, None])[use].mean()) if use.any() else 0.0
+
+
+def _swap_views(arrays, t: int, views, hyp: np.ndarray) -> None:
+    """Swap (or swap back) the hypothesis ``hyp[c]`` of every camera c in ``views`` at frame
+    ``t`` of every array (F, C, M, ...), in place."""
+    for c in views:
+        mask = np.zeros(arrays[0].shape[:2], dtype=bool)
+        mask[t, c] = True
+        for g in SWAP_HYPOTHESES[hyp[c]]:
+            for arr in arrays:
+                _permute(arr, mask, LIMB_GROUPS[g])
+
+
+def _temporal_swaps(uv, conf, ok, terms, w0, source, X, w, X_loo, cams, cfg: FilterConfig,
+                    report: FilterReport, names, scale, offset: np.ndarray) -> None:
+    """Left/right labels against the previous frames, in place (after the multi-view pass and
+    the cameras' constant offsets (C, 2), which are taken out of the detections here as in the
+    triangulation ``terms``).
+
+    Where the views split evenly (two cameras label the arms one way, two the other) both
+    labellings triangulate to a consistent body and the other views give no majority; the
+    previous frames do. Frame by frame in order, each camera's detections are compared with the
+    projection of the subject's landmarks predicted from the two frames before (constant
+    velocity, each landmark from its most recent frames at most ``max_gap_frames`` back, after
+    their own fixes; the previous frame alone where there is one), and a swap hypothesis is a
+    candidate under the same rule as the multi-view test (``swap_ratio``,
+    ``swap_margin_frac``): the left and right sides of a limb lie tens of pixels apart, a
+    frame's motion moves them a few. The prediction matters where limbs cross (legs passing
+    each other move tens of pixels a frame relative to one another, and the previous frame's
+    places alone then look swapped). A candidate is kept only if the frame's views still agree
+    at least as well (mean capped residual to the triangulation not higher by more than a tenth
+    of the swap margin, 1 px at 1024 px): flipping one view of a set that agrees breaks its
+    agreement, fixing one side of an even split makes it whole. All the contradicted views are
+    tried together first (an even split needs both of its wrong views fixed at once), then one
+    at a time. The frame is then the next
+    frame's reference. Counted in ``report.swaps_temporal`` (and in ``swaps``,
+    ``swaps_per_camera``).
+    """
+    F, C, M = ok.shape
+    s = cfg.consistency_scale_frac * scale
+    cap = 4.0 * s
+    tol = 1e-6 * float(np.min(scale))
+    arrays = (uv, conf, ok, terms, w0, source)
+    last = np.full((M, 3), np.nan)
+    prev = np.full((M, 3), np.nan)
+    age = np.full(M, np.inf)
+    for t in range(F):
+        if t > 0 and np.isfinite(last).any():
+            ref = np.where((age <= cfg.max_gap_frames)[:, None], last, np.nan)
+            vel = np.where((age == 0)[:, None], last - prev, 0.0)
+            ref = ref + np.where(np.isfinite(vel), vel, 0.0)
+            p_ref = _project_all(ref[None], cams)  # (1, C, M, 2)
+            gains = _swap_gains(uv[t:t + 1] - offset[None, :, None], p_ref, ok[t:t + 1], cfg,
+                                scale)[0]  # (C, H)
+            best = np.argmax(gains, axis=1)
+            done: set[int] = set()
+            hits = [c for c in np.argsort(-gains[np.arange(C), best])
+                    if np.isfinite(gains[c, best[c]])]
+            # all the views the previous frames contradict at once (an even split, or a frame
+            # the multi-view pass mirrored whole), else one at a time
+            trials = [hits] + ([[c] for c in hits] if len(hits) > 1 else [])
+            for trial in trials:
+                if any(c in done for c in trial):
+                    continue
+                before = _frame_cost(uv[t] - offset[:, None], ok[t], X[t], cams, cap)
+                _swap_views(arrays, t, trial, best)
+                uv_t = uv[t:t + 1] - offset[None, :, None]
+                tri = _triangulate_robust(terms[t:t + 1], w0[t:t + 1], uv_t, cams, s,
+                                          cfg.irls_iterations)
+                if _frame_cost(uv_t[0], ok[t], tri[0][0], cams, cap) <= before + tol:
+                    X[t:t + 1], w[t:t + 1], X_loo[t:t + 1] = tri
+                    done.update(trial)
+                    for c in trial:
+                        report.swaps_temporal += 1
+                        for g in SWAP_HYPOTHESES[best[c]]:
+                            report.swaps[g] = report.swaps.get(g, 0) + 1
+                        report.swaps_per_camera[names[c]] = \
+                            report.swaps_per_camera.get(names[c], 0) + 1
+                else:
+                    _swap_views(arrays, t, trial, best)  # undo
+        fin = ((w0[t] > 0).sum(axis=0) >= 2) & np.all(np.isfinite(X[t]), axis=-1)
+        prev = np.where((fin & (age == 0))[:, None], last, np.nan)
+        last[fin] = X[t][fin]
+        age = np.where(fin, 0.0, age + 1)
+
+
 def _loo_residuals(uv, offset, X_loo, cams) -> np.ndarray:
     """(F, C, M, 2) detections less their camera's offset minus the other views' points."""
     return uv - offset[None, :, None] - _project_all(X_loo, cams)
@@ -358,6 +455,10 @@ def _multiview_chunk(uv, conf, cams, cfg: FilterConfig, report: FilterReport, na
         if not report.camera_offsets_px:
             report.camera_offsets_px = {n: [round(float(v), 2) for v in offset[c]]
                                         for c, n in enumerate(names)}
+    if cfg.fix_swaps and cfg.swap_temporal and F > 1:
+        # after the offsets: a camera 20 px off would otherwise make near sides look swapped
+        _temporal_swaps(uv, conf, ok, terms, w0, source, X, w, X_loo, cams, cfg, report,
+                        names, scale, offset)
     if cfg.downweight:
         p_loo = _project_all(X_loo, cams)
         r = np.linalg.norm(uv - offset[None, :, None] - p_loo, axis=-1)

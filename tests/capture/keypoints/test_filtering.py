@@ -89,8 +89,10 @@ def test_swaps_fixed_across_views(tracks) -> None:
     rng = np.random.default_rng(3)
     swapped = rng.random((F, len(rig))) < 0.2
     noisy = mirror_views(uv + rng.normal(0, NOISE_PX, uv.shape), swapped)
+    # the test across views alone (the one against the previous frames: test_swaps_temporal)
     out, rep = filter_keypoints(as_keypoints(rig, noisy), rig,
-                                FilterConfig(temporal="none", downweight=False, fill_gaps=False))
+                                FilterConfig(temporal="none", downweight=False, fill_gaps=False,
+                                             swap_temporal=False))
     # a view still mirrored: its shoulders and hips far from the truth
     err = _err(out, uv)[:, :, [2, 5, 9, 12]].mean(axis=-1)
     separation = np.linalg.norm(uv[:, :, 2] - uv[:, :, 5], axis=-1)
