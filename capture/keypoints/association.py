@@ -70,6 +70,23 @@ class AssociationConfig:
     distance is below this many times theirs (median over the views)..."""
     tight_floor_frac: float = 0.05
     """...or below this fraction of the body's size there (detector noise of a few pixels)."""
+    consensus_check: bool = True
+    """Judge each assigned view against the pose triangulated from the other views
+    (:func:`_consensus_check`)."""
+    consensus_min_views: int = 4
+    """Assigned views the check needs: the view judged and at least three others. With two
+    others the pose fits them almost exactly, their distances to it say nothing of the
+    detector's noise, and one noisy correct view can look like an outlier."""
+    consensus_factor: float = 4.0
+    """A view's person is someone else when its median distance to the other views' pose
+    exceeds this many times the median of those views' own distances to it: for detections of
+    one person that differ by detector noise the held-out view lies about 1-2 times as far as
+    the views that made the pose (they fitted it), so 4 is well beyond noise..."""
+    consensus_floor_frac: float = 0.05
+    """...and this fraction of the body's projected size there (its landmark box diagonal,
+    about 9 cm on a person): a detector's own landmark definitions differ from view to view by
+    a few per cent of the body (BlazePose's hips and ankles, docs/keypoints.md), which the
+    others' distances need not show."""
     min_views: int = 2
     """Views that must agree on a pose."""
     iterations: int = 4
@@ -178,6 +195,58 @@ def assign_views(X: np.ndarray, people_uv: Sequence[np.ndarray], people_w: Seque
         assign = new
         if (assign >= 0).sum() < 2:
             break
+        X_new = _triangulate_assigned(people_uv, people_w, cams, assign)
+        X = np.where(np.all(np.isfinite(X_new), axis=-1, keepdims=True), X_new, X)
+    if cfg.consensus_check:
+        assign, X = _consensus_check(assign, X, people_uv, people_w, cams, cfg)
+    return assign, X
+
+
+def _consensus_check(assign: np.ndarray, X: np.ndarray, people_uv, people_w, cams,
+                     cfg: AssociationConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Each assigned view against the other views' consensus (leave-one-out).
+
+    The gates of :func:`assign_views` compare a view with a pose it helped triangulate: a
+    detection of someone else who overlaps the subject in that image pulls the pose towards
+    itself and can pass. Here the worst view (largest median distance of its person to the
+    projection of the pose triangulated from the *other* assigned views) is judged against the
+    others' own distances to that pose: beyond ``consensus_factor`` times their median and
+    ``consensus_floor_frac`` of the body's size, its person is replaced by another person in
+    the same image who lies within that bound, or the view is dropped; repeated while at least
+    ``consensus_min_views`` views are assigned. Returns the assignment and the pose triangulated from it.
+    """
+    assign = assign.copy()
+    for _ in range(2 * len(cams)):  # each round drops a view, replaces one or stops
+        if (assign >= 0).sum() < cfg.consensus_min_views:
+            break
+        views = np.flatnonzero(assign >= 0)
+        worst, worst_d, worst_X = -1, -np.inf, None
+        for c in views:
+            rest = assign.copy()
+            rest[c] = -1
+            X_c = _triangulate_assigned(people_uv, people_w, cams, rest)
+            p = _project(X_c, cams[c])
+            d = _distances(people_uv[c][assign[c]:assign[c] + 1],
+                           people_w[c][assign[c]:assign[c] + 1] > 0, p,
+                           cfg.min_common_landmarks)[0]
+            ratio = d / max(_size(p), 1e-9)
+            if ratio > worst_d:
+                worst, worst_d, worst_X = int(c), ratio, X_c
+        if worst < 0 or worst_X is None:
+            break
+        others = [o for o in views if o != worst]
+        res = [_distances(people_uv[o][assign[o]:assign[o] + 1],
+                          people_w[o][assign[o]:assign[o] + 1] > 0, _project(worst_X, cams[o]),
+                          cfg.min_common_landmarks)[0] for o in others]
+        p = _project(worst_X, cams[worst])
+        size = _size(p)
+        bound = max(cfg.consensus_factor * float(np.median(res)),
+                    cfg.consensus_floor_frac * size)
+        d_all = _distances(people_uv[worst], people_w[worst] > 0, p, cfg.min_common_landmarks)
+        if d_all[assign[worst]] <= bound:
+            break
+        alt = int(np.argmin(d_all))
+        assign[worst] = alt if d_all[alt] <= bound else -1
         X_new = _triangulate_assigned(people_uv, people_w, cams, assign)
         X = np.where(np.all(np.isfinite(X_new), axis=-1, keepdims=True), X_new, X)
     return assign, X
