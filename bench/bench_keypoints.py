@@ -57,18 +57,31 @@ RUNS = {
 }
 
 
-def command(root: Path, out: Path, raw: Path, extra: list[str], workers: int) -> list[str]:
+def command(root: Path, out: Path, raw: Path, extra: list[str], workers: int,
+            calibration: Path | None = None) -> list[str]:
     """The ``studio keypoints`` command line of a row (``python -m rig.cli.main`` = ``studio``)."""
     return [sys.executable, "-m", "rig.cli.main", "keypoints", str(root), "--calibration",
-            str(root / "Calib.qca.txt"), *extra, "--workers", str(workers), "--raw", str(raw),
-            "-o", str(out), "--force"]
+            str(calibration or root / "Calib.qca.txt"), *extra, "--workers", str(workers),
+            "--raw", str(raw), "-o", str(out), "--force"]
 
 
-def run_keypoints(root: Path, work: Path, name: str, workers: int = 1) -> dict:
+def candidates_path(work: Path) -> Path:
+    """Every person MediaPipe found in the ``--people 3`` row (``studio keypoints
+    --candidates``): written by its first run, re-used by every later one (the detections do
+    not depend on the calibration)."""
+    return work / "people3_candidates.npz"
+
+
+def run_keypoints(root: Path, work: Path, name: str, workers: int = 1,
+                  calibration: Path | None = None, out_name: str | None = None) -> dict:
     """Run one row's ``studio keypoints``; ``{"kp", "raw", "command", "wall_s", "log"}``."""
     work.mkdir(parents=True, exist_ok=True)
-    out, raw = work / f"{name}.npz", work / f"{name}_raw.npz"
-    cmd = command(root, out, raw, RUNS[name][1], workers)
+    out_name = out_name or name
+    out, raw = work / f"{out_name}.npz", work / f"{out_name}_raw.npz"
+    extra = list(RUNS[name][1])
+    if name == "people3":
+        extra += ["--candidates", str(candidates_path(work))]
+    cmd = command(root, out, raw, extra, workers, calibration)
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, check=False,
                           env={**os.environ, "COLUMNS": "160"})
@@ -86,19 +99,72 @@ def _info(path: Path) -> dict:
         return json.loads(str(z["info"]))
 
 
-def score_run(root: Path, run: dict) -> dict:
-    """The figures of one row: raw detections and filtered output."""
-    cal = rk.read_qca(root / "Calib.qca.txt")
+def score_run(root: Path, run: dict, calibration: Path | None = None,
+              frames: np.ndarray | None = None) -> dict:
+    """The figures of one row: raw detections and filtered output, scored through
+    ``calibration`` (a Qualisys file; default the lab's), on ``frames`` (a row mask; default
+    all)."""
+    cal = rk.read_qca(calibration or root / "Calib.qca.txt")
     raw, kp = rk.load_keypoints(run["raw"]), rk.load_keypoints(run["kp"])
+    if frames is not None:
+        raw, kp = (_frames(k, frames) for k in (raw, kp))
     s_raw, s_kp = rk.score(raw, raw, cal), rk.score(kp, raw, cal)
     info = _info(run["kp"])
     return {"command": run["command"], "wall_s": run["wall_s"], "raw": s_raw, "filtered": s_kp,
             "targets": rk.targets(s_raw, s_kp),
+            "swaps": info.get("filter", {}).get("report", {}).get("swaps"),
+            "swaps_temporal": info.get("filter", {}).get("report", {}).get("swaps_temporal"),
             "filter_camera_offsets_px": info.get("filter", {}).get("report", {})
             .get("camera_offsets_px"),
             "association": info.get("detector", {}).get("association"),
             "detector": {k: v for k, v in info.get("detector", {}).items()
                          if k != "association"}}
+
+
+def _frames(k: dict, rows: np.ndarray) -> dict:
+    return {**k, **{key: k[key][rows] for key in ("frames", "uv", "confidence", "source")}}
+
+
+#: the refined row: the user path of docs/calibration.md section 8
+REFINED_LABEL = ("MediaPipe, `--people 3`, the calibration refined from the subject "
+                 "(`studio calibrate refine`)")
+
+
+#: the same, the calibration refined from the committed keypoints of the clip (made before
+#: the temporal swap test and the consensus check; docs/calibration.md section 8's refinement)
+REFINED_COMMITTED_LABEL = ("MediaPipe, `--people 3`, the calibration refined from the committed "
+                           "keypoints (`tests/data/.../people3.npz`)")
+
+
+def refined_row(root: Path, work: Path, lab: dict, workers: int = 1,
+                refine_from: Path | None = None, name: str = "people3_refined") -> dict:
+    """``studio keypoints`` (the ``people3`` row, ``lab``) -> ``studio calibrate refine`` ->
+    ``studio keypoints`` again with the refined calibration (MediaPipe's people re-used from
+    the first run's ``--candidates``), scored through the refined calibration (written as a
+    Qualisys file, read by ``bench/real_keypoints.py``'s own reader): on all frames and on the
+    frames the refinement did not fit (its held-out blocks)."""
+    from calibrate.subject_refine import split_frames
+    from rig.formats.registry import write_rig
+    from rig.formats.studio import read_calibration
+
+    refined = work / f"{name}_calibration.yaml"
+    cmd_refine, wall_refine, log = _studio(["calibrate", "refine", str(root / "Calib.qca.txt"),
+                                            "--keypoints", str(refine_from or lab["kp"]), "-o",
+                                            str(refined), "--force"])
+    qca = work / f"{name}_calibration.qca.txt"
+    rig = read_calibration(refined)
+    write_rig(rig, qca, "qualisys")
+    run = run_keypoints(root, work, "people3", workers, calibration=refined, out_name=name)
+    n = len(rk.load_keypoints(run["kp"])["frames"])
+    held = split_frames(n, 10, 2)  # studio calibrate refine's defaults
+    row = {"label": REFINED_LABEL, **score_run(root, run, qca),
+           "held_out_frames": score_run(root, run, qca, held),
+           "refine_command": cmd_refine, "refine_wall_s": wall_refine, "refine_log": log,
+           "refine_accepted": {c.name: bool(c.extra["refined_from_subject"]["accepted"])
+                               for c in rig.cameras},
+           "candidates_reused": _info(run["kp"]).get("detector", {}).get("candidates_reused")}
+    row["command"] = f"{cmd_refine}; {run['command']}"
+    return row
 
 
 def real_rows(out_dir: Path, quick: bool, workers: int = 1) -> dict:
@@ -116,12 +182,22 @@ def real_rows(out_dir: Path, quick: bool, workers: int = 1) -> dict:
     if not mediapipe_available():
         return {"skipped": "mediapipe is not installed (scripts/install_python_deps.sh)"}
     rows = {}
+    work = out_dir / "keypoints_real"
     for name in RUNS:
         if quick and name != "people3":
             continue
-        run = run_keypoints(root, out_dir / "keypoints_real", name, workers)
+        run = run_keypoints(root, work, name, workers)
         rows[name] = {"label": RUNS[name][0], **score_run(root, run)}
         print_row(rows[name])
+        if name == "people3":
+            rows["people3_refined"] = refined_row(root, work, run, workers)
+            print_row(rows["people3_refined"])
+            committed = REFINE_KEYPOINTS / "people3.npz"
+            if committed.is_file():  # the refinement of docs/calibration.md section 8
+                rows["people3_refined_committed"] = refined_row(
+                    root, work, run, workers, committed, "people3_refined_committed")
+                rows["people3_refined_committed"]["label"] = REFINED_COMMITTED_LABEL
+                print_row(rows["people3_refined_committed"])
     return {"data": str(root), "rows": rows}
 
 
@@ -142,6 +218,10 @@ def print_row(row: dict) -> None:
           f"{rk.TARGET_HELD_OUT_RATIO}: {t['held_out_median_ratio_met']}), bones "
           f"{t['bone_std_mm']:.1f} mm (<= {rk.TARGET_BONE_STD_MM}: {t['bone_std_met']}), "
           f"coverage {t['coverage']:.3f} (>= {rk.TARGET_COVERAGE}: {t['coverage_met']})")
+    if row.get("held_out_frames"):
+        h = row["held_out_frames"]
+        print(f"  frames the refinement did not fit: raw {_fmt(h['raw'])}")
+        print(f"                                     filtered {_fmt(h['filtered'])}")
     offs = row["raw"]["held_out"]["per_camera"]
     print("  held-out offsets (raw): " + ", ".join(
         f"{n} ({o['offset_px'][0]:+.1f}, {o['offset_px'][1]:+.1f}) px" for n, o in offs.items()))
@@ -161,16 +241,24 @@ def markdown(res: dict) -> str:
                          f"{h['median_without_offsets_px']:.1f} / "
                          f"{h['p90_without_offsets_px']:.1f} | {s['bone_std_mm']:.1f} | "
                          f"{s['coverage']:.3f} ({s['coverage_detected']:.3f}) |")
+    for key, row in r["rows"].items():
+        ref = row.get("held_out_frames")
+        if ref:
+            acc = ", ".join(f"{n} {'accepted' if a else 'kept'}"
+                            for n, a in row.get("refine_accepted", {}).items())
+            lines += ["", f"`{key}` ({acc}) on the 50 frames the refinement did not fit (its "
+                      "held-out blocks): raw " + _fmt(ref["raw"]) + "; filtered "
+                      + _fmt(ref["filtered"]) + "."]
     lines += ["", "| row | camera | held-out offset px (raw) | held-out median px raw / filtered "
               "| offset the filter found px |", "|---|---|---|---|---|"]
     for key, row in r["rows"].items():
-        if key != "people3":  # the other row's views hold two people: no offsets to speak of
+        if not key.startswith("people3"):  # people1's views hold two people: no offsets
             continue
         found = row.get("filter_camera_offsets_px") or {}
         for name, o in row["raw"]["held_out"]["per_camera"].items():
             f = row["filtered"]["held_out"]["per_camera"][name]
             fo = found.get(name)
-            lines.append(f"| `{' '.join(RUNS[key][1])}` | {name} | ({o['offset_px'][0]:+.1f}, "
+            lines.append(f"| `{key}` | {name} | ({o['offset_px'][0]:+.1f}, "
                          f"{o['offset_px'][1]:+.1f}) | {o['median_px']:.1f} / "
                          f"{f['median_px']:.1f} | "
                          + (f"({fo[0]:+.1f}, {fo[1]:+.1f})" if fo else "-") + " |")
@@ -418,6 +506,14 @@ def main(out_dir: Path | str = Path("bench/results"), quick: bool = False) -> di
                           "real_bone_std_mm": row["filtered"]["bone_std_mm"],
                           "real_coverage": row["filtered"]["coverage"],
                           **{k: v for k, v in row["targets"].items() if k.endswith("met")}}
+    if "people3_refined" in rows:
+        row = rows["people3_refined"]
+        res["summary_refined"] = {
+            "real_held_out_median_px": row["filtered"]["held_out"]["median_px"],
+            "real_held_out_median_raw_px": row["raw"]["held_out"]["median_px"],
+            "real_bone_std_mm": row["filtered"]["bone_std_mm"],
+            "real_coverage": row["filtered"]["coverage"],
+            **{k: v for k, v in row["targets"].items() if k.endswith("met")}}
     atomic_write_text(out_dir / "keypoints.json", json.dumps(res, indent=2) + "\n")
     print(markdown(res), end="")
     # the refinement from the subject: from this run's own keypoints, else the committed copy

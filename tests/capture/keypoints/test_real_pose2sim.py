@@ -80,19 +80,19 @@ def test_one_subject_throughout(result) -> None:
 
 
 def test_what_is_met(result) -> None:
-    """Of the issue's targets, on this clip: the filtered bones are steadier than the raw
-    detections' (measured 11.6 against 44.9 mm), and the filters halve the held-out p90 (83.7
-    against 176.1 px)."""
+    """Of the issue's targets, on this clip with the lab calibration: the filtered bones are
+    steadier than the raw detections' (measured 11.6 against 46.3 mm), and the filters halve
+    the held-out p90 (70.0 against 152.1 px)."""
     t = result["targets"]
     assert t["filtered_bones_no_less_steady"], t
     assert result["filtered"]["held_out"]["p90_px"] < 0.6 * result["raw"]["held_out"]["p90_px"]
 
 
 def test_targets_not_met_are_as_documented(result) -> None:
-    """Not met on this clip (docs/keypoints.md, "Real video"): held-out median <= 0.7 x the raw
-    detections' (measured 0.83 x: 26.0 against 31.2 px), bone-length std <= 10 mm (11.6 mm),
-    coverage >= 0.95 (0.948). Guarded here only against getting worse than measured; not
-    asserted as met."""
+    """Not met on this clip with the lab calibration (docs/keypoints.md, "Real video"):
+    held-out median <= 0.7 x the raw detections' (measured 0.88 x: 23.6 against 26.8 px),
+    bone-length std <= 10 mm (11.6 mm); coverage >= 0.95 is (0.978; 0.948 before the
+    association's consensus check). Guarded here only against getting worse than measured."""
     t = result["targets"]
     assert t["held_out_median_ratio"] < 0.9, t
     assert t["bone_std_mm"] < 13.0, t
