@@ -11,7 +11,13 @@ Rows: ``studio keypoints VIDEOS --calibration Calib.qca.txt`` with
   found ones are painted over and it looks again), the subject chosen by agreement across views
   and in time (``--person auto``); the raw detections (``--raw``) and the filtered output;
 - ``--people 1`` (the default): one person tracked per camera, whoever MediaPipe follows; raw and
-  filtered (not in ``--quick``).
+  filtered (not in ``--quick``);
+- ``people3_refined``: the user path of docs/calibration.md section 8: the ``--people 3`` row's
+  output refined (``studio calibrate refine``), then ``studio keypoints`` again with the
+  refined calibration, MediaPipe's people re-used from the first run (``--candidates``), scored
+  through the refined calibration on all frames and on the frames the refinement did not fit;
+  ``people3_refined_committed``: the same with the calibration refined from the committed
+  keypoints of the clip (``tests/data/pose2sim_multiperson_4cam/keypoints/people3.npz``).
 
 Writes ``OUT/keypoints.json`` (figures, per-camera offsets, the filter's and the association's
 reports, the commands), prints a table; ``--markdown`` renders the table of docs/keypoints.md

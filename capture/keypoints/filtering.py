@@ -300,9 +300,11 @@ def _temporal_swaps(uv, conf, ok, terms, w0, source, X, w, X_loo, cams, cfg: Fil
     frame's motion moves them a few. The prediction matters where limbs cross (legs passing
     each other move tens of pixels a frame relative to one another, and the previous frame's
     places alone then look swapped). A candidate is kept only if the frame's views still agree
-    at least as well (mean capped residual to the triangulation not higher by more than a tenth
-    of the swap margin, 1 px at 1024 px): flipping one view of a set that agrees breaks its
-    agreement, fixing one side of an even split makes it whole. All the contradicted views are
+    at least as well (mean capped residual to the triangulation not higher, up to rounding:
+    1e-6 of the image): flipping one view of a set that agrees breaks its agreement, fixing one
+    side of an even split makes it whole, and relabelling a whole frame the previous frames
+    contradict (the multi-view pass can mirror all views of an even split) leaves it as it
+    was. All the contradicted views are
     tried together first (an even split needs both of its wrong views fixed at once), then one
     at a time. The frame is then the next
     frame's reference. Counted in ``report.swaps_temporal`` (and in ``swaps``,
