@@ -12,6 +12,8 @@ Rows: ``studio keypoints VIDEOS --calibration Calib.qca.txt`` with
   and in time (``--person auto``); the raw detections (``--raw``) and the filtered output;
 - ``--people 1`` (the default): one person tracked per camera, whoever MediaPipe follows; raw and
   filtered (not in ``--quick``);
+- ``people3_refined2``: one more round: the refined calibration refined again from the
+  keypoints made with it, and ``studio keypoints`` again;
 - ``people3_refined``: the user path of docs/calibration.md section 8: the ``--people 3`` row's
   output refined (``studio calibrate refine``), then ``studio keypoints`` again with the
   refined calibration, MediaPipe's people re-used from the first run (``--candidates``), scored
@@ -142,8 +144,13 @@ REFINED_COMMITTED_LABEL = ("MediaPipe, `--people 3`, the calibration refined fro
                            "keypoints (`tests/data/.../people3.npz`)")
 
 
+REFINED2_LABEL = ("MediaPipe, `--people 3`, the calibration refined twice (the refined one "
+                  "refined again from the keypoints made with it)")
+
+
 def refined_row(root: Path, work: Path, lab: dict, workers: int = 1,
-                refine_from: Path | None = None, name: str = "people3_refined") -> dict:
+                refine_from: Path | None = None, name: str = "people3_refined",
+                calibration_in: Path | None = None) -> dict:
     """``studio keypoints`` (the ``people3`` row, ``lab``) -> ``studio calibrate refine`` ->
     ``studio keypoints`` again with the refined calibration (MediaPipe's people re-used from
     the first run's ``--candidates``), scored through the refined calibration (written as a
@@ -154,7 +161,8 @@ def refined_row(root: Path, work: Path, lab: dict, workers: int = 1,
     from rig.formats.studio import read_calibration
 
     refined = work / f"{name}_calibration.yaml"
-    cmd_refine, wall_refine, log = _studio(["calibrate", "refine", str(root / "Calib.qca.txt"),
+    cmd_refine, wall_refine, log = _studio(["calibrate", "refine",
+                                            str(calibration_in or root / "Calib.qca.txt"),
                                             "--keypoints", str(refine_from or lab["kp"]), "-o",
                                             str(refined), "--force"])
     qca = work / f"{name}_calibration.qca.txt"
@@ -198,6 +206,16 @@ def real_rows(out_dir: Path, quick: bool, workers: int = 1) -> dict:
         if name == "people3":
             rows["people3_refined"] = refined_row(root, work, run, workers)
             print_row(rows["people3_refined"])
+            # a second round: the refined calibration refined again from the keypoints made
+            # with it (the first round keeps cameras whose change falls below significance)
+            again = rows["people3_refined"]
+            rows["people3_refined2"] = refined_row(
+                root, work, run, workers, work / "people3_refined.npz", "people3_refined2",
+                work / "people3_refined_calibration.yaml")
+            rows["people3_refined2"]["label"] = REFINED2_LABEL
+            rows["people3_refined2"]["command"] = (f"{again['command']}; "
+                                                   f"{rows['people3_refined2']['command']}")
+            print_row(rows["people3_refined2"])
             committed = REFINE_KEYPOINTS / "people3.npz"
             if committed.is_file():  # the refinement of docs/calibration.md section 8
                 rows["people3_refined_committed"] = refined_row(
