@@ -69,6 +69,7 @@ def calibrate_board(
     from calibrate.pipeline import LENS_MODELS, CalibrationConfig, calibrate_capture
     from calibrate.video import FrameSampling
     from rig.boards import read_board
+    from rig.fileio import remove_temporaries_of
     from rig.formats.registry import FORMATS, read_rig
 
     if model not in LENS_MODELS:
@@ -96,6 +97,8 @@ def calibrate_board(
     for p in outputs:
         if p.exists() and not (force or interrupted):
             raise ConfigError(f"{p} already exists; pass --force to overwrite")
+    # what a run killed inside an atomic write of its outputs left beside them
+    remove_temporaries_of([*outputs, *(_export_path(output, fmt) for fmt in exports)])
     order = read_rig(cameras).names if cameras else None
     if not min_motion >= 0:
         raise ConfigError(f"--min-motion must be 0 or more grey levels, got {min_motion}")
@@ -187,6 +190,12 @@ def refine(
     typer.echo(f"wrote {output}")
 
 
+def _export_path(output: Path, fmt: str) -> Path:
+    """Where ``--export FMT`` writes, beside ``output``."""
+    return output.with_name(output.stem + {"opencv": ".opencv.yml", "colmap": "_colmap",
+                                           "mrcal": "_mrcal", "skeletool": ".calibration"}[fmt])
+
+
 def _write_outputs(result, b, output: Path, report: Path | None, exports: list[str], model: str,
                    refine: str, overwrite: bool, t_solve: float, truth: Path | None) -> None:
     from calibrate.quality import assess
@@ -210,8 +219,7 @@ def _write_outputs(result, b, output: Path, report: Path | None, exports: list[s
         record_lenses(result, quality)
     write_calibration(rig, output)
     for fmt in exports:
-        dest = output.with_name(output.stem + {"opencv": ".opencv.yml", "colmap": "_colmap",
-                                               "mrcal": "_mrcal", "skeletool": ".calibration"}[fmt])
+        dest = _export_path(output, fmt)
         write_rig(rig, dest, fmt, overwrite=overwrite)
         typer.echo(f"exported {fmt}: {dest}")
     if report:

@@ -193,6 +193,25 @@ def remove_temporaries(folder: str | Path, *, recursive: bool = False) -> int:
     return removed
 
 
+def remove_temporaries_of(paths) -> int:
+    """Remove the temporaries a killed writer of these files or folders left: beside each,
+    those named for it (``.<name>.<random>.tmp[<suffix>]``, never another file's), and inside
+    each that is a folder (a job's own export folder), all. Returns how many were removed."""
+    removed = 0
+    for path in map(Path, paths):
+        if path.parent.is_dir():
+            for entry in path.parent.iterdir():
+                if entry.name.startswith(f".{path.name}.") and is_temporary(entry.name):
+                    if entry.is_dir():
+                        shutil.rmtree(entry, ignore_errors=True)
+                    else:
+                        entry.unlink(missing_ok=True)
+                    removed += 1
+        if path.is_dir():
+            removed += remove_temporaries(path, recursive=True)
+    return removed
+
+
 def read_text(path: str | Path) -> str:
     """A UTF-8 text file's contents; FileFormatError naming the file when it is missing or
     unreadable."""

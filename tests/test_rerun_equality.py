@@ -260,6 +260,8 @@ def make_job(name: str, inputs: dict[str, Path], capture: Path | None = None,
         job.name = name
         job.argv = lambda out: [*base(out)[:base(out).index("--workers")], "--workers", "2",
                                 *base(out)[base(out).index("--workers") + 2:]]
+        if name == "calibrate-workers":  # the second of 4 chunks: the workers still detect
+            job.kill_commit = lambda events: chunk_commits(events)[1]
         return job
     if name == "train":
         return Job(name, lambda out: [
@@ -329,7 +331,7 @@ def kill_and_rerun(job: Job, ref: tuple[Run, Path], case: Path, *, kill_at: int 
         committed = len(renames(k.events))
         assert k.returncode == -signal.SIGKILL and k.killed, k.describe()
         _, want_event, want_path = ref_run.events[kill_at]
-        assert (k.killed[0], _shown_name(k.killed[1])) == (want_event, _shown_name(want_path)), \
+        assert (k.killed[0], _shown(k.killed[1], out)) == (want_event, _shown(want_path, ref_out)), \
             f"killed at {k.killed}, not at the reference's change {kill_at}: {want_event} {want_path}"
         at = f"{k.killed[0]} {Path(k.killed[1]).relative_to(out.parent).as_posix()}"
     else:
@@ -354,12 +356,13 @@ def kill_and_rerun(job: Job, ref: tuple[Run, Path], case: Path, *, kill_at: int 
                    "refused (finished)" if refused else "resumed", redone)
 
 
-def _shown_name(path: str) -> str:
-    """A changed path's name, temporaries (random names) as ``<temporary>``."""
+def _shown(path: str, root: Path) -> str:
+    """A changed path relative to its output folder, temporaries (random names) as
+    ``<temporary>``."""
     from rig.fileio import is_temporary
 
-    name = Path(path).name
-    return "<temporary>" if is_temporary(name) or ".tmp" in name else name
+    rel = Path(path).relative_to(root).parts if Path(path) != root else (".",)
+    return "/".join("<temporary>" if is_temporary(c) or ".tmp" in c else c for c in rel)
 
 
 def renames(events: list[tuple[int, str, str]]) -> list[int]:
