@@ -83,15 +83,18 @@ def test_recording_into_the_ring_slots_keeps_every_frame_intact(tmp_path):
         res = Recorder(tmp_path / "s", hw.cameras, hw.trigger_box, rate_hz=RATE_HZ,
                        config=RecordConfig(host="h1", ring_seconds=0.05)).run(frames=n)
         assert res.state == "complete", res.reason
-        overflows = {c["camera"]: c["ring"]["overflows"] for c in res.report["cameras"]}
+        report = {c["camera"]: c for c in res.report["cameras"]}
         with open_session(tmp_path / "s") as s:
             for cam in hw.cameras:
                 got = s.trigger_indices(cam.name)
-                # a starved host (a loaded CI machine) can overflow so small a ring: those
-                # frames are counted as overflows, never stored wrong
+                # a starved host (a loaded CI machine) can overflow so small a ring, or start
+                # reading a camera after its first frames: those frames are counted (ring
+                # overflows, or missing at the start of the take), never stored wrong
                 lost = delivered(cam, n) - set(got.tolist())
                 assert set(got.tolist()) <= delivered(cam, n)
-                assert len(lost) <= overflows[cam.name], (cam.name, sorted(lost))
+                r = report[cam.name]
+                counted = r["ring"]["overflows"] + r["missing_by_cause"]["start"]
+                assert len(lost) <= counted, (cam.name, sorted(lost), r["missing_by_cause"])
                 for ti in got:  # every image, not a sample: a reused buffer must not leak
                     img = s.read(cam.name, int(ti))
                     assert decode_test_pattern(img) == ti
