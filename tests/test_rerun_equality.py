@@ -501,11 +501,7 @@ WORKER_JOBS = ("dataset-workers", "calibrate-workers", "key-workers")
 
 @pytest.mark.parametrize("name", [
     "dataset-workers", pytest.param("calibrate-workers", marks=pytest.mark.slow),
-    # capture/keying/cli.py's _pool is a plain ProcessPoolExecutor (not this session's to
-    # change): its workers outlive a killed parent. The fix: rig.workers.process_pool there.
-    pytest.param("key-workers", marks=[pytest.mark.slow, pytest.mark.xfail(
-        strict=True, raises=AssertionError, reason="studio key's workers outlive a killed "
-        "parent until capture/keying/cli.py's _pool uses rig.workers.process_pool")])])
+    pytest.param("key-workers", marks=pytest.mark.slow)])
 def test_parent_killed_while_workers_run_a_rerun_equals_an_uninterrupted_run(
         name, request, tmp_path, tmp_path_factory):
     job = _job(name, request)

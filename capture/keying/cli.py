@@ -321,10 +321,14 @@ class KeySummary:
     backgrounds: list[dict[str, Any]] = field(default_factory=list)
 
 
-def _pool(workers: int):
+def _pool(workers: int) -> ProcessPoolExecutor:
+    """Spawned workers that die with this process (a killed ``studio key`` leaves none
+    writing into the folder a rerun uses; rig.workers)."""
     import multiprocessing as mp
 
-    return ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"))
+    from rig.workers import process_pool
+
+    return process_pool(workers, mp.get_context("spawn"))
 
 
 def _run_jobs(fn, jobs: list[tuple], workers: int, on_done) -> list[Any]:
