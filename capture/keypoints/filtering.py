@@ -63,7 +63,7 @@ class FilterConfig:
     """Zero-phase temporal filter of the 2D tracks."""
     savgol_window_frames: int = 11
     """Savitzky-Golay window (odd), frames. At 50 Hz, 11 frames (0.22 s) behaves like a 6 Hz
-    Butterworth; the field notes' 21 smeared fast wrists of the simulated dance (3.4 -> 6 px
+    Butterworth; 21 smeared fast wrists of the simulated dance (3.4 -> 6 px
     median) while 11 brought them to 1.7 px (docs/keypoints.md)."""
     savgol_order: int = 3
     """Savitzky-Golay polynomial order."""

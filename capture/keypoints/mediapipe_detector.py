@@ -10,7 +10,8 @@ every frame (slower, no tracking drift).
 BlazePose's normalised coordinates have the image's left edge at 0 and its right edge at 1, so
 pixel centre coordinates are ``u = x W - 0.5`` (docs/conventions.md). Its ``visibility`` is the
 confidence; it stays near 1 for face points seen from behind and for whole-body left/right
-mirrors (field notes Sec. 3): the multi-view filters catch those, the confidence cannot.
+mirrors (docs/implementation-notes.md Sec. 3): the multi-view filters catch those, the
+confidence cannot.
 
 BlazePose finds one person an image. With several people in view (``max_people`` > 1), in
 static mode (:meth:`MediapipePoseDetector.detect_people`), each person of the previous frame is
@@ -50,7 +51,8 @@ BLAZEPOSE_TO_STUDIO: tuple[tuple[int, ...], ...] = (
     (5,), (2,), (8,), (7,),  # REye <- right_eye, LEye <- left_eye, REar, LEar
     (31,), (32,),           # LBigToe <- left_foot_index, RBigToe <- right_foot_index
 )
-"""Studio landmark m <- BlazePose point(s) (field notes Sec. 3); two indices: the midpoint."""
+"""Studio landmark m <- BlazePose point(s) (the table in docs/keypoints.md); two indices: the
+midpoint."""
 
 
 def mediapipe_available() -> bool:

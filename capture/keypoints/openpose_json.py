@@ -9,7 +9,7 @@ on, followed in time (:mod:`capture.keypoints.association`); without a calibrati
 file holds more than one person, the one with the highest summed confidence is taken. Pixel coordinates are OpenPose's: the centre of the top-left pixel is (0, 0), as
 in the suite.
 
-Models (docs/keypoints.md, field notes Sec. 3): ``BODY_25`` maps one to one (0-18, 19, 22);
+Models (docs/keypoints.md): ``BODY_25`` maps one to one (0-18, 19, 22);
 ``BODY_25B`` (COCO order plus feet) maps eyes, ears, limbs by name and puts the neck and mid-hip at
 the midpoints of the shoulders and hips; BODY_25B's own neck point 17 sits under the chin and is
 not used. :func:`write_openpose_folder` writes BODY_25 files, the exact inverse of reading them.

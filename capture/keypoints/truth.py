@@ -41,7 +41,7 @@ class TruthNoise:
     (uniform in [0, 0.4)) at a noisy position."""
     swap_rate: float = 0.0
     """Probability per (frame, camera) that the whole body is mirrored left/right with full
-    confidence (BlazePose does this: field notes Sec. 3)."""
+    confidence (BlazePose does this: docs/implementation-notes.md Sec. 3)."""
     confidence_range: tuple[float, float] = (1.0, 1.0)
     """Confidences of good detections, uniform in this range."""
     report_occluded: bool = False

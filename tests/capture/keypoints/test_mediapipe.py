@@ -22,7 +22,7 @@ needs_mediapipe = pytest.mark.skipif(
 
 # on 256 px renders of the synthetic subject (about 200 px tall) BlazePose lands within 2-5 px
 # median of the true landmarks (measured), but often left/right mirrored with full confidence
-# (field notes Sec. 3; the multi-view filters fix that): the error is taken up to a mirror.
+# (docs/implementation-notes.md Sec. 3; the multi-view filters fix that): the error is taken up to a mirror.
 # 10 px leaves room for a worse frame
 MEDIAN_ERROR_PX = 10.0
 
