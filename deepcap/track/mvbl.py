@@ -33,6 +33,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
+from typing import Literal, overload
 
 import roma
 import torch
@@ -91,7 +92,7 @@ class TrackConfig:
     """Weight of L_sil as a mean squared DT pixel."""
     boundary_every: int = 10
     """Iterations between recomputations of the boundary set and rho."""
-    raster: str = "torch"
+    raster: Literal["torch", "cv2"] = "torch"
     """Coverage rasteriser: ``torch`` or ``cv2`` (``deepcap.layers.visibility``)."""
     front_only: bool | None = None
     """Rasterise front faces only (exact for a closed template, 30 % faster); None: when the
@@ -212,6 +213,12 @@ class MultiViewTracker:
                            else is_closed(character.faces))
 
     # ------------------------------------------------------------------------------------------
+    @overload
+    def _tensor(self, x: Tensor) -> Tensor: ...
+
+    @overload
+    def _tensor(self, x: None) -> None: ...
+
     def _tensor(self, x: Tensor | None) -> Tensor | None:
         return None if x is None else x.to(self.device, self.dtype)
 
@@ -286,6 +293,8 @@ class MultiViewTracker:
     def _silhouette_setup(self, obs: FrameObservation):
         if not self.cfg.silhouette or obs.dt is None:
             return None
+        if obs.dt_scale is None or obs.dt_offset is None:
+            raise ShapeError(f"frame {obs.frame}: distance images need dt_scale and dt_offset")
         dt = self._tensor(obs.dt)[None]  # (1, C, D, D)
         scale = self._tensor(obs.dt_scale)[None]
         offset = self._tensor(obs.dt_offset)[None]
@@ -312,7 +321,9 @@ class MultiViewTracker:
         idx = torch.nonzero(bw.sum(dim=(0, 1)) > 0)[:, 0]
         return bw[..., idx], count, idx
 
-    def _sil_term(self, vertices: Tensor, sil, weights: Tensor, count: Tensor) -> Tensor:
+    def _sil_term(self, vertices: Tensor, sil, weights: Tensor | None, count: Tensor | None
+                  ) -> Tensor:
+        assert weights is not None and count is not None  # set whenever sil is
         dt, scale, offset = sil
         uv = project_to_dt(vertices, self.cams, scale, offset)
         return silhouette_loss(dt, uv, weights > 0, weights)[0] / count

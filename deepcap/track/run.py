@@ -129,14 +129,21 @@ def _settings(job: TrackJob, cfg: TrackConfig, subject: Path) -> dict:
             "config": dataclasses.asdict(cfg)}
 
 
+def _given(x: torch.Tensor | None) -> torch.Tensor:
+    """``x``, which a deformation run sets on every frame (the first frame's says it is one)."""
+    if x is None:
+        raise ConfigError("a tracked frame has no deformation where the others have one")
+    return x
+
+
 def _pose_arrays(poses: list[FramePose]) -> dict[str, np.ndarray]:
     out = {"frames": np.array([p.frame for p in poses], np.int64),
            "theta": np.stack([p.theta.cpu().double().numpy() for p in poses]),
            "root_rotation": np.stack([p.alpha.cpu().double().numpy() for p in poses]),
            "root_translation": np.stack([p.t.cpu().double().numpy() for p in poses])}
     if poses and poses[0].A is not None:
-        out["node_rotations"] = np.stack([p.A.cpu().double().numpy() for p in poses])
-        out["node_translations"] = np.stack([p.T.cpu().double().numpy() for p in poses])
+        out["node_rotations"] = np.stack([_given(p.A).cpu().double().numpy() for p in poses])
+        out["node_translations"] = np.stack([_given(p.T).cpu().double().numpy() for p in poses])
     for key in ("keypoint_rms_px", "silhouette_rms_dt_px", "seconds"):
         out[key] = np.array([p.stats.get(key, np.nan) for p in poses], np.float64)
     return out
@@ -182,8 +189,8 @@ def _geometry(tracker: MultiViewTracker, poses: list[FramePose], batch: int = 16
         th = torch.stack([p.theta for p in ps])
         al = torch.stack([p.alpha for p in ps])
         t = torch.stack([p.t for p in ps])
-        A = torch.stack([p.A for p in ps]) if ps[0].A is not None else None
-        T = torch.stack([p.T for p in ps]) if ps[0].T is not None else None
+        A = torch.stack([_given(p.A) for p in ps]) if ps[0].A is not None else None
+        T = torch.stack([_given(p.T) for p in ps]) if ps[0].T is not None else None
         out = m.pose_world(th, al, t, A, T)
         joints.append((out.joint_transforms[..., :3, 3] + t[:, None]).cpu().double().numpy())
         landmarks.append(out.landmarks.cpu().double().numpy())
@@ -303,7 +310,7 @@ def run_tracking(job: TrackJob, cfg: TrackConfig | None = None,
     def checkpoint() -> None:
         with atomic_path(partial) as tmp:
             with open(tmp, "wb") as fh:
-                np.savez(fh, **_pose_arrays(done))
+                np.savez(fh, **_pose_arrays(done))  # type: ignore[arg-type]  # the stub: allow_pickle
 
     obs = (observation(reader, r) for r in todo)
     for pose in tracker.track(obs, start=done[-2:]):
@@ -321,7 +328,7 @@ def run_tracking(job: TrackJob, cfg: TrackConfig | None = None,
                if truth is not None else None)
     with atomic_path(out / "track.npz") as tmp:
         with open(tmp, "wb") as fh:
-            np.savez(fh, **arrays)
+            np.savez(fh, **arrays)  # type: ignore[arg-type]  # the stub: allow_pickle
     if metrics is not None:
         atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=1) + "\n")
     kp, sil = arrays["keypoint_rms_px"], arrays["silhouette_rms_dt_px"]
