@@ -358,11 +358,17 @@ def kill_and_rerun(job: Job, ref: tuple[Run, Path], case: Path, *, kill_at: int 
 
 def _shown(path: str, root: Path) -> str:
     """A changed path relative to its output folder, temporaries (random names) as
-    ``<temporary>``."""
+    ``<temporary>`` and TensorBoard's event files (named for the time, host and process) as
+    ``<events>``."""
     from rig.fileio import is_temporary
 
+    def name(c: str) -> str:
+        if is_temporary(c) or ".tmp" in c:
+            return "<temporary>"
+        return "<events>" if c.startswith("events.out.tfevents.") else c
+
     rel = Path(path).relative_to(root).parts if Path(path) != root else (".",)
-    return "/".join("<temporary>" if is_temporary(c) or ".tmp" in c else c for c in rel)
+    return "/".join(name(c) for c in rel)
 
 
 def renames(events: list[tuple[int, str, str]]) -> list[int]:
