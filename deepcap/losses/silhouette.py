@@ -43,7 +43,7 @@ from torch import Tensor
 from deepcap.layers.checks import check_tensor
 from deepcap.layers.tensor_geometry import mat_vec, vertex_normals
 from deepcap.layers.visibility import RasterMethod, boundary_vertices, coverage_mask
-from rig.errors import ShapeError
+from rig.errors import ConfigError, ShapeError
 from rig.geometry.torch_ops import CameraTensors, project_points, world_to_camera
 
 OPPOSING_WEIGHT = 0.0
@@ -285,7 +285,7 @@ def _nearest_boundary_vertex(contour: Tensor, uv: Tensor, boundary: Tensor, radi
         return (flat_q[torch.from_numpy(j[hit]).to(flat_q.device)],
                 pix[torch.from_numpy(hit).to(pix.device)])
     if method != "cdist":
-        raise ValueError(f"method must be kdtree, cdist or None, got {method!r}")
+        raise ConfigError(f"method must be kdtree, cdist or None, got {method!r}")
     n_p = torch.bincount(view_p, minlength=B * C).tolist()
     n_q = torch.bincount(view_q, minlength=B * C).tolist()
     verts, pixs = [], []
@@ -306,7 +306,8 @@ def _nearest_boundary_vertex(contour: Tensor, uv: Tensor, boundary: Tensor, radi
 def silhouette_term(vertices: Tensor, faces: Tensor, cams: CameraTensors, dt: Tensor,
                     scale: Tensor, offset: Tensor, *, directional: bool = True,
                     opposing_weight: float = OPPOSING_WEIGHT, raster: RasterMethod = "outline",
-                    front_only: bool = False) -> tuple[Tensor, Tensor]:
+                    front_only: bool = False, data_to_model: bool = False
+                    ) -> tuple[Tensor, Tensor]:
     """Eq. 11 from the mesh: project, rasterise, find boundary vertices, weight, sample.
 
     Args:
@@ -317,6 +318,8 @@ def silhouette_term(vertices: Tensor, faces: Tensor, cams: CameraTensors, dt: Te
             pixel centres within float rounding of the outline, a third of its cost), ``'torch'``
             or ``'cv2'`` (:func:`deepcap.layers.visibility.coverage_mask`).
         front_only: rasterise front faces only (half the cost; exact for a closed template).
+        data_to_model: add :func:`data_to_model_loss` on the same boundary set (the DefNet
+            objective's default, ``defnet.data_to_model``).
     Returns:
         the loss (B,) and the boundary mask (B, C, N).
     """
@@ -332,4 +335,7 @@ def silhouette_term(vertices: Tensor, faces: Tensor, cams: CameraTensors, dt: Te
         V = vertices.detach()
         rho = boundary_weights(dt, uv.detach(), V, vertex_normals(V, faces), cams, scale,
                                boundary, opposing_weight)
-    return silhouette_loss(dt, uv, boundary, rho), boundary
+    loss = silhouette_loss(dt, uv, boundary, rho)
+    if data_to_model:
+        loss = loss + data_to_model_loss(dt, uv, boundary)
+    return loss, boundary

@@ -17,6 +17,7 @@ from deepcap.losses.silhouette import (
     projected_normals,
     sample_dt,
     silhouette_loss,
+    silhouette_term,
 )
 from rig.errors import ShapeError
 from rig.geometry.distance_crops import signed_distance
@@ -276,3 +277,25 @@ def test_data_to_model_kdtree_and_distance_matrix_agree():
     a = sorted(zip(p1.tolist(), v1.tolist()))
     b = sorted(zip(p2.tolist(), v2.tolist()))
     assert len(a) > 100 and a == b
+
+
+def test_silhouette_term_adds_the_data_to_model_half_on_its_boundary(rig14, cams64):
+    """``silhouette_term(data_to_model=True)`` is Eq. 11 plus ``data_to_model_loss`` of the same
+    boundary set, and the second half is not zero for a sphere beside its mask's disc."""
+    import trimesh
+
+    m = trimesh.creation.icosphere(subdivisions=3, radius=0.3)
+    V = torch.tensor(np.asarray(m.vertices) + [0.05, 0.0, 1.0])[None]
+    F_ = torch.as_tensor(np.asarray(m.faces), dtype=torch.long)
+    B, C = 1, len(rig14)
+    scale = torch.full((B, C, 2), 350 / 1024, dtype=torch.float64)
+    offset = torch.zeros(B, C, 2, dtype=torch.float64)
+    ys, xs = np.mgrid[0:350, 0:350]
+    disc = np.hypot(xs - 175.0, ys - 175.0) < 70.0
+    dt = torch.tensor(np.abs(signed_distance(disc)), dtype=torch.float64).expand(B, C, 350, 350)
+    eq11, boundary = silhouette_term(V, F_, cams64, dt, scale, offset)
+    both, boundary2 = silhouette_term(V, F_, cams64, dt, scale, offset, data_to_model=True)
+    assert torch.equal(boundary, boundary2)
+    d2m = data_to_model_loss(dt, project_to_dt(V, cams64, scale, offset), boundary)
+    assert float(d2m[0]) > 0
+    np.testing.assert_allclose(both.numpy(), (eq11 + d2m).numpy(), rtol=1e-12)
