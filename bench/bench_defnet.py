@@ -70,7 +70,7 @@ def variant_config(demo: Path, overrides: dict, iterations: int | None) -> str:
 
     cfg = dict(load_yaml(demo / "train.yaml") or {})
     d = dict(cfg.get("defnet") or {})
-    d.update({k: float(v) if isinstance(v, float) else v for k, v in overrides.items()})
+    d.update(overrides)
     if iterations is not None:
         d["iterations"] = iterations
     cfg["defnet"] = d
