@@ -23,13 +23,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from capture.keying.matte import (
-    KeyConfig,
-    chroma_distance,
-    dilate,
-    gaussian,
-    prepare_frame,
-)
+from capture.keying.matte import KeyConfig, chroma_distance, dilate, gaussian
+from capture.keying.sensor import cfa_channel_map, prepare_frame
 from rig.errors import ConfigError, FileFormatError, ShapeError
 from rig.fileio import atomic_path
 from rig.formats.arrays import ArraySpec, read_npz
@@ -96,8 +91,6 @@ def fit_noise(plate_lin: np.ndarray, smooth_lin: np.ndarray, cfa: str | None,
     """(gain, floor) of ``var = gain * value + floor**2`` from one plate's residuals (H, W, 3)
     against its smoothed self (measured channels only when a CFA is known; only pixels where
     ``where`` (H, W) is True when given)."""
-    from capture.keying.matte import cfa_channel_map
-
     resid = plate_lin - smooth_lin
     h, w = resid.shape[:2]
     if cfa is not None:
@@ -130,6 +123,20 @@ def fit_noise(plate_lin: np.ndarray, smooth_lin: np.ndarray, cfa: str | None,
     return max(gain, DEFAULT_NOISE[0] / 4), max(floor, DEFAULT_NOISE[1] / 4)
 
 
+def _linear_frames(camera: str, frames: Iterable[np.ndarray], key: KeyConfig,
+                   raw_pattern: str | None, what: str) -> tuple[list[np.ndarray], str | None]:
+    """Each of ``frames`` ((H, W, 3) RGB or (H, W) Bayer) in linear RGB (H, W, 3), and the CFA
+    behind them (the last frame's); ``what`` names them in the error when sizes differ."""
+    lins: list[np.ndarray] = []
+    cfa = None
+    for f in frames:
+        lin, cfa = prepare_frame(f, key, raw_pattern)
+        if lins and lin.shape != lins[0].shape:
+            raise ShapeError(f"camera {camera!r}: {what} differ in size")
+        lins.append(lin)
+    return lins, cfa
+
+
 # ---------------------------------------------------------------------------- from plates
 def background_from_plates(camera: str, plates: Sequence[np.ndarray], key: KeyConfig | None = None,
                            config: BackgroundConfig | None = None,
@@ -140,13 +147,7 @@ def background_from_plates(camera: str, plates: Sequence[np.ndarray], key: KeyCo
     cfg = config or BackgroundConfig()
     if not plates:
         raise ConfigError(f"camera {camera!r}: no background plates")
-    lins: list[np.ndarray] = []
-    cfa = None
-    for p in plates:
-        lin, cfa = prepare_frame(p, key, raw_pattern)
-        if lins and lin.shape != lins[0].shape:
-            raise ShapeError(f"camera {camera!r}: background plates differ in size")
-        lins.append(lin)
+    lins, cfa = _linear_frames(camera, plates, key, raw_pattern, "background plates")
     mean = np.asarray(np.mean(lins, axis=0, dtype=np.float32)) if len(lins) > 1 else lins[0]
     smooth = gaussian(mean, cfg.smooth_sigma_px)
     noise = fit_noise(lins[0], smooth, cfa)
@@ -237,13 +238,7 @@ def estimate_background(camera: str, frames: Iterable[np.ndarray], key: KeyConfi
     """
     key = key or KeyConfig()
     cfg = config or BackgroundConfig()
-    lins: list[np.ndarray] = []
-    cfa = None
-    for f in frames:
-        lin, cfa = prepare_frame(f, key, raw_pattern)
-        if lins and lin.shape != lins[0].shape:
-            raise ShapeError(f"camera {camera!r}: frames differ in size")
-        lins.append(lin)
+    lins, cfa = _linear_frames(camera, frames, key, raw_pattern, "frames")
     if not lins:
         raise ConfigError(f"camera {camera!r}: no frames to estimate a background from")
     stack = np.stack(lins)  # (F, H, W, 3)

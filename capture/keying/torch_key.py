@@ -28,12 +28,11 @@ from capture.keying.matte import (
     CROSS_KERNEL,
     PLATE_NEFF,
     KeyConfig,
-    channel_weights,
     clean_mask,
     context_margin,
     lowres_factor,
-    tone_to_linear_lut,
 )
+from capture.keying.sensor import channel_weights, tone_to_linear_lut
 from rig.errors import ShapeError
 
 

@@ -14,7 +14,8 @@ from capture.keying.background import (
     load_background,
     save_background,
 )
-from capture.keying.matte import KeyConfig, chroma_distance, key_frame, linearize
+from capture.keying.matte import KeyConfig, chroma_distance, key_frame
+from capture.keying.sensor import linearize
 from rig.errors import ConfigError, FileFormatError, ShapeError
 from tests.capture.keying.conftest import iou, read_mask, read_rgb
 

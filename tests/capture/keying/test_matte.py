@@ -11,16 +11,8 @@ import numpy as np
 import pytest
 
 from capture.keying.background import background_from_plates
-from capture.keying.matte import (
-    CFA_PATTERNS,
-    KeyConfig,
-    cfa_channel_map,
-    demosaic,
-    detect_cfa,
-    key_frame,
-    linearize,
-    suppress_spill,
-)
+from capture.keying.matte import KeyConfig, key_frame, suppress_spill
+from capture.keying.sensor import CFA_PATTERNS, cfa_channel_map, demosaic, detect_cfa, linearize
 from rig.errors import ConfigError, ShapeError
 from rig.formats.studio import read_calibration
 from rig.formats.subject import read_subject

@@ -13,11 +13,10 @@ from capture.keying.matte import (
     KeyConfig,
     chroma_distance,
     key_frame,
-    linear_to_tone,
-    linearize,
     plate_corrected_distance,
     plate_distance,
 )
+from capture.keying.sensor import linear_to_tone, linearize
 
 SIZE = 96
 GAIN, FLOOR = 1.0 / 8000.0, 6.0 / 8000.0  # the noise the frames are drawn with
