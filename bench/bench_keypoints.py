@@ -447,8 +447,8 @@ def sim_refine_row(work: Path) -> dict:
     truth`` (filtered with the stale calibration, as a user's would be), refine, score against
     the truth (the take's ``ground_truth/calibration.yaml``: where the cameras are now)."""
     from calibrate.evaluate import compare_to_truth
-    from calibrate.subject_refine import changed_pose
     from calibrate.subject_report import pose_error
+    from calibrate.subject_solver import changed_pose
     from rig.formats.studio import read_calibration, write_calibration
 
     work.mkdir(parents=True, exist_ok=True)

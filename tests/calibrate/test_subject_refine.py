@@ -15,16 +15,11 @@ import numpy as np
 import pytest
 
 from calibrate.evaluate import compare_to_truth
-from calibrate.subject_refine import (
-    _Observations,
-    _Problem,
-    changed_pose,
-    correlation_inflation,
-    left_jacobian,
-    refine_from_subject,
-    split_frames,
-)
+from calibrate.subject_acceptance import correlation_inflation
+from calibrate.subject_observations import Observations
+from calibrate.subject_refine import refine_from_subject, split_frames
 from calibrate.subject_report import pose_error
+from calibrate.subject_solver import Problem, changed_pose, left_jacobian
 from rig.cli.main import main
 from rig.formats.keypoints import Keypoints, write_keypoints
 from rig.formats.studio import read_calibration, write_calibration
@@ -93,11 +88,11 @@ def test_jacobian_matches_finite_differences(scene):
     F = 3
     uv = np.moveaxis(kp.uv[:F], 1, 0).reshape(len(truth), -1, 2)
     cam, point = np.nonzero(np.isfinite(uv[..., 0]))
-    obs = _Observations(cam, point, uv[cam, point], rng.uniform(0.5, 1.0, len(cam)),
+    obs = Observations(cam, point, uv[cam, point], rng.uniform(0.5, 1.0, len(cam)),
                         uv.shape[1], np.zeros(uv.shape[1], dtype=np.int64),
                         np.zeros(uv.shape[1], dtype=np.int64))
     X = np.moveaxis(synthetic_tracks(F, n_cameras=8)[1], 0, 0).reshape(-1, 3)
-    prob = _Problem(board, obs, np.array([0, 3, 5]), "mean")
+    prob = Problem(board, obs, np.array([0, 3, 5]), "mean")
     p = rng.normal(size=(3, 6)) * np.array([0.05] * 3 + [0.02] * 3)
     r, JX, Jc = prob.evaluate(p, X)
     h = 1e-7
@@ -198,9 +193,9 @@ def test_a_change_the_held_out_frames_contradict_is_refused(scene):
     np.testing.assert_array_equal(res.rig[c].R_cam_world, truth[c].R_cam_world)
 
 
-def _tracks_obs(F: int, C: int = 3, M: int = 21) -> _Observations:
+def _tracks_obs(F: int, C: int = 3, M: int = 21) -> Observations:
     f, c, m = np.meshgrid(np.arange(F), np.arange(C), np.arange(M), indexing="ij")
-    return _Observations(c.reshape(-1), (f * M + m).reshape(-1), np.zeros((F * C * M, 2)),
+    return Observations(c.reshape(-1), (f * M + m).reshape(-1), np.zeros((F * C * M, 2)),
                          np.ones(F * C * M), F * M, np.repeat(np.arange(F), M),
                          np.tile(np.arange(M), F))
 
