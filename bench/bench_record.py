@@ -318,7 +318,8 @@ def print_step(label: str, s: dict) -> None:
           f"load {s['load_average_after'][0]}", flush=True)
 
 
-def main(argv: list[str] | None = None) -> dict:
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    """The command line (``--quick`` shortens every step)."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--duration", type=float, default=60.0, help="seconds per zero-drop step")
     p.add_argument("--raw-seconds", type=float, default=20.0, help="seconds of each raw "
@@ -347,30 +348,38 @@ def main(argv: list[str] | None = None) -> dict:
     a = p.parse_args(argv)
     if a.quick:
         a.duration, a.raw_seconds, a.saturate_seconds = 10.0, 10.0, 6.0
+    return a
+
+
+def baseline(scratch: Path, a: argparse.Namespace, raws: list[dict]) -> float:
+    """One raw baseline before a recording, appended to ``raws``; its MB/s."""
+    raw = raw_baseline(scratch / "raw", a.cameras, a.size * a.size, a.raw_seconds,
+                       batch=a.batch, chunk_bytes=a.chunk_mib << 20, fsync_interval_s=1.0,
+                       keep_chunks=a.keep_chunks)
+    raws.append(raw)
+    print(f"  raw baseline: {raw['mb_s']} MB/s ({a.cameras} writer + sync threads, "
+          f"load {raw['load_average_after'][0]})", flush=True)
+    return raw["mb_s"]
+
+
+def set_ratio(step: dict, raw_mb_s: float) -> None:
+    """The step's write rate against the raw baseline run just before it."""
+    step["raw_mb_s_before"] = raw_mb_s
+    step["write_ratio_to_raw_before"] = round(step["write_mb_s"] / raw_mb_s, 3)
+
+
+def measure(a: argparse.Namespace) -> tuple[list[dict], dict, list[dict]]:
+    """The raw baselines, the saturated recording and the zero-drop steps (each after its own
+    baseline, up the rates until one drops), in a scratch folder removed after."""
     frame_bytes = a.size * a.size
     scratch = Path(tempfile.mkdtemp(prefix="bench_record_", dir=a.dir))
-    load_start = load_average()
     raws: list[dict] = []
-
-    def baseline() -> float:
-        raw = raw_baseline(scratch / "raw", a.cameras, frame_bytes, a.raw_seconds,
-                           batch=a.batch, chunk_bytes=a.chunk_mib << 20, fsync_interval_s=1.0,
-                           keep_chunks=a.keep_chunks)
-        raws.append(raw)
-        print(f"  raw baseline: {raw['mb_s']} MB/s ({a.cameras} writer + sync threads, "
-              f"load {raw['load_average_after'][0]})", flush=True)
-        return raw["mb_s"]
-
-    def ratio(step: dict, raw_mb_s: float) -> None:
-        step["raw_mb_s_before"] = raw_mb_s
-        step["write_ratio_to_raw_before"] = round(step["write_mb_s"] / raw_mb_s, 3)
-
     try:
-        raw0 = baseline()
+        raw0 = baseline(scratch, a, raws)
         raw_rate = raw0 * 1e6 / (a.cameras * (frame_bytes + FRAME_HEADER_SIZE))
         sat = record_step(scratch, min(round(OFFERED_LOAD * raw_rate, 1), MAX_RATE_HZ),
                           a.saturate_seconds, a)
-        ratio(sat, raw0)
+        set_ratio(sat, raw0)
         print_step("saturated", sat)
         sat_rate = sat["write_mb_s"] * 1e6 / (a.cameras * (frame_bytes + FRAME_HEADER_SIZE))
         if a.rates:
@@ -380,15 +389,22 @@ def main(argv: list[str] | None = None) -> dict:
             rates = [first + k * STEP_HZ for k in range(a.max_steps)]
         steps = []
         for rate in rates:
-            raw_now = baseline()
+            raw_now = baseline(scratch, a, raws)
             step = record_step(scratch, rate, a.duration, a)
-            ratio(step, raw_now)
+            set_ratio(step, raw_now)
             steps.append(step)
             print_step("step", step)
             if not step["zero_drops"]:
                 break
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
+    return raws, sat, steps
+
+
+def summarise(a: argparse.Namespace, raws: list[dict], sat: dict, steps: list[dict],
+              load_start: list[float]) -> dict:
+    """The JSON result: the machine, the baselines, the saturated recording, the fastest
+    zero-drop step and every step."""
     raw_best = max(r["mb_s"] for r in raws)
     good = [s for s in steps if s["zero_drops"]]
     best = good[-1] if good else None
@@ -423,8 +439,11 @@ def main(argv: list[str] | None = None) -> dict:
         "record: write MB/s at that rate": result["write_mb_s_at_max_rate"],
         "record: ratio to raw parallel write": result["write_ratio_to_raw"],
     }
-    a.out.parent.mkdir(parents=True, exist_ok=True)
-    a.out.write_text(json.dumps(result, indent=2))
+    return result
+
+
+def print_table(result: dict) -> None:
+    """The headline figures, one a line."""
     print(f"\n{'metric':<46} value")
     for k in ("raw_baselines_mb_s", "raw_parallel_write_mb_s", "recorder_max_write_mb_s",
               "recorder_max_write_ratio_to_raw", "max_zero_drop_rate_hz",
@@ -433,7 +452,19 @@ def main(argv: list[str] | None = None) -> dict:
               "cpu_per_camera_percent_recorder_at_max_rate",
               "cpu_per_camera_percent_simulator_at_max_rate"):
         print(f"{k:<46} {result[k]}")
-    print(f"load average start {load_start}, end {result['machine']['load_average_at_end']}")
+    machine = result["machine"]
+    print(f"load average start {machine['load_average_at_start']}, end "
+          f"{machine['load_average_at_end']}")
+
+
+def main(argv: list[str] | None = None) -> dict:
+    a = parse_args(argv)
+    load_start = load_average()
+    raws, sat, steps = measure(a)
+    result = summarise(a, raws, sat, steps, load_start)
+    a.out.parent.mkdir(parents=True, exist_ok=True)
+    a.out.write_text(json.dumps(result, indent=2))
+    print_table(result)
     print(f"wrote {a.out}")
     return result
 
