@@ -38,6 +38,7 @@ import numpy as np
 
 from rig.errors import FileFormatError
 from rig.fileio import atomic_write_text, read_text
+from rig.formats.obj import read_obj, write_obj
 from rig.skeleton import Dof, Joint, Landmark, Skeleton
 
 SKELETON_HEADER = "Skeletool Skeleton Definition V1.0"
@@ -173,15 +174,6 @@ def write_motion(path: str | Path, skeleton: Skeleton, theta: np.ndarray,
     atomic_write_text(path, "\n".join(lines) + "\n")
 
 
-def write_obj(path: str | Path, vertices: np.ndarray, faces: np.ndarray, *,
-              units_per_m: float = MM_PER_M) -> None:
-    """A plain OBJ (``v`` and ``f`` lines, 1-based) in file units."""
-    v = np.asarray(vertices, dtype=np.float64) * units_per_m
-    lines = [f"v {_num(a)} {_num(b)} {_num(c)}" for a, b, c in v.tolist()]
-    lines += [f"f {a} {b} {c}" for a, b, c in (np.asarray(faces) + 1).tolist()]
-    atomic_write_text(path, "\n".join(lines) + "\n")
-
-
 def write_character(folder: str | Path, stem: str, skeleton: Skeleton, vertices: np.ndarray,
                     faces: np.ndarray, weights: np.ndarray, *,
                     units_per_m: float = MM_PER_M) -> Path:
@@ -189,7 +181,7 @@ def write_character(folder: str | Path, stem: str, skeleton: Skeleton, vertices:
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     write_skeleton(folder / f"{stem}.skeleton", skeleton, units_per_m=units_per_m)
-    write_obj(folder / f"{stem}.obj", vertices, faces, units_per_m=units_per_m)
+    write_obj(folder / f"{stem}.obj", np.asarray(vertices, dtype=np.float64) * units_per_m, faces)
     write_skin(folder / f"{stem}.skin", weights, skeleton.joint_names)
     path = folder / f"{stem}.character"
     atomic_write_text(path, f"{CHARACTER_HEADER}\nskeleton\n  {stem}.skeleton\nmesh\n  "
@@ -416,16 +408,6 @@ def read_motion(path: str | Path, sk: SkeletoolSkeleton
     return data[:, 0].astype(np.int64), vals[:, sk.theta_dofs], alpha, t
 
 
-def read_obj_vertices(path: Path, units_per_m: float) -> tuple[np.ndarray, np.ndarray]:
-    v, f = [], []
-    for _, tok in _lines(path):
-        if tok[0] == "v":
-            v.append([float(x) for x in tok[1:4]])
-        elif tok[0] == "f":
-            f.append([int(c.split("/")[0]) - 1 for c in tok[1:4]])
-    return np.array(v) / units_per_m, np.array(f, dtype=np.int64)
-
-
 def read_character(path: str | Path, *, units_per_m: float = MM_PER_M):
     """``(SkeletoolSkeleton, vertices (N, 3) m, faces (T, 3), weights (N, J))`` of a
     ``.character`` (its mesh an OBJ; OFF meshes are read too)."""
@@ -449,6 +431,7 @@ def read_character(path: str | Path, *, units_per_m: float = MM_PER_M):
         v = np.array([[float(x) for x in t[:3]] for t in toks[2:2 + nv]]) / units_per_m
         f = np.array([[int(x) for x in t[1:4]] for t in toks[2 + nv:2 + nv + nf]])
     else:
-        v, f = read_obj_vertices(files["mesh"], units_per_m)
+        mesh = read_obj(files["mesh"])
+        v, f = mesh.vertices / units_per_m, mesh.faces
     W = read_skin(files["skin"], sk, len(v))
     return sk, v, f, W

@@ -1,7 +1,9 @@
 """The character of one actor as tensors, read from a subject folder (``studio-subject/1``).
 
-The deepcap package reads subject folders with its own reader (numpy, PyYAML and a few lines of
-OBJ parsing), following docs/subject-format.md; it never imports the suite's writer. Dimensions:
+The deepcap package reads subject folders with its own reader, following docs/subject-format.md:
+the template's geometry through the suite's one OBJ reader (``rig.formats.obj``, texture
+coordinates not needed), the arrays through ``rig.formats.arrays``; it never imports the suite's
+subject writer. Dimensions:
 N vertices, T triangles, J joints, D joint angles (DOFs), M landmarks, K graph nodes, E graph
 edges, Kmax nodes per vertex (padded columns).
 """
@@ -19,8 +21,8 @@ import torch
 from torch import Tensor
 
 from rig.errors import FileFormatError, ShapeError
-from rig.fileio import read_text
-from rig.formats.subject import read_npz
+from rig.formats.arrays import read_npz
+from rig.formats.obj import read_obj
 from rig.formats.yamlio import load_yaml
 
 FORMAT = "studio-subject/1"
@@ -370,42 +372,6 @@ def _normalise_rows(w: np.ndarray) -> np.ndarray:
 
 # ----------------------------------------------------------------------------------------------
 # reading a subject folder
-def read_obj_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Vertices (N, 3) float64 and triangles (T, 3) int64 (0-based) of an OBJ, in file order.
-
-    Only ``v`` and ``f`` lines are used (``f`` corners ``a``, ``a/ta``, ``a/ta/na`` or
-    ``a//na``; negative indices count back); everything else is ignored.
-    """
-    text = read_text(path)
-    v: list[list[float]] = []
-    f: list[list[int]] = []
-    for lineno, line in enumerate(text.splitlines(), start=1):
-        parts = line.split()
-        if not parts or parts[0] not in ("v", "f"):
-            continue
-        try:
-            if parts[0] == "v":
-                if len(parts) < 4:
-                    raise ValueError("a vertex needs x y z")
-                v.append([float(x) for x in parts[1:4]])
-            else:
-                if len(parts) != 4:
-                    raise ValueError(f"only triangles are supported, got {len(parts) - 1} corners")
-                idx = [int(c.split("/")[0]) for c in parts[1:]]
-                if 0 in idx:
-                    raise ValueError("OBJ indices start at 1")
-                f.append([i - 1 if i > 0 else len(v) + i for i in idx])
-        except ValueError as err:
-            raise FileFormatError(path, f"line {lineno}: {err}", field=parts[0]) from None
-    vertices = np.array(v, dtype=np.float64).reshape(-1, 3)
-    faces = np.array(f, dtype=np.int64).reshape(-1, 3)
-    if not np.all(np.isfinite(vertices)):
-        raise FileFormatError(path, "vertex coordinates must be finite", field="v")
-    if faces.size and (faces.min() < 0 or faces.max() >= len(vertices)):
-        raise FileFormatError(path, f"faces must index the {len(vertices)} vertices", field="f")
-    return vertices, faces
-
-
 def _expect(path: Path, name: str, a: np.ndarray, shape: tuple, kind: str) -> np.ndarray:
     """Shape (None = any) and dtype kind ('f' float, 'i' integer) of one array."""
     ok_kind = a.dtype.kind == "f" if kind == "f" else a.dtype.kind in "iu"
@@ -462,7 +428,7 @@ def load_character(folder: str | Path, dtype: torch.dtype = torch.float32,
                                          f"{nm!r}", field=f"files.{key}")
         paths[key] = folder / nm
 
-    vertices, faces = read_obj_mesh(paths["template"])
+    vertices, faces = read_obj(paths["template"])[:2]
     n = len(vertices)
     if n == 0 or len(faces) == 0:
         raise FileFormatError(paths["template"], "the template needs vertices and faces",

@@ -41,10 +41,11 @@ def read_result(folder: Path) -> tuple[dict, dict]:
 
 def _template(m: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, Path]:
     """uv (U, 2), face_uv (T, 3), faces (T, 3), texture (H, W, 3) of the model's subject."""
-    from rig.formats.subject import _read_texture, read_obj
+    from rig.formats.obj import read_obj
+    from rig.formats.subject import _read_texture
 
     folder = Path(m["model"]) / "subject"
-    _, faces, uv, face_uv = read_obj(folder / "template.obj")
+    _, faces, uv, face_uv = read_obj(folder / "template.obj", require_uv=True)
     tex = folder / "texture.png"
     return uv, face_uv, faces, _read_texture(tex), tex
 

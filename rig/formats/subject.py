@@ -34,6 +34,7 @@ import numpy as np
 from rig.errors import ConfigError, FileFormatError
 from rig.fileio import atomic_dir, read_text
 from rig.formats.arrays import read_npz
+from rig.formats.obj import obj_text, read_obj
 from rig.formats.yamlio import dump_yaml, flow, load_yaml
 from rig.mesh.graph import EmbeddedGraph
 from rig.mesh.rigidity import RigidityTable
@@ -267,24 +268,14 @@ def validate_subject(subject: Subject, paths: Mapping[str, Path] | None = None) 
 
 # ----------------------------------------------------------------------------------------------
 # writing
-def _fmt(x: float) -> str:
-    return repr(float(x))  # shortest text that reads back to the same float64
-
-
-def obj_text(subject: Subject, material_file: str) -> str:
+def template_obj_text(subject: Subject, material_file: str) -> str:
     """The ``template.obj`` text: ``v``, ``vt`` and ``f v/vt`` lines, 1-based, order kept."""
-    lines = [f"# {FORMAT} template of {subject.name!r}: {subject.n_vertices} vertices, "
-             f"{len(subject.uv)} texture coordinates, {len(subject.faces)} triangles",
-             "# vertex order is the canonical vertex order; units: metres",
-             f"mtllib {material_file}"]
-    lines += [f"v {_fmt(x)} {_fmt(y)} {_fmt(z)}" for x, y, z in subject.vertices.tolist()]
-    lines += [f"vt {_fmt(u)} {_fmt(v)}" for u, v in subject.uv.tolist()]
-    lines.append(f"usemtl {MATERIAL_NAME}")
-    fv = (np.asarray(subject.faces, dtype=np.int64) + 1).tolist()
-    ft = (np.asarray(subject.face_uv, dtype=np.int64) + 1).tolist()
-    lines += [f"f {a}/{ta} {b}/{tb} {c}/{tc}"
-              for (a, b, c), (ta, tb, tc) in zip(fv, ft, strict=True)]
-    return "\n".join(lines) + "\n"
+    return obj_text(
+        subject.vertices, subject.faces, uv=subject.uv, face_uv=subject.face_uv,
+        comments=(f"{FORMAT} template of {subject.name!r}: {subject.n_vertices} vertices, "
+                  f"{len(subject.uv)} texture coordinates, {len(subject.faces)} triangles",
+                  "vertex order is the canonical vertex order; units: metres"),
+        mtllib=material_file, material=MATERIAL_NAME)
 
 
 def mtl_text(texture_file: str) -> str:
@@ -382,8 +373,8 @@ def write_subject(subject: Subject, folder: str | Path, *, overwrite: bool = Fal
         raise FileFormatError(paths["texture"], "PNG encoding failed")
     with atomic_dir(folder, overwrite=True) as tmp:
         (tmp / "subject.yaml").write_text(dump_yaml(subject_yaml_dict(subject)), encoding="utf-8")
-        (tmp / DEFAULT_FILES["template"]).write_text(obj_text(subject, DEFAULT_FILES["material"]),
-                                                     encoding="utf-8")
+        (tmp / DEFAULT_FILES["template"]).write_text(
+            template_obj_text(subject, DEFAULT_FILES["material"]), encoding="utf-8")
         (tmp / DEFAULT_FILES["material"]).write_text(mtl_text(DEFAULT_FILES["texture"]),
                                                      encoding="utf-8")
         (tmp / DEFAULT_FILES["texture"]).write_bytes(png.tobytes())
@@ -396,55 +387,6 @@ def write_subject(subject: Subject, folder: str | Path, *, overwrite: bool = Fal
 
 # ----------------------------------------------------------------------------------------------
 # reading
-def read_obj(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Triangles with texture coordinates from an OBJ, in file order.
-
-    Returns ``(vertices (N, 3) float64, faces (T, 3) int64, uv (U, 2) float64,
-    face_uv (T, 3) int64)``. Every face must be a triangle with a ``vt`` index on each corner;
-    normals, groups, objects, materials and smoothing lines are ignored.
-    """
-    text = read_text(path)
-    v: list[list[float]] = []
-    vt: list[list[float]] = []
-    fv: list[list[int]] = []
-    ft: list[list[int]] = []
-    for lineno, line in enumerate(text.splitlines(), start=1):
-        parts = line.split()
-        if not parts or parts[0].startswith("#"):
-            continue
-        tag = parts[0]
-        try:
-            if tag == "v":
-                v.append([float(x) for x in parts[1:4]])
-                if len(parts) < 4:
-                    raise ValueError("a vertex needs x y z")
-            elif tag == "vt":
-                vt.append([float(x) for x in parts[1:3]])
-                if len(parts) < 3:
-                    raise ValueError("a texture coordinate needs u v")
-            elif tag == "f":
-                if len(parts) != 4:
-                    raise ValueError(f"only triangles are supported, got {len(parts) - 1} corners")
-                corners = [c.split("/") for c in parts[1:]]
-                if any(len(c) < 2 or not c[1] for c in corners):
-                    raise ValueError("every face corner needs a texture coordinate (v/vt)")
-                fv.append([_obj_index(int(c[0]), len(v)) for c in corners])
-                ft.append([_obj_index(int(c[1]), len(vt)) for c in corners])
-        except ValueError as err:
-            raise FileFormatError(path, f"line {lineno}: {err}", field=tag) from None
-    return (np.array(v, dtype=np.float64).reshape(-1, 3),
-            np.array(fv, dtype=np.int64).reshape(-1, 3),
-            np.array(vt, dtype=np.float64).reshape(-1, 2),
-            np.array(ft, dtype=np.int64).reshape(-1, 3))
-
-
-def _obj_index(i: int, count_so_far: int) -> int:
-    """OBJ indices are 1-based; negative ones count back from the last element defined."""
-    if i == 0:
-        raise ValueError("OBJ indices start at 1")
-    return i - 1 if i > 0 else count_so_far + i
-
-
 def _read_texture(path: Path) -> np.ndarray:
     if not path.is_file():
         raise FileFormatError(path, "file not found")
@@ -546,7 +488,7 @@ def read_subject(folder: str | Path, *, skeleton_as: Literal["auto", "object", "
         raise FileFormatError(ypath, "expected distance_method: str and construction: mapping",
                               field="graph")
 
-    vertices, faces, uv, face_uv = read_obj(paths["template"])
+    vertices, faces, uv, face_uv = read_obj(paths["template"], require_uv=True)
     _read_mtl(paths["material"], d["files"]["texture"])
     texture = _read_texture(paths["texture"])
     sk_dict = load_yaml(paths["skeleton"])

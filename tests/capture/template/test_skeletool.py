@@ -89,6 +89,21 @@ def test_motion_round_trip_and_forward_kinematics(skeleton, tmp_path):
             np.testing.assert_allclose(T_file[last[g]], T_studio[f, g], atol=1e-9)
 
 
+def test_character_mesh_errors_name_the_obj_and_line(skeleton, tmp_path):
+    """The mesh goes through rig.formats.obj: a polygon is refused (not cut to its first
+    triangle), naming the OBJ file and the line."""
+    v = np.eye(3)
+    W = np.zeros((4, skeleton.n_joints))
+    W[:, 0] = 1.0
+    path = io.write_character(tmp_path, "actor", skeleton, np.vstack([v, [1, 1, 0]]),
+                              np.array([[0, 1, 2]]), W)
+    obj = tmp_path / "actor.obj"
+    obj.write_text(obj.read_text() + "f 1 2 3 4\n")
+    with pytest.raises(FileFormatError, match="line 6: only triangles") as err:
+        io.read_character(path)
+    assert err.value.path == obj and err.value.field == "f"
+
+
 def test_bad_files(tmp_path):
     p = tmp_path / "x.skeleton"
     p.write_text("Skeleton v0.3\n")
