@@ -12,6 +12,7 @@ from typing import Annotated
 
 import typer
 
+from rig.cli.options import FramesArgument, output_option
 from rig.errors import ConfigError
 
 
@@ -28,11 +29,8 @@ def _missing_inputs_message(session: Path, masks: Path | None, keypoints: Path |
 
 
 def dataset(
-    session: Annotated[Path, typer.Argument(help="A recorder session or an image folder "
-                                            "CAPTURE/<camera>/<frame:06d>.png.",
-                                            show_default=False)],
-    output: Annotated[Path, typer.Option("-o", "--output", help="Dataset folder to write.",
-                                         show_default=False)],
+    session: FramesArgument,
+    output: Annotated[Path, output_option("Dataset folder to write.")],
     calibration: Annotated[Path | None, typer.Option("--calibration", help="calibration.yaml "
                                                      "(default: the session's copy).")] = None,
     subject: Annotated[Path | None, typer.Option("--subject", help="Subject folder "

@@ -34,6 +34,7 @@ from typing import Annotated, Any
 import numpy as np
 import typer
 
+from rig.cli.options import camera_names
 from rig.errors import ConfigError, FileFormatError, StudioError
 from rig.fileio import atomic_path, atomic_write_image, atomic_write_text, remove_temporaries
 
@@ -472,7 +473,7 @@ def key(
         raise ConfigError(f"--tone/--cfa: {err}") from None
     if workers < 0:
         raise ConfigError(f"--workers must be >= 0, got {workers}")
-    names = [c.strip() for c in cameras.split(",") if c.strip()] if cameras else None
+    names = camera_names(cameras)
     summary = run_key(source, out, workers=workers or os.cpu_count() or 1, soft=soft, dt=dt,
                       foreground=foreground, background=background, estimate=estimate,
                       raw=raw, cameras=names, key_config=kcfg)

@@ -12,6 +12,7 @@ from typing import Annotated, Any, cast
 import numpy as np
 import typer
 
+from rig.cli.options import FramesArgument, camera_names, output_option
 from rig.errors import ConfigError
 
 DETECTORS = ("mediapipe", "openpose-json", "truth")
@@ -65,11 +66,8 @@ def _summary(console, raw, filtered, report, truth: Path | None,
 
 
 def keypoints(
-    source: Annotated[Path, typer.Argument(help="A recorder session or an image folder "
-                                           "CAPTURE/<camera>/<frame:06d>.png.",
-                                           show_default=False)],
-    output: Annotated[Path, typer.Option("-o", "--output", help="keypoints.npz to write.",
-                                         show_default=False)],
+    source: FramesArgument,
+    output: Annotated[Path, output_option("keypoints.npz to write.")],
     detector: Annotated[str, typer.Option("--detector", help="mediapipe, openpose-json (with "
                                           "--json DIR) or truth (simulated sessions).")]
     = "mediapipe",
@@ -135,7 +133,7 @@ def keypoints(
     if people < 1:
         raise ConfigError(f"--people must be at least 1, got {people}")
     console = _console()
-    only = [c.strip() for c in cameras_opt.split(",") if c.strip()] if cameras_opt else None
+    only = camera_names(cameras_opt)
     frames_src, rig = _open_inputs(source, only, calibration, detector)
     if rig is None and not no_multiview:
         console.print("note: no calibration (pass --calibration): multi-view filters skipped")

@@ -8,42 +8,36 @@ from typing import Annotated
 
 import typer
 
-from deepcap.track.cli import _frame_range
+from rig.cli.options import (
+    Camera,
+    Device,
+    Masks,
+    ModelArgument,
+    MonocularKeypoints,
+    frame_range,
+    output_option,
+    resolve_device,
+)
 from rig.errors import ConfigError
 
 
-def resolve_device(device: str) -> str:
-    import torch
-
-    if device == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise ConfigError("--device cuda: no CUDA device is available (use --device cpu)")
-    return device
-
-
 def infer(
-    model: Annotated[Path, typer.Argument(help="A model folder from `studio train`.",
-                                          show_default=False)],
+    model: ModelArgument,
     source: Annotated[Path, typer.Argument(help="A video file, an image folder, or a "
                                            "(recorded or simulated) session with --camera.",
                                            show_default=False)],
-    output: Annotated[Path, typer.Option("-o", "--output", help="Result folder to write.",
-                                         show_default=False)],
-    camera: Annotated[str | None, typer.Option("--camera", help="The camera of a source with "
-                                               "several.")] = None,
+    output: Annotated[Path, output_option("Result folder to write.")],
+    camera: Camera = None,
     calibration: Annotated[Path | None, typer.Option("--calibration", help="calibration.yaml "
                                                      "with the camera (default: the source's "
                                                      "copy).")] = None,
     fov: Annotated[float | None, typer.Option("--fov", help="Horizontal field of view in "
                                               "degrees of an uncalibrated camera (default "
                                               "60).")] = None,
-    masks: Annotated[Path | None, typer.Option("--masks", help="Person masks "
-                                               "MASKS/<camera>/<frame>.png.")] = None,
+    masks: Masks = None,
     key: Annotated[bool, typer.Option("--key", help="Green-screen footage: key it with "
                                       "`studio key` for the masks.")] = False,
-    keypoints: Annotated[Path | None, typer.Option("--keypoints", help="keypoints.npz (default: "
-                                                   "MediaPipe, run here).")] = None,
+    keypoints: MonocularKeypoints = None,
     frames: Annotated[str | None, typer.Option("--frames", help="FIRST:STOP frame indices "
                                                "(STOP excluded).")] = None,
     batch: Annotated[int, typer.Option("--batch", help="Frames per network batch.")] = 16,
@@ -51,7 +45,7 @@ def infer(
                                             "smoothing.")] = False,
     posenet_only: Annotated[bool, typer.Option("--posenet-only", help="Skip DefNet (the "
                                                "skinned template).")] = False,
-    device: Annotated[str, typer.Option("--device", help="cpu, cuda or auto.")] = "auto",
+    device: Device = "auto",
     force: Annotated[bool, typer.Option("--force", help="Replace an existing result.")] = False,
 ) -> None:
     """Capture the subject's dense surface from one camera: per frame the person's crop,
@@ -64,7 +58,7 @@ def infer(
     from deepcap.infer.run import InferJob, run_inference
 
     job = InferJob(model, source, output, camera=camera, calibration=calibration, fov_deg=fov,
-                   masks=masks, key=key, keypoints=keypoints, frames=_frame_range(frames),
+                   masks=masks, key=key, keypoints=keypoints, frames=frame_range(frames),
                    device=resolve_device(device), batch_size=batch, smooth=not no_smooth,
                    use_defnet=not posenet_only, force=force)
     console = Console(soft_wrap=True)
@@ -84,8 +78,7 @@ def export(
                                            "model folder).", show_default=False)],
     to: Annotated[str, typer.Option("--to", help="obj, ply, gltf, usd, video or onnx.",
                                     show_default=False)],
-    output: Annotated[Path, typer.Option("-o", "--output", help="Folder to write.",
-                                         show_default=False)],
+    output: Annotated[Path, output_option("Folder to write.")],
     fps: Annotated[float | None, typer.Option("--fps", help="Frame rate of animations and "
                                               "videos (default: the source's, else 25).")]
     = None,
@@ -101,24 +94,19 @@ def export(
 
 
 def finetune(
-    model: Annotated[Path, typer.Argument(help="A model folder from `studio train`.",
-                                          show_default=False)],
+    model: ModelArgument,
     source: Annotated[Path, typer.Argument(help="The target video, image folder or session "
                                            "camera.", show_default=False)],
-    output: Annotated[Path, typer.Option("-o", "--output", help="New model folder.",
-                                         show_default=False)],
-    camera: Annotated[str | None, typer.Option("--camera", help="The camera of a source with "
-                                               "several.")] = None,
+    output: Annotated[Path, output_option("New model folder.")],
+    camera: Camera = None,
     calibration: Annotated[Path | None, typer.Option("--calibration", help="calibration.yaml "
                                                      "with the camera.")] = None,
     fov: Annotated[float | None, typer.Option("--fov", help="Horizontal field of view of an "
                                               "uncalibrated camera, degrees.")] = None,
-    masks: Annotated[Path | None, typer.Option("--masks", help="Person masks "
-                                               "MASKS/<camera>/<frame>.png.")] = None,
+    masks: Masks = None,
     key: Annotated[bool, typer.Option("--key", help="Key a green screen for the masks.")]
     = False,
-    keypoints: Annotated[Path | None, typer.Option("--keypoints", help="keypoints.npz "
-                                                   "(default: MediaPipe, run here).")] = None,
+    keypoints: MonocularKeypoints = None,
     frames: Annotated[str | None, typer.Option("--frames", help="FIRST:STOP frame indices.")]
     = None,
     profile: Annotated[str | None, typer.Option("--profile", help="paper (250 iterations each "
@@ -128,7 +116,7 @@ def finetune(
         "--depth-prior", help="Weight of the depth prior that keeps each frame's root depth "
         "near the model's own prediction before adaptation (metres^2; 0: the paper's "
         "adaptation; default 1).")] = None,
-    device: Annotated[str, typer.Option("--device", help="cpu, cuda or auto.")] = "auto",
+    device: Device = "auto",
     force: Annotated[bool, typer.Option("--force", help="Replace an existing model in "
                                         "OUTPUT.")] = False,
 ) -> None:
@@ -152,7 +140,7 @@ def finetune(
         settings = dataclasses.replace(settings, w_depth=float(depth_prior))
     job = FinetuneJob(model, source, output, settings, camera=camera, calibration=calibration,
                       fov_deg=fov, masks=masks, key=key, keypoints=keypoints,
-                      frames=_frame_range(frames), device=dev, force=force)
+                      frames=frame_range(frames), device=dev, force=force)
     console = Console(soft_wrap=True)
     if profile == "small":
         console.print("fine-tuning with the small CPU profile (not the paper's 250 x 90 / 50)")

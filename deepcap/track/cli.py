@@ -11,27 +11,23 @@ from typing import Annotated
 
 import typer
 
+from rig.cli.options import (
+    DatasetArgument,
+    DatasetSubject,
+    Device,
+    Threads,
+    frame_range,
+    output_option,
+    resolve_device,
+    set_torch_threads,
+)
 from rig.errors import ConfigError
 
 
-def _frame_range(text: str | None) -> tuple[int | None, int | None]:
-    if not text:
-        return None, None
-    try:
-        a, _, b = text.partition(":")
-        return (int(a) if a else None), (int(b) if b else None)
-    except ValueError:
-        raise ConfigError(f"--frames must look like FIRST:STOP (trigger indices, STOP "
-                          f"excluded; either may be empty), got {text!r}") from None
-
-
 def track(
-    dataset: Annotated[Path, typer.Argument(help="A training set from `studio dataset` "
-                                            "(docs/dataset-format.md).", show_default=False)],
-    output: Annotated[Path, typer.Option("-o", "--output", help="Result folder to write.",
-                                         show_default=False)],
-    subject: Annotated[Path | None, typer.Option("--subject", help="Subject folder (default: "
-                                                 "the dataset's copy).")] = None,
+    dataset: DatasetArgument,
+    output: Annotated[Path, output_option("Result folder to write.")],
+    subject: DatasetSubject = None,
     truth: Annotated[Path | None, typer.Option("--truth", help="motion.npz of true poses "
                                                "(the simulator's SESSION/ground_truth/"
                                                "motion.npz): write metrics.json (none "
@@ -46,10 +42,9 @@ def track(
                                          "frame (silhouettes, keypoint graph, ARAP).")] = False,
     no_silhouette: Annotated[bool, typer.Option("--no-silhouette", help="Pose from the "
                                                 "keypoints only.")] = False,
-    device: Annotated[str, typer.Option("--device", help="cpu, cuda or auto.")] = "auto",
+    device: Device = "auto",
     float64: Annotated[bool, typer.Option("--float64", help="Compute in float64.")] = False,
-    threads: Annotated[int, typer.Option("--threads", help="CPU threads of torch (0 = torch's "
-                                         "default).")] = 0,
+    threads: Threads = 0,
     checkpoint_every: Annotated[int, typer.Option("--checkpoint-every", help="Frames between "
                                                   "saves of the partial result (what a rerun "
                                                   "continues from).")] = 10,
@@ -67,17 +62,13 @@ def track(
     from deepcap.track.mvbl import TrackConfig
     from deepcap.track.run import TrackJob, run_tracking
 
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise ConfigError("--device cuda: no CUDA device is available (use --device cpu)")
-    if threads:
-        torch.set_num_threads(threads)
+    device = resolve_device(device)
+    set_torch_threads(threads)
     if checkpoint_every < 1:
         raise ConfigError(f"--checkpoint-every must be 1 or more frames, got {checkpoint_every}")
     cfg = TrackConfig(iterations=iterations, first_iterations=first_iterations, deform=deform,
                       silhouette=not no_silhouette)
-    job = TrackJob(dataset, output, subject=subject, truth=truth, frames=_frame_range(frames),
+    job = TrackJob(dataset, output, subject=subject, truth=truth, frames=frame_range(frames),
                    device=device, dtype=torch.float64 if float64 else torch.float32,
                    checkpoint_every=checkpoint_every, overwrite=force)
     console = Console()

@@ -13,33 +13,38 @@ from typing import Annotated
 
 import typer
 
+from rig.cli.options import (
+    DatasetArgument,
+    DatasetSubject,
+    Device,
+    Threads,
+    output_option,
+    resolve_device,
+    set_torch_threads,
+)
 from rig.errors import ConfigError
 
 
 def train(
-    dataset: Annotated[Path, typer.Argument(help="A training set from `studio dataset` "
-                                            "(docs/dataset-format.md).", show_default=False)],
-    output: Annotated[Path, typer.Option("-o", "--output", help="Model folder to write.",
-                                         show_default=False)],
+    dataset: DatasetArgument,
+    output: Annotated[Path, output_option("Model folder to write.")],
     config: Annotated[Path | None, typer.Option("--config", help="YAML file overriding the "
                                                 "profile's settings (docs/training.md).")] = None,
     profile: Annotated[str | None, typer.Option("--profile", help="paper (the paper's schedule; "
                                                 "default on a GPU) or small (minutes on a CPU; "
                                                 "default without a GPU).")] = None,
     stage: Annotated[str, typer.Option("--stage", help="posenet, defnet or all.")] = "all",
-    device: Annotated[str, typer.Option("--device", help="cpu, cuda or auto.")] = "auto",
+    device: Device = "auto",
     resume: Annotated[bool, typer.Option("--resume", help="Continue from the newest "
                                          "checkpoint in MODEL/checkpoints.")] = False,
     force: Annotated[bool, typer.Option("--force", help="Start over, deleting the folder's "
                                         "checkpoints, logs and weights.")] = False,
-    subject: Annotated[Path | None, typer.Option("--subject", help="Subject folder (default: "
-                                                 "the dataset's copy).")] = None,
+    subject: DatasetSubject = None,
     truth: Annotated[Path | None, typer.Option("--truth", help="motion.npz of true poses, for "
                                                "the validation metrics only.")] = None,
     workers: Annotated[int | None, typer.Option("--workers", help="DataLoader workers per "
                                                 "process (default: the config's).")] = None,
-    threads: Annotated[int, typer.Option("--threads", help="CPU threads of torch (0 = torch's "
-                                         "default).")] = 0,
+    threads: Threads = 0,
     stop_after: Annotated[int | None, typer.Option("--stop-after", help="Stop after this many "
                                                    "steps in all (resume later).")] = None,
 ) -> None:
@@ -50,7 +55,6 @@ def train(
     import dataclasses
     import os
 
-    import torch
     from rich.console import Console
     from rich.progress import (
         BarColumn,
@@ -67,14 +71,10 @@ def train(
 
     if stage not in ("posenet", "defnet", "all"):
         raise ConfigError(f"--stage must be posenet, defnet or all, got {stage!r}")
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise ConfigError("--device cuda: no CUDA device is available (use --device cpu)")
+    device = resolve_device(device)
     if profile is None and config is None:
         profile = "paper" if device.startswith("cuda") else "small"
-    if threads:
-        torch.set_num_threads(threads)
+    set_torch_threads(threads)
     cfg = load_config(config, profile)
     if workers is not None:
         cfg = dataclasses.replace(cfg, workers=workers)
@@ -104,8 +104,13 @@ def train(
                        rate=f"{rec['steps_per_s']:.2f} it/s", info=info)
 
         manifest = run_training(job, on_step)
-    if not rank0:
-        return
+    if rank0:
+        _print_result(console, output, manifest)
+
+
+def _print_result(console, output: Path, manifest: dict) -> None:
+    """What ``studio train`` says at the end: where it stopped, or the steps, the time and the
+    validation metrics of each network."""
     if "stopped_at" in manifest:
         console.print(f"{output}: stopped after step {manifest['stopped_at']}; continue with "
                       f"--resume")
