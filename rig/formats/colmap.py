@@ -25,6 +25,7 @@ import numpy as np
 from rig.camera import Camera
 from rig.errors import FileFormatError, StudioError
 from rig.fileio import atomic_dir, read_text
+from rig.formats.fields import parse_numbers
 from rig.formats.studio import camera_from_dict
 from rig.rig import Rig, WorldFrame
 
@@ -239,19 +240,6 @@ def _data_lines(file: Path) -> list[tuple[int, str]]:
             for n, line in enumerate(text.splitlines(), start=1)]
 
 
-def _parse_numbers(tokens: list[str], file: Path, camera: str, field: str, line: int
-                   ) -> list[float]:
-    try:
-        values = [float(t) for t in tokens]
-    except ValueError:
-        raise FileFormatError(file, f"line {line}: expected numbers, got {' '.join(tokens)!r}",
-                              camera=camera, field=field) from None
-    if not all(np.isfinite(values)):
-        raise FileFormatError(file, f"line {line}: contains NaN or infinity", camera=camera,
-                              field=field)
-    return values
-
-
 def _parse_int(token: str, file: Path, camera: str, field: str, line: int) -> int:
     try:
         value = int(token)
@@ -278,7 +266,7 @@ def _read_text_model(path: Path) -> Rig:
                                   camera=label, field="CAMERA_ID")
         w = _parse_int(tok[2], cams_file, label, "WIDTH", n)
         h = _parse_int(tok[3], cams_file, label, "HEIGHT", n)
-        params = _parse_numbers(tok[4:], cams_file, label, "PARAMS", n)
+        params = parse_numbers(tok[4:], cams_file, n, camera=label, field="PARAMS")
         intrinsics[cid] = (w, h, tok[1], params, n)
     cameras = []
     lines = _data_lines(imgs_file)
@@ -300,8 +288,8 @@ def _read_text_model(path: Path) -> Rig:
             raise FileFormatError(imgs_file, f"line {n}: image id used more than once",
                                   camera=name, field="IMAGE_ID")
         seen_ids.add(iid)
-        q = np.array(_parse_numbers(tok[1:5], imgs_file, name, "QW QX QY QZ", n))
-        t = _parse_numbers(tok[5:8], imgs_file, name, "TX TY TZ", n)
+        q = np.array(parse_numbers(tok[1:5], imgs_file, n, camera=name, field="QW QX QY QZ"))
+        t = parse_numbers(tok[5:8], imgs_file, n, camera=name, field="TX TY TZ")
         cid = _parse_int(tok[8], imgs_file, name, "CAMERA_ID", n)
         if cid not in intrinsics:
             raise FileFormatError(imgs_file, f"line {n}: camera id {cid} is not in cameras.txt",

@@ -28,6 +28,7 @@ import numpy as np
 from rig.camera import Camera
 from rig.errors import FileFormatError, StudioError
 from rig.fileio import atomic_dir, atomic_path
+from rig.formats.fields import check_unique_names
 from rig.formats.frames import natural_key
 from rig.formats.studio import camera_from_dict
 from rig.names import name_problem
@@ -172,12 +173,7 @@ def read_mrcal(path: str | Path) -> Rig:
         match = _FILE_RE.match(file.name)
         name = match.group(2) if match else file.stem
         cameras.append(cameramodel_to_camera(_load(file, name), name, path=file, index=index))
-    seen: set[str] = set()
-    for cam, file in zip(cameras, files, strict=True):
-        if cam.name in seen:
-            raise FileFormatError(file, "camera name used more than once", camera=cam.name,
-                                  field="file name")
-        seen.add(cam.name)
+    check_unique_names(cameras, files, field="file name")
     return Rig(cameras, world=WorldFrame(kind="custom", up="unknown",
                                          description=f"reference frame of the mrcal models "
                                                      f"in {path.name}"))

@@ -35,6 +35,7 @@ import numpy as np
 from rig.camera import Camera
 from rig.errors import FileFormatError, StudioError
 from rig.fileio import atomic_path
+from rig.formats.fields import check_unique_names
 from rig.formats.studio import camera_from_dict
 from rig.rig import Rig, TriggerConfig, WorldFrame
 
@@ -154,7 +155,7 @@ def _read_storage(fs: cv2.FileStorage, path: Path) -> Rig:
     if not count.empty() and (not count.isInt() or int(count.real()) != len(cameras)):
         raise FileFormatError(path, f"says {count.real():g} cameras but the file holds "
                                     f"{len(cameras)}", field="camera_count")
-    _check_unique(cameras, path)
+    check_unique_names(cameras, path)
     world_node, trig_node = fs.getNode("world"), fs.getNode("trigger")
     for node, field in ((world_node, "world"), (trig_node, "trigger")):
         if not node.empty() and not node.isMap():
@@ -269,15 +270,6 @@ def _number(node: cv2.FileNode, path: Path, camera: str | None, field: str) -> f
     if not (node.isReal() or node.isInt()) or not np.isfinite(node.real()):
         raise FileFormatError(path, "expected a finite number", camera=camera, field=field)
     return float(node.real())
-
-
-def _check_unique(cameras: list[Camera], path: Path) -> None:
-    seen: set[str] = set()
-    for cam in cameras:
-        if cam.name in seen:
-            raise FileFormatError(path, "camera name used more than once", camera=cam.name,
-                                  field="name")
-        seen.add(cam.name)
 
 
 def _external_world(path: Path) -> WorldFrame:

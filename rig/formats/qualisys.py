@@ -62,6 +62,7 @@ import numpy.typing as npt
 from rig.camera import Camera
 from rig.errors import FileFormatError, StudioError
 from rig.fileio import atomic_write_text, read_text
+from rig.formats.fields import check_unique_names
 from rig.formats.studio import camera_from_dict
 from rig.rig import Rig, WorldFrame
 
@@ -212,12 +213,7 @@ def read_qualisys(path: str | Path) -> Rig:
     if not elements:
         raise FileFormatError(path, "no <cameras><camera> elements", field="cameras")
     cameras = [_read_camera(path, i, el) for i, el in enumerate(elements)]
-    seen: set[str] = set()
-    for cam in cameras:
-        if cam.name in seen:
-            raise FileFormatError(path, "camera serial used more than once", camera=cam.name,
-                                  field="serial")
-        seen.add(cam.name)
+    check_unique_names(cameras, path, field="serial", what="camera serial")
     extra: dict[str, Any] = {"calibration": dict(root.attrib)}
     results = root.find("results")
     if results is not None:

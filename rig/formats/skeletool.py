@@ -47,6 +47,7 @@ import numpy as np
 from rig.camera import Camera
 from rig.errors import FileFormatError, StudioError
 from rig.fileio import atomic_write_text, read_text
+from rig.formats.fields import check_unique_names, parse_numbers
 from rig.formats.studio import camera_from_dict, dumps_calibration, read_calibration
 from rig.geometry.projection import (
     distort_normalized,
@@ -249,12 +250,7 @@ def _read_file(path: Path) -> Rig:
     if not blocks:
         raise FileFormatError(path, "no cameras (no 'name' line)", field="name")
     cameras = [_read_camera(path, i, name, fields) for i, (_, name, fields) in enumerate(blocks)]
-    seen: set[str] = set()
-    for cam in cameras:
-        if cam.name in seen:
-            raise FileFormatError(path, "camera name used more than once", camera=cam.name,
-                                  field="name")
-        seen.add(cam.name)
+    check_unique_names(cameras, path)
     return Rig(cameras, world=WorldFrame(kind="custom", up="unknown",
                                          description=f"world frame of the Skeletool file "
                                                      f"{path.name}"))
@@ -325,15 +321,7 @@ def _numbers(path: Path, name: str, fields: dict, key: str, count: int | None,
         raise FileFormatError(path, f"line {n}: expected {count} number{'s' * (count != 1)}, "
                                     f"got {len(tok)}",
                               camera=name, field=key)
-    try:
-        values = [float(t) for t in tok]
-    except ValueError:
-        raise FileFormatError(path, f"line {n}: expected numbers, got {' '.join(tok)!r}",
-                              camera=name, field=key) from None
-    if not all(np.isfinite(values)):
-        raise FileFormatError(path, f"line {n}: contains NaN or infinity", camera=name,
-                              field=key)
-    return values
+    return parse_numbers(tok, path, n, camera=name, field=key)
 
 
 def _read_camera(path: Path, index: int, name: str, fields: dict) -> Camera:
