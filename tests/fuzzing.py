@@ -12,7 +12,8 @@ hostile names) and asserts that
 
 Each case labels its outcome with ``hypothesis.event`` (``read``, or the error class), so
 ``pytest --hypothesis-show-statistics`` prints how many inputs were tried and how they ended.
-The default tier runs :data:`DEFAULT` cases per test, ``-m slow`` :data:`SLOW`.
+The default tier runs :data:`DEFAULT` cases per test, ``-m slow`` :data:`SLOW`; :func:`tiers`
+makes both tests of one fuzz body.
 """
 
 from __future__ import annotations
@@ -26,7 +27,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from hypothesis import HealthCheck, event, settings
+import pytest
+from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 from hypothesis.errors import InvalidArgument
 
@@ -39,6 +41,16 @@ DEFAULT = settings(max_examples=150, deadline=None, database=None, derandomize=T
 no example database written into the checkout)."""
 SLOW = settings(DEFAULT, max_examples=2500, derandomize=False)
 """Thousands of cases, new ones every run (``make test-slow``)."""
+
+
+def tiers(body: Callable[..., None], **strategies: st.SearchStrategy) -> tuple[Any, Any]:
+    """The two tests of one fuzz ``body``: ``given(**strategies)`` under :data:`DEFAULT`, and
+    under :data:`SLOW` marked ``slow``. The other parameters of ``body`` are fixtures::
+
+        test_fuzz_x, test_fuzz_x_slow = tiers(fuzz_x, data=st.data())
+    """
+    return (DEFAULT(given(**strategies)(body)),
+            pytest.mark.slow(SLOW(given(**strategies)(body))))
 
 HOSTILE_NAMES = ["..", "../..", "../../etc/passwd", "/etc/passwd", "/", ".", "a/../../b",
                  "nul\x00byte", "x" * 300, "", " ", "cam00/../cam01", "~root", "\\..\\..",

@@ -13,20 +13,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import assume, given
+from hypothesis import assume
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from rig.formats.arrays import ArraySpec, check_array, read_npy, read_npz
-from tests.fuzzing import (
-    DEFAULT,
-    HOSTILE_NAMES,
-    SLOW,
-    broken_bytes,
-    case_folder,
-    run_reader,
-    values,
-)
+from tests.fuzzing import HOSTILE_NAMES, broken_bytes, case_folder, run_reader, tiers, values
 
 DTYPES = st.one_of(hnp.scalar_dtypes(), hnp.unicode_string_dtypes(max_len=4),
                    hnp.byte_string_dtypes(max_len=4),
@@ -117,17 +109,8 @@ def root(tmp_path_factory) -> Path:
     return tmp_path_factory.mktemp("fuzz_arrays")
 
 
-@DEFAULT
-@given(case=npy_cases(), spec=specs(), mmap_mode=st.sampled_from([None, "r", "c"]))
-def test_fuzz_npy(root, case, spec, mmap_mode):
-    _check_npy(root, case, spec, mmap_mode)
-
-
-@pytest.mark.slow
-@SLOW
-@given(case=npy_cases(), spec=specs(), mmap_mode=st.sampled_from([None, "r", "c"]))
-def test_fuzz_npy_slow(root, case, spec, mmap_mode):
-    _check_npy(root, case, spec, mmap_mode)
+test_fuzz_npy, test_fuzz_npy_slow = tiers(_check_npy, case=npy_cases(), spec=specs(),
+                                          mmap_mode=st.sampled_from([None, "r", "c"]))
 
 
 # ---------------------------------------------------------------------------------- .npz
@@ -205,17 +188,7 @@ def _check_npz(root: Path, case, request) -> None:
             assert set(out) == set(intact)
 
 
-@DEFAULT
-@given(case=npz_cases(), request=npz_requests())
-def test_fuzz_npz(root, case, request):
-    _check_npz(root, case, request)
-
-
-@pytest.mark.slow
-@SLOW
-@given(case=npz_cases(), request=npz_requests())
-def test_fuzz_npz_slow(root, case, request):
-    _check_npz(root, case, request)
+test_fuzz_npz, test_fuzz_npz_slow = tiers(_check_npz, case=npz_cases(), request=npz_requests())
 
 
 @pytest.mark.parametrize("reader", ["npy", "npz"])

@@ -11,19 +11,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import given
 from hypothesis import strategies as st
 
 from rig.formats.keypoints import N_LANDMARKS, Keypoints, read_keypoints, write_keypoints
-from tests.fuzzing import (
-    DEFAULT,
-    HOSTILE_NAMES,
-    SLOW,
-    broken_bytes,
-    case_folder,
-    hostile_text,
-    run_reader,
-)
+from tests.fuzzing import HOSTILE_NAMES, broken_bytes, case_folder, hostile_text, run_reader, tiers
 
 NAMES = ("format", "detector", "info", "cameras", "frames", "landmarks", "uv", "confidence",
          "source")
@@ -112,17 +103,11 @@ def valid(tmp_path_factory) -> Path:
     return tmp_path_factory.mktemp("fuzz_keypoints_valid")
 
 
-@DEFAULT
-@given(data=st.data())
-def test_fuzz_keypoints(root, valid, data):
+def fuzz_keypoints(root, valid, data):
     _check(root, data.draw(keypoint_cases(_valid(valid)), label="file"))
 
 
-@pytest.mark.slow
-@SLOW
-@given(data=st.data())
-def test_fuzz_keypoints_slow(root, valid, data):
-    _check(root, data.draw(keypoint_cases(_valid(valid)), label="file"))
+test_fuzz_keypoints, test_fuzz_keypoints_slow = tiers(fuzz_keypoints, data=st.data())
 
 
 def test_truncation_at_every_length(root, valid):

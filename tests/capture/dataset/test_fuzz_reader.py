@@ -14,22 +14,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from hypothesis import given
 from hypothesis import strategies as st
 
 from capture.dataset.build import DatasetConfig, build_dataset
 from deepcap.data.loader import DatasetReader, frame_views
 from rig.formats.keypoints import read_keypoints
 from rig.formats.studio import read_calibration
-from tests.fuzzing import (
-    DEFAULT,
-    HOSTILE_NAMES,
-    SLOW,
-    broken_bytes,
-    case_folder,
-    run_reader,
-    values,
-)
+from tests.fuzzing import HOSTILE_NAMES, broken_bytes, case_folder, run_reader, tiers, values
 
 CFG = DatasetConfig(input_size_px=16, dt_size_px=16, frames_per_shard=2)
 """Tiny crops and three shards: every case copies the dataset."""
@@ -171,17 +162,12 @@ def _check(dataset: Path, root: Path, case) -> None:
             assert str(copy_) in msg, msg
 
 
-@DEFAULT
-@given(data=st.data())
-def test_fuzz_dataset_reader(dataset, root, data):
+def fuzz_dataset_reader(dataset, root, data):
     _check(dataset, root, data.draw(dataset_cases(_parts(dataset)), label="case"))
 
 
-@pytest.mark.slow
-@SLOW
-@given(data=st.data())
-def test_fuzz_dataset_reader_slow(dataset, root, data):
-    _check(dataset, root, data.draw(dataset_cases(_parts(dataset)), label="case"))
+test_fuzz_dataset_reader, test_fuzz_dataset_reader_slow = tiers(fuzz_dataset_reader,
+                                                                data=st.data())
 
 
 def test_the_intact_copy_reads(dataset, root):

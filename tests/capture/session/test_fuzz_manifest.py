@@ -14,20 +14,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import given
 from hypothesis import strategies as st
 
 from capture.session.verify import verify_session
 from rig.formats.session import SessionWriter, open_session
-from tests.fuzzing import (
-    DEFAULT,
-    HOSTILE_NAMES,
-    SLOW,
-    broken_bytes,
-    case_folder,
-    run_reader,
-    values,
-)
+from tests.fuzzing import HOSTILE_NAMES, broken_bytes, case_folder, run_reader, tiers, values
 
 MANIFEST = "parts/h/manifest.json"
 FILES = (MANIFEST, "cameras/cam00/camera.json", "cameras/cam00/index.bin")
@@ -106,14 +97,9 @@ def _check(session: Path, root: Path, case) -> None:
             assert str(copy_) in msg or "camera" in msg, msg
 
 
-@DEFAULT
-@given(data=st.data())
-def test_fuzz_session_readers(session, root, data):
+def fuzz_session_readers(session, root, data):
     _check(session, root, data.draw(session_cases(_originals(session)), label="case"))
 
 
-@pytest.mark.slow
-@SLOW
-@given(data=st.data())
-def test_fuzz_session_readers_slow(session, root, data):
-    _check(session, root, data.draw(session_cases(_originals(session)), label="case"))
+test_fuzz_session_readers, test_fuzz_session_readers_slow = tiers(fuzz_session_readers,
+                                                                  data=st.data())
