@@ -9,6 +9,7 @@ import pytest
 from rig.camera import Camera
 from rig.errors import FileFormatError, StudioError
 from rig.formats.opencv import FORMAT, read_opencv, write_opencv
+from tests.rig.format_errors import assert_names, read_refused, write_refused
 
 
 @pytest.mark.parametrize("suffix", [".yml", ".xml"])
@@ -81,9 +82,7 @@ def test_reads_a_single_camera_opencv_calibration(tmp_path):
 def test_names_opencv_cannot_keep_are_refused(tmp_path, rig14, name):
     rig = rig14.subset(["cam00"])
     rig.cameras[0].name = name
-    with pytest.raises(StudioError, match="read(s)? back"):
-        write_opencv(rig, tmp_path / "rig.yml")
-    assert list(tmp_path.iterdir()) == []  # atomic: no file, no temporary left behind
+    write_refused(write_opencv, rig, tmp_path / "rig.yml", "read(s)? back")
 
 
 def test_refuses_non_opencv_lens(tmp_path, rig14):
@@ -171,10 +170,7 @@ def test_bad_input_names_file_camera_and_field(tmp_path, rig14, case):
     _write_storage(path, entries)
     with pytest.raises(FileFormatError) as info:
         read_opencv(path)
-    err = info.value
-    assert err.path == path and str(path) in str(err)
-    assert (err.camera, err.field) == (camera, field)
-    assert repr(camera) in str(err) and repr(field) in str(err)
+    assert_names(info.value, path, camera, field)
 
 
 @pytest.mark.parametrize("top, field", [
@@ -199,11 +195,7 @@ def test_bad_top_level_fields(tmp_path, rig14, top, field):
     ("%YAML:1.0\n---\ncameras: []\n", "non-empty sequence"),
 ])
 def test_malformed_files(tmp_path, text, message):
-    path = tmp_path / "broken.yml"
-    path.write_text(text)
-    with pytest.raises(FileFormatError, match=message) as info:
-        read_opencv(path)
-    assert str(path) in str(info.value)
+    read_refused(read_opencv, tmp_path / "broken.yml", text, message)
 
 
 def test_missing_file(tmp_path):

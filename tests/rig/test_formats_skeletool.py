@@ -6,10 +6,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rig.errors import FileFormatError, StudioError
+from rig.errors import FileFormatError
 from rig.formats.skeletool import HEADER, dumps_skeletool, read_skeletool, write_skeletool
 from rig.geometry.projection import project
 from rig.geometry.rotations import is_rotation
+from tests.rig.format_errors import assert_names, read_refused, write_refused
 
 #: t_mm = 1000 t_m then t_m = t_mm / 1000: two roundings of half an ulp each
 RTOL_MM = 2.3e-16
@@ -125,9 +126,7 @@ def test_unknown_lines_are_kept(tmp_path):
 def test_names_with_white_space_refused(tmp_path, rig14, name):
     rig = rig14.subset(["cam00"])
     rig.cameras[0].name = name
-    with pytest.raises(StudioError, match="white space"):
-        write_skeletool(rig, tmp_path / "c.calibration")
-    assert list(tmp_path.iterdir()) == []
+    write_refused(write_skeletool, rig, tmp_path / "c.calibration", "white space")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -185,18 +184,12 @@ def test_bad_input_names_file_camera_and_field(tmp_path, case):
     path.write_text(DATASET_FILE[:i] + new + DATASET_FILE[i + len(old):])
     with pytest.raises(FileFormatError) as info:
         read_skeletool(path)
-    err = info.value
-    assert err.path == path and str(path) in str(err)
-    assert (err.camera, err.field) == (camera, field)
-    assert repr(field) in str(err)
+    assert_names(info.value, path, camera, field)
 
 
 @pytest.mark.parametrize("text", ["", HEADER + "\n"])
 def test_empty_files(tmp_path, text):
-    path = tmp_path / "c.calibration"
-    path.write_text(text)
-    with pytest.raises(FileFormatError, match="first line|no cameras"):
-        read_skeletool(path)
+    read_refused(read_skeletool, tmp_path / "c.calibration", text, "first line|no cameras")
 
 
 def test_missing_file(tmp_path):

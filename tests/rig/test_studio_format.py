@@ -17,6 +17,7 @@ from rig.formats.studio import (
     rig_to_dict,
     write_calibration,
 )
+from tests.rig.format_errors import assert_names, read_refused
 
 _DUMPER = getattr(yaml, "CSafeDumper", yaml.SafeDumper)  # libyaml when present: fast
 
@@ -180,14 +181,7 @@ def test_bad_input_names_file_camera_and_field(tmp_path, good_dict, case):
     path.write_text(yaml.dump(d, Dumper=_DUMPER, sort_keys=False))
     with pytest.raises(FileFormatError) as info:
         read_calibration(path)
-    err = info.value
-    assert err.path == path and str(path) in str(err)
-    assert err.camera == camera
-    if camera is not None:
-        assert repr(camera) in str(err)
-    assert err.field == field
-    if field is not None:
-        assert repr(field) in str(err)
+    assert_names(info.value, path, camera, field)
 
 
 @pytest.mark.parametrize("text, where", [
@@ -196,20 +190,13 @@ def test_bad_input_names_file_camera_and_field(tmp_path, good_dict, case):
     ("\tformat: x\n", "line 1"),
 ])
 def test_malformed_yaml_names_file_and_line(tmp_path, text, where):
-    path = tmp_path / "calibration.yaml"
-    path.write_text(text)
-    with pytest.raises(FileFormatError, match="not valid YAML") as info:
-        read_calibration(path)
-    assert str(path) in str(info.value) and where in str(info.value)
+    err = read_refused(read_calibration, tmp_path / "calibration.yaml", text, "not valid YAML")
+    assert where in str(err)
 
 
 @pytest.mark.parametrize("text", ["", "just a string\n", "- 1\n- 2\n"])
 def test_not_a_mapping(tmp_path, text):
-    path = tmp_path / "calibration.yaml"
-    path.write_text(text)
-    with pytest.raises(FileFormatError, match="expected a mapping") as info:
-        read_calibration(path)
-    assert str(path) in str(info.value)
+    read_refused(read_calibration, tmp_path / "calibration.yaml", text, "expected a mapping")
 
 
 def test_missing_file(tmp_path):
