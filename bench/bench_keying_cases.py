@@ -17,7 +17,9 @@ empty studio by 15 %: cast and contact shadows), ``other``. Per class: error pix
 (mean, worst) and the IoU lost to them (the frame's IoU with that class's errors corrected, less
 its IoU; mean, worst). Also: mean and worst IoU, the boundary error (misclassified pixels per
 pixel of the true outline) and the soft matte's mean absolute error against the true coverage on
-the pixels the edge crosses (0 < coverage < 1).
+the pixels the edge crosses (0 < coverage < 1). Then, on the motion-blurred pixels, what the
+linear-mix model can give with what the keyer cannot know taken from the truth
+(:func:`blur_limit`).
 
     .venv/bin/python -m bench.bench_keying_cases [--take DIR] [--out bench/results] [--quick]
         [--seed 0] [--markdown] [--before OTHER.json]
@@ -150,6 +152,74 @@ def score_keyed(take: Path, keyed: Path) -> list[dict]:
     return rows
 
 
+def unmix_alpha(lin: np.ndarray, bg: np.ndarray, fg: np.ndarray) -> np.ndarray:
+    """(H, W) coverage ``a`` in [0, 1] of ``lin`` (H, W, 3) as the linear mix
+    ``a fg + (1 - a) bg`` (least squares over the three channels; fg, bg (H, W, 3))."""
+    c = fg - bg
+    a = np.sum((lin - bg) * c, axis=-1) / np.maximum(np.sum(c * c, axis=-1), 1e-12)
+    return np.clip(a, 0.0, 1.0).astype(np.float32)
+
+
+def nearest_colour(lin: np.ndarray, where: np.ndarray) -> np.ndarray:
+    """(H, W, 3): at every pixel the colour of ``lin`` (H, W, 3) at the nearest pixel where
+    ``where`` (H, W) bool holds (Euclidean distance; ``where`` must hold somewhere)."""
+    _, labels = cv2.distanceTransformWithLabels((~where).astype(np.uint8), cv2.DIST_L2, 5,
+                                                labelType=cv2.DIST_LABEL_PIXEL)
+    ys, xs = np.nonzero(where)
+    flat = np.zeros(int(labels.max()) + 1, np.int64)
+    flat[labels[ys, xs]] = ys * where.shape[1] + xs
+    return lin.reshape(-1, 3)[flat[labels]]
+
+
+def blur_limit(take: Path, keyed: Path) -> dict:
+    """What the linear-mix model can give on the motion-blurred pixels of ``take`` (keyed
+    into ``keyed`` with the plates), with what the keyer cannot know taken from the truth.
+
+    On the blurred pixels (the ``motion_blur`` class, 0 < coverage < 1) the keyed mask is
+    replaced by (a) the truth: the IoU without blur errors; (b) ``unmix_alpha > 0.5`` against
+    the plate's background model with ``F`` the colour of the nearest fully covered pixel
+    (coverage 1 in the truth): the best a per-pixel unmix with a local foreground colour
+    does. Also the median distance of the colour a blurred pixel implies for its foreground,
+    ``(p - (1 - c) b) / c`` at true coverage ``c > 0.2``, from that nearest full pixel's, as a
+    fraction of ``|F - b|``: how far the single-colour model is off in a smear."""
+    from capture.keying.background import background_from_plates
+    from capture.keying.matte import KeyConfig
+    from capture.keying.sensor import linearize
+    from rig.sim.keying_cases import BLUR
+
+    info = json.loads((take / "ground_truth" / "cases.json").read_text())
+    key = KeyConfig()
+    out: dict[str, list[float]] = {"keyed": [], "blur_as_truth": [], "unmix_nearest_full": [],
+                                   "implied_fg_offset": []}
+    gt = take / "ground_truth"
+    for cam in info["cameras"]:
+        plate = cv2.cvtColor(_read(take / "background" / cam / "000000.png"), cv2.COLOR_BGR2RGB)
+        bg = background_from_plates(cam, [plate], key).linear
+        for f in info["frames"]:
+            stem = f"{f:06d}.png"
+            lin = linearize(cv2.cvtColor(_read(take / cam / stem), cv2.COLOR_BGR2RGB), key)
+            cov = _read(gt / "coverage" / cam / stem).astype(np.float32) / 65535.0
+            blur = ((_read(gt / "classes" / cam / stem, cv2.IMREAD_GRAYSCALE) & BLUR) > 0) \
+                & (cov > 0) & (cov < 1)
+            truth = cov >= 0.5
+            pred = _read(keyed / cam / stem, cv2.IMREAD_GRAYSCALE) > 127
+            fg = nearest_colour(lin, cov >= 0.999)
+            for name, inside in (("keyed", pred), ("blur_as_truth", truth),
+                                 ("unmix_nearest_full", unmix_alpha(lin, bg, fg) > 0.5)):
+                m = np.where(blur, inside, pred)
+                out[name].append(float((m & truth).sum() / max(int((m | truth).sum()), 1)))
+            sel = blur & (cov > 0.2)
+            implied = (lin[sel] - (1 - cov[sel, None]) * bg[sel]) / cov[sel, None]
+            out["implied_fg_offset"].append(float(np.median(
+                np.linalg.norm(implied - fg[sel], axis=-1)
+                / np.maximum(np.linalg.norm(fg[sel] - bg[sel], axis=-1), 1e-6))))
+    offset = out.pop("implied_fg_offset")
+    summary: dict[str, dict[str, float]] = {
+        name: {"mean": float(np.mean(v)), "worst": float(np.min(v))} for name, v in out.items()}
+    summary["implied_fg_offset"] = {"median_of_frames": float(np.median(offset))}
+    return summary
+
+
 def summarise(rows: list[dict]) -> dict:
     ious = np.array([r["iou"] for r in rows])
     worst = rows[int(np.argmin(ious))]
@@ -198,6 +268,7 @@ def run(take: Path, quick: bool = False, seed: int = 0, keyed_root: Path | None 
         rows = score_keyed(take, out)
         res["modes"][mode] = {"summary": summarise(rows), "per_frame": rows,
                               "key_s_per_frame": sec / len(rows)}
+    res["blur_limit"] = blur_limit(take, keyed_root / "plates")
     return res
 
 
@@ -214,6 +285,15 @@ def print_table(res: dict) -> None:
         for name, c in s["classes"].items():
             print(f"  {name:16s} {c['errors_mean']:12.0f} {c['errors_worst']:8d} "
                   f"{c['iou_loss_mean']:14.4f} {c['iou_loss_worst']:8.4f}")
+    if "blur_limit" in res:
+        b = res["blur_limit"]
+        print("\nmotion-blurred pixels (plates), IoU mean / worst: keyed "
+              f"{b['keyed']['mean']:.4f} / {b['keyed']['worst']:.4f}; set to the truth "
+              f"{b['blur_as_truth']['mean']:.4f} / {b['blur_as_truth']['worst']:.4f}; unmixed "
+              "against the nearest fully covered pixel's colour "
+              f"{b['unmix_nearest_full']['mean']:.4f} / {b['unmix_nearest_full']['worst']:.4f}; "
+              "implied foreground off that colour by "
+              f"{b['implied_fg_offset']['median_of_frames']:.2f} of the contrast (median)")
 
 
 def markdown(res: dict, label: str = "") -> str:

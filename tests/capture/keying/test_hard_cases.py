@@ -11,7 +11,13 @@ import cv2
 import numpy as np
 import pytest
 
-from bench.bench_keying_cases import CLASSES, attribute_errors, take_config
+from bench.bench_keying_cases import (
+    CLASSES,
+    attribute_errors,
+    nearest_colour,
+    take_config,
+    unmix_alpha,
+)
 from capture.keying.background import background_from_plates, estimate_background
 from capture.keying.matte import key_frame
 from rig.sim.keying_cases import DARK, SHADOW, write_keying_cases
@@ -108,3 +114,24 @@ def test_the_mask_is_the_mattes_half_level(keyed) -> None:
     for r in rows:
         res = r["result"]
         assert np.mean(res.mask != (res.alpha > 0.5)) <= 5e-4
+
+
+def test_blur_limit_unmixes_a_linear_mix() -> None:
+    """The benchmark's blur-limit measurement: a ramp ``a F + (1 - a) b`` unmixed against the
+    colour of the nearest fully covered pixel gives back ``a`` (float32 rounding), whatever
+    the two foreground colours; a pixel covered by neither side's colour does not."""
+    w = 40
+    a = np.clip((np.arange(w, dtype=np.float32) - 10) / 20, 0, 1)  # 0 .. 1 over 20 px
+    alpha = np.tile(a, (6, 1))  # (6, 40)
+    fg = np.zeros((6, w, 3), np.float32)
+    fg[:3] = (0.30, 0.12, 0.05)  # skin-like rows
+    fg[3:] = (0.02, 0.02, 0.03)  # near-black rows
+    bg = np.broadcast_to(np.array([0.022, 0.34, 0.055], np.float32), fg.shape)
+    lin = alpha[..., None] * fg + (1 - alpha[..., None]) * bg
+    full = alpha >= 1
+    near = nearest_colour(lin, full)
+    np.testing.assert_allclose(near, fg, atol=1e-6)
+    np.testing.assert_allclose(unmix_alpha(lin, bg, near), alpha, atol=1e-5)
+    off = lin.copy()
+    off[:, 20] = (0.3, 0.3, 0.3)  # grey: not between the screen and either foreground colour
+    assert np.all(np.abs(unmix_alpha(off, bg, near)[:, 20] - alpha[:, 20]) > 0.05)
