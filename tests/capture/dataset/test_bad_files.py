@@ -11,11 +11,9 @@ import numpy as np
 import pytest
 import yaml
 
-from capture.dataset.build import DatasetConfig, build_dataset
+from capture.dataset.build import DatasetConfig
 from rig.cli.main import main
 from rig.errors import FileFormatError
-from rig.formats.keypoints import read_keypoints
-from rig.formats.studio import read_calibration
 from tests.one_line import one_line_error
 
 CFG = DatasetConfig(input_size_px=32, dt_size_px=32, frames_per_shard=3)
@@ -23,12 +21,8 @@ CFG = DatasetConfig(input_size_px=32, dt_size_px=32, frames_per_shard=3)
 
 
 @pytest.fixture(scope="module")
-def dataset(sim_session, sim_keypoints, tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("bad_files") / "dataset"
-    build_dataset(sim_session, read_calibration(sim_session / "ground_truth" / "calibration.yaml"),
-                  read_keypoints(sim_keypoints), sim_session / "ground_truth" / "masks",
-                  sim_session / "ground_truth" / "subject", out, CFG, workers=1, progress=False)
-    return out
+def dataset(build_truth_dataset, tmp_path_factory) -> Path:
+    return build_truth_dataset(tmp_path_factory.mktemp("bad_files") / "dataset", CFG)
 
 
 @pytest.fixture

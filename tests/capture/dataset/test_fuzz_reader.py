@@ -16,10 +16,8 @@ import pytest
 import yaml
 from hypothesis import strategies as st
 
-from capture.dataset.build import DatasetConfig, build_dataset
+from capture.dataset.build import DatasetConfig
 from deepcap.data.loader import DatasetReader, frame_views
-from rig.formats.keypoints import read_keypoints
-from rig.formats.studio import read_calibration
 from tests.fuzzing import HOSTILE_NAMES, broken_bytes, case_folder, run_reader, tiers, values
 
 CFG = DatasetConfig(input_size_px=16, dt_size_px=16, frames_per_shard=2)
@@ -29,12 +27,8 @@ READER_FILES = ("dataset.yaml", "index.npy", "cameras.npz", "shards")
 
 
 @pytest.fixture(scope="module")
-def dataset(sim_session, sim_keypoints, tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("fuzz_dataset") / "dataset"
-    build_dataset(sim_session, read_calibration(sim_session / "ground_truth" / "calibration.yaml"),
-                  read_keypoints(sim_keypoints), sim_session / "ground_truth" / "masks",
-                  sim_session / "ground_truth" / "subject", out, CFG, workers=1, progress=False)
-    return out
+def dataset(build_truth_dataset, tmp_path_factory) -> Path:
+    return build_truth_dataset(tmp_path_factory.mktemp("fuzz_dataset") / "dataset", CFG)
 
 
 @pytest.fixture(scope="module")
