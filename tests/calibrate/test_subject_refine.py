@@ -17,10 +17,11 @@ import pytest
 from calibrate.evaluate import compare_to_truth
 from calibrate.subject_acceptance import correlation_inflation
 from calibrate.subject_observations import Observations
-from calibrate.subject_refine import refine_from_subject, split_frames
+from calibrate.subject_refine import SubjectRefineConfig, refine_from_subject, split_frames
 from calibrate.subject_report import pose_error
 from calibrate.subject_solver import Problem, changed_pose, left_jacobian
 from rig.cli.main import main
+from rig.errors import ConfigError
 from rig.formats.keypoints import Keypoints, write_keypoints
 from rig.formats.studio import read_calibration, write_calibration
 from rig.geometry.projection import project
@@ -156,6 +157,12 @@ def test_nothing_moved_nothing_changes(scene):
     for a, b in zip(res.rig, truth):
         np.testing.assert_array_equal(a.R_cam_world, b.R_cam_world)
         np.testing.assert_array_equal(a.t_cam_world, b.t_cam_world)
+
+
+def test_no_gauge_round_is_a_config_error(scene):
+    truth, board, kp = scene
+    with pytest.raises(ConfigError, match="max_gauge_rounds is 0"):
+        refine_from_subject(board, kp, SubjectRefineConfig(max_gauge_rounds=0))
 
 
 def test_too_little_evidence_is_refused(scene):
