@@ -168,28 +168,10 @@ def main(out_dir: str | Path = "bench/results", quick: bool = False,
     from capture.template.reconstruct import load_photo_set
     from rig.formats.studio import read_calibration
     from rig.formats.subject import read_subject
-    from rig.sim.synthetic_session import SimSessionConfig, simulate_session
 
-    if (tpose is None) != (calibration is None):
-        raise SystemExit("--tpose and --calibration go together (a simulated set and its "
-                         "studio's calibration from `studio calibrate`)")
-    if ablation and tuple(steps) != STEPS:
-        raise SystemExit("--ablation builds with every leading part of all the steps; leave "
-                         "out --steps")
-    n_cam, px = (8, 512) if quick else (14, 1024)
+    _check_options(tpose, calibration, steps, ablation)
     work = Path(tempfile.mkdtemp(prefix="bench-template-"))
-    t0 = time.perf_counter()
-    if tpose is None:
-        calibration, true_rig = _calibrate(work, n_cam, px, seed)
-        calibrate_s = time.perf_counter() - t0
-        tpose = work / "tpose"
-        simulate_session(tpose, SimSessionConfig(n_cameras=n_cam, n_frames=1,
-                                                 image_size=(px, px), tpose_set=True),
-                         seed=seed, progress=False, rig=true_rig)
-    else:
-        calibrate_s = 0.0
-    tpose, calibration = Path(tpose), Path(calibration)
-    sim_s = time.perf_counter() - t0 - calibrate_s
+    tpose, calibration, calibrate_s, sim_s = _tpose_set(work, quick, tpose, calibration, seed)
     truth = read_subject(tpose / "ground_truth" / "subject")  # scoring only
     rng = np.random.default_rng(seed)
     rig = read_calibration(calibration)
@@ -200,20 +182,11 @@ def main(out_dir: str | Path = "bench/results", quick: bool = False,
     photos = load_photo_set(tpose, rig, inputs.masks_dir)
     hull = visual_hull(photos.cameras, photos.masks)
     hull_stats = chamfer_by_region(hull.vertices, hull.faces, truth, rng=rng)
-    rows = []
-    for k in range(len(STEPS)) if ablation else ():
-        row_dir = work / f"ablation_{k}"
-        build_template(tpose, calibration, row_dir, masks_dir=inputs.masks_dir,
-                       keypoints=inputs.keypoints, config=template_config(STEPS[:k]))
-        row = read_subject(row_dir)
-        c = chamfer_by_region(row.vertices, row.faces, truth,
-                              rng=np.random.default_rng([seed, k]))
-        rows.append({"steps": list(STEPS[:k]), "mean_mm": c["mean_mm"], "p95_mm": c["p95_mm"]})
-    cfg = template_config(steps)
+    rows = _ablation_rows(tpose, calibration, work, inputs, truth, seed) if ablation else []
     load0 = os.getloadavg()
     c0 = time.process_time()
     report = build_template(tpose, calibration, work / "subject", masks_dir=inputs.masks_dir,
-                            keypoints=inputs.keypoints, config=cfg)
+                            keypoints=inputs.keypoints, config=template_config(steps))
     cpu_s = time.process_time() - c0
     built = read_subject(work / "subject")
     final = chamfer_by_region(built.vertices, built.faces, truth, rng=rng)
@@ -247,8 +220,71 @@ def main(out_dir: str | Path = "bench/results", quick: bool = False,
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "template.json", json.dumps(result, indent=2) + "\n")
-    print(f"inputs: {result['inputs']['calibration']}, masks {inputs.masks_source}, keypoints "
-          f"{inputs.keypoints_source} ({inputs_s:.1f} s), no labels; seed {seed}")
+    print_table(result, joint_mm, inputs_s, cpu_s, load0)
+    if ablation:
+        print(ablation_markdown(table, seed))
+    return result
+
+
+def _check_options(tpose: str | Path | None, calibration: str | Path | None,
+                   steps: tuple[str, ...], ablation: bool) -> None:
+    """``--tpose`` with ``--calibration``, ``--ablation`` without ``--steps`` (SystemExit)."""
+    if (tpose is None) != (calibration is None):
+        raise SystemExit("--tpose and --calibration go together (a simulated set and its "
+                         "studio's calibration from `studio calibrate`)")
+    if ablation and tuple(steps) != STEPS:
+        raise SystemExit("--ablation builds with every leading part of all the steps; leave "
+                         "out --steps")
+
+
+def _tpose_set(work: Path, quick: bool, tpose: str | Path | None,
+               calibration: str | Path | None, seed: int) -> tuple[Path, Path, float, float]:
+    """``(T-pose set, its calibration, calibrate s, simulate s)``: the ones given, or a
+    studio drawn from ``seed`` calibrated by the suite (:func:`_calibrate`) and a T-pose set
+    rendered with it (14 cameras at 1024 px; ``quick``: 8 at 512 px)."""
+    from rig.sim.synthetic_session import SimSessionConfig, simulate_session
+
+    n_cam, px = (8, 512) if quick else (14, 1024)
+    t0 = time.perf_counter()
+    if tpose is None:
+        calibration, true_rig = _calibrate(work, n_cam, px, seed)
+        calibrate_s = time.perf_counter() - t0
+        tpose = work / "tpose"
+        simulate_session(tpose, SimSessionConfig(n_cameras=n_cam, n_frames=1,
+                                                 image_size=(px, px), tpose_set=True),
+                         seed=seed, progress=False, rig=true_rig)
+    else:
+        calibrate_s = 0.0
+    tpose, calibration = Path(tpose), Path(calibration)  # both given: _check_options
+    return tpose, calibration, calibrate_s, time.perf_counter() - t0 - calibrate_s
+
+
+def _ablation_rows(tpose: Path, calibration: Path, work: Path, inputs, truth, seed: int
+                   ) -> list[dict]:
+    """One row per leading part of :data:`STEPS` but the whole (which ``main`` builds): the
+    template built with those steps only, scored against the truth."""
+    from capture.template.cli import build_template
+    from rig.formats.subject import read_subject
+
+    rows = []
+    for k in range(len(STEPS)):
+        row_dir = work / f"ablation_{k}"
+        build_template(tpose, calibration, row_dir, masks_dir=inputs.masks_dir,
+                       keypoints=inputs.keypoints, config=template_config(STEPS[:k]))
+        row = read_subject(row_dir)
+        c = chamfer_by_region(row.vertices, row.faces, truth,
+                              rng=np.random.default_rng([seed, k]))
+        rows.append({"steps": list(STEPS[:k]), "mean_mm": c["mean_mm"], "p95_mm": c["p95_mm"]})
+    return rows
+
+
+def print_table(result: dict, joint_mm: np.ndarray, inputs_s: float, cpu_s: float,
+                load0: tuple[float, float, float]) -> None:
+    """The inputs, the Chamfer distances by region (hull and final template), the joint errors
+    ``joint_mm`` (J,) and the time of each step."""
+    inputs, hull_stats, final = result["inputs"], result["hull"], result["template"]
+    print(f"inputs: {inputs['calibration']}, masks {inputs['masks']}, keypoints "
+          f"{inputs['keypoints']} ({inputs_s:.1f} s), no labels; seed {result['seed']}")
     print(f"{'region':14s} {'hull mean':>9s} {'p95':>6s} {'final mean':>10s} {'p95':>6s} "
           f"{'share':>6s}")
     for name, r in final["regions"].items():
@@ -259,16 +295,13 @@ def main(out_dir: str | Path = "bench/results", quick: bool = False,
     print(f"{'all':14s} {hull_stats['mean_mm']:9.2f} {hull_stats['p95_mm']:6.2f} "
           f"{final['mean_mm']:10.2f} {final['p95_mm']:6.2f}")
     print(f"joints: median {np.median(joint_mm):.1f} mm, max {joint_mm.max():.1f} mm ("
-          + ", ".join(f"{n} {e:.0f}" for n, e in zip(built.skeleton.joint_names, joint_mm)
+          + ", ".join(f"{n} {e:.0f}" for n, e in zip(result["joints_mm"], joint_mm)
                       if e > 8.0) + ")")
     print(f"  {'step':24s} {'wall s':>7s} {'cpu s':>7s}")
-    for k, v in report.timings_s.items():
-        print(f"  {k:24s} {v:7.1f} {report.cpu_timings_s.get(k, float('nan')):7.1f}")
-    print(f"  {'total':24s} {report.total_s:7.1f} {cpu_s:7.1f}  (load average "
+    for k, v in result["timings_s"].items():
+        print(f"  {k:24s} {v:7.1f} {result['cpu_timings_s'].get(k, float('nan')):7.1f}")
+    print(f"  {'total':24s} {result['total_s']:7.1f} {cpu_s:7.1f}  (load average "
           f"{load0[0]:.1f} before, {os.getloadavg()[0]:.1f} after, {os.cpu_count()} cores)")
-    if ablation:
-        print(ablation_markdown(table, seed))
-    return result
 
 
 def ablation_markdown(ablation: dict, seed: int) -> str:
