@@ -6,24 +6,18 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from rig.cli.main import main
 from rig.errors import FileFormatError
-from rig.formats.session import SessionWriter, check_part_manifest, open_session
+from rig.formats.session import check_part_manifest, open_session
+from tests.capture.session.recorded import write_two_camera_session
 from tests.one_line import one_line_error
 
 
 @pytest.fixture
 def session(tmp_path) -> Path:
-    path = tmp_path / "s"
-    rng = np.random.default_rng(0)
-    with SessionWriter(path, ["cam00", "cam01"], host="h", frame_rate_hz=100.0) as w:
-        for ti in range(4):
-            for cam in ("cam00", "cam01"):
-                w.write(cam, ti, rng.integers(0, 256, (8, 12), dtype=np.uint8))
-    return path
+    return write_two_camera_session(tmp_path / "s", 4, (8, 12))
 
 
 def _edit(session: Path, change) -> Path:

@@ -12,12 +12,12 @@ import json
 import shutil
 from pathlib import Path
 
-import numpy as np
 import pytest
 from hypothesis import strategies as st
 
 from capture.session.verify import verify_session
-from rig.formats.session import SessionWriter, open_session
+from rig.formats.session import open_session
+from tests.capture.session.recorded import write_two_camera_session
 from tests.fuzzing import HOSTILE_NAMES, broken_bytes, case_folder, run_reader, tiers, values
 
 MANIFEST = "parts/h/manifest.json"
@@ -26,13 +26,7 @@ FILES = (MANIFEST, "cameras/cam00/camera.json", "cameras/cam00/index.bin")
 
 @pytest.fixture(scope="module")
 def session(tmp_path_factory) -> Path:
-    path = tmp_path_factory.mktemp("fuzz_session") / "s"
-    rng = np.random.default_rng(0)
-    with SessionWriter(path, ["cam00", "cam01"], host="h", frame_rate_hz=100.0) as w:
-        for ti in range(3):
-            for cam in ("cam00", "cam01"):
-                w.write(cam, ti, rng.integers(0, 256, (6, 8), dtype=np.uint8))
-    return path
+    return write_two_camera_session(tmp_path_factory.mktemp("fuzz_session") / "s", 3, (6, 8))
 
 
 @pytest.fixture(scope="module")
