@@ -3,44 +3,26 @@ one that hits a file-size limit (RLIMIT_FSIZE, as a full disk behaves for the wr
 
 from __future__ import annotations
 
-import os
 import queue
-import re
 import signal
 import subprocess
-import sys
-import threading
 import time
-from pathlib import Path
 
 from capture.session.verify import verify_session
 from rig.drivers.simulated.hardware import decode_test_pattern
 from rig.formats.session import FRAME_HEADER_SIZE, open_session
+from tests.capture.record.recording import REPO, env, start_recording, status_counts, studio_cmd
 from tests.capture.simstudio import IMAGE_SIZE, RATE_HZ, write_studio_yaml
 
-REPO = Path(__file__).resolve().parents[3]
-STATUS_RE = re.compile(r"(cam\d\d): (\d+) fr \(wr (\d+)\)")
 RING_SECONDS = 0.25
 RING_SLOTS = int(RING_SECONDS * RATE_HZ)
-
-
-def studio_cmd(*args: str) -> list[str]:
-    return [sys.executable, "-m", "rig.cli.main", "record", *args]
-
-
-def env() -> dict[str, str]:
-    return {**os.environ, "PYTHONDONTWRITEBYTECODE": "1", "PYTHONUNBUFFERED": "1"}
 
 
 def test_kill_9_loses_at_most_the_frames_in_ram(tmp_path):
     studio = write_studio_yaml(tmp_path / "STUDIO.yaml", 3)
     session = tmp_path / "S"
-    proc = subprocess.Popen(
-        studio_cmd(str(studio), "--session", str(session), "--seconds", "60", "--host", "h1",
-                   "--ring-seconds", str(RING_SECONDS)),
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env(), cwd=REPO)
-    lines: queue.Queue[str] = queue.Queue()
-    threading.Thread(target=lambda: [lines.put(x) for x in proc.stdout], daemon=True).start()
+    proc, lines = start_recording(studio, session, seconds="60", ring_seconds=RING_SECONDS,
+                                  stderr=subprocess.PIPE)
     acquired: dict[str, int] = {}
     deadline = time.monotonic() + 60
     try:
@@ -50,7 +32,7 @@ def test_kill_9_loses_at_most_the_frames_in_ram(tmp_path):
             except queue.Empty:
                 assert proc.poll() is None, proc.stderr.read()
                 continue
-            stats = {c: (int(a), int(w)) for c, a, w in STATUS_RE.findall(line)}
+            stats = status_counts(line)
             if len(stats) == 3 and min(w for _, w in stats.values()) >= 100:
                 acquired = {c: a for c, (a, _) in stats.items()}
                 break

@@ -19,10 +19,8 @@ from __future__ import annotations
 
 import contextlib
 import queue
-import re
 import signal
 import subprocess
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -35,7 +33,7 @@ import pytest
 from capture.session.verify import verify_session
 from rig.cli.main import main
 from rig.drivers.simulated.hardware import decode_test_pattern
-from tests.capture.record.test_crash import REPO, env, studio_cmd
+from tests.capture.record.recording import start_recording, status_counts
 from tests.capture.simstudio import IMAGE_SIZE, write_studio_yaml
 from tests.one_line import one_line_error
 
@@ -43,7 +41,6 @@ STAGES = ("spawn", "manifest", "camera-json", "first-chunk", "mid-take")
 RATE_HZ = 100.0
 RING_SECONDS = 0.5
 RING_SLOTS = max(4, int(np.ceil(RING_SECONDS * RATE_HZ)))  # Recorder._ring_slots
-STATUS_RE = re.compile(r"(cam\d\d): (\d+) fr \(wr (\d+)\)")
 STAGE_TIMEOUT_S = 90.0
 
 
@@ -91,18 +88,14 @@ def _record_and_kill(folder: Path, seed: int, stage: str, n_cameras: int,
     studio = write_studio_yaml(folder / "STUDIO.yaml", n_cameras, rate_hz=RATE_HZ,
                                image_size=list(image_size))
     session = folder / "S"
-    proc = subprocess.Popen(
-        studio_cmd(str(studio), "--session", str(session), "--seconds", "120", "--host", "h1",
-                   "--ring-seconds", str(RING_SECONDS)),
-        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env(), cwd=REPO)
-    lines: queue.Queue[str] = queue.Queue()
-    threading.Thread(target=lambda: [lines.put(x) for x in proc.stdout], daemon=True).start()
+    proc, lines = start_recording(studio, session, seconds="120", ring_seconds=RING_SECONDS,
+                                  stderr=subprocess.DEVNULL)
     last: dict[str, tuple[int, int]] = {}
 
     def status() -> dict[str, tuple[int, int]]:
         with contextlib.suppress(queue.Empty):
             while True:
-                stats = {c: (int(a), int(w)) for c, a, w in STATUS_RE.findall(lines.get_nowait())}
+                stats = status_counts(lines.get_nowait())
                 if len(stats) == n_cameras:
                     last.update(stats)
         return last
