@@ -8,6 +8,7 @@ import multiprocessing as mp
 import os
 from pathlib import Path
 
+from rig.rig import Rig
 from rig.sim.subject.subject import SimSubjectConfig
 from rig.sim.synthetic_session import SimSessionConfig, simulate_session
 
@@ -40,3 +41,18 @@ def small_session(tmp_path_factory) -> Path:
 
 def _render(out: Path) -> None:
     simulate_session(out, SMALL, seed=SEED, workers=1, progress=False, overwrite=True)
+
+
+def keypoints_against(session: Path, rig: Rig, folder: Path) -> tuple[int, Path]:
+    """`studio keypoints --detector truth` on ``session`` checked against ``rig`` (written to
+    ``folder/calibration.yaml``): the exit code and the output path ``folder/kp.npz``."""
+    from rig.cli.main import main
+    from rig.formats.studio import write_calibration
+
+    cal = folder / "calibration.yaml"
+    write_calibration(rig, cal)
+    out = folder / "kp.npz"
+    rc = main(["keypoints", str(session), "-o", str(out), "--detector", "truth",
+               "--truth", str(session / "ground_truth" / "landmarks2d.npz"),
+               "--calibration", str(cal)])
+    return rc, out

@@ -11,6 +11,7 @@ import pytest
 from capture.keypoints.filtering import FilterConfig, filter_keypoints
 from rig.formats.keypoints import SOURCE_REPROJECTED, Keypoints
 from rig.geometry.triangulation import triangulate
+from tests.capture.keypoints.simsession import keypoints_against
 from tests.capture.keypoints.synthetic import as_keypoints, synthetic_tracks
 
 F = 100
@@ -112,19 +113,13 @@ def test_miscalibrated_camera_reported_not_rejected(four_cameras) -> None:
 def test_cli_reports_a_miscalibrated_camera(sim_session, tmp_path, capsys) -> None:
     """The true detections against a calibration whose cam01 looks 30 px off (its principal
     point moved): the offset is printed and recorded, opposite to the move."""
-    from rig.cli.main import main
     from rig.formats.keypoints import read_keypoints
-    from rig.formats.studio import read_calibration, write_calibration
+    from rig.formats.studio import read_calibration
 
     rig = read_calibration(sim_session / "ground_truth" / "calibration.yaml")
     rig.cameras[1].K[0, 2] += 24.0
     rig.cameras[1].K[1, 2] -= 18.0
-    cal = tmp_path / "off.yaml"
-    write_calibration(rig, cal)
-    out = tmp_path / "kp.npz"
-    rc = main(["keypoints", str(sim_session), "-o", str(out), "--detector", "truth",
-               "--truth", str(sim_session / "ground_truth" / "landmarks2d.npz"),
-               "--calibration", str(cal)])
+    rc, out = keypoints_against(sim_session, rig, tmp_path)
     printed = capsys.readouterr().out
     assert rc == 0
     assert "cam01 (-24.0, +18.0) px" in printed.replace("\n", " ")

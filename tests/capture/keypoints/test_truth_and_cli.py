@@ -11,6 +11,7 @@ from capture.keypoints.truth import TruthNoise, compare_to_truth, read_truth, tr
 from rig.cli.main import main
 from rig.errors import ConfigError, FileFormatError
 from rig.formats.keypoints import read_keypoints
+from tests.capture.keypoints.simsession import keypoints_against
 
 NOISY = TruthNoise(noise_px=1.5, outlier_rate=0.03, dropout_rate=0.1, swap_rate=0.1,
                    confidence_range=(0.6, 1.0))
@@ -109,18 +110,13 @@ def test_cli_missing_source(tmp_path, capsys) -> None:
 def test_cli_refuses_a_calibration_of_another_resolution(sim_session, tmp_path, capsys) -> None:
     """Frames at 256 px with a calibration made at 512 px: a clear error, no output (the
     multi-view filters would otherwise reject every detection without saying why)."""
-    from rig.formats.studio import read_calibration, write_calibration
+    from rig.formats.studio import read_calibration
     from rig.rig import Rig
 
     rig = read_calibration(sim_session / "ground_truth" / "calibration.yaml")
     doubled = Rig([c.scaled(2.0) for c in rig.cameras], trigger=rig.trigger,
                   world=rig.world)
-    cal = tmp_path / "cal512.yaml"
-    write_calibration(doubled, cal)
-    out = tmp_path / "kp.npz"
-    rc = main(["keypoints", str(sim_session), "-o", str(out), "--detector", "truth",
-               "--truth", str(sim_session / "ground_truth" / "landmarks2d.npz"),
-               "--calibration", str(cal)])
+    rc, out = keypoints_against(sim_session, doubled, tmp_path)
     err = capsys.readouterr().err
     assert rc == 2 and "cam00" in err and "256x256" in err and "512x512" in err
     assert not out.exists()
