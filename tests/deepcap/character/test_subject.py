@@ -79,34 +79,33 @@ def test_missing_header(tmp_path):
         load_character(tmp_path)
 
 
-def test_wrong_format_tag(subject_fixture, tmp_path):
+def _header_error(subject_fixture, tmp_path, edit) -> FileFormatError:
+    """What :func:`load_character` raises on a copy of the subject whose ``subject.yaml`` went
+    through ``edit(head)``."""
     folder = _copy(subject_fixture, tmp_path)
     head = yaml.safe_load((folder / "subject.yaml").read_text())
-    head["format"] = "studio-subject/2"
+    edit(head)
     (folder / "subject.yaml").write_text(yaml.safe_dump(head))
     with pytest.raises(FileFormatError) as err:
         load_character(folder)
-    assert err.value.field == "format"
+    return err.value
+
+
+def test_wrong_format_tag(subject_fixture, tmp_path):
+    err = _header_error(subject_fixture, tmp_path, lambda h: h.update(format="studio-subject/2"))
+    assert err.field == "format"
 
 
 def test_counts_must_match(subject_fixture, tmp_path):
-    folder = _copy(subject_fixture, tmp_path)
-    head = yaml.safe_load((folder / "subject.yaml").read_text())
-    head["counts"]["nodes"] += 1
-    (folder / "subject.yaml").write_text(yaml.safe_dump(head))
-    with pytest.raises(FileFormatError) as err:
-        load_character(folder)
-    assert err.value.field == "counts.nodes"
+    err = _header_error(subject_fixture, tmp_path,
+                        lambda h: h["counts"].update(nodes=h["counts"]["nodes"] + 1))
+    assert err.field == "counts.nodes"
 
 
 def test_path_escape_is_refused(subject_fixture, tmp_path):
-    folder = _copy(subject_fixture, tmp_path)
-    head = yaml.safe_load((folder / "subject.yaml").read_text())
-    head["files"]["graph"] = "../graph.npz"
-    (folder / "subject.yaml").write_text(yaml.safe_dump(head))
-    with pytest.raises(FileFormatError) as err:
-        load_character(folder)
-    assert err.value.field == "files.graph"
+    err = _header_error(subject_fixture, tmp_path,
+                        lambda h: h["files"].update(graph="../graph.npz"))
+    assert err.field == "files.graph"
 
 
 @pytest.mark.parametrize("name, value", [
