@@ -1,6 +1,6 @@
-"""``studio track`` end to end on a small simulated session turned into a training set: the
-result files, the metrics against the simulator's truth (only with ``--truth``), resuming, and
-bad input."""
+"""``studio track`` end to end on the small simulated session turned into a training set
+(``train_dataset`` and ``truth_motion`` of tests/deepcap/conftest.py): the result files, the
+metrics against the simulator's truth (only with ``--truth``), resuming, and bad input."""
 
 from __future__ import annotations
 
@@ -12,14 +12,10 @@ import numpy as np
 import pytest
 import torch
 
-from capture.dataset.build import DatasetConfig, build_dataset
-from capture.keypoints.truth import TruthNoise, truth_detector
 from deepcap.track.mvbl import TrackConfig
 from deepcap.track.run import TrackJob, run_tracking
 from rig.cli.main import main
 from rig.errors import ConfigError
-from rig.formats.keypoints import write_keypoints
-from rig.formats.studio import read_calibration
 from rig.formats.yamlio import load_yaml
 from tests.capture.keypoints.simsession import small_session
 from tests.crashkill import compare_trees
@@ -34,30 +30,12 @@ MPJPE_MM = 25.0
 """Procrustes joint error allowed in the same setting (limbs seen by 4 low-resolution views)."""
 
 
-@pytest.fixture(scope="module")
-def truth(tmp_path_factory) -> Path:
-    """The small session's true motion (the scoring input, passed with ``--truth``)."""
-    return small_session(tmp_path_factory) / "ground_truth" / "motion.npz"
-
-
-@pytest.fixture(scope="module")
-def dataset(tmp_path_factory) -> Path:
-    session = small_session(tmp_path_factory)
-    kp = truth_detector(session, TruthNoise(noise_px=1.0, confidence_range=(0.8, 1.0)),
-                        rng=np.random.default_rng(0))
-    root = tmp_path_factory.mktemp("track")
-    write_keypoints(root / "kp.npz", kp)
-    out = root / "dataset"
-    build_dataset(session, read_calibration(session / "ground_truth" / "calibration.yaml"), kp,
-                  session / "ground_truth" / "masks", session / "ground_truth" / "subject", out,
-                  DatasetConfig(frames_per_shard=3), workers=1, progress=False)
-    return out
-
-
-def test_track_command_writes_the_result_and_metrics(dataset, truth, tmp_path, capsys):
+def test_track_command_writes_the_result_and_metrics(train_dataset, truth_motion, tmp_path,
+                                                     capsys):
     out = tmp_path / "result"
-    code = main(["track", str(dataset), "-o", str(out), "--frames", "0:3", "--iterations", "20",
-                 "--first-iterations", "60", "--device", "cpu", "--truth", str(truth)])
+    code = main(["track", str(train_dataset), "-o", str(out), "--frames", "0:3",
+                 "--iterations", "20", "--first-iterations", "60", "--device", "cpu",
+                 "--truth", str(truth_motion)])
     assert code == 0, capsys.readouterr().err
     manifest = load_yaml(out / "track.yaml")
     assert manifest["format"] == "studio-track/1" and manifest["counts"]["frames"] == 3
@@ -70,13 +48,13 @@ def test_track_command_writes_the_result_and_metrics(dataset, truth, tmp_path, c
     assert "GLE" in capsys.readouterr().out
     assert not (out / ".partial.npz").exists()
     # a finished result is not overwritten without --force
-    assert main(["track", str(dataset), "-o", str(out)]) == 2
+    assert main(["track", str(train_dataset), "-o", str(out)]) == 2
     assert "--force" in capsys.readouterr().err
 
 
-def test_an_interrupted_run_resumes_where_it_stopped(dataset, tmp_path):
+def test_an_interrupted_run_resumes_where_it_stopped(train_dataset, tmp_path):
     out = tmp_path / "resumed"
-    job = TrackJob(dataset, out, frames=(0, 4), checkpoint_every=1)
+    job = TrackJob(train_dataset, out, frames=(0, 4), checkpoint_every=1)
     seen = []
 
     def stop_after_two(done, total, pose):
@@ -90,7 +68,7 @@ def test_an_interrupted_run_resumes_where_it_stopped(dataset, tmp_path):
     starts = []
     run_tracking(job, FAST, lambda d, n, p: starts.append(d) if p is None else None)
     assert starts == [2]  # two frames came from the checkpoint
-    ref = run_tracking(TrackJob(dataset, tmp_path / "straight", frames=(0, 4)), FAST)
+    ref = run_tracking(TrackJob(train_dataset, tmp_path / "straight", frames=(0, 4)), FAST)
     with np.load(out / "track.npz") as a, np.load(tmp_path / "straight" / "track.npz") as b:
         assert np.array_equal(a["frames"], b["frames"])
         # the resumed run warm-starts frame 2 from the checkpoint's float64 copy of frame 1
@@ -101,27 +79,28 @@ def test_an_interrupted_run_resumes_where_it_stopped(dataset, tmp_path):
     assert not (tmp_path / "straight" / "metrics.json").exists()
 
 
-def test_bad_inputs_are_clear_errors(dataset, tmp_path, tmp_path_factory):
+def test_bad_inputs_are_clear_errors(train_dataset, tmp_path, tmp_path_factory):
     session = small_session(tmp_path_factory)
     with pytest.raises(ConfigError, match="studio dataset"):
         run_tracking(TrackJob(session, tmp_path / "r"))
     with pytest.raises(ConfigError, match="no frame in the range"):
-        run_tracking(TrackJob(dataset, tmp_path / "r", frames=(100, 200)))
+        run_tracking(TrackJob(train_dataset, tmp_path / "r", frames=(100, 200)))
     broken = tmp_path / "ds"
-    shutil.copytree(dataset, broken)
+    shutil.copytree(train_dataset, broken)
     shutil.rmtree(broken / "subject")
     with pytest.raises(ConfigError, match="--subject"):
         run_tracking(TrackJob(broken, tmp_path / "r"))
-    assert main(["track", str(dataset), "-o", str(tmp_path / "r"), "--frames", "x"]) == 2
+    assert main(["track", str(train_dataset), "-o", str(tmp_path / "r"), "--frames", "x"]) == 2
     assert not (tmp_path / "r" / "track.yaml").exists()
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
 @pytest.mark.gpu
-def test_cuda_matches_the_cpu(dataset, truth, tmp_path):
-    cpu = run_tracking(TrackJob(dataset, tmp_path / "cpu", truth=truth, frames=(0, 2)), FAST)
-    gpu = run_tracking(TrackJob(dataset, tmp_path / "gpu", truth=truth, frames=(0, 2),
-                                device="cuda"), FAST)
+def test_cuda_matches_the_cpu(train_dataset, truth_motion, tmp_path):
+    cpu = run_tracking(TrackJob(train_dataset, tmp_path / "cpu", truth=truth_motion,
+                                frames=(0, 2)), FAST)
+    gpu = run_tracking(TrackJob(train_dataset, tmp_path / "gpu", truth=truth_motion,
+                                frames=(0, 2), device="cuda"), FAST)
     assert abs(cpu["metrics"]["GLE_mm"] - gpu["metrics"]["GLE_mm"]) < 1.0
 
 
@@ -129,12 +108,12 @@ class _Killed(BaseException):
     """Stands for SIGKILL: nothing in the command catches it."""
 
 
-def test_killed_after_its_result_before_removing_the_partial_files(dataset, tmp_path,
+def test_killed_after_its_result_before_removing_the_partial_files(train_dataset, tmp_path,
                                                                   monkeypatch, capsys):
     """A kill between ``track.yaml`` and the removal of ``.partial.*`` (tests/
     test_rerun_equality.py kills the command there): the rerun removes the leftovers and leaves
     the folder an uninterrupted run leaves; other settings are still refused."""
-    argv = ["track", str(dataset), "--frames", "0:2", "--iterations", "3",
+    argv = ["track", str(train_dataset), "--frames", "0:2", "--iterations", "3",
             "--first-iterations", "5", "--device", "cpu"]
     straight, out = tmp_path / "straight", tmp_path / "killed"
     assert main([*argv, "-o", str(straight)]) == 0, capsys.readouterr().err
