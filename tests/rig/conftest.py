@@ -1,4 +1,5 @@
-"""Rig fixtures: the simulated 14-camera studio and variants for the file-format tests."""
+"""Rig fixtures: the simulated 14-camera studio and variants for the file-format tests; the GL
+renderer of the render and studio-scene tests."""
 
 from __future__ import annotations
 
@@ -72,3 +73,14 @@ def assert_rigs_match():
 def distorted():
     """``distorted(rig, n_coefficients, rng)``: :func:`with_distortion` as a fixture."""
     return with_distortion
+
+
+@pytest.fixture(scope="module")
+def renderer1():
+    """A :class:`rig.render.Renderer` of SIZE x SIZE px (tests/rig/render/references.py), one
+    sample per pixel, for the tests of a module."""
+    from rig.render import Renderer
+    from tests.rig.render.references import SIZE
+
+    with Renderer(SIZE, SIZE, supersample=1) as r:
+        yield r

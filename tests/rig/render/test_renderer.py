@@ -42,12 +42,6 @@ DEPTH_EXACT_M = 1e-4
 
 
 @pytest.fixture(scope="module")
-def renderer1():
-    with Renderer(SIZE, SIZE, supersample=1) as r:
-        yield r
-
-
-@pytest.fixture(scope="module")
 def renderer3():
     with Renderer(SIZE, SIZE, supersample=3) as r:
         yield r

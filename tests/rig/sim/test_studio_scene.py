@@ -10,7 +10,7 @@ import pytest
 
 from rig.errors import ConfigError, ShapeError
 from rig.geometry.projection import project
-from rig.render import Mesh, Renderer
+from rig.render import Mesh
 from rig.sim.studio_scene import (
     StudioLight,
     StudioSceneConfig,
@@ -20,12 +20,6 @@ from rig.sim.studio_scene import (
     tone_lut,
 )
 from tests.rig.render.references import SIZE, boundary_band, person, rig_camera
-
-
-@pytest.fixture(scope="module")
-def renderer1():
-    with Renderer(SIZE, SIZE, supersample=1) as r:
-        yield r
 
 
 @pytest.fixture(scope="module")
