@@ -301,9 +301,10 @@ def _coarse_markers(gray: np.ndarray, board: Board, window: int) -> tuple[tuple,
 def _find_markers(gray: np.ndarray, board: Board, windows: tuple[int, ...], cascade: bool,
                   min_candidates: int, coarse_window: int | None = None,
                   last_windows: tuple[int, ...] = (), as_recorded: bool = True
-                  ) -> tuple[tuple, np.ndarray]:
+                  ) -> tuple[tuple, np.ndarray, bool]:
     """ArUco markers ((M,) corner arrays (1, 4, 2), (M,) ids) with the threshold windows,
-    as a cascade (``DetectionConfig.aruco_cascade``) or in one search.
+    as a cascade (``DetectionConfig.aruco_cascade``) or in one search, and whether the
+    cascade's quick no-board test (steps 1 and 2 below) ended the search.
 
     The cascade, each step only where the steps before leave the board incomplete (no marker,
     or a marker missing that a homography of the found ones puts in the image at a readable
@@ -321,7 +322,7 @@ def _find_markers(gray: np.ndarray, board: Board, windows: tuple[int, ...], casc
     markers take precedence over half-resolution ones of the same id."""
     if not cascade or len(windows) == 1 and coarse_window is None and not last_windows:
         corners, ids, _rej = _marker_detector(board, windows).detectMarkers(gray)
-        return tuple(corners), np.zeros(0, np.int64) if ids is None else ids.reshape(-1)
+        return tuple(corners), np.zeros(0, np.int64) if ids is None else ids.reshape(-1), False
     size = (gray.shape[1], gray.shape[0])
     corners, ids, rejected = _marker_detector(board, windows[:1]).detectMarkers(gray)
     ids = np.zeros(0, np.int64) if ids is None else ids.reshape(-1)
@@ -329,10 +330,10 @@ def _find_markers(gray: np.ndarray, board: Board, windows: tuple[int, ...], casc
     coarse: tuple[tuple, np.ndarray] = ((), np.zeros(0, np.int64))
     if len(ids) == 0 and len(rejected) < min_candidates:
         if coarse_window is None:
-            return corners, ids
+            return corners, ids, True
         c_corners, c_ids, c_rejected = _coarse_markers(gray, board, coarse_window)
         if len(c_ids) == 0 and c_rejected < min_candidates:
-            return corners, ids  # no board: most images of a studio capture end here
+            return corners, ids, True  # no board: most images of a studio capture end here
         coarse = (c_corners, c_ids)
 
     def complete(c, i) -> bool:
@@ -344,27 +345,30 @@ def _find_markers(gray: np.ndarray, board: Board, windows: tuple[int, ...], casc
     for step, as_recorded in steps:
         both = _merge_markers(corners, ids, *coarse)
         if complete(*both):
-            return both
+            return (*both, False)
         if step:
             image = 255 - gray if as_recorded else gray
             more, more_ids, _rej = _marker_detector(board, step, as_recorded).detectMarkers(image)
             corners, ids = _merge_markers(corners, ids, more, more_ids)
-    return _merge_markers(corners, ids, *coarse)
+    return (*_merge_markers(corners, ids, *coarse), False)
 
 
 def _detect_charuco(gray: np.ndarray, board: Board, windows: tuple[int, ...] | None = None,
                     cascade: bool = True, min_candidates: int = 2,
                     coarse_window: int | None = None, last_windows: tuple[int, ...] = (),
-                    as_recorded: bool = True) -> tuple[np.ndarray, np.ndarray]:
-    """(P,) corner ids and (P, 2) OpenCV ChArUco corners. ``windows=None``: OpenCV's own marker
-    search per face (its defaults, as OpenCV's users get them); else one marker search for all
-    faces (:func:`_find_markers`) and OpenCV's corner interpolation per face."""
+                    as_recorded: bool = True) -> tuple[np.ndarray, np.ndarray, bool]:
+    """(P,) corner ids and (P, 2) OpenCV ChArUco corners, and whether the marker search's quick
+    no-board test ended the search (:func:`_find_markers`). ``windows=None``: OpenCV's own
+    marker search per face (its defaults, as OpenCV's users get them); else one marker search
+    for all faces (:func:`_find_markers`) and OpenCV's corner interpolation per face."""
     ids_all, uv_all = [], []
+    none = np.zeros(0, dtype=np.int64), np.zeros((0, 2))
     if windows is not None:
-        markers, marker_ids = _find_markers(gray, board, tuple(windows), cascade, min_candidates,
-                                            coarse_window, tuple(last_windows), as_recorded)
+        markers, marker_ids, early = _find_markers(gray, board, tuple(windows), cascade,
+                                                   min_candidates, coarse_window,
+                                                   tuple(last_windows), as_recorded)
         if len(marker_ids) == 0:
-            return np.zeros(0, dtype=np.int64), np.zeros((0, 2))
+            return (*none, early)
     for face in range(board.n_faces):
         det = cv2.aruco.CharucoDetector(board.cv2_board(face))
         if windows is None:
@@ -381,14 +385,14 @@ def _detect_charuco(gray: np.ndarray, board: Board, windows: tuple[int, ...] | N
         ids_all.append(ids.reshape(-1).astype(np.int64) + face * board.corners_per_face)
         uv_all.append(corners.reshape(-1, 2).astype(np.float64))
     if not ids_all:
-        return np.zeros(0, dtype=np.int64), np.zeros((0, 2))
-    return np.concatenate(ids_all), np.concatenate(uv_all)
+        return (*none, False)
+    return np.concatenate(ids_all), np.concatenate(uv_all), False
 
 
 _APRIL: dict[str, Any] = {}
 
 
-def _detect_aprilgrid(gray: np.ndarray, board: Board) -> tuple[np.ndarray, np.ndarray]:
+def _detect_aprilgrid(gray: np.ndarray, board: Board) -> tuple[np.ndarray, np.ndarray, bool]:
     import pupil_apriltags
 
     fam = board.family or "tag36h11"
@@ -410,17 +414,17 @@ def _detect_aprilgrid(gray: np.ndarray, board: Board) -> tuple[np.ndarray, np.nd
         ids.extend(range(base, base + 4))
         uv.append(c)
     if not ids:
-        return np.zeros(0, dtype=np.int64), np.zeros((0, 2))
-    return np.asarray(ids, dtype=np.int64), np.concatenate(uv)
+        return np.zeros(0, dtype=np.int64), np.zeros((0, 2)), False
+    return np.asarray(ids, dtype=np.int64), np.concatenate(uv), False
 
 
-def _detect_chessboard(gray: np.ndarray, board: Board) -> tuple[np.ndarray, np.ndarray]:
+def _detect_chessboard(gray: np.ndarray, board: Board) -> tuple[np.ndarray, np.ndarray, bool]:
     size = board.chessboard_pattern_size
-    none = np.zeros(0, dtype=np.int64), np.zeros((0, 2))
+    none = np.zeros(0, dtype=np.int64), np.zeros((0, 2), dtype=np.float64), False
     # the quick test first: on an image without the board findChessboardCornersSB takes about
     # 0.9 s and the classic detector up to 7 s (1024 px studio frames), checkChessboard 20 ms
     if not cv2.checkChessboard(gray, size):
-        return none
+        return none[0], none[1], True
     ok, corners = cv2.findChessboardCornersSB(gray, size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE
                                               | cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY)
     if not ok:
@@ -449,15 +453,34 @@ def _detect_chessboard(gray: np.ndarray, board: Board) -> tuple[np.ndarray, np.n
     first_black = bool(board.charuco_black_squares()[0, 0])
     if np.isfinite(a) and np.isfinite(b) and a != b and ((a < b) != first_black):
         uv = uv[::-1].copy()  # seen turned by 180 degrees
-    return np.arange(len(uv), dtype=np.int64), uv
+    return np.arange(len(uv), dtype=np.int64), uv, False
+
+
+@dataclass
+class BoardSearch:
+    """What the search of one image found."""
+
+    detection: Detection | None
+    """The board's corners; ``None`` when fewer than ``min_corners`` survive."""
+    quick_reject: bool
+    """The image was taken to hold no board by the cheap test at the start of the search (the
+    marker cascade's first pass and its half-resolution pass found neither a marker nor
+    ``min_marker_candidates`` marker-shaped outlines; for chessboards ``cv2.checkChessboard``
+    failed): nothing else was run on it. Most frames of a studio take end here."""
 
 
 def detect_board(image: np.ndarray, board: Board, camera: str = "", frame: str = "",
                  config: DetectionConfig | None = None) -> Detection | None:
     """Detect ``board`` in one image; ``None`` when fewer than ``min_corners`` corners survive."""
+    return search_board(image, board, camera, frame, config).detection
+
+
+def search_board(image: np.ndarray, board: Board, camera: str = "", frame: str = "",
+                 config: DetectionConfig | None = None) -> BoardSearch:
+    """:func:`detect_board`, and whether the quick no-board test ended the search."""
     cfg = config or DetectionConfig()
     gray = _gray(image)
-    finders: dict[str, Callable[[np.ndarray, Board], tuple[np.ndarray, np.ndarray]]] = {
+    finders: dict[str, Callable[[np.ndarray, Board], tuple[np.ndarray, np.ndarray, bool]]] = {
         "charuco": partial(_detect_charuco, windows=cfg.aruco_threshold_windows_px,
                            cascade=cfg.aruco_cascade, min_candidates=cfg.min_marker_candidates,
                            coarse_window=cfg.aruco_coarse_window_px,
@@ -469,9 +492,9 @@ def detect_board(image: np.ndarray, board: Board, camera: str = "", frame: str =
         gray = 255 - gray  # a white-on-black print seen as the detectors expect it
     # (no second pass with the other polarity: it doubled the cost of every image without the
     # board, which is most images of a studio capture; board.yaml says which print it is)
-    ids, uv = finder(gray, board)
+    ids, uv, early = finder(gray, board)
     if len(ids) < cfg.min_corners:
-        return None
+        return BoardSearch(None, early)
     order = np.argsort(ids, kind="stable")
     ids, uv = ids[order], uv[order]
     square_px = _local_square_px(board, ids, uv)
@@ -500,10 +523,11 @@ def detect_board(image: np.ndarray, board: Board, camera: str = "", frame: str =
     rejected = int(np.sum(~keep))
     ids, uv, sigma = ids[keep], uv[keep], sigma[keep]
     if len(ids) < cfg.min_corners:
-        return None
+        return BoardSearch(None, False)
     h, w = gray.shape[:2]
-    return Detection(camera=camera, frame=frame, ids=ids, uv=uv, sigma_px=sigma,
-                     image_size=(w, h), rejected=rejected, unrefined=int(np.sum(fell_back[keep])))
+    return BoardSearch(Detection(camera=camera, frame=frame, ids=ids, uv=uv, sigma_px=sigma,
+                                 image_size=(w, h), rejected=rejected,
+                                 unrefined=int(np.sum(fell_back[keep]))), False)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -212,6 +212,9 @@ def calibrate_capture(capture: str | Path, board: Board, config: CalibrationConf
         searched = f"{vd.detected_sets} of {vd.frame_sets} frame sets"
         notes.append(f"video, {len(cap.cameras)} cameras: board searched in {searched} (in the "
                      f"others nothing moved by min_motion {cfg.sampling.min_motion:g})")
+        notes.append(f"video frames: {vd.decoded} decoded, {vd.searched} searched, "
+                     f"{vd.quick_rejects} of them ended by the quick no-board test, "
+                     f"{len(vd.detections)} with the board")
         n_items, what = vd.detected_sets * len(cap.cameras), f"frames ({searched} searched)"
     else:
         items = [(p, c, f) for (c, f), p in cap.images.items()]

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from calibrate.detect import Detection, DetectionConfig, _worker_pool, detect_board
+from calibrate.detect import Detection, DetectionConfig, _worker_pool, search_board
 from rig.boards import Board
 from rig.errors import FileFormatError
 
@@ -71,15 +71,25 @@ class VideoDetections:
     """Frame sets in the capture."""
     detected_sets: int
     """Frame sets the board was searched in (the others were still)."""
+    decoded: int = 0
+    """Frames decoded (every camera's frame of every set, searched or not)."""
+    searched: int = 0
+    """Frames the board was searched in (the kept sets' frames)."""
+    quick_rejects: int = 0
+    """Searched frames that the detector's quick no-board test ended
+    (:attr:`calibrate.detect.BoardSearch.quick_reject`); frames whose result came from an
+    interrupted run's cache are not counted."""
 
 
-def _detect_job(args: tuple) -> tuple[str, str, Detection | None, str | None]:
+def _detect_job(args: tuple) -> tuple[str, str, Detection | None, str | None, bool]:
+    """(camera, frame, detection, warning, quick reject) of one frame."""
     gray, camera, frame, board, cfg = args
     try:
-        return camera, frame, detect_board(gray, board, camera, frame, cfg), None
+        found = search_board(gray, board, camera, frame, cfg)
+        return camera, frame, found.detection, None, found.quick_reject
     except cv2.error as err:
         return camera, frame, None, f"camera {camera!r}, frame {frame}: detection failed " \
-                                    f"({err.msg.strip()})"
+                                    f"({err.msg.strip()})", False
 
 
 def video_ids(source) -> dict[str, str]:
@@ -116,7 +126,7 @@ def detect_video(source, board: Board, config: DetectionConfig | None = None,
     dead: dict[str, str] = {}  # camera -> the warning that stopped it
     results: list[tuple] = []
     sizes: dict[str, tuple[int, int]] = {}  # from the decoded frames
-    kept = 0
+    kept = decoded = 0
     with Progress("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(),
                   TimeRemainingColumn(), disable=not progress, transient=True) as bar, \
             _pool_or_none(workers) as pool:
@@ -136,6 +146,7 @@ def detect_video(source, board: Board, config: DetectionConfig | None = None,
                 except FileFormatError as err:
                     dead[c] = f"{err}; the rest of the video is skipped"
             bar.advance(task)
+            decoded += len(grays)
             if not grays:
                 continue
             for c, g in grays.items():
@@ -151,7 +162,7 @@ def detect_video(source, board: Board, config: DetectionConfig | None = None,
             for c, g in grays.items():
                 key = (c, name, ids.get(c, ""))
                 if key in done:  # detected by an interrupted run
-                    pending.append((key, done[key][:4], False))
+                    pending.append((key, (*done[key][:4], False), False))
                 else:
                     job = (g, c, name, board, cfg)
                     pending.append((key, _detect_job(job) if pool is None else
@@ -164,24 +175,25 @@ def detect_video(source, board: Board, config: DetectionConfig | None = None,
             cache.flush()
     warnings = list(dead.values())
     detections = []
-    for _c, _f, det, warn in results:
+    for _c, _f, det, warn, _early in results:
         if warn:
             warnings.append(warn)
         if det is not None:
             detections.append(det)
     for c in source.cameras:
         sizes.setdefault(c, tuple(source.image_size(c)))
-    return VideoDetections(detections, warnings, sizes, len(frames), kept)
+    return VideoDetections(detections, warnings, sizes, len(frames), kept, decoded,
+                           len(results), sum(bool(r[4]) for r in results))
 
 
 def _collect(item: tuple, cache) -> tuple:
-    """One frame's ``(camera, frame, detection, warning)``, waited for; a new one is added to
-    the cache (in the order of the frames, as the results)."""
+    """One frame's ``(camera, frame, detection, warning, quick reject)``, waited for; a new
+    one is added to the cache (in the order of the frames, as the results)."""
     key, r, new = item
     if isinstance(r, Future):
         r = r.result()
     if new and cache is not None:
-        cache.add(key[2], (*r, None))
+        cache.add(key[2], (*r[:4], None))
     return r
 
 

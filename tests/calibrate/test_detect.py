@@ -15,11 +15,13 @@ from calibrate.detect import (
     detect_capture,
     local_affine,
     read_gray_image,
+    search_board,
 )
 from rig.boards import Board
 from rig.camera import Camera
 from rig.drivers.simulated.studio_rig import make_studio_rig
-from rig.sim.boards import BoardLighting, camera_rays, facing_rotation, render_board
+from rig.sim.boards import BoardLighting, camera_rays, render_board
+from tests.rig.sim.board_poses import facing_pose
 
 BOARDS = {
     "charuco": Board.charuco((9, 7), 0.11, 0.085, "DICT_5X5_250"),
@@ -32,6 +34,10 @@ BOARDS = {
 # from pupil-apriltags 0.05-0.08 px (docs/implementation-notes.md Sec. 1). Bounds: about 2x the
 # measured values.
 RMS_BOUND_PX = {"charuco": 0.045, "chessboard": 0.04, "aprilgrid": 0.16}
+#: the renders' board poses: up to 0.6 rad of tilt and roll, the board's centre within 0.1
+#: (normalised) of the optical axis
+TILT_RAD = 0.6
+OFF_AXIS = 0.1
 #: a detector may miss corners at the image border or behind a steep angle, not more
 MIN_FOUND_FRACTION = 0.9
 #: symmetry corners against OpenCV's on the same renders (measured 0.28x and 0.44x)
@@ -48,26 +54,12 @@ def rays(cam):
     return camera_rays(cam, 2)
 
 
-def facing_pose(cam: Camera, board: Board, distance_m: float, rng: np.random.Generator, *,
-                tilt_rad: float = 0.6, back: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    """A pose whose face centre is ``distance_m`` in front of ``cam`` near its optical axis,
-    turned towards it with up to ``tilt_rad`` of tilt and roll."""
-    ray = np.array([rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), 1.0])
-    centre = cam.center_world + distance_m * cam.R_cam_world.T @ (ray / np.linalg.norm(ray))
-    to_cam = cam.center_world - centre
-    tilt = cv2.Rodrigues(np.array([rng.uniform(-tilt_rad, tilt_rad),
-                                   rng.uniform(-tilt_rad, tilt_rad), 0.0]))[0]
-    normal = tilt @ (to_cam / np.linalg.norm(to_cam))
-    R = facing_rotation(normal / np.linalg.norm(normal), rng.uniform(-tilt_rad, tilt_rad), back)
-    face_centre = board.center_board + ([0.0, 0.0, board.thickness_m] if back else 0.0)
-    return R, centre - R @ face_centre
-
-
-def renders(cam, rays, board: Board, n: int, seed: int, **pose):
+def renders(cam, rays, board: Board, n: int, seed: int, *, back: bool = False):
     rng = np.random.default_rng(seed)
     out = []
     for k in range(n):
-        R, t = facing_pose(cam, board, rng.uniform(2.5, 3.5), rng, **pose)
+        R, t = facing_pose(cam, board, rng.uniform(2.5, 3.5), rng, tilt_rad=TILT_RAD,
+                           off_axis=OFF_AXIS, back=back)
         out.append(render_board(cam, board, R, t, rng=np.random.default_rng(seed * 100 + k),
                                 rays=rays, lighting=BoardLighting.random(rng)))
     return out
@@ -134,7 +126,7 @@ def test_affine_window_keeps_foreshortened_corners_accurate(cam, rays):
     reaches past the symmetric zone along the short one."""
     board = BOARDS["charuco"]
     rng = np.random.default_rng(21)
-    R, t = facing_pose(cam, board, 2.8, rng, tilt_rad=0.0)
+    R, t = facing_pose(cam, board, 2.8, rng, tilt_rad=0.0, off_axis=OFF_AXIS)
     axis = R[:, 1]  # tilt about the board's y axis: squares squeezed along x
     R = cv2.Rodrigues(axis * np.radians(67.0))[0] @ R
     r = render_board(cam, board, R, t, rng=np.random.default_rng(0), rays=rays)
@@ -194,6 +186,28 @@ def test_no_board_in_view_gives_none(cam):
     empty = np.full((cam.height, cam.width), 100, dtype=np.uint8)
     assert detect_board(empty, BOARDS["charuco"]) is None
     assert detect_board(empty, BOARDS["chessboard"]) is None
+
+
+@pytest.mark.parametrize("kind", ["charuco", "chessboard"])
+def test_a_frame_without_the_board_ends_at_the_quick_test_and_one_with_it_does_not(cam, rays,
+                                                                                    kind):
+    """The early exit: the studio without the board (a plain wall, and the rendered studio with
+    the board far above it) ends at the cheap first test; a view of the board never does, and
+    neither does a frame of a wrong board's markers (outlines were found: the rest runs)."""
+    board = BOARDS[kind]
+    empty = render_board(cam, board, np.eye(3), np.array([0.0, 0.0, 1e4]),
+                         rng=np.random.default_rng(0), rays=rays).image
+    wall = np.full((cam.height, cam.width), 100, dtype=np.uint8)
+    for image in (wall, empty):
+        found = search_board(image, board)
+        assert found.detection is None and found.quick_reject
+    for r in renders(cam, rays, board, 2, seed=23):
+        found = search_board(r.image, board)
+        assert found.detection is not None and not found.quick_reject
+    if kind == "charuco":
+        (r,) = renders(cam, rays, board, 1, seed=13)
+        wrong = search_board(r.image, Board.charuco((9, 7), 0.11, 0.085, "DICT_4X4_250"))
+        assert wrong.detection is None and not wrong.quick_reject
 
 
 def test_png_decoding_gives_opencvs_grey(tmp_path):

@@ -5,6 +5,7 @@ frames by sync index; bad input is a one-line error naming the file."""
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import cv2
@@ -76,6 +77,12 @@ def test_videos_calibrate_against_the_truth_with_repeated_frames_skipped(capture
     # the second copy of each frame did not move: only the first is searched
     assert any("searched in 20 of 40 frame sets" in n for n in res.notes)
     assert {int(d.frame) % 2 for d in res.detections} == {0}
+    # every frame decoded once, the kept sets' frames searched; frames without the board end
+    # at the quick test, never one where the board was found
+    (counts,) = [n for n in res.notes if n.startswith("video frames:")]
+    decoded, searched, quick, views = map(int, re.findall(r"\d+", counts))
+    assert (decoded, searched, views) == (6 * 40, 6 * 20, len(res.detections))
+    assert 0 < quick <= searched - views
     every = calibrate_capture(video_capture, board, CalibrationConfig(
         sampling=FrameSampling(min_motion=0)), workers=1, progress=False)
     assert len(every.detections) == 2 * len(res.detections)
