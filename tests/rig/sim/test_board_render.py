@@ -28,7 +28,9 @@ from rig.sim.boards import (
     render_board,
     subsample_offsets,
 )
+from tests.rig.sim.board_poses import facing_pose
 
+REPO = Path(__file__).resolve().parents[3]
 # the pure geometry and pattern (no blur, noise, vignetting) for exactness tests
 CLEAN = BoardRenderConfig(supersample=1, blur_sigma_px=0.0, noise_sigma_grey=0.0, vignetting=0.0)
 # unprojection agrees with projection.unproject to float64 rounding (normalised units, ~1e-13 px)
@@ -39,21 +41,6 @@ TRUTH_ATOL_PX = 1e-9
 
 def _grey(cfg: BoardRenderConfig, albedo: np.ndarray) -> np.ndarray:
     return cfg.black_grey + (cfg.white_grey - cfg.black_grey) * albedo
-
-
-def facing_pose(cam: Camera, board: Board, distance_m: float, rng: np.random.Generator, *,
-                tilt_rad: float = 0.5, off_axis: float = 0.15, back: bool = False):
-    """A pose whose face centre is ``distance_m`` from ``cam`` near its optical axis, turned
-    towards it with up to ``tilt_rad`` of tilt and roll."""
-    ray = np.array([rng.uniform(-off_axis, off_axis), rng.uniform(-off_axis, off_axis), 1.0])
-    centre = cam.center_world + distance_m * cam.R_cam_world.T @ (ray / np.linalg.norm(ray))
-    to_cam = cam.center_world - centre
-    tilt = cv2.Rodrigues(np.array([rng.uniform(-tilt_rad, tilt_rad),
-                                   rng.uniform(-tilt_rad, tilt_rad), 0.0]))[0]
-    normal = tilt @ (to_cam / np.linalg.norm(to_cam))
-    R = facing_rotation(normal / np.linalg.norm(normal), rng.uniform(-tilt_rad, tilt_rad), back)
-    face_centre = board.center_board + ([0.0, 0.0, board.thickness_m] if back else 0.0)
-    return R, centre - R @ face_centre
 
 
 # ----------------------------------------------------------------------------------------------
@@ -301,7 +288,8 @@ import sys
 import numpy as np
 import pupil_apriltags
 sys.path.insert(0, sys.argv[1])
-from test_board_render import BOARDS, facing_pose
+from tests.rig.sim.board_poses import facing_pose
+from tests.rig.sim.test_board_render import BOARDS
 from rig.sim.boards import render_board
 from rig.drivers.simulated.studio_rig import make_studio_rig
 
@@ -328,8 +316,8 @@ def test_pupil_apriltags_corners_on_aprilgrid(tmp_path):
     """
     pytest.importorskip("pupil_apriltags")
     out = tmp_path / "errors.npy"
-    run = subprocess.run([sys.executable, "-c", _PUPIL_SCRIPT, str(Path(__file__).parent),
-                          str(out)], capture_output=True, text=True, timeout=120)
+    run = subprocess.run([sys.executable, "-c", _PUPIL_SCRIPT, str(REPO), str(out)],
+                         capture_output=True, text=True, timeout=120)
     if run.returncode < 0:
         pytest.skip(f"pupil-apriltags crashed with signal {-run.returncode} (upstream issue)")
     assert run.returncode == 0, run.stderr
