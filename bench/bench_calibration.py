@@ -17,12 +17,11 @@ triangulation RMS of volume points, worst camera centre and rotation after rigid
 focal %, principal point), with its outlier fraction and its detection + solve time (same
 machine, same run: the ratios are what to read). The corners of each detector are compared
 with the true corners. Times are CPU seconds (detection worker processes included), the
-measure a shared machine does not distort much; wall times are recorded beside them. A scale run (14 cameras x 2,000 board poses; 200 in quick mode; seed 7 whatever ``--seed``) times
-the solvers on detections synthesised from the true corners with the noise measured above:
-rendering and detecting 28,000 images does not fit a benchmark run, so the detection time
-there is projected from the measured per-image costs, for image folders (PNG decoding) and for
-recorded sessions (reading zstd-compressed Bayer frames). The capture is also written once as a
-Bayer session (``OUT/cache/..._session``) and detected from there, to time and score that path.
+measure a shared machine does not distort much; wall times are recorded beside them. The
+capture is also written once as a Bayer session (``OUT/cache/..._session``) and detected from
+there, to time and score that path. The scale run (14 cameras x 2,000 frames, measured from
+videos, and the solvers on 2,000 synthesised board poses) is ``bench/bench_calibration_scale.py``;
+it reads the corner noise measured here from ``OUT/calibration.json``.
 
     .venv/bin/python -m bench.bench_calibration --markdown bench/results/calibration.json
 
@@ -72,9 +71,8 @@ from rig.formats.studio import read_calibration
 from rig.rig import Rig
 
 SEED = 7
-FULL = {"n_cameras": 12, "n_frames": 40, "image_size": (1024, 1024), "scale_frames": 2000}
-QUICK = {"n_cameras": 8, "n_frames": 16, "image_size": (1024, 1024), "scale_frames": 200}
-SCALE_CAMERAS = 14
+FULL = {"n_cameras": 12, "n_frames": 40, "image_size": (1024, 1024)}
+QUICK = {"n_cameras": 8, "n_frames": 16, "image_size": (1024, 1024)}
 #: the issue's target: half the better peer's error, detection + solve no slower
 TARGET_ERROR_RATIO = 0.5
 
@@ -260,7 +258,7 @@ def run_methods(dets: dict, board: Board, cameras: list[str], sizes: dict, truth
 
 
 # ----------------------------------------------------------------------------------------------
-# per-image detection costs (for the scale projection)
+# per-image detection costs
 def per_image_costs(root: Path, board: Board, cameras: list[str], truth_npz: dict,
                     n_each: int, session: Path | None = None) -> dict:
     """CPU ms per image, one process on one OpenCV thread (as the detection workers run): PNG
@@ -301,127 +299,6 @@ def per_image_costs(root: Path, board: Board, cameras: list[str], truth_npz: dic
         n = max(len(picks[has_board]), 1)
         out[f"{name}_{'board' if has_board else 'empty'}_ms"] = sec / n * 1e3
     return out
-
-
-# ----------------------------------------------------------------------------------------------
-# scale run on synthetic detections
-def synthetic_detections(rig: Rig, board: Board, poses: list, rng: np.random.Generator,
-                         sigma_px: float, tail_fraction: float, tail_rms_px: float,
-                         max_obliquity_deg: float = 70.0) -> tuple[list[Detection], int]:
-    """Detections of board ``poses`` (``rig.sim.boards.BoardPose``) from the true corners:
-    every visible corner of a view with at least 6 not all on one line, Gaussian noise
-    ``sigma_px`` per axis, a
-    ``tail_fraction`` of corners with an error of ``tail_rms_px`` RMS instead (the measured
-    tails). Returns the detections and the number of images (cameras x frames)."""
-    from rig.sim.boards import corner_visibility
-
-    dets = []
-    for f, pose in enumerate(poses):
-        for cam in rig:
-            uv, vis = corner_visibility(cam, board, pose.R_world_board, pose.t_world_board,
-                                        max_obliquity_deg=max_obliquity_deg)
-            ids = np.flatnonzero(vis)
-            if len(ids) < 6 or _collinear(board, ids):
-                continue
-            noise = rng.normal(0.0, sigma_px, (len(ids), 2))
-            tail = rng.random(len(ids)) < tail_fraction
-            noise[tail] = rng.normal(0.0, tail_rms_px / np.sqrt(2.0), (int(tail.sum()), 2))
-            dets.append(Detection(cam.name, f"{f:06d}", ids, uv[ids] + noise,
-                                  np.full(len(ids), sigma_px), cam.image_size))
-    return dets, len(poses) * len(rig)
-
-
-def _collinear(board: Board, ids: np.ndarray) -> bool:
-    """All corners on one line of the board (a single row or column at the image edge): such a
-    view fixes no board pose; mrcal's seed rejects the whole problem over one."""
-    P = board.corner_points()[ids]
-    return bool(np.linalg.svd(P - P.mean(axis=0), compute_uv=False)[1] < 1e-6)
-
-
-def scale_run(n_frames: int, board: Board, corner_acc: dict, costs: dict,
-              time_limit_s: float = 300.0) -> dict:
-    from rig.drivers.simulated.studio_rig import StudioRigConfig, make_studio_rig
-
-    rig = make_studio_rig(StudioRigConfig(n_cameras=SCALE_CAMERAS), rng=np.random.default_rng(SEED))
-    sizes = {c.name: c.image_size for c in rig}
-    res: dict = {"cameras": SCALE_CAMERAS, "frames": n_frames,
-                 "note": "detections synthesised from the true corners with the measured corner "
-                         "noise; detection time projected from the measured per-image CPU costs"}
-    from rig.sim.boards import board_pose_sequence
-
-    poses = board_pose_sequence(rig, board, n_frames, np.random.default_rng(SEED + 1),
-                                floor_pose=True)
-    synth = {}
-    for corners in ("symmetry", "opencv"):
-        a = corner_acc[corners]
-        dets, n_images = synthetic_detections(rig, board, poses, np.random.default_rng(SEED + 2),
-                                              a["robust_sigma_px"], a["tail_fraction"],
-                                              a["tail_rms_px"])
-        synth[corners] = dets
-        n_views = len(dets)
-        detect_cpu = ((n_images - n_views) * costs[f"{corners}_empty_ms"]
-                      + n_views * costs[f"{corners}_board_ms"]) / 1e3
-        cpu = detect_cpu + n_images * costs["decode_ms"] / 1e3
-        cores = os.cpu_count() or 1
-        res[f"{corners}_detection"] = {
-            "images": n_images, "views": n_views, "corners": int(sum(len(d.ids) for d in dets)),
-            "projected_cpu_s": cpu, "projected_wall_s_all_cores": cpu / cores,
-            "projected_wall_s_all_cores_without_decode": detect_cpu / cores}
-        if "session_read_ms" in costs:  # a recorded session: zstd Bayer frames, no PNG
-            res[f"{corners}_detection"]["projected_wall_s_all_cores_session"] = (
-                detect_cpu + n_images * costs["session_read_ms"] / 1e3) / cores
-    for key, label, corners, _solver in METHODS[:3]:
-        out = _solve_in_child(key, synth[corners], board, rig.names, sizes, time_limit_s)
-        if "error" in out:
-            res[key] = {"label": label, "corners": corners, **out}
-            print(f"  scale {label}: {out['error']}")
-            continue
-        est, outliers = out["rig"], out["outliers"]
-        acc = compare_to_truth(est, rig).as_dict()
-        d = res[f"{corners}_detection"]
-        det = d["projected_wall_s_all_cores"]
-        res[key] = {"label": label, "corners": corners, "solve_s": out["wall_s"],
-                    "solve_cpu_s": out["cpu_s"], "outlier_fraction": outliers,
-                    "projected_detection_s": det, "projected_total_s": det + out["cpu_s"], **acc}
-        if "projected_wall_s_all_cores_session" in d:
-            res[key]["projected_total_s_session"] = (d["projected_wall_s_all_cores_session"]
-                                                     + out["cpu_s"])
-        print(f"  scale {label}: solve {out['cpu_s']:.1f} CPU s, tri "
-              f"{acc['triangulation_rms_mm']:.4f} mm")
-    return res
-
-
-def _child(key: str, dets, board, names, sizes, queue) -> None:
-    solver = {k: fn for k, _label, _c, fn in METHODS}[key]
-    t0, c0 = time.perf_counter(), time.process_time()
-    try:
-        est, outliers = solver(dets, board, names, sizes)
-    except StudioError as err:
-        queue.put({"error": str(err)})
-        return
-    queue.put({"rig": est, "outliers": outliers, "wall_s": time.perf_counter() - t0,
-               "cpu_s": time.process_time() - c0})
-
-
-def _solve_in_child(key: str, dets, board, names, sizes, time_limit_s: float) -> dict:
-    """One scale solve in its own process, stopped after ``time_limit_s`` (a peer's solve can
-    grow faster than linearly with the number of views)."""
-    import multiprocessing
-    import queue as queue_module
-
-    ctx = multiprocessing.get_context("fork")
-    queue = ctx.Queue()
-    proc = ctx.Process(target=_child, args=(key, dets, board, names, sizes, queue))
-    proc.start()
-    try:
-        return queue.get(timeout=time_limit_s)
-    except queue_module.Empty:
-        return {"error": f"did not finish within {time_limit_s:.0f} s", "solve_s": time_limit_s,
-                "timed_out": True}
-    finally:
-        if proc.is_alive():
-            proc.terminate()
-        proc.join()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -609,33 +486,8 @@ def print_table(res: dict) -> None:
           f"{c['opencv_empty_ms']:.1f} / board {c['opencv_board_ms']:.1f}; same, two-pass marker "
           f"search {c['opencv_2pass_empty_ms']:.1f} / {c['opencv_2pass_board_ms']:.1f}; ours "
           f"{c['symmetry_empty_ms']:.1f} / {c['symmetry_board_ms']:.1f}")
-    sc = res["scale"]
-    print(f"\nscale run: {sc['cameras']} cameras x {sc['frames']} frames ({sc['note']})")
-    for corners in ("symmetry", "opencv"):
-        d = sc[f"{corners}_detection"]
-        print(f"  {corners} detection: {d['views']} views / {d['images']} images, {d['corners']} "
-              f"corners, projected {d['projected_wall_s_all_cores']:.0f} s on "
-              f"{res['machine']['cpus']} cores ({d['projected_cpu_s']:.0f} CPU s; "
-              f"{d['projected_wall_s_all_cores_without_decode']:.0f} s without PNG decoding"
-              + (f", {d['projected_wall_s_all_cores_session']:.0f} s from a Bayer session"
-                 if "projected_wall_s_all_cores_session" in d else "") + ")")
-    for key in ("ours", "mrcal", "cv2_multiview"):
-        row = sc.get(key, {})
-        if "error" in row or not row:
-            print(f"  {row.get('label', key)}: FAILED {row.get('error', '')}")
-            continue
-        print(f"  {row['label']:24s} solve {row['solve_cpu_s']:7.1f} CPU s, projected detection + solve "
-              f"{row['projected_total_s']:6.0f} s (images)"
-              + (f", {row['projected_total_s_session']:.0f} s (session)"
-                 if "projected_total_s_session" in row else "")
-              + f"; tri {row['triangulation_rms_mm']:.4f} mm, "
-              f"worst centre {row['center_error_max_mm']:.3f} mm")
     if "real_data" in res:
         print_real(res["real_data"])
-
-
-def _f(v, fmt: str) -> str:
-    return "-" if v is None else format(v, fmt)
 
 
 def markdown_tables(res: dict) -> str:
@@ -680,26 +532,6 @@ def markdown_tables(res: dict) -> str:
               f"{c['opencv_2pass_empty_ms']:.1f} / {c['opencv_2pass_board_ms']:.1f} |",
               f"| ours (our marker search + symmetry refinement) | "
               f"{c['symmetry_empty_ms']:.1f} / {c['symmetry_board_ms']:.1f} |"]
-    sc = res["scale"]
-    lines += ["", f"Scale run, {sc['cameras']} cameras x {sc['frames']} frames (detection projected "
-              f"from the per-image costs above on {res['machine']['cpus']} cores, solve measured on "
-              "synthesised detections with the measured corner noise):", "",
-              "| method | views | corners | detection s: images / session | solve CPU s | "
-              "total s: images / session | triangulation RMS mm | worst centre mm |",
-              "|---|---|---|---|---|---|---|---|"]
-    for key in ("ours", "mrcal", "cv2_multiview"):
-        row = sc.get(key, {})
-        d = sc[f"{row.get('corners', 'opencv')}_detection"]
-        det = (f"{d['projected_wall_s_all_cores']:.0f} / "
-               f"{_f(d.get('projected_wall_s_all_cores_session'), '.0f')}")
-        if "error" in row or not row:
-            lines.append(f"| {row.get('label', key)} | {d['views']} | {d['corners']} | {det} | "
-                         f"{row.get('error', 'failed')} | - | - | - |")
-            continue
-        lines.append(f"| {row['label']} | {d['views']} | {d['corners']} | {det} | "
-                     f"{row['solve_cpu_s']:.0f} | {row['projected_total_s']:.0f} / "
-                     f"{_f(row.get('projected_total_s_session'), '.0f')} | "
-                     f"{row['triangulation_rms_mm']:.4f} | {row['center_error_max_mm']:.3f} |")
     if "real_data" in res:
         lines += ["", markdown_real(res["real_data"]).rstrip("\n")]
     return "\n".join(lines) + "\n"
@@ -728,7 +560,6 @@ def main(out_dir: Path | str = Path("bench/results"), quick: bool = False,
         print(f"detected ({name}): {t['views']} views in {t['cpu_s']:.1f} CPU s")
     methods = run_methods(dets, board, cameras, sizes, truth, det_time)
     costs = per_image_costs(root, board, cameras, truth_npz, 12 if quick else 40, session)
-    scale = scale_run(spec["scale_frames"], board, corner_acc, costs)
     res = {
         "setup": {"cameras": spec["n_cameras"], "frames": spec["n_frames"],
                   "image_size": list(spec["image_size"]), "board": board.describe(),
@@ -739,7 +570,7 @@ def main(out_dir: Path | str = Path("bench/results"), quick: bool = False,
                     "opencv": cv2.__version__, "load_average_start": load0,
                     "load_average_end": list(os.getloadavg())},
         "detection": det_time, "corners": corner_acc, "methods": methods,
-        "targets": targets(methods), "per_image_cpu_ms": costs, "scale": scale,
+        "targets": targets(methods), "per_image_cpu_ms": costs,
     }
     res["real_data"] = real_data_row(workers)
     res["summary"] = summary(res)
@@ -751,7 +582,7 @@ def main(out_dir: Path | str = Path("bench/results"), quick: bool = False,
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("bench/results"), help="output folder")
-    ap.add_argument("--quick", action="store_true", help="small capture and scale run")
+    ap.add_argument("--quick", action="store_true", help="small capture")
     ap.add_argument("--seed", type=int, default=SEED, help="seed of the simulated capture "
                     f"(default {SEED}, the capture of docs/calibration.md's tables)")
     ap.add_argument("--markdown", type=Path, default=None, metavar="RESULT_JSON",
