@@ -89,11 +89,16 @@ def parse_input_notes(stdout: str) -> dict:
 
 def run_ours(capture: Path, out_dir: Path) -> dict:
     """``studio calibrate`` on the capture, timed; its counts and its accuracy."""
+    import shutil
+
     from calibrate.evaluate import compare_to_truth
+    from calibrate.resume import state_folder
     from rig.formats.studio import read_calibration
 
     out = out_dir / "calibration_scale_run"
     out.mkdir(parents=True, exist_ok=True)
+    # a cold run: no detections kept by an interrupted one
+    shutil.rmtree(state_folder(out / "calibration.yaml"), ignore_errors=True)
     cmd = [*_studio(), "calibrate", str(capture), "--board", str(capture / "board.yaml"),
            "-o", str(out / "calibration.yaml"), "--force"]
     load0 = list(os.getloadavg())
