@@ -157,13 +157,17 @@ def boundary_weights(dt: Tensor, uv: Tensor, vertices: Tensor, normals: Tensor,
         scale: (B, C, 2); boundary: (B, C, N) bool.
     """
     B, C, N = boundary.shape
-    rho = torch.ones(B, C, N, dtype=uv.dtype, device=uv.device)
     M = int(boundary.sum(-1).max()) if boundary.numel() else 0
     if M == 0:
-        return rho
-    # per view, the boundary vertices first (padded with others up to the largest count)
-    idx = torch.argsort((~boundary).to(torch.uint8), dim=-1, stable=True)[..., :M]  # (B, C, M)
-    valid = torch.gather(boundary, -1, idx)
+        return torch.ones(B, C, N, dtype=uv.dtype, device=uv.device)
+    # per view, the boundary vertices' indices in order, padded with vertex 0 up to the largest
+    # count: each boundary vertex goes to its rank among its view's boundary vertices, the
+    # others to a spare slot past the end
+    rank = torch.where(boundary, boundary.cumsum(-1) - 1, M)  # (B, C, N)
+    slots = torch.zeros(B, C, M + 1, dtype=torch.long, device=uv.device)
+    slots.scatter_(-1, rank, torch.arange(N, device=uv.device).expand(B, C, N))
+    idx = slots[..., :M]  # (B, C, M)
+    valid = torch.arange(M, device=uv.device) < boundary.sum(-1, keepdim=True)
 
     def pick(x: Tensor) -> Tensor:  # (B, C or 1, N, k) -> (B, C, M, k)
         x = x.expand(B, C, N, x.shape[-1])
@@ -171,7 +175,10 @@ def boundary_weights(dt: Tensor, uv: Tensor, vertices: Tensor, normals: Tensor,
 
     n2d = projected_normals(pick(vertices.unsqueeze(1)), pick(normals.unsqueeze(1)), cams, scale)
     r = directional_weights(dt, pick(uv), n2d, opposing_weight)  # (B, C, M)
-    return rho.scatter_(-1, idx, torch.where(valid, r, torch.ones_like(r)))
+    # the padding goes to a spare column past the end
+    out = torch.ones(B, C, N + 1, dtype=uv.dtype, device=uv.device)
+    out.scatter_(-1, torch.where(valid, idx, N), r)
+    return out[..., :N]
 
 
 def silhouette_loss(dt: Tensor, uv: Tensor, boundary: Tensor, rho: Tensor | None = None

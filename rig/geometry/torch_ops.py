@@ -61,6 +61,21 @@ def _eye_like(x: Tensor) -> Tensor:
 
 
 # --- cameras ---------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class LensTerms:
+    """Which optional parts of the 14-coefficient lens model a projection evaluates."""
+
+    rational: bool = True
+    """k4, k5, k6: the denominator of the radial factor."""
+    prism: bool = True
+    """s1-s4: thin prism."""
+    tilt: bool = True
+    """tx, ty: the tilted sensor."""
+
+
+ALL_LENS_TERMS = LensTerms()
+
+
 @dataclass(eq=False)
 class CameraTensors:
     """A batch of OpenCV cameras as tensors; ``S`` is the camera batch shape, usually ``(C,)``."""
@@ -106,6 +121,24 @@ class CameraTensors:
     @property
     def device(self) -> torch.device:
         return self.K.device
+
+    def lens_terms(self) -> LensTerms:
+        """Which optional parts of the lens model any camera uses (a non-zero coefficient):
+        the rational denominator (k4-k6), the thin prism (s1-s4), the tilt (tx, ty). The
+        projection skips the others, whose arithmetic is exact with zeros (the same values).
+        All of them while ``dist`` needs a gradient (a zero coefficient still has one).
+        Cached until ``dist`` changes in place (its version counter)."""
+        if self.dist.requires_grad:
+            return ALL_LENS_TERMS
+        cached = self.__dict__.get("_lens_terms")
+        if cached is not None and cached[0] == self.dist._version:
+            return cached[1]
+        d = self.dist.detach()
+        used = torch.stack([(d[..., 5:8] != 0).any(), (d[..., 8:12] != 0).any(),
+                            (d[..., 12:14] != 0).any()]).tolist()  # one transfer on a GPU
+        terms = LensTerms(*used)
+        self.__dict__["_lens_terms"] = (self.dist._version, terms)
+        return terms
 
     def __len__(self) -> int:
         if self.K.dim() == 2:
@@ -188,35 +221,59 @@ def _tilt(dist: Tensor) -> tuple[Tensor, ...]:
 
 
 @overload
-def _distort(xy: Tensor, dist: Tensor, jacobian: Literal[True]) -> tuple[Tensor, Tensor]: ...
+def _distort(xy: Tensor, dist: Tensor, jacobian: Literal[True],
+             terms: LensTerms = ...) -> tuple[Tensor, Tensor]: ...
 @overload
-def _distort(xy: Tensor, dist: Tensor, jacobian: Literal[False]) -> tuple[Tensor, None]: ...
-def _distort(xy: Tensor, dist: Tensor, jacobian: bool) -> tuple[Tensor, Tensor | None]:
-    """Distortion (..., 2) and optionally its Jacobian d xy_d / d xy (..., 2, 2)."""
+def _distort(xy: Tensor, dist: Tensor, jacobian: Literal[False],
+             terms: LensTerms = ...) -> tuple[Tensor, None]: ...
+def _distort(xy: Tensor, dist: Tensor, jacobian: bool,
+             terms: LensTerms = ALL_LENS_TERMS) -> tuple[Tensor, Tensor | None]:
+    """Distortion (..., 2) and optionally its Jacobian d xy_d / d xy (..., 2, 2).
+
+    ``terms`` leaves out parts whose coefficients are all zero (:meth:`CameraTensors.lens_terms`):
+    with zeros their arithmetic gives the same values exactly (a denominator of 1, a prism of
+    +0, the identity tilt), so leaving them out only saves the work."""
     x, y = xy[..., 0], xy[..., 1]
     k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = dist[..., :12].unbind(-1)
     r2 = x * x + y * y
     num = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    den = 1 + r2 * (k4 + r2 * (k5 + r2 * k6))
-    radial = num / den
-    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) + r2 * (s1 + s2 * r2)
-    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y + r2 * (s3 + s4 * r2)
-    T00, T10, T11, T20, T21, T22 = _tilt(dist)
-    w = T20 * xd + T21 * yd + T22
-    xt = T00 * xd / w
-    yt = (T10 * xd + T11 * yd) / w
+    if terms.rational:
+        den = 1 + r2 * (k4 + r2 * (k5 + r2 * k6))
+        radial = num / den
+    else:
+        radial = num
+    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+    if terms.prism:
+        xd = xd + r2 * (s1 + s2 * r2)
+        yd = yd + r2 * (s3 + s4 * r2)
+    if terms.tilt:
+        T00, T10, T11, T20, T21, T22 = _tilt(dist)
+        w = T20 * xd + T21 * yd + T22
+        xt = T00 * xd / w
+        yt = (T10 * xd + T11 * yd) / w
+    else:
+        xt, yt = xd, yd
     out = torch.stack([xt, yt], dim=-1)
     if not jacobian:
         return out, None
     dnum = k1 + r2 * (2 * k2 + 3 * k3 * r2)  # d num / d r2
-    dden = k4 + r2 * (2 * k5 + 3 * k6 * r2)
-    dradial = (dnum * den - num * dden) / (den * den)  # d radial / d r2
-    dpx = s1 + 2 * s2 * r2  # d prism_x / d r2
-    dpy = s3 + 2 * s4 * r2
-    gxx = radial + 2 * x * x * dradial + 2 * p1 * y + 6 * p2 * x + 2 * x * dpx
-    gxy = 2 * x * y * dradial + 2 * p1 * x + 2 * p2 * y + 2 * y * dpx
-    gyx = 2 * x * y * dradial + 2 * p1 * x + 2 * p2 * y + 2 * x * dpy
-    gyy = radial + 2 * y * y * dradial + 6 * p1 * y + 2 * p2 * x + 2 * y * dpy
+    if terms.rational:
+        dden = k4 + r2 * (2 * k5 + 3 * k6 * r2)
+        dradial = (dnum * den - num * dden) / (den * den)  # d radial / d r2
+    else:
+        dradial = dnum
+    gxx = radial + 2 * x * x * dradial + 2 * p1 * y + 6 * p2 * x
+    gxy = 2 * x * y * dradial + 2 * p1 * x + 2 * p2 * y
+    gyx = gxy
+    gyy = radial + 2 * y * y * dradial + 6 * p1 * y + 2 * p2 * x
+    if terms.prism:
+        dpx = s1 + 2 * s2 * r2  # d prism_x / d r2
+        dpy = s3 + 2 * s4 * r2
+        gxx, gxy = gxx + 2 * x * dpx, gxy + 2 * y * dpx
+        gyx, gyy = gyx + 2 * x * dpy, gyy + 2 * y * dpy
+    if not terms.tilt:
+        return out, torch.stack([gxx, gxy, gyx, gyy], dim=-1).unflatten(-1, (2, 2))
     # tilt: xt = T00 xd / w, yt = (T10 xd + T11 yd) / w
     txx, txy = (T00 - xt * T20) / w, -xt * T21 / w
     tyx, tyy = (T10 - yt * T20) / w, (T11 - yt * T21) / w
@@ -317,8 +374,8 @@ def project_camera_points(X_cam: Tensor, cams: CameraTensors) -> Tensor:
     z = X_cam[..., 2:3]
     front = z > 0
     xy = X_cam[..., :2] / torch.where(front, z, torch.ones_like(z))  # (..., C, N, 2)
-    uv = normalized_to_pixels(_distort(xy, cams.dist.unsqueeze(-2), jacobian=False)[0],
-                              cams.K.unsqueeze(-3))
+    uv = normalized_to_pixels(_distort(xy, cams.dist.unsqueeze(-2), jacobian=False,
+                                       terms=cams.lens_terms())[0], cams.K.unsqueeze(-3))
     return torch.where(front, uv, torch.full_like(uv, float("nan")))
 
 
@@ -328,8 +385,65 @@ def project_points(X_world: Tensor, cams: CameraTensors) -> Tensor:
     ``X_world``'s batch dims broadcast against the camera batch shape: (N, 3) points go into
     every camera, (B, C, N, 3) per camera and sample, (B, N, 3) with ``cams[idx]``, idx (B,).
     NaN behind the camera (see :func:`project_camera_points`).
+
+    Where only the points need a gradient (fixed cameras: training, tracking), the backward is
+    the analytic 2 x 3 Jacobian of each projection (:class:`_FixedCameraProjection`), about a
+    third of the cost of autograd's backward through the lens model's elementwise ops; the
+    values are the same either way.
     """
+    if (torch.is_grad_enabled() and X_world.requires_grad
+            and not any(x.requires_grad for x in (cams.K, cams.dist, cams.R_cam_world,
+                                                  cams.t_cam_world))):
+        _point_batch(X_world, cams, "X_world", 3)
+        out: Tensor = _FixedCameraProjection.apply(X_world, cams.K, cams.dist,
+                                                   cams.R_cam_world, cams.t_cam_world,
+                                                   cams.lens_terms())
+        return out
     return project_camera_points(world_to_camera(X_world, cams), cams)
+
+
+class _FixedCameraProjection(torch.autograd.Function):
+    """:func:`project_points` with constant cameras: the forward is the same arithmetic, the
+    backward applies the transposed Jacobian
+
+        d uv / d X_world = J_uv (1/z) [[1, 0, -x], [0, 1, -y]] R,   J_uv = [[fx, s], [0, fy]] J_dist
+
+    (``(x, y)`` the normalised coordinates, ``J_dist`` the lens model's Jacobian) to the incoming
+    pixel gradient, a few ops per point, and sums over the dims along which the points were
+    broadcast. Points behind the camera get a zero gradient, as through
+    :func:`project_camera_points`' ``where``."""
+
+    @staticmethod
+    def forward(ctx, X_world: Tensor, K: Tensor, dist: Tensor, R: Tensor,
+                t: Tensor, terms: LensTerms) -> Tensor:
+        X = _mv(R.unsqueeze(-3), X_world) + t.unsqueeze(-2)  # (..., C, N, 3)
+        z = X[..., 2:3]
+        front = z > 0
+        zs = torch.where(front, z, torch.ones_like(z))
+        xy = X[..., :2] / zs
+        xy_d, J_d = _distort(xy, dist.unsqueeze(-2), jacobian=True, terms=terms)
+        Kc = K.unsqueeze(-3)  # (*S, 1, 3, 3)
+        uv = normalized_to_pixels(xy_d, Kc)
+        uv = torch.where(front, uv, torch.full_like(uv, float("nan")))
+        ctx.save_for_backward(J_d, xy, zs, front, Kc, R)
+        ctx.points_shape = X_world.shape
+        return uv
+
+    @staticmethod
+    def backward(ctx, grad_uv: Tensor
+                 ) -> tuple[Tensor, None, None, None, None, None]:
+        J_d, xy, zs, front, Kc, R = ctx.saved_tensors
+        g = torch.where(front, grad_uv, torch.zeros_like(grad_uv))
+        # g^T [[fx, s], [0, fy]], then ^T J_dist: the gradient on the normalised coordinates
+        gu, gv = g[..., 0], g[..., 1]
+        e0 = Kc[..., 0, 0] * gu
+        e1 = Kc[..., 0, 1] * gu + Kc[..., 1, 1] * gv
+        a0 = e0 * J_d[..., 0, 0] + e1 * J_d[..., 1, 0]
+        a1 = e0 * J_d[..., 0, 1] + e1 * J_d[..., 1, 1]
+        zi = 1.0 / zs[..., 0]
+        h = torch.stack([a0 * zi, a1 * zi, -(a0 * xy[..., 0] + a1 * xy[..., 1]) * zi], dim=-1)
+        grad = _mv(R.transpose(-1, -2).unsqueeze(-3), h)  # R^T h, (..., C, N, 3)
+        return grad.sum_to_size(ctx.points_shape), None, None, None, None, None
 
 
 def unproject(uv: Tensor, cams: CameraTensors,
