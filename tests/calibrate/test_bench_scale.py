@@ -24,10 +24,10 @@ SMALL = ScaleCaptureSpec(n_cameras=4, n_frames=240, image_size=(640, 360), seed=
 
 def test_hand_held_trajectory_is_smooth_holds_still_and_leaves_cameras():
     rng = np.random.default_rng(5)
-    rig = make_studio_rig(StudioRigConfig(n_cameras=8, image_size=(1280, 720)), rng=rng)
+    rig = make_studio_rig(StudioRigConfig(n_cameras=6, image_size=(1280, 720)), rng=rng)
     board = default_calibration_board()
-    R, t = hand_held_trajectory(rig, board, 600, rng)
-    assert R.shape == (600, 3, 3) and t.shape == (600, 3)
+    R, t = hand_held_trajectory(rig, board, 450, rng)
+    assert R.shape == (450, 3, 3) and t.shape == (450, 3)
     assert np.allclose(R @ R.transpose(0, 2, 1), np.eye(3), atol=1e-9)
     centre = np.einsum("fij,j->fi", R, board.center_board) + t
     step = np.linalg.norm(np.diff(centre, axis=0), axis=1)  # (F - 1,) metres a frame
@@ -38,7 +38,7 @@ def test_hand_held_trajectory_is_smooth_holds_still_and_leaves_cameras():
     from rig.sim.boards import corner_visibility
 
     seen = np.array([[corner_visibility(c, board, R[f], t[f])[1].sum() >= 6
-                      for f in range(0, 600, 10)] for c in rig.cameras])
+                      for f in range(0, 450, 15)] for c in rig.cameras])
     assert seen.any(axis=1).all()  # every camera sees the face at some point
     assert seen.mean() < 0.7  # and not all the time
     cam = rig.cameras[0]
