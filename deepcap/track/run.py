@@ -76,6 +76,25 @@ def cameras_from_dataset(reader: DatasetReader, dtype: torch.dtype, device: str
                          torch.as_tensor(np.asarray(c["image_size"], np.int64), device=device))
 
 
+def open_training_set(dataset: Path, subject: Path | None) -> tuple[DatasetReader, Path]:
+    """The reader of the training set ``dataset`` and its subject folder (``subject``, else the
+    set's copy ``DATASET/subject``), for ``studio track`` and ``studio train``; a
+    :class:`ConfigError` naming the folder that is missing or is not one, with the fix."""
+    if not dataset.is_dir():
+        raise ConfigError(f"{dataset}: not a training set: the folder does not exist (expected "
+                          f"a folder written by `studio dataset`, docs/dataset-format.md)")
+    if not (dataset / "dataset.yaml").is_file():
+        raise ConfigError(f"{dataset} is not a training set (no dataset.yaml); for a recording, "
+                          f"build one with `studio dataset {dataset} -o DATASET ...` "
+                          f"(docs/dataset-format.md)")
+    reader = DatasetReader(dataset)
+    folder = subject or dataset / "subject"
+    if not (folder / "subject.yaml").is_file():
+        raise ConfigError(f"subject folder {folder} not found (no subject.yaml); pass --subject "
+                          f"SUBJECT")
+    return reader, folder
+
+
 def observation(reader: DatasetReader, row: int, cameras: np.ndarray | None = None
                 ) -> FrameObservation:
     """The tracker's evidence of frame row ``row`` of ``reader.frames`` (only the cameras of
@@ -268,40 +287,17 @@ def run_tracking(job: TrackJob, cfg: TrackConfig | None = None,
     finished = (out / "track.yaml").is_file() and not job.overwrite
     if finished and not partial_json.is_file():
         raise ConfigError(f"{out} already holds a tracking result; pass --force to replace it")
-    if not job.dataset.is_dir():
-        raise ConfigError(f"{job.dataset} not found (expected a training set from "
-                          f"`studio dataset`)")
-    if not (job.dataset / "dataset.yaml").is_file():
-        raise ConfigError(f"{job.dataset} is not a training set (no dataset.yaml); for a "
-                          f"recording, build one with `studio dataset {job.dataset} -o DATASET "
-                          f"...` (docs/dataset-format.md) and track that")
-    reader = DatasetReader(job.dataset)
-    subject = job.subject or job.dataset / "subject"
-    if not subject.is_dir():
-        raise ConfigError(f"subject folder {subject} not found; pass --subject SUBJECT")
+    reader, subject = open_training_set(job.dataset, job.subject)
     character = load_character(subject, dtype=job.dtype, device=job.device)
     cams = cameras_from_dataset(reader, job.dtype, job.device)
     tracker = MultiViewTracker(character, cams, cfg)
-    lo, hi = job.frames
-    rows = [i for i, f in enumerate(reader.frames)
-            if (lo is None or f >= lo) and (hi is None or f < hi)]
-    if not rows:
-        raise ConfigError(f"{job.dataset}: no frame in the range {lo}:{hi} (the dataset has "
-                          f"frames {int(reader.frames[0])}..{int(reader.frames[-1])})")
+    rows = _frame_rows(reader, job)
     settings = _settings(job, cfg, subject)
     if finished:
         return _finish_leftovers(out, settings)
     out.mkdir(parents=True, exist_ok=True)
     remove_temporaries(out)  # a killed run's half-written checkpoint
-    done: list[FramePose] = []
-    if partial.is_file() and partial_json.is_file():
-        try:
-            same = json.loads(partial_json.read_text()) == settings
-        except (OSError, ValueError):
-            same = False  # an unreadable record of the settings: start again
-        if same:
-            done = _poses_from_arrays(_read_checkpoint(partial), job.dtype, job.device)
-        # other settings: start again (the checkpoint is replaced below)
+    done = _partial_poses(job, settings)
     atomic_write_text(partial_json, json.dumps(settings, sort_keys=True))
     todo = rows[len(done):]
     if progress:
@@ -331,16 +327,54 @@ def run_tracking(job: TrackJob, cfg: TrackConfig | None = None,
             np.savez(fh, **arrays)  # type: ignore[arg-type]  # the stub: allow_pickle
     if metrics is not None:
         atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=1) + "\n")
+    manifest = _manifest(job, settings, reader, character, arrays, metrics)
+    atomic_write_text(out / "track.yaml", dump_yaml(manifest))
+    # the settings record goes last: while it is there, a rerun finishes this (_finish_leftovers)
+    partial.unlink(missing_ok=True)
+    partial_json.unlink(missing_ok=True)
+    return manifest
+
+
+def _frame_rows(reader: DatasetReader, job: TrackJob) -> list[int]:
+    """The rows of ``reader.frames`` in ``job.frames`` ([first, stop)); a :class:`ConfigError`
+    where there is none."""
+    lo, hi = job.frames
+    rows = [i for i, f in enumerate(reader.frames)
+            if (lo is None or f >= lo) and (hi is None or f < hi)]
+    if not rows:
+        raise ConfigError(f"{job.dataset}: no frame in the range {lo}:{hi} (the dataset has "
+                          f"frames {int(reader.frames[0])}..{int(reader.frames[-1])})")
+    return rows
+
+
+def _partial_poses(job: TrackJob, settings: dict) -> list[FramePose]:
+    """The frames a killed run with the same ``settings`` tracked (``.partial.npz``); none
+    where there is no such run (other settings, or an unreadable record of them: start
+    again, the checkpoint is replaced)."""
+    partial, partial_json = job.output / ".partial.npz", job.output / ".partial.json"
+    if not (partial.is_file() and partial_json.is_file()):
+        return []
+    try:
+        same = json.loads(partial_json.read_text()) == settings
+    except (OSError, ValueError):
+        same = False
+    return _poses_from_arrays(_read_checkpoint(partial), job.dtype, job.device) if same else []
+
+
+def _manifest(job: TrackJob, settings: dict, reader: DatasetReader, character,
+              arrays: dict[str, np.ndarray], metrics: dict | None) -> dict:
+    """``track.yaml``: the inputs, the counts, the residual summary and the metrics."""
     kp, sil = arrays["keypoint_rms_px"], arrays["silhouette_rms_dt_px"]
-    manifest = {
+    frames = arrays["frames"]
+    return {
         "format": TRACK_FORMAT, "method": "mvbl",
         "dataset": settings["dataset"], "dataset_sha256": settings["dataset_sha256"],
         "subject": settings["subject"], "subject_sha256": settings["subject_sha256"],
         "cameras": list(reader.camera_names), "joints": list(character.skeleton.joint_names),
         "landmarks": list(character.skeleton.landmark_names),
-        "counts": {"frames": len(done), "vertices": character.n_vertices,
+        "counts": {"frames": len(frames), "vertices": character.n_vertices,
                    "nodes": character.n_nodes},
-        "frames": [int(done[0].frame), int(done[-1].frame)],
+        "frames": [int(frames[0]), int(frames[-1])],
         "config": settings["config"], "dtype": settings["dtype"], "device": job.device,
         "residuals": {"keypoint_rms_px_median": float(np.nanmedian(kp)),
                       "keypoint_rms_px_max": float(np.nanmax(kp)),
@@ -351,10 +385,5 @@ def run_tracking(job: TrackJob, cfg: TrackConfig | None = None,
         "metrics": None if metrics is None else {
             k: metrics[k] for k in ("GLE_mm", "MPJPE_mm", "MPJPE_root_mm", "3DPCK", "AUC",
                                     "vertex_error_mm") if k in metrics},
-        "truth": None if truth is None else str(truth),
+        "truth": None if job.truth is None else str(job.truth),
     }
-    atomic_write_text(out / "track.yaml", dump_yaml(manifest))
-    # the settings record goes last: while it is there, a rerun finishes this (_finish_leftovers)
-    partial.unlink(missing_ok=True)
-    partial_json.unlink(missing_ok=True)
-    return manifest

@@ -36,7 +36,7 @@ from deepcap.layers.character_model import CharacterModel
 from deepcap.networks.model import MODEL_FORMAT, save_weights, subject_record
 from deepcap.networks.regressors import DefNet, PoseNet
 from deepcap.track.mvbl import is_closed
-from deepcap.track.run import cameras_from_dataset
+from deepcap.track.run import cameras_from_dataset, open_training_set
 from deepcap.train.checkpoint import (
     checkpoint_path,
     list_checkpoints,
@@ -258,17 +258,8 @@ def train(job: TrainJob, on_step: Callable[[int, int, Phase, dict], None] | None
     """
     cfg = job.config
     dist = Dist.from_env(job.device)
-    device = torch.device(f"cuda:{dist.local_rank}" if job.device.startswith("cuda")
-                          and dist.world > 1 else job.device)
-    if device.type == "cuda":
-        torch.cuda.set_device(device)
-    if not job.dataset.is_dir() or not (job.dataset / "dataset.yaml").is_file():
-        raise ConfigError(f"{job.dataset}: not a training set (expected a folder written by "
-                          f"`studio dataset`, docs/dataset-format.md)")
-    reader = DatasetReader(job.dataset)
-    subject = job.subject or job.dataset / "subject"
-    if not (subject / "subject.yaml").is_file():
-        raise ConfigError(f"subject folder {subject} not found; pass --subject SUBJECT")
+    device = _process_device(job, dist)
+    reader, subject = open_training_set(job.dataset, job.subject)
     character = load_character(subject, dtype=torch.float32, device=device)
     cams = cameras_from_dataset(reader, torch.float32, str(device))
     model = CharacterModel(character, cams, cfg.min_confidence)
@@ -284,60 +275,26 @@ def train(job: TrainJob, on_step: Callable[[int, int, Phase, dict], None] | None
                           f"set posenet.batch_size / defnet.batch_size in --config")
     truth = _read_truth(job.truth) if job.truth is not None else None
 
-    out, ckdir, logdir = job.output, job.output / "checkpoints", job.output / "logs"
     settings = _settings(job, reader, record)
-    existing = list_checkpoints(ckdir)
-    if dist.main and job.force:
-        for p in (ckdir, logdir):
-            shutil.rmtree(p, ignore_errors=True)
-        for f in ("model.yaml", "posenet.safetensors", "defnet.safetensors", "config.yaml"):
-            (out / f).unlink(missing_ok=True)
-        existing = []
-    dist.barrier()
-    if job.force:
-        existing = []
-    if (existing and not job.resume and phases[0].network == "defnet"
-            and (out / "posenet.safetensors").is_file() and existing[-1][0] <= phases[0].start):
-        existing = []  # a finished `--stage posenet` run: DefNet starts from its PoseNet
-    if existing and not job.resume:
-        raise ConfigError(f"{out} holds checkpoints of a training run; pass --resume to continue "
-                          f"it or --force to start over")
-    if (out / "model.yaml").is_file() and not job.resume and not job.force and (
-            job.stage != "defnet"):
-        raise ConfigError(f"{out} already holds a trained model; pass --force to replace it")
-
+    existing = _checkpoints_to_resume(job, dist, phases)
     torch.manual_seed(cfg.seed)
     posenet = PoseNet(character.n_dofs, cfg.posenet_network).to(device)
     defnet = DefNet(character.n_nodes, cfg.defnet_network, cfg.defnet.translation_scale_m
                     ).to(device)
     optims = {"posenet": make_optimizer(posenet), "defnet": make_optimizer(defnet)}
     nets = {"posenet": posenet, "defnet": defnet}
-
     next_step = phases[0].start
     if job.resume and existing:
-        path = existing[-1][1]
-        meta = load_checkpoint(path, nets, optims, device)
-        if meta.get("settings") != settings:
-            diff = _differences(meta.get("settings", {}), settings)
-            raise ConfigError(f"{path}: the checkpoint was written with other settings "
-                              f"({diff}); resume with the same dataset, subject and config, or "
-                              f"pass --force to start over")
-        next_step = max(next_step, int(meta["next_step"]))
+        next_step = max(next_step, _resume(existing[-1][1], nets, optims, device, settings))
     elif phases[0].network == "defnet":
-        wpath = out / "posenet.safetensors"
-        if not wpath.is_file():
-            raise ConfigError(f"--stage defnet needs a trained PoseNet: {wpath} not found (run "
-                              f"`studio train ... --stage posenet -o {out}` first)")
-        from deepcap.networks.model import _load_weights
-
-        _load_weights(wpath, posenet)
+        _load_trained_posenet(job.output, posenet)
     else:  # a fresh run: PoseNet starts at the data's average pose, upright in the cameras
         theta0, alpha0 = initial_pose_bias(model, reader, train_ids, fit_iterations=(
             200 if cfg.init_pose == "fit" else 0), cameras=supervising)
         posenet.set_output_bias(theta=theta0 if cfg.init_pose == "fit" else None,
                                 alpha=alpha0)
 
-    logs = _Logs(logdir, next_step) if dist.main else None
+    logs = _Logs(job.output / "logs", next_step) if dist.main else None
     t0 = time.perf_counter()
     total = phases[-1].stop
     stopped = False
@@ -366,6 +323,69 @@ def train(job: TrainJob, on_step: Callable[[int, int, Phase, dict], None] | None
                                 time.perf_counter() - t0, dist.world, device)
     dist.barrier()
     return manifest
+
+
+def _process_device(job: TrainJob, dist: Dist) -> torch.device:
+    """This process's device: its own GPU (``cuda:LOCAL_RANK``) when several processes train
+    on CUDA, else ``job.device``; made the current CUDA device."""
+    device = torch.device(f"cuda:{dist.local_rank}" if job.device.startswith("cuda")
+                          and dist.world > 1 else job.device)
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
+    return device
+
+
+def _checkpoints_to_resume(job: TrainJob, dist: Dist, phases: list[Phase]
+                           ) -> list[tuple[int, Path]]:
+    """The checkpoints in the output folder a run continues from (``list_checkpoints``, oldest
+    first), after ``--force`` removed the last run's (rank 0; every rank waits for it); a
+    :class:`ConfigError` where the folder holds a run or a model that neither ``--resume`` nor
+    ``--force`` was given for."""
+    out, ckdir, logdir = job.output, job.output / "checkpoints", job.output / "logs"
+    existing = list_checkpoints(ckdir)
+    if dist.main and job.force:
+        for p in (ckdir, logdir):
+            shutil.rmtree(p, ignore_errors=True)
+        for f in ("model.yaml", "posenet.safetensors", "defnet.safetensors", "config.yaml"):
+            (out / f).unlink(missing_ok=True)
+        existing = []
+    dist.barrier()
+    if job.force:
+        existing = []
+    if (existing and not job.resume and phases[0].network == "defnet"
+            and (out / "posenet.safetensors").is_file() and existing[-1][0] <= phases[0].start):
+        existing = []  # a finished `--stage posenet` run: DefNet starts from its PoseNet
+    if existing and not job.resume:
+        raise ConfigError(f"{out} holds checkpoints of a training run; pass --resume to continue "
+                          f"it or --force to start over")
+    if (out / "model.yaml").is_file() and not job.resume and not job.force and (
+            job.stage != "defnet"):
+        raise ConfigError(f"{out} already holds a trained model; pass --force to replace it")
+    return existing
+
+
+def _resume(path: Path, nets: dict[str, torch.nn.Module], optims: dict[str, torch.optim.Adam],
+            device: torch.device, settings: dict) -> int:
+    """Load the checkpoint ``path`` into ``nets`` and ``optims``; returns the step it continues
+    at. A checkpoint written with other settings is a :class:`ConfigError` naming them."""
+    meta = load_checkpoint(path, nets, optims, device)
+    if meta.get("settings") != settings:
+        diff = _differences(meta.get("settings", {}), settings)
+        raise ConfigError(f"{path}: the checkpoint was written with other settings "
+                          f"({diff}); resume with the same dataset, subject and config, or "
+                          f"pass --force to start over")
+    return int(meta["next_step"])
+
+
+def _load_trained_posenet(out: Path, posenet: torch.nn.Module) -> None:
+    """``--stage defnet``: the PoseNet of an earlier ``--stage posenet`` run into ``posenet``."""
+    wpath = out / "posenet.safetensors"
+    if not wpath.is_file():
+        raise ConfigError(f"--stage defnet needs a trained PoseNet: {wpath} not found (run "
+                          f"`studio train ... --stage posenet -o {out}` first)")
+    from deepcap.networks.model import _load_weights
+
+    _load_weights(wpath, posenet)
 
 
 def make_optimizer(net: torch.nn.Module) -> torch.optim.Adam:
