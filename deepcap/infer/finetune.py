@@ -24,16 +24,21 @@ import shutil
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import torch
 
 from deepcap.character.subject import load_character
-from deepcap.infer.inputs import MonocularInputs, open_inputs
-from deepcap.infer.run import MIN_LANDMARKS
+from deepcap.infer.inputs import MonocularInputs
+from deepcap.infer.run import MIN_LANDMARKS, MonocularJob
 from deepcap.layers.character_model import CharacterModel
-from deepcap.networks.model import check_subject, crop_size, load_model, save_weights
+from deepcap.networks.model import (
+    SubjectModel,
+    check_subject,
+    crop_size,
+    load_model,
+    save_weights,
+)
 from deepcap.track.mvbl import is_closed
 from deepcap.train.objectives import (
     defnet_objective,
@@ -75,30 +80,18 @@ class FinetuneSettings:
 
 
 @dataclass
-class FinetuneJob:
-    model: Path
-    source: Path
-    output: Path
+class FinetuneJob(MonocularJob):
+    """``studio finetune``: the shared inputs (``output``: the new model folder) and the
+    schedule, ``FinetuneJob(model, source, output, settings, camera=..., ...)``."""
+
     settings: FinetuneSettings
-    camera: str | None = None
-    calibration: Path | None = None
-    fov_deg: float | None = None
-    masks: Path | None = None
-    key: bool = False
-    keypoints: Path | None = None
-    frames: tuple[int | None, int | None] = (None, None)
-    device: str = "cpu"
-    force: bool = False
 
 
 def _targets(job: FinetuneJob, size: int, min_conf: float
              ) -> tuple[dict, MonocularInputs]:
     """The target frames as tensors: image (F, 3, S, S), keypoints (F, 1, M, 2), confidence
     (F, 1, M), and with masks dt (F, 1, D, D), dt_scale / dt_offset (F, 1, 2)."""
-    inputs = open_inputs(job.source, job.output, camera=job.camera,
-                         calibration=job.calibration, fov_deg=job.fov_deg,
-                         keypoints=job.keypoints, masks=job.masks, key=job.key,
-                         frames=job.frames)
+    inputs = job.open_inputs()
     cam = inputs.camera
     imgs, kps, confs, dts, crops = [], [], [], [], []
     for i, f in enumerate(inputs.frames):
@@ -163,36 +156,14 @@ def finetune(job: FinetuneJob, progress: Callable[[str, int, int, float], None] 
     front = is_closed(character.faces)
     names = list(character.skeleton.landmark_names)
     lam = torch.full((len(names),), 3.0, device=job.device)  # the late-stage weights
-    g = torch.Generator().manual_seed(st.seed)
-    n = len(data["image"])
-    cam0 = torch.zeros(1, dtype=torch.long, device=job.device)
+    batch = _sampler(data, st.seed, job.device)
     t0 = time.perf_counter()
-    log: dict = {}
-
-    # the depth prior's reference: each frame's root depth in the camera before adaptation
-    with torch.no_grad():
-        posenet_eval = model.posenet.eval()
-        z0 = []
-        for i in range(0, n, 16):
-            img = data["image"][i:i + 16].float() / 255
-            theta, alpha = posenet_eval(img)
-            k = len(img)
-            z0.append(_root_depth(layers, pose_prediction(
-                layers, theta, alpha, cam0.expand(k), data["keypoints"][i:i + 16],
-                data["confidence"][i:i + 16])))
-        data["depth0"] = torch.cat(z0)
-
-    def batch(size: int) -> dict:
-        idx = torch.randint(n, (size,), generator=g).to(job.device)
-        b = {k: v[idx] for k, v in data.items()}
-        b["image"] = b["image"].float() / 255
-        b["camera"] = cam0.expand(size)
-        return b
-
+    data["depth0"] = _depth_reference(model.posenet, layers, data)
     posenet, defnet = model.posenet, model.defnet
     stages = [("posenet", st.posenet_iterations)]
     if defnet is not None and "dt" in data:
         stages.append(("defnet", st.defnet_iterations))
+    log: dict = {}
     for name, iterations in stages:
         net = posenet if name == "posenet" else defnet
         assert net is not None  # a defnet stage only with a DefNet (above)
@@ -205,27 +176,8 @@ def finetune(job: FinetuneJob, progress: Callable[[str, int, int, float], None] 
         losses = []
         for it in range(iterations):
             b = batch(st.posenet_batch if name == "posenet" else st.defnet_batch)
-            if name == "posenet":
-                theta, alpha = posenet(b["image"])
-                pred = pose_prediction(layers, theta, alpha, b["camera"], b["keypoints"],
-                                       b["confidence"])
-                loss, _ = posenet_objective(layers, pred, b["keypoints"], b["confidence"], lam,
-                                            st.w_keypoints, 0.0)
-                if st.w_depth:
-                    loss = loss + st.w_depth * (_root_depth(layers, pred) - b["depth0"]
-                                                ).square().mean()
-            else:
-                with torch.no_grad():
-                    theta, alpha = posenet(b["image"])
-                    pred = pose_prediction(layers, theta, alpha, b["camera"], b["keypoints"],
-                                           b["confidence"])
-                assert defnet is not None  # as net, above
-                A, T = defnet(b["image"])
-                views = torch.ones(len(A), 1, dtype=torch.bool, device=A.device)
-                loss, _ = defnet_objective(layers, deformed_prediction(layers, pred, A, T), A, T,
-                                           b["keypoints"], b["confidence"], b["dt"],
-                                           b["dt_scale"], b["dt_offset"], views,
-                                           st.w_silhouette, st.w_kpgraph, st.w_arap, front)
+            loss = (_posenet_loss(posenet, layers, b, st, lam) if name == "posenet" else
+                    _defnet_loss(posenet, net, layers, b, st, front))
             if not torch.isfinite(loss):
                 raise ConfigError(f"fine-tuning {name}, iteration {it}: the loss is "
                                   f"{float(loss.detach())}; the model was not changed")
@@ -235,29 +187,110 @@ def finetune(job: FinetuneJob, progress: Callable[[str, int, int, float], None] 
             losses.append(float(loss.detach()))
             if progress:
                 progress(name, it + 1, iterations, losses[-1])
-        log[name] = {"iterations": iterations, "loss_first": losses[0] if losses else None,
-                     "loss_last": losses[-1] if losses else None,
-                     "loss_mean_first_10": float(np.mean(losses[:10])) if losses else None,
-                     "loss_mean_last_10": float(np.mean(losses[-10:])) if losses else None}
+        log[name] = _loss_log(iterations, losses)
     posenet.eval()
     if defnet is not None:
         defnet.eval()
+    return _write_model(job, model, inputs, [s for s, _ in stages], log, has_masks="dt" in data,
+                        frames=len(data["image"]), started=t0)
+
+
+def _sampler(data: dict, seed: int, device: str) -> Callable[[int], dict]:
+    """``batch(size)``: ``size`` target frames drawn with replacement (one generator, seeded by
+    ``seed``, for the whole adaptation), the image scaled to [0, 1], the one camera's index."""
+    g = torch.Generator().manual_seed(seed)
+    n = len(data["image"])
+    cam0 = torch.zeros(1, dtype=torch.long, device=device)
+
+    def batch(size: int) -> dict:
+        idx = torch.randint(n, (size,), generator=g).to(device)
+        b = {k: v[idx] for k, v in data.items()}
+        b["image"] = b["image"].float() / 255
+        b["camera"] = cam0.expand(size)
+        return b
+
+    return batch
+
+
+@torch.no_grad()
+def _depth_reference(posenet: torch.nn.Module, layers: CharacterModel, data: dict
+                     ) -> torch.Tensor:
+    """(F,) the depth prior's reference: each target frame's root depth in the camera as the
+    model predicts it before the adaptation (PoseNet in eval mode, batches of 16)."""
+    posenet_eval = posenet.eval()
+    cam0 = torch.zeros(1, dtype=torch.long, device=data["image"].device)
+    z0 = []
+    for i in range(0, len(data["image"]), 16):
+        img = data["image"][i:i + 16].float() / 255
+        theta, alpha = posenet_eval(img)
+        k = len(img)
+        z0.append(_root_depth(layers, pose_prediction(
+            layers, theta, alpha, cam0.expand(k), data["keypoints"][i:i + 16],
+            data["confidence"][i:i + 16])))
+    return torch.cat(z0)
+
+
+def _posenet_loss(posenet: torch.nn.Module, layers: CharacterModel, b: dict,
+                  st: FinetuneSettings, lam: torch.Tensor) -> torch.Tensor:
+    """PoseNet's adaptation loss of batch ``b``: the single-view keypoint loss (no limit term)
+    plus the depth prior (module docstring) where ``st.w_depth`` is not 0."""
+    theta, alpha = posenet(b["image"])
+    pred = pose_prediction(layers, theta, alpha, b["camera"], b["keypoints"], b["confidence"])
+    loss, _ = posenet_objective(layers, pred, b["keypoints"], b["confidence"], lam,
+                                st.w_keypoints, 0.0)
+    if st.w_depth:
+        loss = loss + st.w_depth * (_root_depth(layers, pred) - b["depth0"]).square().mean()
+    return loss
+
+
+def _defnet_loss(posenet: torch.nn.Module, defnet: torch.nn.Module, layers: CharacterModel,
+                 b: dict, st: FinetuneSettings, front: bool) -> torch.Tensor:
+    """DefNet's adaptation loss of batch ``b``, PoseNet frozen: the single-view silhouette,
+    keypoint-graph and ARAP terms at ``st``'s weights."""
+    with torch.no_grad():
+        theta, alpha = posenet(b["image"])
+        pred = pose_prediction(layers, theta, alpha, b["camera"], b["keypoints"],
+                               b["confidence"])
+    A, T = defnet(b["image"])
+    views = torch.ones(len(A), 1, dtype=torch.bool, device=A.device)
+    loss, _ = defnet_objective(layers, deformed_prediction(layers, pred, A, T), A, T,
+                               b["keypoints"], b["confidence"], b["dt"], b["dt_scale"],
+                               b["dt_offset"], views, st.w_silhouette, st.w_kpgraph, st.w_arap,
+                               front)
+    return loss
+
+
+def _loss_log(iterations: int, losses: list[float]) -> dict:
+    """A stage's record in ``model.yaml``: its iterations and the first, last and mean of the
+    first and last 10 losses (None without an iteration)."""
+    return {"iterations": iterations, "loss_first": losses[0] if losses else None,
+            "loss_last": losses[-1] if losses else None,
+            "loss_mean_first_10": float(np.mean(losses[:10])) if losses else None,
+            "loss_mean_last_10": float(np.mean(losses[-10:])) if losses else None}
+
+
+def _write_model(job: FinetuneJob, model: SubjectModel, inputs: MonocularInputs,
+                 networks: list[str], log: dict, *, has_masks: bool, frames: int,
+                 started: float) -> dict:
+    """The new model folder: the original's config and subject, the adapted weights, and its
+    ``model.yaml`` with the ``finetuned`` record (``started``: ``time.perf_counter()`` when the
+    adaptation began); returns that manifest."""
+    out = job.output
     out.mkdir(parents=True, exist_ok=True)
     for f in ("config.yaml",):
         shutil.copyfile(job.model / f, out / f)
     if (out / "subject").resolve() != model.subject_folder.resolve():
         shutil.rmtree(out / "subject", ignore_errors=True)
         shutil.copytree(model.subject_folder, out / "subject")
-    save_weights(out / "posenet.safetensors", posenet)
-    if defnet is not None:
-        save_weights(out / "defnet.safetensors", defnet)
+    save_weights(out / "posenet.safetensors", model.posenet)
+    if model.defnet is not None:
+        save_weights(out / "defnet.safetensors", model.defnet)
     manifest = load_yaml(job.model / "model.yaml")
     manifest["finetuned"] = {
         "from": str(job.model.resolve()), "source": str(job.source.resolve()),
-        "camera": inputs.camera.name, "frames": int(n),
-        "masks": inputs.masks_folder is not None, "settings": dataclasses.asdict(st),
-        "networks": [s for s, _ in stages], "log": log,
-        "seconds": round(time.perf_counter() - t0, 1),
-        "note": None if "dt" in data else "no masks: DefNet was not adapted"}
+        "camera": inputs.camera.name, "frames": int(frames),
+        "masks": inputs.masks_folder is not None, "settings": dataclasses.asdict(job.settings),
+        "networks": networks, "log": log, "seconds": round(time.perf_counter() - started, 1),
+        "note": None if has_masks else "no masks: DefNet was not adapted"}
     atomic_write_text(out / "model.yaml", dump_yaml(manifest))
     return manifest

@@ -25,7 +25,7 @@ import hashlib
 import json
 import shutil
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import KW_ONLY, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -50,10 +50,15 @@ MIN_LANDMARKS = 4
 
 
 @dataclass
-class InferJob:
+class MonocularJob:
+    """What ``studio infer`` and ``studio finetune`` share: a model folder, one camera's frames
+    and what comes with them (:func:`deepcap.infer.inputs.open_inputs`), the folder to write.
+    Everything after ``output`` is a keyword."""
+
     model: Path
     source: Path
     output: Path
+    _: KW_ONLY
     camera: str | None = None
     calibration: Path | None = None
     fov_deg: float | None = None
@@ -64,11 +69,26 @@ class InferJob:
     keypoints: Path | None = None
     frames: tuple[int | None, int | None] = (None, None)
     device: str = "cpu"
+    force: bool = False
+    """Replace what ``output`` holds."""
+
+    def open_inputs(self) -> MonocularInputs:
+        """The frames, camera, keypoints and masks of ``source``; those the command makes
+        (keypoints, keyed masks) are written under ``output``."""
+        return open_inputs(self.source, self.output, camera=self.camera,
+                           calibration=self.calibration, fov_deg=self.fov_deg,
+                           keypoints=self.keypoints, masks=self.masks, key=self.key,
+                           frames=self.frames)
+
+
+@dataclass(kw_only=True)
+class InferJob(MonocularJob):
+    """``studio infer``: the shared inputs and how to run the networks."""
+
     batch_size: int = 16
     smooth: bool = True
     use_defnet: bool = True
     """False: PoseNet only (the skinned template), for the paper's PoseNet-only comparison."""
-    force: bool = False
 
 
 def _settings(job: InferJob, model: SubjectModel, inputs: MonocularInputs) -> dict:
@@ -98,9 +118,7 @@ def run_inference(job: InferJob, progress: Callable[[int, int], None] | None = N
         shutil.rmtree(out / "inputs", ignore_errors=True)  # made for another run: remade
     character = load_character(model.subject_folder, device=job.device)
     check_subject(model.manifest, character, job.model)
-    inputs = open_inputs(job.source, out, camera=job.camera, calibration=job.calibration,
-                         fov_deg=job.fov_deg, keypoints=job.keypoints, masks=job.masks,
-                         key=job.key, frames=job.frames)
+    inputs = job.open_inputs()
     cams = cameras_to_tensors([inputs.camera], dtype=torch.float32, device=job.device)
     layers = CharacterModel(character, cams, float(model.manifest.get("min_confidence", 0.4)))
     size = crop_size(model.manifest)
