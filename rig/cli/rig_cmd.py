@@ -14,6 +14,7 @@ import typer
 from rich.console import Console, JustifyMethod
 from rich.table import Table
 
+from rig.cli.options import output_option
 from rig.errors import ConfigError, StudioError
 from rig.formats.registry import FORMATS, check_format, detect_format, read_rig, write_rig
 from rig.rig import Rig
@@ -105,8 +106,7 @@ def validate(file: FileArgument, from_: FromOption = None) -> None:
 def convert(
     input_: Annotated[Path, typer.Argument(metavar="IN", help="Input file or folder.",
                                            show_default=False)],
-    output: Annotated[Path, typer.Option("-o", "--output", help="Output file or folder.",
-                                         show_default=False)],
+    output: Annotated[Path, output_option("Output file or folder.")],
     to: Annotated[str, typer.Option("--to", help=f"Output format ({', '.join(FORMATS)}).",
                                     show_default=False)],
     from_: FromOption = None,
