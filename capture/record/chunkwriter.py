@@ -2,8 +2,9 @@
 ring buffer's memory, fsynced by a thread of its own.
 
 It writes exactly the bytes :class:`rig.formats.session.CameraStreamWriter` writes (the same
-chunk files, ``index.bin``, ``events.jsonl`` and ``camera.json``; docs/session-format.md), but
-for a batch of records at a time: one ``writev`` of every header and payload of the batch (the
+chunk files, ``index.bin``, ``events.jsonl`` and ``camera.json``; docs/session-format.md), on
+the steps the two share (:class:`rig.formats.session.stream.CameraStreamFiles`: the folder, the
+chunk files, the order of the fsyncs), but for a batch of records at a time: one ``writev`` of every header and payload of the batch (the
 payloads are memoryviews of the ring slots: no copy, no allocation per frame in Python), one
 ``write`` of their index records. The writer thread never waits for the disk's flush: a sync
 thread fsyncs the chunk and the index every ``fsync_interval_s`` (and the chunk a rollover
@@ -19,13 +20,11 @@ is raised by the next :meth:`ChunkStreamWriter.write_batch`.
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
 from rig.formats.session import (
     CHUNK_HEADER_SIZE,
@@ -36,40 +35,11 @@ from rig.formats.session import (
     DiskBudget,
     FrameRecord,
     chunk_name,
-    pack_chunk_header,
 )
-
-try:  # ISA-L's CRC-32 (same polynomial and values as zlib's, ~15x faster: PCLMULQDQ folding)
-    from isal.isal_zlib import crc32
-except ImportError:  # pragma: no cover - isal is a dependency; zlib gives the same values
-    from zlib import crc32
-
-IOV_MAX = os.sysconf("SC_IOV_MAX") if hasattr(os, "sysconf") else 1024
-Payload = bytes | memoryview
+from rig.formats.session.stream import CameraStreamFiles, Payload, crc32, write_all
 
 
-def _write_all(fd: int, parts: Sequence[Payload]) -> int:
-    """``writev`` all of ``parts`` (in IOV_MAX slices, short writes continued); returns the
-    bytes written before an error, which is raised with ``bytes_done`` set on it."""
-    done = 0
-    parts = [memoryview(p).cast("B") for p in parts]
-    i = 0
-    try:
-        while i < len(parts):
-            n = os.writev(fd, parts[i:i + IOV_MAX])
-            done += n
-            while i < len(parts) and n >= len(parts[i]):  # skip what was written
-                n -= len(parts[i])
-                i += 1
-            if n:  # a short write stopped inside part i
-                parts[i] = parts[i][n:]
-    except OSError as err:
-        err.bytes_done = done  # type: ignore[attr-defined]  # what the caller keeps
-        raise
-    return done
-
-
-class ChunkStreamWriter:
+class ChunkStreamWriter(CameraStreamFiles):
     """Appends the frame records of one camera (see the module docstring).
 
     ``fsync_interval_s``: the sync thread's period (``0``: fsync after every batch on the
@@ -81,39 +51,19 @@ class ChunkStreamWriter:
     def __init__(self, folder: Path, info: CameraInfo, *, chunk_bytes: int = 1 << 30,
                  fsync_interval_s: float | None = 1.0, budget: DiskBudget | None = None,
                  drop_cache: bool = True) -> None:
-        self.folder = Path(folder)
-        self.info = info
-        self.chunk_bytes = int(chunk_bytes)
-        self.fsync_interval_s = fsync_interval_s
-        self.budget = budget
-        self.drop_cache = drop_cache and hasattr(os, "posix_fadvise")
-        self.bytes_written = 0
-        self.records_written = 0
+        super().__init__(folder, info, chunk_bytes=chunk_bytes,
+                         fsync_interval_s=fsync_interval_s, budget=budget, drop_cache=drop_cache)
         self.syncs = 0
         """Completed sync rounds (chunk + index fsync)."""
         self.sync_seconds_max = 0.0
         """Longest sync round, seconds (how long written data waits to be durable)."""
-        self._chunk_no = -1
-        self._chunk_fd = -1
-        self._chunk_size = 0
         self._dropped_to = 0  # page cache dropped up to this offset of the current chunk
         self._retired: list[int] = []  # fds of finished chunks waiting for their last fsync
-        self._lock = threading.Lock()  # fd life cycle between the writer and the sync thread
+        # self._lock (CameraStreamFiles): the fd life cycle between the writer and sync thread
         self._sync_error: OSError | None = None
         self._closed = False
         self._wake = threading.Event()
         self._stop = threading.Event()
-        self._dir_dirty = False  # a chunk was created since the folder's last fsync
-        from rig.fileio import atomic_write_text, fsync_dir, make_dirs
-
-        make_dirs(self.folder.parent)
-        self.folder.mkdir(exist_ok=False)
-        fsync_dir(self.folder.parent)  # the camera's folder survives a power cut
-        atomic_write_text(self.folder / "camera.json", json.dumps(info.to_dict(), indent=2))
-        self._index_fd = os.open(self.folder / "index.bin",
-                                 os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
-        self._events = open(self.folder / "events.jsonl", "a", encoding="utf-8")  # noqa: SIM115
-        fsync_dir(self.folder)  # and the names of its index and events files
         self._syncer: threading.Thread | None = None
         if fsync_interval_s:
             self._syncer = threading.Thread(target=self._sync_loop, daemon=True,
@@ -130,14 +80,12 @@ class ChunkStreamWriter:
         """Start the next chunk; the finished one goes to the sync thread (or is synced here
         without one)."""
         number = self._chunk_no + 1
-        head = pack_chunk_header(number, self.info.name, self.info.pixel_format,
-                                 self.info.host)
+        head = self._chunk_header(number)
         if self.budget is not None:
             self.budget.take(len(head), self.folder / chunk_name(number))
-        fd = os.open(self.folder / chunk_name(number), os.O_WRONLY | os.O_CREAT | os.O_EXCL,
-                     0o644)
+        fd = self._create_chunk_file(number)
         try:
-            _write_all(fd, [head])
+            write_all(fd, [head])
         except OSError:
             os.close(fd)
             raise
@@ -213,7 +161,7 @@ class ChunkStreamWriter:
         if done_records:
             start_size = self._chunk_size
             try:
-                _write_all(self._chunk_fd, parts)
+                write_all(self._chunk_fd, parts)
                 keep = ends[-1]
             except OSError as err:
                 done = getattr(err, "bytes_done", 0)
@@ -237,13 +185,8 @@ class ChunkStreamWriter:
         self._chunk_size = chunk_size
         self.bytes_written += grown
         if index:
-            _write_all(self._index_fd, [b"".join(index)])
+            write_all(self._index_fd, [b"".join(index)])
             self.records_written += len(index)
-
-    def event(self, kind: str, **data: Any) -> None:
-        """Append one line to ``events.jsonl`` (disconnects, reconnects, errors)."""
-        self._events.write(json.dumps({"event": kind, **data}) + "\n")
-        self._events.flush()
 
     # --------------------------------------------------------------------------- sync
     def _sync_retired(self) -> None:
@@ -251,29 +194,11 @@ class ChunkStreamWriter:
             retired, self._retired = self._retired, []
         for fd in retired:
             try:
-                os.fsync(fd)
-                if self.drop_cache:
-                    os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+                self._fsync_chunk(fd, (0, 0))  # the whole chunk
             finally:
                 os.close(fd)
         if retired:
             self._sync_dir()
-
-    def _sync_dir(self) -> None:
-        """fsync the camera's folder if a chunk was created since it last was: after the
-        chunks' data, before the index that points into them (a power cut never leaves index
-        records on the disk whose chunk's name is not)."""
-        from rig.fileio import fsync_dir
-
-        with self._lock:
-            dirty, self._dir_dirty = self._dir_dirty, False
-        if dirty:
-            try:
-                fsync_dir(self.folder)
-            except OSError:
-                with self._lock:
-                    self._dir_dirty = True
-                raise
 
     def sync(self) -> None:
         """fsync retired chunks, the current chunk and the index; drop synced pages."""
@@ -287,15 +212,11 @@ class ChunkStreamWriter:
             index_fd = os.dup(self._index_fd)
         try:
             if fd >= 0:
-                os.fsync(fd)
-                if self.drop_cache and size > dropped:
-                    # written frames are not read back: keep the page cache for the rings
-                    os.posix_fadvise(fd, dropped, size - dropped, os.POSIX_FADV_DONTNEED)
+                self._fsync_chunk(fd, (dropped, size - dropped) if size > dropped else None)
                 with self._lock:
                     if self._chunk_no == number:
                         self._dropped_to = max(self._dropped_to, size)
-            self._sync_dir()
-            os.fsync(index_fd)
+            self._fsync_index(index_fd)
         finally:
             if fd >= 0:
                 os.close(fd)

@@ -15,6 +15,8 @@ open_session``):
 - :mod:`~rig.formats.session.codecs`: payload encoding and decoding, demosaicing;
 - :mod:`~rig.formats.session.parts`: the host parts (manifest, copies, pulse log), written and
   checked;
+- :mod:`~rig.formats.session.stream`: what every writer of a camera's stream shares (the folder,
+  the chunk files, the fsync order, :class:`DiskBudget`);
 - :mod:`~rig.formats.session.writer`: :class:`CameraStreamWriter`, :class:`SessionWriter`;
 - :mod:`~rig.formats.session.reader`: :class:`Session`, :func:`open_session`.
 """
@@ -85,9 +87,9 @@ from rig.formats.session.reader import (
     never_started,
     open_session,
 )
+from rig.formats.session.stream import DiskBudget
 from rig.formats.session.writer import (
     CameraStreamWriter,
-    DiskBudget,
     SessionWriter,
 )
 

@@ -1,17 +1,14 @@
 """Writing a session: :class:`CameraStreamWriter` appends one camera's frame records (chunks,
-``index.bin``, ``events.jsonl``; crash-safe appends), :class:`SessionWriter` writes a whole session
-from images (the simulated studio, converters, tests) in the recorder's format, and
-:class:`DiskBudget` caps the bytes written (disk-full tests)."""
+``index.bin``, ``events.jsonl``; crash-safe appends) on the steps it shares with the recorder's
+writer (:mod:`rig.formats.session.stream`: the folder, the chunk files, the fsync order, the
+:class:`DiskBudget`), and :class:`SessionWriter` writes a whole session from images (the
+simulated studio, converters, tests) in the recorder's format."""
 
 from __future__ import annotations
 
 import contextlib
-import errno
-import json
 import os
-import threading
 import time
-import zlib
 from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
@@ -21,7 +18,6 @@ from typing import Any, Self
 import numpy as np
 
 from rig.errors import ConfigError, ShapeError
-from rig.fileio import atomic_write_text, fsync_dir, make_dirs
 from rig.formats.session.codecs import codec_for, encode
 from rig.formats.session.layout import (
     CHUNK_HEADER_SIZE,
@@ -31,75 +27,38 @@ from rig.formats.session.layout import (
     CameraInfo,
     FrameRecord,
     chunk_name,
-    pack_chunk_header,
 )
 from rig.formats.session.parts import create_part, utc_now, write_part_manifest
+from rig.formats.session.stream import CameraStreamFiles, DiskBudget, crc32, write_all
 
 
-class DiskBudget:
-    """A byte budget shared by writers: writing past it raises ``OSError(ENOSPC)``, as a full
-    disk does. Used to test disk-full handling and to cap a recording's size."""
-
-    def __init__(self, limit_bytes: int) -> None:
-        self.limit_bytes = int(limit_bytes)
-        self.used_bytes = 0
-        self._lock = threading.Lock()
-
-    def take(self, nbytes: int, path: Path) -> None:
-        with self._lock:
-            if self.used_bytes + nbytes > self.limit_bytes:
-                raise OSError(errno.ENOSPC, f"disk budget of {self.limit_bytes} bytes used up",
-                              str(path))
-            self.used_bytes += nbytes
-
-
-class CameraStreamWriter:
+class CameraStreamWriter(CameraStreamFiles):
     """Appends frame records of one camera: chunk files, ``index.bin``, ``events.jsonl``.
 
     Each record goes to the chunk first (one ``writev`` of header + payload), then its index
     record; both files are plain unbuffered appends, so after a crash of the process every
     record written so far is in the files. ``fsync_interval_s``: chunk and index are
     fsync'ed this often (0: after every record; ``None``: only at chunk end and close).
+    The folder, the chunk files and the order of the fsyncs are :class:`CameraStreamFiles`'s.
     Not thread-safe: one writer thread per camera.
     """
 
     def __init__(self, folder: Path, info: CameraInfo, *, chunk_bytes: int = 1 << 30,
                  fsync_interval_s: float | None = 1.0, budget: DiskBudget | None = None,
                  drop_cache: bool = True) -> None:
-        self.folder = Path(folder)
-        self.info = info
-        self.chunk_bytes = int(chunk_bytes)
-        self.fsync_interval_s = fsync_interval_s
-        self.budget = budget
-        self.drop_cache = drop_cache
-        self.bytes_written = 0
-        self.records_written = 0
-        self._chunk_no = -1
-        self._chunk_fd = -1
-        self._chunk_size = 0
         self._synced_size = 0
         self._last_sync = time.monotonic()
-        self._dir_dirty = False  # a chunk was created since the folder's last fsync
-        make_dirs(self.folder.parent)
-        self.folder.mkdir(exist_ok=False)
-        fsync_dir(self.folder.parent)  # the camera's folder survives a power cut
-        atomic_write_text(self.folder / "camera.json", json.dumps(info.to_dict(), indent=2))
-        self._index_fd = os.open(self.folder / "index.bin",
-                                 os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
-        self._events = open(self.folder / "events.jsonl", "a", encoding="utf-8")  # noqa: SIM115
-        fsync_dir(self.folder)  # and the names of its index and events files
+        super().__init__(folder, info, chunk_bytes=chunk_bytes,
+                         fsync_interval_s=fsync_interval_s, budget=budget, drop_cache=drop_cache)
 
     # -- files
     def _open_chunk(self) -> None:
         self._close_chunk()
         self._chunk_no += 1
-        path = self.folder / chunk_name(self._chunk_no)
-        self._chunk_fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        self._chunk_fd = self._create_chunk_file(self._chunk_no)
         self._dir_dirty = True  # its name is synced after its data (_sync)
         self._chunk_size = self._synced_size = 0
-        head = pack_chunk_header(self._chunk_no, self.info.name, self.info.pixel_format,
-                                 self.info.host)
-        self._append(head)
+        self._append(self._chunk_header(self._chunk_no))
 
     def _close_chunk(self) -> None:
         if self._chunk_fd >= 0:
@@ -115,10 +74,7 @@ class CameraStreamWriter:
             self.budget.take(total, path)
         start = self._chunk_size
         try:
-            done = os.writev(self._chunk_fd, parts)
-            while done < total:  # a short write: continue where it stopped
-                flat = b"".join(bytes(p) for p in parts)[done:]
-                done += os.write(self._chunk_fd, flat)
+            write_all(self._chunk_fd, parts)
         except OSError:
             # cut the torn record so the chunk ends on a record boundary (works on a full disk)
             with contextlib.suppress(OSError):
@@ -129,15 +85,9 @@ class CameraStreamWriter:
 
     def _sync(self) -> None:
         if self._chunk_fd >= 0:
-            os.fsync(self._chunk_fd)
-            if self.drop_cache and hasattr(os, "posix_fadvise"):
-                # written frames are not read back: keep the page cache for the ring buffers
-                os.posix_fadvise(self._chunk_fd, 0, self._chunk_size, os.POSIX_FADV_DONTNEED)
+            self._fsync_chunk(self._chunk_fd, (0, self._chunk_size))
             self._synced_size = self._chunk_size
-        if self._dir_dirty:  # the new chunk's name, after its data, before the index
-            fsync_dir(self.folder)
-            self._dir_dirty = False
-        os.fsync(self._index_fd)
+        self._fsync_index(self._index_fd)
         self._last_sync = time.monotonic()
 
     # -- records
@@ -145,7 +95,7 @@ class CameraStreamWriter:
         """Append one record (``payload`` already encoded with ``record.codec``); fills in
         ``payload_len``, ``payload_crc``, ``chunk`` and ``offset`` and returns the record."""
         record.payload_len = len(payload)
-        record.payload_crc = zlib.crc32(payload) if len(payload) else 0
+        record.payload_crc = crc32(payload) if len(payload) else 0
         size = FRAME_HEADER_SIZE + len(payload)
         if self._chunk_fd < 0 or (self._chunk_size + size > self.chunk_bytes
                                   and self._chunk_size > CHUNK_HEADER_SIZE):
@@ -160,11 +110,6 @@ class CameraStreamWriter:
                 time.monotonic() - self._last_sync >= self.fsync_interval_s):
             self._sync()
         return record
-
-    def event(self, kind: str, **data: Any) -> None:
-        """Append one line to ``events.jsonl`` (disconnects, reconnects, errors)."""
-        self._events.write(json.dumps({"event": kind, **data}) + "\n")
-        self._events.flush()
 
     def close(self) -> None:
         try:

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from capture.record import chunkwriter
-from capture.record.chunkwriter import ChunkStreamWriter, crc32
+from capture.record.chunkwriter import ChunkStreamWriter
 from rig.formats.session import (
     CHUNK_HEADER_SIZE,
     FRAME_HEADER_SIZE,
@@ -25,6 +25,7 @@ from rig.formats.session import (
     open_session,
     read_index,
 )
+from rig.formats.session.stream import crc32
 
 SHAPE = (48, 64)
 
