@@ -8,7 +8,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from capture.keypoints.filtering import FilterConfig, _permute, filter_keypoints
+from capture.keypoints.filtering import FilterConfig, filter_keypoints
+from capture.keypoints.limb_swaps import permute_landmarks
 from rig.formats.keypoints import LIMB_GROUPS
 
 from .synthetic import as_keypoints, synthetic_tracks
@@ -26,7 +27,7 @@ def split():
     noisy = uv + np.random.default_rng(0).normal(0, NOISE_PX, uv.shape)
     mask = np.zeros(uv.shape[:2], dtype=bool)
     mask[40:70, [1, 2]] = True
-    _permute(noisy, mask, LIMB_GROUPS["arms"])
+    permute_landmarks(noisy, mask, LIMB_GROUPS["arms"])
     return rig, uv, noisy, mask
 
 
