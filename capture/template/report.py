@@ -51,29 +51,10 @@ def closest_points_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: 
     return out
 
 
-def surface_distance(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, *,
-                     k: int = 24, chunk: int = 20000) -> np.ndarray:
-    """Distance ``(P,)`` from ``points (P, 3)`` to the triangle mesh, metres."""
-    points = np.asarray(points, dtype=np.float64)
-    check_shape(points, (None, 3), "points")
-    tri = np.asarray(vertices, dtype=np.float64)[np.asarray(faces)]  # (T, 3, 3)
-    k = min(k, len(tri))
-    tree = cKDTree(tri.mean(axis=1))
-    out = np.empty(len(points))
-    for s in range(0, len(points), chunk):
-        q = points[s:s + chunk]
-        _, idx = tree.query(q, k=k)
-        idx = idx.reshape(len(q), k)
-        t = tri[idx]  # (n, k, 3, 3)
-        cp = closest_points_on_triangles(q[:, None, :], t[..., 0, :], t[..., 1, :], t[..., 2, :])
-        out[s:s + chunk] = np.linalg.norm(cp - q[:, None, :], axis=-1).min(axis=1)
-    return out
-
-
 def closest_points(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, *,
                    k: int = 24, chunk: int = 20000) -> tuple[np.ndarray, np.ndarray]:
-    """Closest points ``(P, 3)`` on the mesh to ``points (P, 3)`` and their faces ``(P,)``
-    (the same ``k`` nearest-centroid candidates as :func:`surface_distance`)."""
+    """Closest points ``(P, 3)`` on the mesh to ``points (P, 3)`` and their faces ``(P,)``:
+    the closest of the points on the ``k`` triangles with the nearest centroids."""
     points = np.asarray(points, dtype=np.float64)
     check_shape(points, (None, 3), "points")
     tri = np.asarray(vertices, dtype=np.float64)[np.asarray(faces)]  # (T, 3, 3)
@@ -92,6 +73,15 @@ def closest_points(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, 
         out[s:s + chunk] = cp[rows, best]
         face[s:s + chunk] = idx[rows, best]
     return out, face
+
+
+def surface_distance(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, *,
+                     k: int = 24, chunk: int = 20000) -> np.ndarray:
+    """Distance ``(P,)`` from ``points (P, 3)`` to the triangle mesh, metres (to the closest
+    point of :func:`closest_points`)."""
+    points = np.asarray(points, dtype=np.float64)
+    closest, _ = closest_points(points, vertices, faces, k=k, chunk=chunk)
+    return np.linalg.norm(closest - points, axis=-1)
 
 
 def signed_distance(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray
