@@ -22,9 +22,10 @@ linear-mix model can give with what the keyer cannot know taken from the truth
 (:func:`blur_limit`).
 
     .venv/bin/python -m bench.bench_keying_cases [--take DIR] [--out bench/results] [--quick]
-        [--seed 0] [--markdown] [--before OTHER.json]
+        [--seed 0] [--no-motion-blur] [--markdown] [--before OTHER.json]
 
-Writes ``OUT/keying_cases.json`` (``--quick``: ``keying_cases_quick.json``) and prints a table.
+Writes ``OUT/keying_cases.json`` (``--quick``: ``keying_cases_quick.json``; ``--no-motion-blur``:
+``..._noblur.json``, the take rendered with one sub-frame) and prints a table.
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ import platform
 import subprocess
 import sys
 import time
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
@@ -49,21 +51,23 @@ MODES = {"plates": False, "estimated": True}
 """Mode -> ``estimate`` (``studio key --estimate``: the background estimated from the take)."""
 
 
-def take_config(quick: bool):
+def take_config(quick: bool, motion_blur: bool = True):
+    """The take's config: the full or the quick one; ``motion_blur`` False renders one
+    sub-frame per frame (the same take without motion blur)."""
     from rig.sim.keying_cases import KeyingCasesConfig
 
     if quick:
-        return KeyingCasesConfig(n_cameras=2, n_frames=2, image_size=(384, 384),
-                                 blur_subframes=4, n_vertices=3000, texture_size_px=512)
-    return KeyingCasesConfig()
+        cfg = KeyingCasesConfig(n_cameras=2, n_frames=2, image_size=(384, 384),
+                                blur_subframes=4, n_vertices=3000, texture_size_px=512)
+    else:
+        cfg = KeyingCasesConfig()
+    return cfg if motion_blur else replace(cfg, blur_subframes=1)
 
 
-def ensure_take(take: Path, quick: bool, seed: int) -> Path:
+def ensure_take(take: Path, quick: bool, seed: int, motion_blur: bool = True) -> Path:
     """The hard-case take at ``take``, rendered unless one of the same config and seed is
     there."""
-    from dataclasses import asdict
-
-    cfg = take_config(quick)
+    cfg = take_config(quick, motion_blur)
     info = take / "ground_truth" / "cases.json"
     if info.is_file():
         have = json.loads(info.read_text())
@@ -181,9 +185,18 @@ def blur_limit(take: Path, keyed: Path) -> dict:
     (coverage 1 in the truth): the best a per-pixel unmix with a local foreground colour
     does. Also the median distance of the colour a blurred pixel implies for its foreground,
     ``(p - (1 - c) b) / c`` at true coverage ``c > 0.2``, from that nearest full pixel's, as a
-    fraction of ``|F - b|``: how far the single-colour model is off in a smear."""
+    fraction of ``|F - b|``: how far the single-colour model is off in a smear. And where the
+    blurred pixels' errors are: keyed foreground below coverage 0.5 (``outward``) or the
+    other way (per frame), the outward ones' median coverage, and the fraction of them in the
+    keyer's sure foreground (chroma distance, plate test included, above ``chroma_fg`` a
+    pixel inside the coarse key), which its matte never solves."""
     from capture.keying.background import background_from_plates
-    from capture.keying.matte import KeyConfig
+    from capture.keying.matte import (
+        KeyConfig,
+        chroma_distance,
+        erode,
+        plate_corrected_distance,
+    )
     from capture.keying.sensor import linearize
     from rig.sim.keying_cases import BLUR
 
@@ -191,10 +204,12 @@ def blur_limit(take: Path, keyed: Path) -> dict:
     key = KeyConfig()
     out: dict[str, list[float]] = {"keyed": [], "blur_as_truth": [], "unmix_nearest_full": [],
                                    "implied_fg_offset": []}
+    outward, inward, out_cov, out_sure = [], [], [], []
     gt = take / "ground_truth"
     for cam in info["cameras"]:
         plate = cv2.cvtColor(_read(take / "background" / cam / "000000.png"), cv2.COLOR_BGR2RGB)
-        bg = background_from_plates(cam, [plate], key).linear
+        model = background_from_plates(cam, [plate], key)
+        bg = model.linear
         for f in info["frames"]:
             stem = f"{f:06d}.png"
             lin = linearize(cv2.cvtColor(_read(take / cam / stem), cv2.COLOR_BGR2RGB), key)
@@ -208,6 +223,14 @@ def blur_limit(take: Path, keyed: Path) -> dict:
                                  ("unmix_nearest_full", unmix_alpha(lin, bg, fg) > 0.5)):
                 m = np.where(blur, inside, pred)
                 out[name].append(float((m & truth).sum() / max(int((m | truth).sum()), 1)))
+            d = plate_corrected_distance(chroma_distance(lin, bg, key.eps), lin, bg, model.noise,
+                                         key)
+            sure = erode(d > key.chroma_key, key.core_erode_px) & (d > key.chroma_fg)
+            wrong_out, wrong_in = blur & pred & ~truth, blur & ~pred & truth
+            outward.append(int(wrong_out.sum()))
+            inward.append(int(wrong_in.sum()))
+            out_cov.extend(cov[wrong_out].tolist())
+            out_sure.extend(sure[wrong_out].tolist())
             sel = blur & (cov > 0.2)
             implied = (lin[sel] - (1 - cov[sel, None]) * bg[sel]) / cov[sel, None]
             out["implied_fg_offset"].append(float(np.median(
@@ -217,6 +240,12 @@ def blur_limit(take: Path, keyed: Path) -> dict:
     summary: dict[str, dict[str, float]] = {
         name: {"mean": float(np.mean(v)), "worst": float(np.min(v))} for name, v in out.items()}
     summary["implied_fg_offset"] = {"median_of_frames": float(np.median(offset))}
+    summary["errors"] = {"outward_mean": float(np.mean(outward)),
+                         "inward_mean": float(np.mean(inward)),
+                         "outward_coverage_median": float(np.median(out_cov)) if out_cov
+                         else float("nan"),
+                         "outward_in_sure_foreground": float(np.mean(out_sure)) if out_sure
+                         else float("nan")}
     return summary
 
 
@@ -246,13 +275,14 @@ def _commit() -> str | None:
         return None
 
 
-def run(take: Path, quick: bool = False, seed: int = 0, keyed_root: Path | None = None
-        ) -> dict:
+def run(take: Path, quick: bool = False, seed: int = 0, keyed_root: Path | None = None,
+        motion_blur: bool = True) -> dict:
     from capture.keying.cli import run_key
 
-    ensure_take(take, quick, seed)
+    ensure_take(take, quick, seed, motion_blur)
     keyed_root = keyed_root or take.parent / f"{take.name}_keyed"
-    res: dict = {"take": str(take), "seed": seed, "quick": quick, "commit": _commit(),
+    res: dict = {"take": str(take), "seed": seed, "quick": quick, "motion_blur": motion_blur,
+                 "commit": _commit(),
                  "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
                              "opencv": cv2.__version__},
                  "modes": {}}
@@ -268,7 +298,8 @@ def run(take: Path, quick: bool = False, seed: int = 0, keyed_root: Path | None 
         rows = score_keyed(take, out)
         res["modes"][mode] = {"summary": summarise(rows), "per_frame": rows,
                               "key_s_per_frame": sec / len(rows)}
-    res["blur_limit"] = blur_limit(take, keyed_root / "plates")
+    if motion_blur:
+        res["blur_limit"] = blur_limit(take, keyed_root / "plates")
     return res
 
 
@@ -294,6 +325,11 @@ def print_table(res: dict) -> None:
               f"{b['unmix_nearest_full']['mean']:.4f} / {b['unmix_nearest_full']['worst']:.4f}; "
               "implied foreground off that colour by "
               f"{b['implied_fg_offset']['median_of_frames']:.2f} of the contrast (median)")
+        e = b["errors"]
+        print(f"  their errors per frame: {e['outward_mean']:.0f} keyed foreground below "
+              f"coverage 0.5 (median coverage {e['outward_coverage_median']:.2f}, "
+              f"{100 * e['outward_in_sure_foreground']:.0f} % in the sure foreground), "
+              f"{e['inward_mean']:.0f} the other way")
 
 
 def markdown(res: dict, label: str = "") -> str:
@@ -318,14 +354,17 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--out", type=Path, default=Path("bench/results"), help="output folder")
     ap.add_argument("--quick", action="store_true", help="2 cameras x 2 frames at 384 px")
     ap.add_argument("--seed", type=int, default=0, help="the take's seed")
+    ap.add_argument("--no-motion-blur", action="store_true",
+                    help="render the take with one sub-frame per frame (no motion blur; "
+                         "files named ..._noblur)")
     ap.add_argument("--markdown", action="store_true", help="also print the doc's table")
     ap.add_argument("--before", type=Path, default=None,
                     help="a keying_cases.json of another keyer on the same take: its rows "
                          "head the table, labelled 'before'")
     args = ap.parse_args(argv)
-    suffix = "_quick" if args.quick else ""
+    suffix = ("_quick" if args.quick else "") + ("_noblur" if args.no_motion_blur else "")
     take = args.take or args.out / f"keying_cases_take{suffix}"
-    res = run(take, quick=args.quick, seed=args.seed)
+    res = run(take, quick=args.quick, seed=args.seed, motion_blur=not args.no_motion_blur)
     out = args.out / f"keying_cases{suffix}.json"
     atomic_write_text(out, json.dumps(res, indent=1) + "\n")
     print_table(res)
