@@ -54,6 +54,9 @@ def _index(token: str, count_so_far: int) -> int:
     i = int(token)
     if i == 0:
         raise ValueError("OBJ indices start at 1")
+    if i < 0 and count_so_far + i < 0:
+        raise ValueError(f"index {i} counts back past the first element ({count_so_far} "
+                         f"defined so far)")
     return i - 1 if i > 0 else count_so_far + i
 
 

@@ -100,7 +100,8 @@ def test_empty_file_gives_empty_arrays(tmp_path):
     (TRIANGLE + "f 0 1 2\n", 4, "f", "OBJ indices start at 1"),
     (TRIANGLE + "f 1 2 x\n", 4, "f", "invalid literal"),
     (TRIANGLE + "f 1 2 3\nf 1 2 4\n", 5, "f", r"indices must lie in 1\.\.3 \(3 vertices\), got 4"),
-    (TRIANGLE + "f -4 1 2\n", 4, "f", "indices must lie in 1..3"),
+    (TRIANGLE + "f -4 1 2\n", 4, "f", r"index -4 counts back past the first element \(3 defined"),
+    (TRIANGLE + "vt 0 0\nf 1/-2 2/1 3/1\n", 5, "f", "index -2 counts back"),
 ])
 def test_malformed_lines_name_file_line_and_tag(tmp_path, text, line, field, match):
     _refused(tmp_path, text, line, field, match)
