@@ -1,5 +1,6 @@
 """Chroma key against the simulated studio's true masks: accuracy with spill and shadows (the
-studio's defaults), raw Bayer input, motion blur, hands, clean-up, spill removal, CFA detection."""
+studio's defaults), raw Bayer input, motion blur, hands, clean-up, spill removal (CFA detection:
+test_sensor.py)."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ import pytest
 
 from capture.keying.background import background_from_plates
 from capture.keying.matte import KeyConfig, key_frame, suppress_spill
-from capture.keying.sensor import CFA_PATTERNS, cfa_channel_map, demosaic, detect_cfa, linearize
+from capture.keying.sensor import demosaic, linearize
 from rig.errors import ConfigError, ShapeError
 from rig.formats.studio import read_calibration
 from rig.formats.subject import read_subject
@@ -216,17 +217,6 @@ def test_spill_suppression() -> None:
     assert np.all(err_out <= err_in + 1e-6)
     same = suppress_spill(f[:, None], bg[:, None])[:, 0]
     np.testing.assert_allclose(same, f, atol=1e-6)
-
-
-@pytest.mark.parametrize("pattern", CFA_PATTERNS)
-def test_detect_cfa(pattern) -> None:
-    rng = np.random.default_rng(1)
-    smooth = cv2.GaussianBlur(rng.uniform(40, 200, (96, 96, 3)).astype(np.float32), (0, 0), 6)
-    noisy = np.clip(smooth + rng.normal(0, 3, smooth.shape), 0, 255).astype(np.uint8)
-    ch = cfa_channel_map(96, 96, pattern)
-    mosaic = np.take_along_axis(noisy, ch[..., None].astype(np.int64), axis=2)[..., 0]
-    assert detect_cfa(demosaic(mosaic, pattern)) == pattern
-    assert detect_cfa(noisy) is None  # never demosaiced
 
 
 def test_bad_input() -> None:
