@@ -234,7 +234,8 @@ def read_npz(path: str | Path, required: Iterable[str] | Mapping[str, ArraySpec 
         path: the archive.
         required: names that must be present; a mapping also gives each one's
             :class:`ArraySpec` (``None``: any array).
-        optional: names read when present, likewise.
+        optional: names read when present, likewise (a name in both is required; its
+            required spec is checked, or its optional one where the required gives none).
         expected: what the file should be, for the message (e.g. ``"keypoints from `studio
             keypoints`"``).
     Returns:
@@ -245,7 +246,9 @@ def read_npz(path: str | Path, required: Iterable[str] | Mapping[str, ArraySpec 
     """
     path = Path(path)
     must = dict(required) if isinstance(required, Mapping) else dict.fromkeys(required)
-    specs = must | (dict(optional) if isinstance(optional, Mapping) else dict.fromkeys(optional))
+    opt = dict(optional) if isinstance(optional, Mapping) else dict.fromkeys(optional)
+    # a name in both is required, checked against the required spec (else the optional one)
+    specs = opt | {n: opt.get(n) if spec is None else spec for n, spec in must.items()}
     out: dict[str, np.ndarray] = {}
     name: str | None = None
     try:

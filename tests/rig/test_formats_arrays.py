@@ -143,3 +143,14 @@ def _npy_bytes(a: np.ndarray) -> bytes:
     buf = io.BytesIO()
     np.lib.format.write_array(buf, a)
     return buf.getvalue()
+
+
+def test_a_name_both_required_and_optional_keeps_the_required_spec(tmp_path):
+    """The fuzz tier found it: the optional entry's None replaced the required spec."""
+    path = tmp_path / "z.npz"
+    np.savez(path, a=np.zeros(3, dtype=bool))
+    with pytest.raises(FileFormatError, match="a"):
+        read_npz(path, {"a": ArraySpec(dtype="float64")}, {"a": None})
+    with pytest.raises(FileFormatError, match="a"):
+        read_npz(path, {"a": None}, {"a": ArraySpec(dtype="float64")})
+    assert read_npz(path, ["a"], ["a"])["a"].dtype == bool
