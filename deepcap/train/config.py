@@ -133,7 +133,7 @@ class TrainConfig:
     None: when the template is closed."""
     init_pose: Literal["rest", "fit"] = "rest"
     """PoseNet's starting joint angles: ``rest``, the rest pose; ``fit``, the mean of the
-    multi-view landmark fit over up to 16 training frames (``deepcap/train/init.py``; measured
+    multi-view landmark fit over up to 16 training frames (``deepcap/train/initial_pose.py``; measured
     in docs/training.md: better articulation, worse keypoints in a short CPU run)."""
 
     def __post_init__(self) -> None:

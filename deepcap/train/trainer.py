@@ -45,7 +45,7 @@ from deepcap.train.checkpoint import (
     save_checkpoint,
 )
 from deepcap.train.config import TrainConfig
-from deepcap.train.init import initial_pose_bias
+from deepcap.train.initial_pose import initial_pose_bias
 from deepcap.train.objectives import (
     defnet_objective,
     deformed_prediction,

@@ -66,7 +66,7 @@ def test_one_camera_trains_and_starts_upright_in_that_camera(train_dataset, tmp_
     from deepcap.character import load_character
     from deepcap.layers.character_model import CharacterModel
     from deepcap.track.run import cameras_from_dataset
-    from deepcap.train.init import initial_pose_bias
+    from deepcap.train.initial_pose import initial_pose_bias
     from deepcap.train.trainer import camera_mask
     from rig.geometry.torch_ops import matrix_to_euler_xyz
 

@@ -1,4 +1,4 @@
-"""PoseNet's starting output from the training set (deepcap/train/init.py) against the
+"""PoseNet's starting output from the training set (deepcap/train/initial_pose.py) against the
 simulator's true poses of the same frames (read here only to score)."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ from deepcap.character import load_character
 from deepcap.data.loader import DatasetReader
 from deepcap.layers.character_model import CharacterModel
 from deepcap.track.run import cameras_from_dataset
-from deepcap.train.init import initial_pose_bias
+from deepcap.train.initial_pose import initial_pose_bias
 from rig.geometry.torch_ops import euler_xyz_to_matrix
 
 
