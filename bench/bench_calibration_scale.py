@@ -87,8 +87,9 @@ def parse_input_notes(stdout: str) -> dict:
             "frames_ended_by_quick_test": quick, "views": views}
 
 
-def run_ours(capture: Path, out_dir: Path) -> dict:
-    """``studio calibrate`` on the capture, timed; its counts and its accuracy."""
+def run_ours(capture: Path, out_dir: Path, min_motion: float | None = None) -> dict:
+    """``studio calibrate`` on the capture (with ``--min-motion`` if given), timed; its counts
+    and its accuracy."""
     import shutil
 
     from calibrate.evaluate import compare_to_truth
@@ -101,12 +102,14 @@ def run_ours(capture: Path, out_dir: Path) -> dict:
     shutil.rmtree(state_folder(out / "calibration.yaml"), ignore_errors=True)
     cmd = [*_studio(), "calibrate", str(capture), "--board", str(capture / "board.yaml"),
            "-o", str(out / "calibration.yaml"), "--force"]
+    if min_motion is not None:
+        cmd += ["--min-motion", f"{min_motion:g}"]
     load0 = list(os.getloadavg())
     c0, w0 = _children_cpu_s(), time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True, check=False,
                           env={**os.environ, "OMP_NUM_THREADS": "1"})
     wall, cpu = time.perf_counter() - w0, _children_cpu_s() - c0
-    row = {"command": " ".join(cmd[-7:]), "wall_s": wall, "cpu_s": cpu, "load_start": load0,
+    row = {"command": " ".join(cmd[len(_studio()):]), "min_motion": min_motion, "wall_s": wall, "cpu_s": cpu, "load_start": load0,
            "load_end": list(os.getloadavg()), "returncode": proc.returncode}
     if proc.returncode != 0:
         row["error"] = (proc.stderr.strip().splitlines() or ["(no message)"])[-1]
@@ -188,7 +191,10 @@ def detectable_views(capture: Path) -> dict:
             "fraction": float(vis.mean())}
 
 
-def measured_run(out_dir: Path, spec: ScaleCaptureSpec, workers: int) -> dict:
+def measured_run(out_dir: Path, spec: ScaleCaptureSpec, workers: int,
+                 min_motion: tuple[float, ...] = ()) -> dict:
+    """Ours with the default options, then once with each ``--min-motion`` of ``min_motion``
+    (``ours_min_motion``), then OpenCV."""
     capture = out_dir / "cache" / spec.name
     render = render_scale_capture(capture, spec, workers=min(2, workers))
     from rig.formats.frames import VideoSource
@@ -200,6 +206,11 @@ def measured_run(out_dir: Path, spec: ScaleCaptureSpec, workers: int) -> dict:
     print(f"timing studio calibrate on {capture} ...", flush=True)
     res["ours"] = run_ours(capture, out_dir)
     _print_ours(res["ours"])
+    res["ours_min_motion"] = []
+    for value in min_motion:
+        print(f"timing studio calibrate --min-motion {value:g} ...", flush=True)
+        res["ours_min_motion"].append(run_ours(capture, out_dir, value))
+        _print_ours(res["ours_min_motion"][-1])
     print("timing OpenCV's CharucoDetector on the same decoded frames ...", flush=True)
     res["opencv"] = run_opencv(capture, cameras, workers)
     _print_opencv(res["opencv"])
@@ -365,25 +376,27 @@ def markdown_tables(res: dict) -> str:
              f"{t['views']:,} views with {MIN_CORNERS} or more corners visible), on "
              f"{res['machine']['cpus']} cores:", "",
              "| | wall s | CPU s | load average (start / end) | frames decoded | skipped as "
-             "still | ended by the quick test | views found |",
-             "|---|---|---|---|---|---|---|---|"]
-    if "error" in o:
-        lines.append(f"| `studio calibrate` | failed: {o['error']} | | | | | | |")
-    else:
+             "still | ended by the quick test | views found | triangulation RMS mm | worst "
+             "centre mm |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for row in [o, *m.get("ours_min_motion", [])]:
+        label = ("`studio calibrate`, end to end" if row.get("min_motion") is None else
+                 f"`studio calibrate --min-motion {row['min_motion']:g}`")
+        if "error" in row:
+            lines.append(f"| {label} | failed: {row['error']} | | | | | | | | |")
+            continue
         lines.append(
-            f"| `studio calibrate`, end to end | {o['wall_s']:.0f} | {o['cpu_s']:.0f} | "
-            f"{o['load_start'][0]:.1f} / {o['load_end'][0]:.1f} | {o['frames_decoded']:,} | "
-            f"{o['frames_skipped_by_subsampling']:,} | {o['frames_ended_by_quick_test']:,} | "
-            f"{o['views']:,} |")
+            f"| {label} | {row['wall_s']:.0f} | {row['cpu_s']:.0f} | "
+            f"{row['load_start'][0]:.1f} / {row['load_end'][0]:.1f} | "
+            f"{row['frames_decoded']:,} | {row['frames_skipped_by_subsampling']:,} | "
+            f"{row['frames_ended_by_quick_test']:,} | {row['views']:,} | "
+            f"{row['triangulation_rms_mm']:.4f} | {row['center_error_max_mm']:.3f} |")
     lines.append(
         f"| OpenCV `CharucoDetector` on the same decoded frames (decoding + detection only) | "
         f"{cv['wall_s']:.0f} | {cv['cpu_s']:.0f} ({cv['decode_cpu_s']:.0f} + "
         f"{cv['detect_cpu_s']:.0f}) | {cv['load_start'][0]:.1f} / {cv['load_end'][0]:.1f} | "
-        f"{cv['frames']:,} | 0 | - | {cv['views']:,} |")
+        f"{cv['frames']:,} | 0 | - | {cv['views']:,} | - | - |")
     if "error" not in o:
-        lines += ["", f"Our calibration against the truth: triangulation RMS "
-                  f"{o['triangulation_rms_mm']:.4f} mm, worst camera centre "
-                  f"{o['center_error_max_mm']:.3f} mm, worst rotation "
+        lines += ["", f"Our calibration (default options) against the truth: worst rotation "
                   f"{o['rotation_error_max_deg']:.4f} deg, worst focal "
                   f"{o['focal_error_max_pct']:.3f} %, worst principal point "
                   f"{o['principal_point_error_max_px']:.2f} px; verdict `{o.get('verdict')}`."]
@@ -409,14 +422,14 @@ def markdown_tables(res: dict) -> str:
 
 
 def main(out_dir: Path | str = Path("bench/results"), quick: bool = False,
-         solvers: bool = True) -> dict:
+         solvers: bool = True, min_motion: tuple[float, ...] = ()) -> dict:
     """Render (once) and time the scale capture; writes ``out_dir/calibration_scale.json``."""
     out_dir = Path(out_dir)
     spec = QUICK if quick else FULL
     workers = os.cpu_count() or 1
     res: dict = {"machine": {"cpus": os.cpu_count(), "load_average_start": list(os.getloadavg())},
                  "target_wall_s": TARGET_WALL_S}
-    res["measured"] = measured_run(out_dir, spec, workers)
+    res["measured"] = measured_run(out_dir, spec, workers, tuple(min_motion))
     if not solvers:
         res["solvers"] = {"skipped": "--no-solvers"}
     else:
@@ -441,10 +454,12 @@ if __name__ == "__main__":
     ap.add_argument("--quick", action="store_true", help="6 cameras x 300 frames")
     ap.add_argument("--no-solvers", action="store_true",
                     help="skip the solvers on synthesised detections")
+    ap.add_argument("--min-motion", type=float, nargs="*", default=[], metavar="GREY",
+                    help="also time studio calibrate with each of these --min-motion values")
     ap.add_argument("--markdown", type=Path, default=None, metavar="RESULT_JSON",
                     help="print the docs tables of a result file and exit")
     args = ap.parse_args()
     if args.markdown is not None:
         print(markdown_tables(json.loads(args.markdown.read_text())), end="")
     else:
-        main(args.out, args.quick, not args.no_solvers)
+        main(args.out, args.quick, not args.no_solvers, tuple(args.min_motion))
