@@ -22,7 +22,9 @@ from __future__ import annotations
 
 from collections import deque
 from concurrent.futures import Future
+from contextlib import AbstractContextManager
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -202,7 +204,7 @@ class _pool_or_none:
 
     def __init__(self, workers: int) -> None:
         self.workers = int(workers)
-        self._cm = None
+        self._cm: AbstractContextManager[Any] | None = None
 
     def __enter__(self):
         if self.workers <= 1:

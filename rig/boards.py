@@ -294,9 +294,10 @@ class Board:
         """The ``cv2.aruco.Dictionary`` of the markers or tags."""
         import cv2
 
-        if self.kind == "chessboard":
+        name = self.dictionary_name
+        if self.kind == "chessboard" or name is None:
             raise ConfigError("a chessboard has no marker dictionary")
-        return cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary_name))
+        return cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name))
 
     def cv2_board(self, face: int = 0):
         """The OpenCV board of one face, in that face's frame.
