@@ -172,6 +172,27 @@ def held_out_check(result: CalibrationResult) -> HeldOutCheck | None:
                         scale_ppm=float((np.median(scales) - 1.0) * 1e6))
 
 
+class _SolvedCamera:
+    """One camera of a solved mrcal problem, as ``mrcal.projection_uncertainty`` reads a
+    camera model: its calibration-time index and the optimisation inputs, held as they are. A
+    ``mrcal.cameramodel`` would serialise the inputs to text and each uncertainty call parse
+    them back: 92 of the 137 CPU s of the uncertainty on 14 cameras x 11,478 views
+    (docs/calibration.md section 6), for the same numbers (tested)."""
+
+    def __init__(self, inputs: dict, icam_intrinsics: int) -> None:
+        self._inputs, self._icam = inputs, int(icam_intrinsics)
+
+    def icam_intrinsics(self) -> int:
+        return self._icam
+
+    def optimization_inputs(self) -> dict:
+        return self._inputs
+
+
+def _solved_camera(inputs: dict, icam_intrinsics: int) -> _SolvedCamera:
+    return _SolvedCamera(inputs, icam_intrinsics)
+
+
 def mrcal_uncertainty(result: CalibrationResult, quality: list[CameraQuality]) -> None:
     """Fill ``uncertainty_px`` from mrcal's projection uncertainty (grid boards only).
 
@@ -219,8 +240,9 @@ def mrcal_uncertainty(result: CalibrationResult, quality: list[CameraQuality]) -
         T[:3, 3] = st.rt_ref_board[f, 3:]
         T = T @ shift
         rt_ref_frame[i] = mrcal.rt_from_Rt(np.vstack([T[:3, :3], T[:3, 3]]))
+    intrinsics = np.ascontiguousarray(st.intrinsics[order])  # mrcal.optimize updates it
     inputs = dict(
-        intrinsics=np.ascontiguousarray(st.intrinsics[order]),
+        intrinsics=intrinsics,
         rt_cam_ref=np.ascontiguousarray(st.rt_cam_ref[order[1:]]),
         rt_ref_frame=rt_ref_frame, points=None,
         observations_board=np.ascontiguousarray(np.stack(obs_b)),
@@ -238,11 +260,11 @@ def mrcal_uncertainty(result: CalibrationResult, quality: list[CameraQuality]) -
     except Exception as err:  # mrcal raises plain exceptions on degenerate problems
         raise StudioError(f"mrcal uncertainty: the solve failed ({err})") from None
     for c in range(C):
-        model = mrcal.cameramodel(optimization_inputs=inputs, icam_intrinsics=intr_index[c])
+        model = _solved_camera(inputs, intr_index[c])
         w, h = result.rig[c].image_size
         q = np.array([[(w - 1) / 2, (h - 1) / 2], [0, 0], [w - 1, 0], [0, h - 1], [w - 1, h - 1]],
                      dtype=np.float64)
-        v = mrcal.unproject(q, *model.intrinsics())
+        v = mrcal.unproject(q, lensmodel, intrinsics[intr_index[c]])
         cov = mrcal.projection_uncertainty(v, model=model, atinfinity=True, what="covariance")
         sig = np.sqrt(np.trace(cov, axis1=-2, axis2=-1) / 2.0)
         quality[c].uncertainty_px = float(sig[0])

@@ -1,0 +1,28 @@
+"""The projection uncertainty (``calibrate.quality.mrcal_uncertainty``) hands mrcal the solved
+problem as it is, not through ``mrcal.cameramodel`` (which serialises it to text and parses it
+back on every call): the same numbers, camera by camera."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from calibrate import quality
+from calibrate.pipeline import CalibrationConfig, calibrate_capture
+from rig.boards import read_board
+
+mrcal = pytest.importorskip("mrcal")
+
+
+def test_uncertainty_is_the_camera_models_exactly(capture512, monkeypatch):
+    board = read_board(capture512 / "board.yaml")
+    res = calibrate_capture(capture512, board, CalibrationConfig(), workers=1, progress=False)
+    fast = quality.assess(res, held_out=False)
+    monkeypatch.setattr(quality, "_solved_camera", lambda inputs, icam: mrcal.cameramodel(
+        optimization_inputs=inputs, icam_intrinsics=icam))
+    models = quality.assess(res, held_out=False)
+    a = np.array([(c.uncertainty_px, c.uncertainty_corner_px) for c in fast.cameras])
+    b = np.array([(c.uncertainty_px, c.uncertainty_corner_px) for c in models.cameras])
+    assert np.all(np.isfinite(a[:, 0])) and np.all(a[:, 0] > 0)
+    # (an image corner where the lens model folds back has no uncertainty: NaN in both)
+    np.testing.assert_allclose(a, b, rtol=1e-12, atol=0, equal_nan=True)
