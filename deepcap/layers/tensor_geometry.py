@@ -1,8 +1,9 @@
 """Tensor geometry shared by the deepcap layers and losses: batched matrix-vector and matrix
 products, rigid 4x4 transforms, the paper's camera-to-world map and vertex normals.
 
-The 3x3 products are elementwise sums rather than ``matmul`` (as in ``rig.geometry.torch_ops``),
-so a GPU's TF32 matmul setting cannot cost accuracy and the results do not depend on the BLAS.
+The 3x3 products (``mat_vec``, ``mat_mul``, from ``rig.geometry.torch_ops``) are elementwise
+sums rather than ``matmul``, so a GPU's TF32 matmul setting cannot cost accuracy and the results
+do not depend on the BLAS.
 """
 
 from __future__ import annotations
@@ -10,15 +11,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-
-def mat_vec(M: Tensor, v: Tensor) -> Tensor:
-    """``M @ v`` for (..., n, k) x (..., k) with broadcasting: (..., n)."""
-    return (M * v.unsqueeze(-2)).sum(-1)
-
-
-def mat_mul(A: Tensor, B: Tensor) -> Tensor:
-    """``A @ B`` for (..., n, k) x (..., k, m) with broadcasting: (..., n, m)."""
-    return (A.unsqueeze(-1) * B.unsqueeze(-3)).sum(-2)
+from rig.geometry.torch_ops import mat_mul, mat_vec
 
 
 def rigid_to_matrix(R: Tensor, t: Tensor) -> Tensor:

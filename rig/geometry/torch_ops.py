@@ -39,14 +39,40 @@ def _check(x: Tensor, shape: tuple, name: str) -> None:
     check_shape(x, shape, name)
 
 
-def _mv(M: Tensor, v: Tensor) -> Tensor:
-    """``M @ v`` for (..., 3, 3) x (..., 3) with broadcasting, as an elementwise sum."""
-    return (M * v.unsqueeze(-2)).sum(-1)
+#: Inner sizes up to this are summed term by term (below); larger ones as one product tensor.
+_UNROLL_MAX = 4
 
 
-def _mm(A: Tensor, B: Tensor) -> Tensor:
-    """``A @ B`` for (..., n, k) x (..., k, m) with broadcasting, as an elementwise sum."""
-    return (A.unsqueeze(-1) * B.unsqueeze(-3)).sum(-2)
+def mat_vec(M: Tensor, v: Tensor) -> Tensor:
+    """``M @ v`` for (..., n, k) x (..., k) with broadcasting: (..., n), as an elementwise sum.
+
+    For small k the sum is written out term by term, ``M[..., 0] v_0 + M[..., 1] v_1 + ...``:
+    the same additions in the same order as summing the (..., n, k) product tensor, without
+    making it (measured on 2 CPU threads for (14, 1, 3, 3) x (4, 1, 6000, 3): 1.0 ms against
+    9.5 ms, and 7.9 ms for ``matmul``)."""
+    k = M.shape[-1]
+    if k > _UNROLL_MAX:
+        return (M * v.unsqueeze(-2)).sum(-1)
+    out = M[..., 0] * v[..., 0:1]
+    for j in range(1, k):
+        out = out + M[..., j] * v[..., j:j + 1]
+    return out
+
+
+def mat_mul(A: Tensor, B: Tensor) -> Tensor:
+    """``A @ B`` for (..., n, k) x (..., k, m) with broadcasting: (..., n, m), as an elementwise
+    sum (term by term for small k, as :func:`mat_vec`)."""
+    k = A.shape[-1]
+    if k > _UNROLL_MAX:
+        return (A.unsqueeze(-1) * B.unsqueeze(-3)).sum(-2)
+    out = A[..., :, 0:1] * B[..., 0:1, :]
+    for j in range(1, k):
+        out = out + A[..., :, j:j + 1] * B[..., j:j + 1, :]
+    return out
+
+
+_mv = mat_vec
+_mm = mat_mul
 
 
 def _skew(v: Tensor) -> Tensor:
