@@ -33,6 +33,7 @@ import numpy as np
 
 from rig.errors import FileFormatError, StudioError
 from rig.formats.frames import natural_key
+from rig.formats.session.codecs import bayer_conversion, demosaic
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm")
 NOT_CAMERAS = frozenset({"ground_truth"})
@@ -136,11 +137,6 @@ def find_session_capture(root: str | Path, camera_order: list[str] | None = None
                    image_sizes=sizes)
 
 
-#: GenICam Bayer names -> OpenCV's demosaic-to-grey codes. OpenCV names a pattern after its
-#: second row (rig.formats.session.demosaic uses the same correspondence for RGB; the tests
-#: check this grey against that RGB's)
-_CV_BAYER_GRAY = {"BayerRG": "COLOR_BayerBG2GRAY", "BayerGR": "COLOR_BayerGB2GRAY",
-                  "BayerGB": "COLOR_BayerGR2GRAY", "BayerBG": "COLOR_BayerRG2GRAY"}
 BAYER_MODES = ("white-balance", "demosaic")
 
 _SESSIONS: dict = {}
@@ -200,13 +196,13 @@ def to_gray(image: np.ndarray, pixel_format: str, bayer: str = "white-balance") 
     import cv2
 
     if pixel_format.startswith("Bayer"):
-        if image.ndim != 2 or pixel_format[:7] not in _CV_BAYER_GRAY:
+        if image.ndim != 2 or bayer_conversion(pixel_format) is None:
             raise FileFormatError(None, f"cannot read a {pixel_format} frame of shape "
                                         f"{image.shape} as a Bayer mosaic")
         if bayer == "white-balance":
             return white_balanced_mosaic(image)
         if bayer == "demosaic":
-            return cv2.cvtColor(image, getattr(cv2, _CV_BAYER_GRAY[pixel_format[:7]]))
+            return demosaic(image, pixel_format, to="GRAY")
         raise StudioError(f"bayer must be one of {', '.join(BAYER_MODES)}, got {bayer!r}")
     if image.ndim == 3:
         return cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)  # session frames are RGB, not BGR

@@ -360,7 +360,8 @@ def run_key(source: str | Path, out: str | Path, *, workers: int = 1, soft: bool
     """Key a take (see the module docstring); the library side of ``studio key``."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
 
-    from capture.keying.matte import CFA_PATTERNS, KeyConfig
+    from capture.keying.matte import KeyConfig
+    from capture.keying.sensor import CFA_PATTERNS
 
     kcfg = key_config or KeyConfig()
     pattern = kcfg.cfa if kcfg.cfa in CFA_PATTERNS else "RGGB"

@@ -19,16 +19,13 @@ import cv2
 import numpy as np
 
 from rig.errors import ConfigError, ShapeError
+from rig.formats.session.codecs import demosaic as session_demosaic
 
 if TYPE_CHECKING:
     from capture.keying.matte import KeyConfig
 
 CFA_PATTERNS = ("RGGB", "BGGR", "GRBG", "GBRG")
 _CHANNEL = {"R": 0, "G": 1, "B": 2}
-#: OpenCV demosaicing codes by the pattern's top-left 2x2 (OpenCV names a pattern after its
-#: second row: COLOR_BayerBG2RGB demosaics R G / G B).
-CV_DEMOSAIC = {"RGGB": cv2.COLOR_BayerBG2RGB, "BGGR": cv2.COLOR_BayerRG2RGB,
-               "GRBG": cv2.COLOR_BayerGB2RGB, "GBRG": cv2.COLOR_BayerGR2RGB}
 
 
 # --------------------------------------------------------------------------- linearisation
@@ -75,9 +72,10 @@ def demosaic(raw: np.ndarray, pattern: str = "RGGB") -> np.ndarray:
     photosite's own value, interpolates the other two channels)."""
     if raw.ndim != 2:
         raise ShapeError(f"a Bayer mosaic must have shape (H, W), got {raw.shape}")
-    if pattern not in CV_DEMOSAIC:
+    if pattern not in CFA_PATTERNS:
         raise ConfigError(f"unknown Bayer pattern {pattern!r}; use one of {CFA_PATTERNS}")
-    return cv2.cvtColor(np.ascontiguousarray(raw), CV_DEMOSAIC[pattern])
+    # the GenICam name of a pattern is its top-left 2 x 2 row by row: RGGB is BayerRG
+    return session_demosaic(raw, "Bayer" + pattern[:2])
 
 
 @functools.lru_cache(maxsize=16)
@@ -184,6 +182,6 @@ def prepare_frame(image: np.ndarray, config: KeyConfig, raw_pattern: str | None 
     return linearize(rgb, config), resolve_cfa(rgb, config, raw)
 
 
-__all__ = ["CFA_PATTERNS", "CV_DEMOSAIC", "as_rgb", "cfa_channel_map", "channel_weights",
+__all__ = ["CFA_PATTERNS", "as_rgb", "cfa_channel_map", "channel_weights",
            "demosaic", "detect_cfa", "linear_to_tone", "linearize", "prepare_frame",
            "resolve_cfa", "tone_to_linear_lut"]

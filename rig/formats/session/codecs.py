@@ -94,15 +94,26 @@ def decode(payload: bytes, record: FrameRecord) -> np.ndarray:
 
 #: GenICam Bayer names -> OpenCV conversion codes. OpenCV names a pattern after the second row
 #: (its COLOR_BayerBG2RGB demosaics an R G / G B mosaic, GenICam's BayerRG); checked in tests.
-_CV_BAYER = {"BayerRG": "COLOR_BayerBG2RGB", "BayerGR": "COLOR_BayerGB2RGB",
-             "BayerGB": "COLOR_BayerGR2RGB", "BayerBG": "COLOR_BayerRG2RGB"}
+#: GenICam Bayer names (the pattern's top-left 2 x 2, row by row) -> OpenCV's name of the same
+#: pattern: OpenCV names a pattern after its second row (COLOR_BayerBG2RGB converts R G / G B).
+_CV_BAYER = {"BayerRG": "BayerBG", "BayerGR": "BayerGB", "BayerGB": "BayerGR", "BayerBG": "BayerRG"}
 
 
-def demosaic(image: np.ndarray, pixel_format: str) -> np.ndarray:
-    """(H, W, 3) RGB from an (H, W) Bayer mosaic (OpenCV bilinear demosaicing)."""
+def bayer_conversion(pixel_format: str, to: str = "RGB") -> int | None:
+    """OpenCV's ``cvtColor`` code from a GenICam Bayer format (``BayerRG8``, ``BayerGB12``, ...)
+    to ``'RGB'`` or ``'GRAY'`` (bilinear demosaicing); None for a format that is not Bayer."""
     import cv2
 
-    code = _CV_BAYER.get(pixel_format[:7])
+    name = _CV_BAYER.get(pixel_format[:7])
+    return None if name is None else int(getattr(cv2, f"COLOR_{name}2{to}"))
+
+
+def demosaic(image: np.ndarray, pixel_format: str, to: str = "RGB") -> np.ndarray:
+    """(H, W, 3) RGB (or (H, W) grey with ``to='GRAY'``) from an (H, W) Bayer mosaic of a
+    GenICam ``pixel_format`` (OpenCV bilinear demosaicing: each photosite keeps its value)."""
+    import cv2
+
+    code = bayer_conversion(pixel_format, to)
     if code is None or image.ndim != 2:
         raise ShapeError(f"cannot demosaic a {pixel_format} image of shape {image.shape}")
-    return cv2.cvtColor(image, getattr(cv2, code))
+    return cv2.cvtColor(np.ascontiguousarray(image), code)
