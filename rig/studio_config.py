@@ -20,6 +20,7 @@ from typing import Any
 
 from rig.errors import FileFormatError
 from rig.fileio import atomic_write_text
+from rig.formats.fields import check_unique_names
 from rig.formats.yamlio import dump_yaml, load_yaml
 from rig.names import name_problem
 
@@ -104,10 +105,7 @@ def read_studio_config(path: str | Path) -> StudioConfig:
             pixel_format=c.get("pixel_format"), exposure_us=c.get("exposure_us"),
             gain_db=c.get("gain_db"), trigger_line=c.get("trigger_line"),
             extra={k: v for k, v in c.items() if k not in _CAM_KEYS}))
-    names = [c.name for c in cameras]
-    for n in names:
-        if names.count(n) > 1:
-            raise FileFormatError(path, "camera name used more than once", camera=n, field="name")
+    check_unique_names(cameras, path)
     tb = data.get("trigger_box") or {}
     if not isinstance(tb, dict):
         raise FileFormatError(path, "expected a mapping", field="trigger_box")

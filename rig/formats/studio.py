@@ -15,6 +15,7 @@ import numpy as np
 from rig.camera import OPENCV_DIST_LENGTHS, Camera, DeviceSettings
 from rig.errors import FileFormatError
 from rig.fileio import atomic_write_text
+from rig.formats.fields import check_unique_names
 from rig.formats.yamlio import dump_yaml, flow, load_yaml
 from rig.geometry.rotations import is_rotation
 from rig.names import name_problem
@@ -154,10 +155,7 @@ def rig_from_dict(data: Any, path: Path | None = None) -> Rig:
         if (problem := name_problem(cam.name)) is not None:
             raise FileFormatError(path, f"camera name {cam.name!r} cannot be used as a folder "
                                         f"name: {problem}", camera=f"#{i}", field="name")
-    names = [c.name for c in cameras]
-    for n in names:
-        if names.count(n) > 1:
-            raise FileFormatError(path, "camera name used more than once", camera=n, field="name")
+    check_unique_names(cameras, path)
     trig_d = data.get("trigger") or {}
     world_d = data.get("world") or {}
     if not isinstance(trig_d, dict):

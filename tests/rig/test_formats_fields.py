@@ -45,3 +45,16 @@ def test_one_file_per_camera_names_the_repeat_s_file(rig14):
     with pytest.raises(FileFormatError, match="camera name used more than once") as info:
         check_unique_names([rig14[0], rig14[1], rig14[1]], files, field="file name")
     assert info.value.path == files[2] and info.value.field == "file name"
+
+
+def test_studio_yaml_refuses_a_camera_name_used_twice(tmp_path):
+    """STUDIO.yaml goes through the same check as the calibration files."""
+    from rig.studio_config import FORMAT, read_studio_config
+
+    path = tmp_path / "STUDIO.yaml"
+    cams = "".join(f"  - {{name: {n}, driver: simulated, device: sim{i}}}\n"
+                   for i, n in enumerate(["cam00", "cam01", "cam01"]))
+    path.write_text(f"format: {FORMAT}\ncameras:\n{cams}")
+    with pytest.raises(FileFormatError, match="camera name used more than once") as info:
+        read_studio_config(path)
+    assert (info.value.path, info.value.camera, info.value.field) == (path, "cam01", "name")
