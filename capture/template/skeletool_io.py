@@ -38,6 +38,7 @@ import numpy as np
 
 from rig.errors import FileFormatError
 from rig.fileio import atomic_write_text, read_text
+from rig.formats.fields import parse_numbers
 from rig.formats.obj import read_obj, write_obj
 from rig.skeleton import Dof, Joint, Landmark, Skeleton
 
@@ -197,11 +198,9 @@ def _lines(path: Path) -> list[tuple[int, list[str]]]:
 
 
 def _floats(path: Path, n: int, tokens: list[str], field: str) -> np.ndarray:
-    try:
-        return np.array([float(x) for x in tokens], dtype=np.float64)
-    except ValueError:
-        raise FileFormatError(path, f"line {n}: expected numbers, got {' '.join(tokens)!r}",
-                              field=field) from None
+    """The finite numbers of line ``n`` (rig.formats.fields.parse_numbers: NaN or infinity is
+    a FileFormatError too)."""
+    return np.array(parse_numbers(tokens, path, n, camera=None, field=field), dtype=np.float64)
 
 
 def read_skeleton(path: str | Path, *, units_per_m: float = MM_PER_M) -> SkeletoolSkeleton:

@@ -113,3 +113,21 @@ def test_bad_files(tmp_path):
                  "markers: 0\nscaling joints: 0\ndofs: 0\n")
     with pytest.raises(FileFormatError, match="root must be the chain"):
         io.read_skeleton(p)
+
+
+@pytest.mark.parametrize("token, message", [("abc", "expected numbers"),
+                                            ("nan", "contains NaN or infinity")])
+def test_a_joint_line_that_is_not_finite_numbers_is_refused(tmp_path, skeleton, token, message):
+    """One number reader for the text formats (rig.formats.fields.parse_numbers): a joint's
+    offset that is not a finite number names the file, its line and the section."""
+    path = tmp_path / "s.skeleton"
+    io.write_skeleton(path, skeleton)
+    lines = path.read_text().splitlines()
+    k = lines.index(next(ln for ln in lines if ln.startswith("joints:"))) + 2  # the 2nd joint
+    tok = lines[k].split()
+    tok[3] = token
+    lines[k] = " ".join(tok)
+    path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(FileFormatError, match=f"line {k + 1}: {message}") as info:
+        io.read_skeleton(path)
+    assert info.value.path == path and info.value.field == "joints"
