@@ -23,6 +23,7 @@ import numpy as np
 from rig.errors import ConfigError, FileFormatError
 from rig.fileio import atomic_path, atomic_write_text
 from rig.formats.arrays import read_npz
+from rig.formats.obj import ObjSequence
 from rig.formats.yamlio import dump_yaml, load_yaml
 
 FORMATS = ("obj", "ply", "gltf", "usd", "video", "onnx")
@@ -65,14 +66,11 @@ def export_meshes(m: dict, a: dict, out: Path, fmt: str) -> list[Path]:
                                   "its faces differ from the result's")
         shutil.copyfile(tex, out / "texture.png")
         atomic_write_text(out / "template.mtl", "newmtl template\nKd 1 1 1\nmap_Kd texture.png\n")
-        vt = "".join(f"vt {u:.6f} {v:.6f}\n" for u, v in uv)
-        fl = "".join(f"f {a_ + 1}/{ta + 1} {b + 1}/{tb + 1} {c + 1}/{tc + 1}\n"
-                     for (a_, b, c), (ta, tb, tc) in zip(faces, face_uv))
+        # metres to the micrometre: a mesh sequence's files stay small
+        seq = ObjSequence(faces, uv=uv, face_uv=face_uv, mtllib="template.mtl",
+                          material="template", decimals=6)
         for f, V in zip(a["frames"], a["vertices"]):
-            p = out / f"frame_{int(f):06d}.obj"
-            vs = "".join(f"v {x:.6f} {y:.6f} {z:.6f}\n" for x, y, z in V)
-            atomic_write_text(p, f"mtllib template.mtl\nusemtl template\n{vs}{vt}{fl}")
-            written.append(p)
+            written.append(seq.write(out / f"frame_{int(f):06d}.obj", V))
     else:
         for f, V in zip(a["frames"], a["vertices"]):
             p = out / f"frame_{int(f):06d}.ply"

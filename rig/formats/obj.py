@@ -136,40 +136,70 @@ def _num(x: float) -> str:
     return repr(float(x))  # shortest text that reads back to the same float64
 
 
-def obj_text(vertices: np.ndarray, faces: np.ndarray, *, uv: np.ndarray | None = None,
-             face_uv: np.ndarray | None = None, comments: Iterable[str] = (),
-             mtllib: str | None = None, material: str | None = None) -> str:
-    """The text of an OBJ file, in this order: ``# comments``, ``mtllib``, ``v``, ``vt``,
-    ``usemtl``, ``f`` (1-based, ``a/ta`` corners where ``face_uv`` is given).
+class ObjSequence:
+    """OBJ files of one topology whose vertices change (a mesh sequence, or a single mesh):
+    the ``vt`` and ``f`` lines are formatted once, the ``v`` lines per :meth:`text`.
+
+    Each file holds, in this order: ``# comments``, ``mtllib``, ``v``, ``vt``, ``usemtl``,
+    ``f`` (1-based, ``a/ta`` corners where ``face_uv`` is given).
 
     Args:
-        vertices: (N, 3) positions, written as given (the caller converts units).
         faces: (T, 3) 0-based vertex indices.
         uv: (U, 2) texture coordinates; needed with ``face_uv``.
         face_uv: (T, 3) 0-based texture-coordinate index of each corner.
-        comments: one ``# `` line each, first in the file.
         mtllib: the material library named by an ``mtllib`` line.
         material: the material of every face (a ``usemtl`` line before them).
+        decimals: the vertices with this many decimals (e.g. 6: micrometres for metres);
+            None: the shortest text that reads back to the same float64.
     """
-    if (uv is None) != (face_uv is None):
-        raise ValueError("uv and face_uv go together")
-    lines = [f"# {c}" for c in comments]
-    if mtllib is not None:
-        lines.append(f"mtllib {mtllib}")
-    lines += [f"v {_num(x)} {_num(y)} {_num(z)}"
-              for x, y, z in np.asarray(vertices, dtype=np.float64).tolist()]
-    fv = (np.asarray(faces, dtype=np.int64) + 1).tolist()
-    if uv is not None and face_uv is not None:
-        lines += [f"vt {_num(u)} {_num(w)}" for u, w in np.asarray(uv, dtype=np.float64).tolist()]
-    if material is not None:
-        lines.append(f"usemtl {material}")
-    if face_uv is None:
-        lines += [f"f {a} {b} {c}" for a, b, c in fv]
-    else:
-        ft = (np.asarray(face_uv, dtype=np.int64) + 1).tolist()
-        lines += [f"f {a}/{ta} {b}/{tb} {c}/{tc}"
-                  for (a, b, c), (ta, tb, tc) in zip(fv, ft, strict=True)]
-    return "\n".join(lines) + "\n"
+
+    def __init__(self, faces: np.ndarray, *, uv: np.ndarray | None = None,
+                 face_uv: np.ndarray | None = None, mtllib: str | None = None,
+                 material: str | None = None, decimals: int | None = None) -> None:
+        if (uv is None) != (face_uv is None):
+            raise ValueError("uv and face_uv go together")
+        self._mtllib = f"mtllib {mtllib}\n" if mtllib is not None else ""
+        d = None if decimals is None else int(decimals)
+        self._v = None if d is None else f"v {{:.{d}f}} {{:.{d}f}} {{:.{d}f}}\n"
+        lines = []
+        fv = (np.asarray(faces, dtype=np.int64) + 1).tolist()
+        if uv is not None and face_uv is not None:
+            lines += [f"vt {_num(u)} {_num(w)}"
+                      for u, w in np.asarray(uv, dtype=np.float64).tolist()]
+        if material is not None:
+            lines.append(f"usemtl {material}")
+        if face_uv is None:
+            lines += [f"f {a} {b} {c}" for a, b, c in fv]
+        else:
+            ft = (np.asarray(face_uv, dtype=np.int64) + 1).tolist()
+            lines += [f"f {a}/{ta} {b}/{tb} {c}/{tc}"
+                      for (a, b, c), (ta, tb, tc) in zip(fv, ft, strict=True)]
+        self._tail = "".join(ln + "\n" for ln in lines)
+
+    def text(self, vertices: np.ndarray, comments: Iterable[str] = ()) -> str:
+        """The file of (N, 3) ``vertices`` (written as given: the caller converts units)."""
+        V = np.asarray(vertices, dtype=np.float64).tolist()
+        if self._v is None:
+            vs = "".join(f"v {_num(x)} {_num(y)} {_num(z)}\n" for x, y, z in V)
+        else:
+            vs = "".join(self._v.format(x, y, z) for x, y, z in V)
+        head = "".join(f"# {c}\n" for c in comments)
+        return head + self._mtllib + vs + self._tail
+
+    def write(self, path: str | Path, vertices: np.ndarray, comments: Iterable[str] = ()
+              ) -> Path:
+        """Write :meth:`text` to ``path`` atomically; returns ``path`` as a Path."""
+        path = Path(path)
+        atomic_write_text(path, self.text(vertices, comments))
+        return path
+
+
+def obj_text(vertices: np.ndarray, faces: np.ndarray, *, uv: np.ndarray | None = None,
+             face_uv: np.ndarray | None = None, comments: Iterable[str] = (),
+             mtllib: str | None = None, material: str | None = None) -> str:
+    """The text of one OBJ file (:class:`ObjSequence` with full float64 precision)."""
+    return ObjSequence(faces, uv=uv, face_uv=face_uv, mtllib=mtllib,
+                       material=material).text(vertices, comments)
 
 
 def write_obj(path: str | Path, vertices: np.ndarray, faces: np.ndarray, *,

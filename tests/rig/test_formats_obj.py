@@ -119,3 +119,27 @@ def test_required_texture_coordinates(tmp_path):
 def test_missing_file_is_a_file_format_error(tmp_path):
     with pytest.raises(FileFormatError, match="file not found"):
         read_obj(tmp_path / "absent.obj")
+
+
+def test_a_sequence_writes_each_frame_and_reads_back(tmp_path):
+    """ObjSequence (mesh sequences: studio export): the shared vt/f lines once, the vertices
+    per frame, at full precision or rounded to the given decimals."""
+    from rig.formats.obj import ObjSequence
+
+    rng = np.random.default_rng(0)
+    faces = np.array([[0, 1, 2], [0, 2, 3]])
+    uv, face_uv = rng.random((4, 2)), np.array([[0, 1, 2], [0, 2, 3]])
+    frames = rng.normal(size=(3, 4, 3))
+    full = ObjSequence(faces, uv=uv, face_uv=face_uv, mtllib="t.mtl", material="t")
+    micro = ObjSequence(faces, uv=uv, face_uv=face_uv, decimals=6)
+    for k, V in enumerate(frames):
+        text = full.text(V)
+        assert text == obj_text(V, faces, uv=uv, face_uv=face_uv, mtllib="t.mtl", material="t")
+        assert text.splitlines()[0] == "mtllib t.mtl" and "usemtl t" in text
+        m = read_obj(full.write(tmp_path / f"full_{k}.obj", V), require_uv=True)
+        np.testing.assert_array_equal(m.vertices, V)  # exact round trip
+        np.testing.assert_array_equal(m.faces, faces)
+        np.testing.assert_array_equal(m.face_uv, face_uv)
+        r = read_obj(micro.write(tmp_path / f"micro_{k}.obj", V))
+        np.testing.assert_allclose(r.vertices, V, rtol=0, atol=5e-7)
+        assert not np.array_equal(r.vertices, V)
