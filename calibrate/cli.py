@@ -116,7 +116,7 @@ def calibrate_board(
                                    cache=cache, lenses=lenses)
         t_solve = time.perf_counter() - t0
         _write_outputs(result, b, output, report, exports, model, refine, force or interrupted,
-                       t_solve, truth)
+                       t_solve, truth, workers or None)
     except StudioError:
         resume.finish(state)  # a failed run ends here: nothing to continue
         raise
@@ -197,12 +197,13 @@ def _export_path(output: Path, fmt: str) -> Path:
 
 
 def _write_outputs(result, b, output: Path, report: Path | None, exports: list[str], model: str,
-                   refine: str, overwrite: bool, t_solve: float, truth: Path | None) -> None:
+                   refine: str, overwrite: bool, t_solve: float, truth: Path | None,
+                   workers: int | None = None) -> None:
     from calibrate.quality import assess
     from rig.formats.registry import write_rig
     from rig.formats.studio import write_calibration
 
-    quality = assess(result)
+    quality = assess(result, workers=workers)
     rig = result.rig
     for cam, q in zip(rig.cameras, quality.cameras):
         cam.extra["rms_px"] = round(q.rms_px, 6)

@@ -8,6 +8,7 @@ sqrt(mean(dx^2 + dy^2)) = sqrt(2) x per coordinate).
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -193,11 +194,45 @@ def _solved_camera(inputs: dict, icam_intrinsics: int) -> _SolvedCamera:
     return _SolvedCamera(inputs, icam_intrinsics)
 
 
-def mrcal_uncertainty(result: CalibrationResult, quality: list[CameraQuality]) -> None:
+#: The solved problem in an uncertainty worker process (set once by its initializer).
+_WORKER_INPUTS: dict = {}
+
+#: Observed board views from which the per-camera uncertainty is worth worker processes: each
+#: camera's call factorises the whole problem (about 3.5 CPU s a camera at 14 cameras x 11,478
+#: views, docs/calibration.md section 6), against about a second to start a worker.
+PARALLEL_MIN_VIEWS = 2000
+
+
+def _set_worker_inputs(inputs: dict) -> None:
+    _WORKER_INPUTS["inputs"] = inputs
+
+
+def _camera_uncertainty(icam: int, image_size: tuple[int, int],
+                        inputs: dict | None = None) -> tuple[float, float]:
+    """mrcal's projection uncertainty (px, at infinity) of intrinsics index ``icam`` of the
+    solved problem ``inputs`` (a worker's own when None): at the image centre and the worst of
+    the four corners."""
+    import mrcal
+
+    inputs = _WORKER_INPUTS["inputs"] if inputs is None else inputs
+    w, h = image_size
+    q = np.array([[(w - 1) / 2, (h - 1) / 2], [0, 0], [w - 1, 0], [0, h - 1], [w - 1, h - 1]],
+                 dtype=np.float64)
+    v = mrcal.unproject(q, inputs["lensmodel"], inputs["intrinsics"][icam])
+    cov = mrcal.projection_uncertainty(v, model=_solved_camera(inputs, icam), atinfinity=True,
+                                       what="covariance")
+    sig = np.sqrt(np.trace(cov, axis1=-2, axis2=-1) / 2.0)
+    return float(sig[0]), float(np.max(sig[1:]))
+
+
+def mrcal_uncertainty(result: CalibrationResult, quality: list[CameraQuality],
+                      workers: int | None = None) -> None:
     """Fill ``uncertainty_px`` from mrcal's projection uncertainty (grid boards only).
 
     The solved state seeds an mrcal problem over the same inlier observations, which mrcal
     re-optimises (it barely moves) so that its covariance is evaluated at its own optimum.
+    The cameras' uncertainties are independent calls: on problems of at least
+    ``PARALLEL_MIN_VIEWS`` views they run in ``workers`` processes (None: one a core).
     """
     board = result.board
     if board is None or board.kind == "aprilgrid" or board.double_sided:
@@ -259,25 +294,31 @@ def mrcal_uncertainty(result: CalibrationResult, quality: list[CameraQuality]) -
         mrcal.optimize(**inputs)
     except Exception as err:  # mrcal raises plain exceptions on degenerate problems
         raise StudioError(f"mrcal uncertainty: the solve failed ({err})") from None
+    sizes = [(int(result.rig[c].image_size[0]), int(result.rig[c].image_size[1])) for c in range(C)]
+    n = min(C, workers if workers is not None else (os.cpu_count() or 1))
+    if n > 1 and len(obs_b) >= PARALLEL_MIN_VIEWS:
+        import multiprocessing
+
+        from rig.workers import process_pool
+
+        with process_pool(n, multiprocessing.get_context(), _set_worker_inputs,
+                          (inputs,)) as pool:
+            sig = list(pool.map(_camera_uncertainty, [intr_index[c] for c in range(C)], sizes))
+    else:
+        sig = [_camera_uncertainty(intr_index[c], sizes[c], inputs) for c in range(C)]
     for c in range(C):
-        model = _solved_camera(inputs, intr_index[c])
-        w, h = result.rig[c].image_size
-        q = np.array([[(w - 1) / 2, (h - 1) / 2], [0, 0], [w - 1, 0], [0, h - 1], [w - 1, h - 1]],
-                     dtype=np.float64)
-        v = mrcal.unproject(q, lensmodel, intrinsics[intr_index[c]])
-        cov = mrcal.projection_uncertainty(v, model=model, atinfinity=True, what="covariance")
-        sig = np.sqrt(np.trace(cov, axis1=-2, axis2=-1) / 2.0)
-        quality[c].uncertainty_px = float(sig[0])
-        quality[c].uncertainty_corner_px = float(np.max(sig[1:]))
+        quality[c].uncertainty_px, quality[c].uncertainty_corner_px = sig[c]
 
 
-def assess(result: CalibrationResult, *, uncertainty: bool = True, held_out: bool = True) -> QualityReport:
-    """Compute every quality figure and a verdict with its reasons."""
+def assess(result: CalibrationResult, *, uncertainty: bool = True, held_out: bool = True,
+           workers: int | None = None) -> QualityReport:
+    """Compute every quality figure and a verdict with its reasons (``workers``: processes for
+    the uncertainty of large problems, :func:`mrcal_uncertainty`)."""
     cams = camera_quality(result)
     lensed = result.lenses  # lenses from their own takes or a file: judged by calibrate.stages
     if uncertainty and len(lensed) < len(cams):
         try:
-            mrcal_uncertainty(result, cams)
+            mrcal_uncertainty(result, cams, workers)
         except StudioError as err:
             result.warnings.append(str(err))
     for q in cams:
