@@ -49,3 +49,31 @@ def test_real_model_on_one_frame(sim_session) -> None:
     err = min(np.median(np.linalg.norm(p - truth.uv[2, 1], axis=-1)[vis])
               for p in (uv, uv[mirror_permutation()]))
     assert err < MEDIAN_ERROR_PX
+
+
+def test_the_protobuf_notice_is_dropped_and_nothing_else(capsys):
+    """MediaPipe's bindings print 'AttributeError: ... GetPrototype' three times as they load
+    (protobuf >= 5); a user reads it as a failure. Only those lines go."""
+    import sys
+
+    from capture.keypoints.mediapipe_detector import _PROTOBUF_NOTICE, _without_protobuf_notice
+
+    with _without_protobuf_notice():
+        sys.stderr.write(f"AttributeError: {_PROTOBUF_NOTICE}\n")
+        sys.stderr.write("a real problem\n")
+        sys.stderr.write(f"AttributeError: {_PROTOBUF_NOTICE}\n")
+        print("stdout stays", flush=True)
+    out = capsys.readouterr()
+    assert out.err == "a real problem\n"
+    assert out.out == "stdout stays\n"
+
+
+def test_importing_mediapipe_prints_no_attribute_error():
+    pytest.importorskip("mediapipe")
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-c", "from capture.keypoints.mediapipe_detector "
+                           "import _import_mediapipe; _import_mediapipe()"],
+                          capture_output=True, text=True, check=True)
+    assert "GetPrototype" not in proc.stderr, proc.stderr
