@@ -35,6 +35,8 @@ gradient (a weight, like the boundary set).
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -71,12 +73,17 @@ def crop_affine(x0: Tensor, y0: Tensor, crop_width: Tensor, crop_height: Tensor,
 
 def project_to_dt(vertices: Tensor, cams: CameraTensors, scale: Tensor, offset: Tensor
                   ) -> Tensor:
-    """World vertices (B, N, 3) -> DT pixels (B, C, N, 2) with scale, offset (B, C, 2)."""
-    check_tensor(vertices, (None, None, 3), "vertices", like=cams.K)
+    """World vertices (B, N, 3) into every camera, or points (B, C, M, 3) chosen per camera,
+    -> DT pixels (B, C, N or M, 2) with scale, offset (B, C, 2)."""
+    if vertices.dim() == 4:
+        check_tensor(vertices, (None, len(cams), None, 3), "vertices", like=cams.K)
+    else:
+        check_tensor(vertices, (None, None, 3), "vertices", like=cams.K)
+        vertices = vertices.unsqueeze(1)
     B = vertices.shape[0]
     check_tensor(scale, (B, len(cams), 2), "scale", like=cams.K)
     check_tensor(offset, (B, len(cams), 2), "offset", like=cams.K)
-    uv = project_points(vertices.unsqueeze(1), cams)  # (B, C, N, 2)
+    uv = project_points(vertices, cams)  # (B, C, N, 2)
     return uv * scale.unsqueeze(-2) + offset.unsqueeze(-2)
 
 
@@ -157,28 +164,64 @@ def boundary_weights(dt: Tensor, uv: Tensor, vertices: Tensor, normals: Tensor,
         scale: (B, C, 2); boundary: (B, C, N) bool.
     """
     B, C, N = boundary.shape
-    M = int(boundary.sum(-1).max()) if boundary.numel() else 0
-    if M == 0:
+    sel = BoundarySet.of(boundary)
+    if sel.M == 0:
         return torch.ones(B, C, N, dtype=uv.dtype, device=uv.device)
-    # per view, the boundary vertices' indices in order, padded with vertex 0 up to the largest
-    # count: each boundary vertex goes to its rank among its view's boundary vertices, the
-    # others to a spare slot past the end
-    rank = torch.where(boundary, boundary.cumsum(-1) - 1, M)  # (B, C, N)
-    slots = torch.zeros(B, C, M + 1, dtype=torch.long, device=uv.device)
-    slots.scatter_(-1, rank, torch.arange(N, device=uv.device).expand(B, C, N))
-    idx = slots[..., :M]  # (B, C, M)
-    valid = torch.arange(M, device=uv.device) < boundary.sum(-1, keepdim=True)
+    r = _compact_weights(dt, sel.pick(uv), sel.pick(vertices.unsqueeze(1)),
+                         sel.pick(normals.unsqueeze(1)), cams, scale, opposing_weight)
+    return sel.spread(r, 1.0)
 
-    def pick(x: Tensor) -> Tensor:  # (B, C or 1, N, k) -> (B, C, M, k)
-        x = x.expand(B, C, N, x.shape[-1])
-        return torch.gather(x, -2, idx.unsqueeze(-1).expand(B, C, M, x.shape[-1]))
 
-    n2d = projected_normals(pick(vertices.unsqueeze(1)), pick(normals.unsqueeze(1)), cams, scale)
-    r = directional_weights(dt, pick(uv), n2d, opposing_weight)  # (B, C, M)
-    # the padding goes to a spare column past the end
-    out = torch.ones(B, C, N + 1, dtype=uv.dtype, device=uv.device)
-    out.scatter_(-1, torch.where(valid, idx, N), r)
-    return out[..., :N]
+@torch.no_grad()
+def _compact_weights(dt: Tensor, uv: Tensor, vertices: Tensor, normals: Tensor,
+                     cams: CameraTensors, scale: Tensor, opposing_weight: float) -> Tensor:
+    """rho (B, C, M) of points picked per view: uv (B, C, M, 2), vertices, normals
+    (B, C, M, 3)."""
+    n2d = projected_normals(vertices, normals, cams, scale)
+    return directional_weights(dt, uv, n2d, opposing_weight)
+
+
+class BoundarySet:
+    """Each view's boundary vertices, compacted: ``idx`` (B, C, M) their vertex indices in
+    order (padded with vertex 0 up to the largest count M), ``valid`` (B, C, M) which slots
+    hold one, ``rank`` (B, C, N) each boundary vertex's slot (M for the others)."""
+
+    def __init__(self, idx: Tensor, valid: Tensor, rank: Tensor) -> None:
+        self.idx, self.valid, self.rank = idx, valid, rank
+        self.M = idx.shape[-1]
+
+    @staticmethod
+    @torch.no_grad()
+    def of(boundary: Tensor) -> BoundarySet:
+        """From a (B, C, N) bool boundary mask: each boundary vertex goes to its rank among its
+        view's boundary vertices (a cumulative sum, not a sort), the others to a spare slot."""
+        B, C, N = boundary.shape
+        M = int(boundary.sum(-1).max()) if boundary.numel() else 0
+        rank = torch.where(boundary, boundary.cumsum(-1) - 1, M)  # (B, C, N)
+        slots = torch.zeros(B, C, M + 1, dtype=torch.long, device=boundary.device)
+        slots.scatter_(-1, rank, torch.arange(N, device=boundary.device).expand(B, C, N))
+        valid = torch.arange(M, device=boundary.device) < boundary.sum(-1, keepdim=True)
+        return BoundarySet(slots[..., :M], valid, rank)
+
+    def pick(self, x: Tensor) -> Tensor:
+        """(B, C or 1, N, k) per vertex -> (B, C, M, k) per slot (differentiable)."""
+        B, C, M = self.idx.shape
+        x = x.expand(B, C, x.shape[-2], x.shape[-1])
+        return torch.gather(x, -2, self.idx.unsqueeze(-1).expand(B, C, M, x.shape[-1]))
+
+    def spread(self, values: Tensor, fill: float) -> Tensor:
+        """(B, C, M) per slot -> (B, C, N) per vertex, ``fill`` off the boundary."""
+        B, C, M = values.shape
+        N = self.rank.shape[-1]
+        out = torch.full((B, C, N + 1), fill, dtype=values.dtype, device=values.device)
+        out.scatter_(-1, torch.where(self.valid, self.idx, N), values)  # padding: a spare column
+        return out[..., :N]
+
+    def slot_of(self, flat: Tensor) -> Tensor:
+        """Flat indices into (B * C * N) of boundary vertices -> flat indices into (B * C * M)."""
+        N = self.rank.shape[-1]
+        view = torch.div(flat, N, rounding_mode="floor")
+        return view * self.M + self.rank.reshape(-1)[flat]
 
 
 def silhouette_loss(dt: Tensor, uv: Tensor, boundary: Tensor, rho: Tensor | None = None
@@ -310,6 +353,64 @@ def _nearest_boundary_vertex(contour: Tensor, uv: Tensor, boundary: Tensor, radi
     return torch.cat(verts), torch.cat(pixs)
 
 
+def boundary_silhouette(vertices: Tensor, faces: Tensor, cams: CameraTensors, dt: Tensor,
+                        scale: Tensor, offset: Tensor, *, views: Tensor | None = None,
+                        directional: bool = True, opposing_weight: float = OPPOSING_WEIGHT,
+                        raster: RasterMethod = "outline", front_only: bool = False,
+                        data_to_model: bool = False, mark: Callable[[str], None] | None = None
+                        ) -> tuple[Tensor, Tensor]:
+    """The silhouette term with its gradient through the boundary vertices only.
+
+    The same loss as :func:`silhouette_loss` (with rho) plus, with ``data_to_model``,
+    :func:`data_to_model_loss`, on the same boundary set: every vertex is projected without
+    gradient for the raster, the boundary set and the nearest-vertex search, and only each
+    view's boundary vertices (about a fifth) through the differentiable projection and the
+    DT sampling, the only ones the loss reads. Arguments as :func:`silhouette_term`;
+    ``views`` (B, C) bool, the frame has a sample of camera c (None: all); ``mark`` is called
+    with ``raster_boundary`` and ``rho`` after those parts (the training benchmark).
+    Returns the loss (B,) and the boundary mask (B, C, N).
+    """
+    B, C = vertices.shape[0], len(cams)
+    if dt.dim() != 4 or dt.shape[:2] != (B, C):
+        raise ShapeError(f"dt must have shape (B, C, H, W) = ({B}, {C}, H, W), got "
+                         f"{tuple(dt.shape)}")
+    H, W = dt.shape[-2:]
+    with torch.no_grad():
+        V = vertices.detach()
+        uv_all = project_to_dt(V, cams, scale, offset)  # (B, C, N, 2)
+        boundary = boundary_vertices(uv_all, coverage_mask(uv_all, faces, (W, H), method=raster,
+                                                           front_only=front_only))
+        if views is not None:
+            boundary = boundary & views[..., None]
+        sel = BoundarySet.of(boundary)
+    if mark:
+        mark("raster_boundary")
+    if sel.M == 0:
+        return vertices.new_zeros(B) + 0.0 * vertices.sum(), boundary
+    uv = project_to_dt(sel.pick(vertices.unsqueeze(1)), cams, scale, offset)  # (B, C, M, 2)
+    if directional:
+        with torch.no_grad():
+            n = vertex_normals(V, faces).unsqueeze(1)
+            rho = _compact_weights(dt, uv.detach(), sel.pick(V.unsqueeze(1)), sel.pick(n), cams,
+                                   scale, opposing_weight)
+            w = torch.where(sel.valid, rho, torch.zeros_like(rho))
+    else:
+        w = sel.valid.to(uv.dtype)
+    if mark:
+        mark("rho")
+    D = sample_dt(dt, uv)  # (B, C, M)
+    loss = (w * D * D).sum(dim=(1, 2))
+    if data_to_model:
+        r = DATA_TO_MODEL_RADIUS_PX * W / 350.0
+        vert, pix = _nearest_boundary_vertex(contour_pixels(dt), uv_all, boundary, r)
+        if len(vert):
+            picked = uv.reshape(-1, 2)[sel.slot_of(vert)]  # (P, 2), differentiable
+            sq = ((picked - pix.to(uv.dtype)) ** 2).sum(-1)
+            loss = loss.index_add(0, torch.div(vert, C * uv_all.shape[-2],
+                                               rounding_mode="floor"), sq)
+    return loss, boundary
+
+
 def silhouette_term(vertices: Tensor, faces: Tensor, cams: CameraTensors, dt: Tensor,
                     scale: Tensor, offset: Tensor, *, directional: bool = True,
                     opposing_weight: float = OPPOSING_WEIGHT, raster: RasterMethod = "outline",
@@ -330,19 +431,6 @@ def silhouette_term(vertices: Tensor, faces: Tensor, cams: CameraTensors, dt: Te
     Returns:
         the loss (B,) and the boundary mask (B, C, N).
     """
-    if dt.dim() != 4 or dt.shape[:2] != (vertices.shape[0], len(cams)):
-        raise ShapeError(f"dt must have shape (B, C, H, W) = ({vertices.shape[0]}, {len(cams)}, "
-                         f"H, W), got {tuple(dt.shape)}")
-    uv = project_to_dt(vertices, cams, scale, offset)
-    H, W = dt.shape[-2:]
-    boundary = boundary_vertices(uv, coverage_mask(uv, faces, (W, H), method=raster,
-                                                   front_only=front_only))
-    rho = None
-    if directional:
-        V = vertices.detach()
-        rho = boundary_weights(dt, uv.detach(), V, vertex_normals(V, faces), cams, scale,
-                               boundary, opposing_weight)
-    loss = silhouette_loss(dt, uv, boundary, rho)
-    if data_to_model:
-        loss = loss + data_to_model_loss(dt, uv, boundary)
-    return loss, boundary
+    return boundary_silhouette(vertices, faces, cams, dt, scale, offset, directional=directional,
+                               opposing_weight=opposing_weight, raster=raster,
+                               front_only=front_only, data_to_model=data_to_model)

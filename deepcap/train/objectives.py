@@ -14,19 +14,12 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
-import torch
 from torch import Tensor
 
 from deepcap.layers.character_model import CharacterModel
-from deepcap.layers.tensor_geometry import camera_to_world, vertex_normals
-from deepcap.layers.visibility import boundary_vertices, coverage_mask
+from deepcap.layers.tensor_geometry import camera_to_world
 from deepcap.losses import arap_loss, keypoint_graph_loss, keypoint_loss, limit_loss
-from deepcap.losses.silhouette import (
-    boundary_weights,
-    data_to_model_loss,
-    project_to_dt,
-    silhouette_loss,
-)
+from deepcap.losses.silhouette import boundary_silhouette
 
 
 @dataclass
@@ -117,23 +110,10 @@ def defnet_objective(model: CharacterModel, pred: DeformedPrediction, A: Tensor,
             layer benchmark times them).
     """
     c, cams = model.character, model.cams
-    uv = project_to_dt(pred.vertices, cams, dt_scale, dt_offset)  # (B, C, N, 2)
-    with torch.no_grad():
-        D = dt.shape[-1]
-        cover = coverage_mask(uv.detach(), c.faces, (D, D), method=raster,  # type: ignore[arg-type]
-                              front_only=front_only)
-        boundary = boundary_vertices(uv.detach(), cover) & views[..., None]
-        if mark:
-            mark("raster_boundary")
-        V = pred.vertices.detach()
-        rho = boundary_weights(dt, uv.detach(), V, vertex_normals(V, c.faces), cams, dt_scale,
-                               boundary)
-        if mark:
-            mark("rho")
-    sil = silhouette_loss(dt, uv, boundary, rho)
-    if data_to_model:
-        sil = sil + data_to_model_loss(dt, uv, boundary)
-    sil = sil.mean()
+    sil = boundary_silhouette(pred.vertices, c.faces, cams, dt, dt_scale, dt_offset, views=views,
+                              raster=raster,  # type: ignore[arg-type]
+                              front_only=front_only, data_to_model=data_to_model,
+                              mark=mark)[0].mean()
     kpg = keypoint_graph_loss(pred.deformed_landmarks, cams, keypoints, confidence,
                               model.min_confidence).mean()
     arap = arap_loss(A, T, c.nodes, c.edges, c.edge_weights).mean()

@@ -299,3 +299,52 @@ def test_silhouette_term_adds_the_data_to_model_half_on_its_boundary(rig14, cams
     d2m = data_to_model_loss(dt, project_to_dt(V, cams64, scale, offset), boundary)
     assert float(d2m[0]) > 0
     np.testing.assert_allclose(both.numpy(), (eq11 + d2m).numpy(), rtol=1e-12)
+
+
+@pytest.mark.parametrize("directional", [True, False])
+def test_the_boundary_only_gradient_path_is_the_full_one(rig14, cams64, directional):
+    """``boundary_silhouette`` (what training runs: only the boundary vertices through the
+    differentiable projection and the DT sampling) against the term assembled from the
+    all-vertex pieces: the same loss and the same gradient on every vertex, a sample with a
+    missing view too."""
+    import trimesh
+
+    from deepcap.layers.tensor_geometry import vertex_normals
+    from deepcap.layers.visibility import boundary_vertices, coverage_mask
+    from deepcap.losses.silhouette import boundary_silhouette, boundary_weights
+
+    m = trimesh.creation.icosphere(subdivisions=3, radius=0.3)
+    rng = np.random.default_rng(9)
+    base = np.asarray(m.vertices) + [0.05, 0.0, 1.0]
+    V0 = torch.tensor(np.stack([base, base * [1.1, 0.9, 1.0] + rng.normal(0, 0.01, base.shape)]))
+    F_ = torch.as_tensor(np.asarray(m.faces), dtype=torch.long)
+    B, C = 2, len(rig14)
+    scale = torch.full((B, C, 2), 350 / 1024, dtype=torch.float64)
+    offset = torch.zeros(B, C, 2, dtype=torch.float64)
+    ys, xs = np.mgrid[0:350, 0:350]
+    disc = np.hypot(xs - 170.0, ys - 180.0) < 75.0
+    dt = torch.tensor(np.abs(signed_distance(disc)), dtype=torch.float64).expand(B, C, 350, 350)
+    views = torch.ones(B, C, dtype=torch.bool)
+    views[1, 3] = False
+
+    V = V0.clone().requires_grad_(True)
+    got, boundary = boundary_silhouette(V, F_, cams64, dt, scale, offset, views=views,
+                                        directional=directional, data_to_model=True)
+    g_got, = torch.autograd.grad(got.sum(), V)
+
+    W = V0.clone().requires_grad_(True)
+    uv = project_to_dt(W, cams64, scale, offset)
+    want_boundary = boundary_vertices(uv.detach(), coverage_mask(uv.detach(), F_, (350, 350),
+                                                                 method="outline"))
+    want_boundary &= views[..., None]
+    rho = (boundary_weights(dt, uv.detach(), W.detach(), vertex_normals(W.detach(), F_), cams64,
+                            scale, want_boundary) if directional else None)
+    want = (silhouette_loss(dt, uv, want_boundary, rho)
+            + data_to_model_loss(dt, uv, want_boundary))
+    g_want, = torch.autograd.grad(want.sum(), W)
+
+    assert torch.equal(boundary, want_boundary) and not boundary[1, 3].any()
+    assert float(want.min()) > 0
+    np.testing.assert_allclose(got.detach().numpy(), want.detach().numpy(), rtol=1e-12)
+    np.testing.assert_allclose(g_got.numpy(), g_want.numpy(), rtol=1e-9, atol=1e-12)
+    assert (g_got.abs().sum(-1) > 0).sum() > 50  # the boundary vertices get the gradient
