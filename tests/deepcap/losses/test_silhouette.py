@@ -279,20 +279,30 @@ def test_data_to_model_kdtree_and_distance_matrix_agree():
     assert len(a) > 100 and a == b
 
 
-def test_silhouette_term_adds_the_data_to_model_half_on_its_boundary(rig14, cams64):
-    """``silhouette_term(data_to_model=True)`` is Eq. 11 plus ``data_to_model_loss`` of the same
-    boundary set, and the second half is not zero for a sphere beside its mask's disc."""
+def _sphere_beside_disc(C: int, B: int, centre: tuple[float, float], radius_px: float):
+    """A 0.3 m icosphere 1 m in front of the rig (sample 0; later samples squashed and jittered),
+    and the distance image of a disc in every 350 px view: V (B, N, 3), faces, scale, offset,
+    dt (B, C, 350, 350)."""
     import trimesh
 
     m = trimesh.creation.icosphere(subdivisions=3, radius=0.3)
-    V = torch.tensor(np.asarray(m.vertices) + [0.05, 0.0, 1.0])[None]
-    F_ = torch.as_tensor(np.asarray(m.faces), dtype=torch.long)
-    B, C = 1, len(rig14)
+    rng = np.random.default_rng(9)
+    base = np.asarray(m.vertices) + [0.05, 0.0, 1.0]
+    V = np.stack([base] + [base * [1.1, 0.9, 1.0] + rng.normal(0, 0.01, base.shape)
+                           for _ in range(B - 1)])
     scale = torch.full((B, C, 2), 350 / 1024, dtype=torch.float64)
     offset = torch.zeros(B, C, 2, dtype=torch.float64)
     ys, xs = np.mgrid[0:350, 0:350]
-    disc = np.hypot(xs - 175.0, ys - 175.0) < 70.0
+    disc = np.hypot(xs - centre[0], ys - centre[1]) < radius_px
     dt = torch.tensor(np.abs(signed_distance(disc)), dtype=torch.float64).expand(B, C, 350, 350)
+    return (torch.tensor(V), torch.as_tensor(np.asarray(m.faces), dtype=torch.long), scale,
+            offset, dt)
+
+
+def test_silhouette_term_adds_the_data_to_model_half_on_its_boundary(rig14, cams64):
+    """``silhouette_term(data_to_model=True)`` is Eq. 11 plus ``data_to_model_loss`` of the same
+    boundary set, and the second half is not zero for a sphere beside its mask's disc."""
+    V, F_, scale, offset, dt = _sphere_beside_disc(len(rig14), 1, (175.0, 175.0), 70.0)
     eq11, boundary = silhouette_term(V, F_, cams64, dt, scale, offset)
     both, boundary2 = silhouette_term(V, F_, cams64, dt, scale, offset, data_to_model=True)
     assert torch.equal(boundary, boundary2)
@@ -307,23 +317,12 @@ def test_the_boundary_only_gradient_path_is_the_full_one(rig14, cams64, directio
     differentiable projection and the DT sampling) against the term assembled from the
     all-vertex pieces: the same loss and the same gradient on every vertex, a sample with a
     missing view too."""
-    import trimesh
-
     from deepcap.layers.tensor_geometry import vertex_normals
     from deepcap.layers.visibility import boundary_vertices, coverage_mask
     from deepcap.losses.silhouette import boundary_silhouette, boundary_weights
 
-    m = trimesh.creation.icosphere(subdivisions=3, radius=0.3)
-    rng = np.random.default_rng(9)
-    base = np.asarray(m.vertices) + [0.05, 0.0, 1.0]
-    V0 = torch.tensor(np.stack([base, base * [1.1, 0.9, 1.0] + rng.normal(0, 0.01, base.shape)]))
-    F_ = torch.as_tensor(np.asarray(m.faces), dtype=torch.long)
     B, C = 2, len(rig14)
-    scale = torch.full((B, C, 2), 350 / 1024, dtype=torch.float64)
-    offset = torch.zeros(B, C, 2, dtype=torch.float64)
-    ys, xs = np.mgrid[0:350, 0:350]
-    disc = np.hypot(xs - 170.0, ys - 180.0) < 75.0
-    dt = torch.tensor(np.abs(signed_distance(disc)), dtype=torch.float64).expand(B, C, 350, 350)
+    V0, F_, scale, offset, dt = _sphere_beside_disc(C, B, (170.0, 180.0), 75.0)
     views = torch.ones(B, C, dtype=torch.bool)
     views[1, 3] = False
 
