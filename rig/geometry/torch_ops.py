@@ -71,9 +71,6 @@ def mat_mul(A: Tensor, B: Tensor) -> Tensor:
     return out
 
 
-_mv = mat_vec
-_mm = mat_mul
-
 
 def _skew(v: Tensor) -> Tensor:
     """(..., 3) -> (..., 3, 3) cross-product matrices ``[v]_x``."""
@@ -387,7 +384,7 @@ def world_to_camera(X_world: Tensor, cams: CameraTensors) -> Tensor:
     """World points (..., C, N, 3) -> camera coordinates (..., C, N, 3) for cameras (C,)."""
     _point_batch(X_world, cams, "X_world", 3)
     R = cams.R_cam_world.unsqueeze(-3)  # (*S, 1, 3, 3)
-    return _mv(R, X_world) + cams.t_cam_world.unsqueeze(-2)
+    return mat_vec(R, X_world) + cams.t_cam_world.unsqueeze(-2)
 
 
 def project_camera_points(X_cam: Tensor, cams: CameraTensors) -> Tensor:
@@ -442,7 +439,7 @@ class _FixedCameraProjection(torch.autograd.Function):
     @staticmethod
     def forward(ctx, X_world: Tensor, K: Tensor, dist: Tensor, R: Tensor,
                 t: Tensor, terms: LensTerms) -> Tensor:
-        X = _mv(R.unsqueeze(-3), X_world) + t.unsqueeze(-2)  # (..., C, N, 3)
+        X = mat_vec(R.unsqueeze(-3), X_world) + t.unsqueeze(-2)  # (..., C, N, 3)
         z = X[..., 2:3]
         front = z > 0
         zs = torch.where(front, z, torch.ones_like(z))
@@ -468,7 +465,7 @@ class _FixedCameraProjection(torch.autograd.Function):
         a1 = e0 * J_d[..., 0, 1] + e1 * J_d[..., 1, 1]
         zi = 1.0 / zs[..., 0]
         h = torch.stack([a0 * zi, a1 * zi, -(a0 * xy[..., 0] + a1 * xy[..., 1]) * zi], dim=-1)
-        grad = _mv(R.transpose(-1, -2).unsqueeze(-3), h)  # R^T h, (..., C, N, 3)
+        grad = mat_vec(R.transpose(-1, -2).unsqueeze(-3), h)  # R^T h, (..., C, N, 3)
         return grad.sum_to_size(ctx.points_shape), None, None, None, None, None
 
 
@@ -490,7 +487,7 @@ def undistort_pixels(uv: Tensor, cams: CameraTensors,
 
 def camera_centers(cams: CameraTensors) -> Tensor:
     """(*S, 3) camera centres in the world, ``o = -R_cam_world^T t_cam_world``."""
-    return -_mv(cams.R_cam_world.transpose(-1, -2), cams.t_cam_world)
+    return -mat_vec(cams.R_cam_world.transpose(-1, -2), cams.t_cam_world)
 
 
 def rays_world(uv: Tensor, cams: CameraTensors,
@@ -498,7 +495,7 @@ def rays_world(uv: Tensor, cams: CameraTensors,
     """World rays through pixels (..., C, N, 2): origins (..., C, N, 3) (the camera centres)
     and unit directions (..., C, N, 3)."""
     d_cam = unproject(uv, cams, iterations)
-    d = _mv(cams.R_cam_world.transpose(-1, -2).unsqueeze(-3), d_cam)  # R^T d, (..., C, N, 3)
+    d = mat_vec(cams.R_cam_world.transpose(-1, -2).unsqueeze(-3), d_cam)  # R^T d, (..., C, N, 3)
     d = d / torch.linalg.vector_norm(d, dim=-1, keepdim=True)  # |d| >= 1: safe
     o = camera_centers(cams).unsqueeze(-2).expand_as(d)
     return o, d
@@ -511,7 +508,7 @@ def projection_matrices(cams: CameraTensors) -> Tensor:
     pixel (u, v); like :meth:`rig.camera.Camera.projection_matrix`, distortion is not in it.
     """
     K, R, t = cams.K, cams.R_cam_world, cams.t_cam_world
-    top = torch.cat([_mm(K, R), _mv(K, t).unsqueeze(-1)], dim=-1)  # (*S, 3, 4)
+    top = torch.cat([mat_mul(K, R), mat_vec(K, t).unsqueeze(-1)], dim=-1)  # (*S, 3, 4)
     bottom = torch.zeros_like(top[..., :1, :])
     bottom[..., 0, 3] = 1.0
     return torch.cat([top, bottom], dim=-2)
