@@ -281,16 +281,27 @@ def data_to_model_loss(dt: Tensor, uv: Tensor, boundary: Tensor,
         (B,) squared DT pixels.
     """
     B, C, H, W = dt.shape
-    N = uv.shape[-2]
-    check_tensor(boundary, (B, C, N), "boundary", floating=False)
+    check_tensor(boundary, (B, C, uv.shape[-2]), "boundary", floating=False)
+    out = _data_to_model(dt, uv.detach(), boundary, lambda vert: uv.reshape(-1, 2)[vert],
+                         radius_px)
+    return out if out is not None else uv.new_zeros(B) + 0.0 * uv.sum()  # keeps the graph
+
+
+def _data_to_model(dt: Tensor, uv_search: Tensor, boundary: Tensor,
+                   picked: Callable[[Tensor], Tensor], radius_px: float | None = None
+                   ) -> Tensor | None:
+    """:func:`data_to_model_loss` (B,), or None where no contour pixel has a vertex in reach:
+    the search on ``uv_search`` (B, C, N, 2, no gradient), the differentiable pixels of the
+    matched vertices from ``picked(flat indices into B * C * N)`` (P, 2)."""
+    B, C, H, W = dt.shape
+    N = uv_search.shape[-2]
     r = DATA_TO_MODEL_RADIUS_PX * W / 350.0 if radius_px is None else float(radius_px)
-    vert, pix = _nearest_boundary_vertex(contour_pixels(dt), uv.detach(), boundary, r)
-    out = uv.new_zeros(B)
+    vert, pix = _nearest_boundary_vertex(contour_pixels(dt), uv_search, boundary, r)
     if len(vert) == 0:
-        return out + 0.0 * uv.sum()  # keeps the graph (and a zero gradient) for backward
-    picked = uv.reshape(-1, 2)[vert]  # (P, 2), differentiable
-    sq = ((picked - pix.to(uv.dtype)) ** 2).sum(-1)
-    return out.index_add(0, torch.div(vert, C * N, rounding_mode="floor"), sq)
+        return None
+    p = picked(vert)
+    sq = ((p - pix.to(p.dtype)) ** 2).sum(-1)
+    return p.new_zeros(B).index_add(0, torch.div(vert, C * N, rounding_mode="floor"), sq)
 
 
 @torch.no_grad()
@@ -401,13 +412,10 @@ def boundary_silhouette(vertices: Tensor, faces: Tensor, cams: CameraTensors, dt
     D = sample_dt(dt, uv)  # (B, C, M)
     loss = (w * D * D).sum(dim=(1, 2))
     if data_to_model:
-        r = DATA_TO_MODEL_RADIUS_PX * W / 350.0
-        vert, pix = _nearest_boundary_vertex(contour_pixels(dt), uv_all, boundary, r)
-        if len(vert):
-            picked = uv.reshape(-1, 2)[sel.slot_of(vert)]  # (P, 2), differentiable
-            sq = ((picked - pix.to(uv.dtype)) ** 2).sum(-1)
-            loss = loss.index_add(0, torch.div(vert, C * uv_all.shape[-2],
-                                               rounding_mode="floor"), sq)
+        d2m = _data_to_model(dt, uv_all, boundary,
+                             lambda vert: uv.reshape(-1, 2)[sel.slot_of(vert)])
+        if d2m is not None:
+            loss = loss + d2m
     return loss, boundary
 
 
