@@ -47,8 +47,12 @@ import numpy as np
 from rig.fileio import atomic_write_text
 
 CLASSES = ("motion_blur", "boundary", "dark_clothing", "green_clothing", "shadow", "other")
-MODES = {"plates": False, "estimated": True}
-"""Mode -> ``estimate`` (``studio key --estimate``: the background estimated from the take)."""
+MODES = {"plates": (False, False), "estimated": (True, False),
+         "plates+motion": (False, True), "estimated+motion": (True, True)}
+"""Mode -> (``estimate``, ``motion``): ``studio key --estimate`` (the background estimated
+from the take), and ``--shutter`` set to the take's exposure (the camera setting a user knows:
+half the frame interval), which keys every frame again with its motion smear measured against
+its neighbours. The take without motion blur runs the first two only."""
 
 
 def take_config(quick: bool, motion_blur: bool = True):
@@ -58,9 +62,10 @@ def take_config(quick: bool, motion_blur: bool = True):
 
     if quick:
         cfg = KeyingCasesConfig(n_cameras=2, n_frames=2, image_size=(384, 384),
-                                blur_subframes=4, n_vertices=3000, texture_size_px=512)
+                                blur_subframes=4, n_vertices=3000, texture_size_px=512,
+                                context_frames=1)
     else:
-        cfg = KeyingCasesConfig()
+        cfg = KeyingCasesConfig(context_frames=1)
     return cfg if motion_blur else replace(cfg, blur_subframes=1)
 
 
@@ -286,20 +291,25 @@ def run(take: Path, quick: bool = False, seed: int = 0, keyed_root: Path | None 
                  "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
                              "opencv": cv2.__version__},
                  "modes": {}}
-    for mode, estimate in MODES.items():
+    shutter = take_config(quick, motion_blur).shutter_fraction
+    for mode, (estimate, motion) in MODES.items():
+        if motion and not motion_blur:
+            continue
         out = keyed_root / mode
         if out.exists():
             import shutil
 
             shutil.rmtree(out)
         t0 = time.perf_counter()
-        run_key(take, out, workers=1, soft=True, progress=False, estimate=estimate)
+        keyed = run_key(take, out, workers=1, soft=True, progress=False, estimate=estimate,
+                        shutter=shutter if motion else None).keyed
         sec = time.perf_counter() - t0
         rows = score_keyed(take, out)
         res["modes"][mode] = {"summary": summarise(rows), "per_frame": rows,
-                              "key_s_per_frame": sec / len(rows)}
+                              "key_s_per_frame": sec / max(keyed, 1)}
     if motion_blur:
         res["blur_limit"] = blur_limit(take, keyed_root / "plates")
+        res["blur_limit_motion"] = blur_limit(take, keyed_root / "plates+motion")
     return res
 
 
@@ -325,11 +335,14 @@ def print_table(res: dict) -> None:
               f"{b['unmix_nearest_full']['mean']:.4f} / {b['unmix_nearest_full']['worst']:.4f}; "
               "implied foreground off that colour by "
               f"{b['implied_fg_offset']['median_of_frames']:.2f} of the contrast (median)")
-        e = b["errors"]
-        print(f"  their errors per frame: {e['outward_mean']:.0f} keyed foreground below "
-              f"coverage 0.5 (median coverage {e['outward_coverage_median']:.2f}, "
-              f"{100 * e['outward_in_sure_foreground']:.0f} % in the sure foreground), "
-              f"{e['inward_mean']:.0f} the other way")
+        for label, key in (("", "blur_limit"), (" with the motion key", "blur_limit_motion")):
+            if key not in res:
+                continue
+            e = res[key]["errors"]
+            print(f"  their errors per frame{label}: {e['outward_mean']:.0f} keyed foreground "
+                  f"below coverage 0.5 (median coverage {e['outward_coverage_median']:.2f}, "
+                  f"{100 * e['outward_in_sure_foreground']:.0f} % in the sure foreground), "
+                  f"{e['inward_mean']:.0f} the other way")
 
 
 def markdown(res: dict, label: str = "") -> str:

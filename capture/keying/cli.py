@@ -16,6 +16,11 @@ Output (docs/keying.md)::
     OUT/background/<camera>.npz         the camera's background model
     OUT/key.json                        summary: counts, skipped corrupt images, settings
 
+Motion blur (``--shutter``, docs/keying.md "Motion blur"): with the exposure known as a
+fraction of the frame interval (a session's ``exposure_us`` times its trigger rate, or given),
+every frame is keyed on its own, then again with the width of its motion smear measured
+against the frames one trigger before and after (:mod:`capture.keying.motion`).
+
 Every file is written atomically; a rerun skips frames whose outputs exist (resume). Corrupt
 or unreadable images are listed and skipped: the command then exits with code 1 (0 when every
 frame was keyed; 2 for usage errors).
@@ -127,6 +132,10 @@ class ImageFolderSource:
     def plates(self, camera: str) -> list[np.ndarray]:
         return [read_image(p) for p in _images_in(self.root / "background" / camera)]
 
+    def shutter(self, camera: str) -> float | None:
+        """An image folder does not say how long its frames were exposed."""
+        return None
+
 
 class SessionSource:
     """Frames of a recorder session (trigger indices as ``<index:06d>`` frame names)."""
@@ -154,6 +163,17 @@ class SessionSource:
 
     def plates(self, camera: str) -> list[np.ndarray]:
         return [read_image(p) for p in _images_in(self.root / "background" / camera)]
+
+    def shutter(self, camera: str) -> float | None:
+        """The camera's exposure over the trigger interval (its recorded ``exposure_us`` times
+        the session's trigger rate); None when either is not recorded."""
+        exposure = self.session.camera_info(camera).settings.get("exposure_us")
+        rate = next((p.get("trigger", {}).get("rate_hz")
+                     for p in self.session.manifest["parts"].values()
+                     if (p.get("trigger") or {}).get("rate_hz")), None)
+        if not isinstance(exposure, int | float) or not rate or exposure <= 0:
+            return None
+        return min(float(exposure) * 1e-6 * float(rate), 1.0)
 
 
 def open_source(spec: SourceSpec) -> ImageFolderSource | SessionSource:
@@ -266,27 +286,87 @@ def background_job(spec: SourceSpec, camera: str, opts: KeyJobOptions) -> dict[s
             "corrupt": corrupt}
 
 
-def key_job(spec: SourceSpec, camera: str, frames: list[str], opts: KeyJobOptions
-            ) -> dict[str, Any]:
-    """Key ``frames`` of ``camera`` and write their outputs; returns counts and problems."""
+def frame_neighbours(frames: list[str]) -> dict[str, tuple[str | None, str | None]]:
+    """Every frame's neighbours, the frames one trigger (or one number: ``000131.png``) before
+    and after, where the camera has them (None otherwise; names without a number have none)."""
+    by_index: dict[int, str] = {}
+    for f in frames:
+        stem = Path(f).stem
+        if stem.isdigit():
+            by_index[int(stem)] = f
+    out: dict[str, tuple[str | None, str | None]] = {}
+    for f in frames:
+        stem = Path(f).stem
+        i = int(stem) if stem.isdigit() else None
+        out[f] = (None, None) if i is None else (by_index.get(i - 1), by_index.get(i + 1))
+    return out
+
+
+class _FirstPass:
+    """Frames of one camera keyed on their own, kept while a neighbour may still need them."""
+
+    def __init__(self, src, camera: str, model, opts: KeyJobOptions, pattern: str | None
+                 ) -> None:
+        self.src, self.camera, self.model, self.opts, self.pattern = \
+            src, camera, model, opts, pattern
+        self.cache: dict[str, Any] = {}
+        self.errors: dict[str, str] = {}
+
+    def get(self, frame: str | None):
+        """(image, KeyResult) of ``frame``, or None (no frame; unreadable: see ``errors``)."""
+        from capture.keying.matte import key_frame
+
+        if frame is None:
+            return None
+        if frame not in self.cache:
+            try:
+                image = self.src.read(self.camera, frame)
+                self.cache[frame] = (image, key_frame(image, self.model, self.opts.key,
+                                                      raw_pattern=self.pattern))
+            except (StudioError, KeyError) as err:
+                self.errors[frame] = str(err)
+                self.cache[frame] = None
+        return self.cache[frame]
+
+    def keep_only(self, frames: set[str]) -> None:
+        for f in [f for f in self.cache if f not in frames]:
+            del self.cache[f]
+
+
+def key_job(spec: SourceSpec, camera: str, frames: list[str], opts: KeyJobOptions,
+            motion: Any = None, neighbours: dict[str, tuple[str | None, str | None]] | None
+            = None) -> dict[str, Any]:
+    """Key ``frames`` of ``camera`` and write their outputs; returns counts and problems.
+    ``motion`` (capture.keying.motion.MotionConfig) with ``neighbours`` (frame -> the frames
+    one trigger before and after, :func:`frame_neighbours`): key each frame again with its
+    motion smear measured against them."""
     import cv2
 
     from capture.keying.background import load_background
-    from capture.keying.matte import foreground_rgba, key_frame
+    from capture.keying.matte import foreground_rgba
+    from capture.keying.motion import key_moving
     from rig.geometry.distance_crops import distance_transform_crop
 
     cv2.setNumThreads(1)
     src = open_source(spec)
     model = load_background(Path(opts.out) / "background" / f"{camera}.npz")
     pattern = src.raw_pattern(camera)
+    first = _FirstPass(src, camera, model, opts, pattern)
     done, corrupt = 0, []
     for f in frames:
-        try:
-            image = src.read(camera, f)
-            result = key_frame(image, model, opts.key, raw_pattern=pattern)
-        except (StudioError, KeyError) as err:
-            corrupt.append({"camera": camera, "frame": f, "error": str(err)})
+        own = first.get(f)
+        if own is None:
+            corrupt.append({"camera": camera, "frame": f, "error": first.errors[f]})
             continue
+        image, result = own
+        if motion is not None and neighbours is not None:
+            before, after = neighbours.get(f, (None, None))
+            prev, nxt = first.get(before), first.get(after)
+            result = key_moving(image, model, result, prev[1] if prev else None,
+                                nxt[1] if nxt else None, motion, opts.key, raw_pattern=pattern)
+            first.keep_only({f, *(g for g in (after,) if g is not None)})
+        else:
+            first.keep_only(set())
         # a resumed frame may miss only some outputs: write just those
         out, stem = Path(opts.out), Path(f).stem
         mask_png = out / camera / f"{stem}.png"
@@ -310,6 +390,32 @@ def key_job(spec: SourceSpec, camera: str, frames: list[str], opts: KeyJobOption
 
 
 # --------------------------------------------------------------------------------- the run
+def parse_shutter(text: str) -> float | str | None:
+    """``--shutter``'s value: ``auto``, ``off`` (None) or a fraction in (0, 1]."""
+    t = text.strip().lower()
+    if t in ("auto", "off"):
+        return None if t == "off" else "auto"
+    try:
+        value = float(t)
+    except ValueError:
+        value = float("nan")
+    if not 0 < value <= 1:
+        raise ConfigError(f"--shutter: expected auto, off or the exposure as a fraction of "
+                          f"the frame interval in (0, 1], got {text!r}")
+    return value
+
+
+def _motion_configs(src, cameras: list[str], shutter: float | str | None) -> dict[str, Any]:
+    """camera -> MotionConfig for the motion-blur key, or None (keyed frame by frame)."""
+    from capture.keying.motion import MotionConfig
+
+    out: dict[str, Any] = {}
+    for cam in cameras:
+        value = src.shutter(cam) if shutter == "auto" else shutter
+        out[cam] = None if value is None else MotionConfig(shutter=float(value))
+    return out
+
+
 @dataclass
 class KeySummary:
     """What :func:`run_key` did."""
@@ -356,8 +462,13 @@ def _run_jobs(fn, jobs: list[tuple], workers: int, on_done) -> list[Any]:
 def run_key(source: str | Path, out: str | Path, *, workers: int = 1, soft: bool = False,
             dt: bool = False, foreground: bool = False, background: str | Path | None = None,
             estimate: bool = False, raw: bool = False, cameras: list[str] | None = None,
-            key_config=None, progress: bool = True, chunk_frames: int = 8) -> KeySummary:
-    """Key a take (see the module docstring); the library side of ``studio key``."""
+            key_config=None, progress: bool = True, chunk_frames: int = 8,
+            shutter: float | str | None = "auto") -> KeySummary:
+    """Key a take (see the module docstring); the library side of ``studio key``.
+
+    ``shutter``: the exposure over the frame interval for the motion-blur key: a fraction in
+    (0, 1], ``"auto"`` (each camera's own where the source records it: sessions) or None
+    (every frame keyed on its own)."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
 
     from capture.keying.matte import KeyConfig
@@ -382,13 +493,18 @@ def run_key(source: str | Path, out: str | Path, *, workers: int = 1, soft: bool
     opts = KeyJobOptions(out=str(out), soft=soft, dt=dt, foreground=foreground,
                          estimate=estimate, background=bg_spec, key=kcfg)
     summary = KeySummary(cameras=names)
+    motions = _motion_configs(src, names, shutter)
     todo: dict[str, list[str]] = {}
+    neighbours: dict[str, dict[str, tuple[str | None, str | None]]] = {}
     for cam in names:
         frames = src.frames(cam)
         missing = [f for f in frames if not all(p.is_file() for p in opts.outputs(cam, f))]
         summary.skipped += len(frames) - len(missing)
         if missing:
             todo[cam] = missing
+            if motions[cam] is not None:
+                neighbours[cam] = {f: n for f, n in frame_neighbours(frames).items()
+                                   if f in set(missing)}
     total = sum(len(v) for v in todo.values())
     with Progress("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(),
                   TimeElapsedColumn(), disable=not progress) as bar:
@@ -402,8 +518,14 @@ def run_key(source: str | Path, out: str | Path, *, workers: int = 1, soft: bool
         for b in summary.backgrounds:
             summary.corrupt.extend(b.pop("corrupt"))
         t_key = bar.add_task(f"keying {total} frames", total=total)
-        jobs = [(spec, cam, frames[i:i + chunk_frames], opts)
-                for cam, frames in todo.items() for i in range(0, len(frames), chunk_frames)]
+        jobs = []
+        for cam, frames in todo.items():
+            # a chunk keys its two outer neighbours as well: longer chunks with motion
+            step = chunk_frames * (4 if motions[cam] is not None else 1)
+            for i in range(0, len(frames), step):
+                part = frames[i:i + step]
+                near = {f: neighbours[cam][f] for f in part} if cam in neighbours else None
+                jobs.append((spec, cam, part, opts, motions[cam], near))
 
         def done(job, r):
             bar.advance(t_key, len(job[2]))
@@ -420,7 +542,8 @@ def run_key(source: str | Path, out: str | Path, *, workers: int = 1, soft: bool
     summary.corrupt = unique
     report = {"format": "studio-key/1", "source": str(source), **asdict(summary),
               "config": asdict(kcfg), "outputs": {"soft": soft, "dt": dt,
-                                                  "foreground": foreground}}
+                                                  "foreground": foreground},
+              "motion": {cam: None if m is None else asdict(m) for cam, m in motions.items()}}
     atomic_write_text(out / "key.json", json.dumps(report, indent=1) + "\n")
     return summary
 
@@ -457,6 +580,12 @@ def key(
     sharp_edges: Annotated[bool, typer.Option("--sharp-edges", help="Point-sampled colour "
                                               "(renders without anti-aliasing): the "
                                               "sharp-edge rule of the matte.")] = False,
+    shutter: Annotated[str, typer.Option("--shutter", help="Exposure over the frame "
+                                         "interval, for motion blur: auto (a session's "
+                                         "exposure_us x trigger rate; image folders: off), "
+                                         "off, or a fraction in (0, 1]. Frames are then keyed "
+                                         "again with their smear measured against the frames "
+                                         "one trigger before and after.")] = "auto",
 ) -> None:
     """Key green-screen frames into masks (and soft mattes, DT crops, foregrounds).
 
@@ -477,7 +606,7 @@ def key(
     names = camera_names(cameras)
     summary = run_key(source, out, workers=workers or os.cpu_count() or 1, soft=soft, dt=dt,
                       foreground=foreground, background=background, estimate=estimate,
-                      raw=raw, cameras=names, key_config=kcfg)
+                      raw=raw, cameras=names, key_config=kcfg, shutter=parse_shutter(shutter))
     console = Console(stderr=False)
     sources = sorted({b["source"] for b in summary.backgrounds})
     console.print(f"keyed {summary.keyed} frames of {len(summary.cameras)} cameras into {out} "

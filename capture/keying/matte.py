@@ -39,6 +39,9 @@ the subject adds light of the screen's colour. The steps (docs/keying.md has the
    to the strongest neighbour as a lower bound of the coverage, and the spill-lit rule holds
    there too; on area-sampled edges (real optics) this pulls the edge out by about a pixel,
    so it is off by default.
+   With the width of the motion smear (:mod:`capture.keying.motion`, measured against the
+   neighbouring frames), the coarse key less deep than the smear joins the band, strong
+   chroma or not, and is unmixed against the colour of the nearest coarse key beyond it.
 5. **Clean-up** of ``alpha > 0.5`` (the soft matte's 0.5 level is the mask edge):
    connected components smaller than ``min_area_frac`` of the image or without a
    sure-foreground core are dropped (sensor noise); components with a core are kept however
@@ -145,6 +148,9 @@ class KeyConfig:
     plate_rel_error: float = 0.02
     """Relative error of the background model's colour, added to the noise (plate smoothing,
     light drift between plate and take)."""
+    smear_margin_px: int = 2
+    """With a motion smear (:func:`solve_matte`'s ``smear``): ``F`` of a smeared pixel comes
+    from the coarse key at least this far beyond the smear (its last pixels are mixed too)."""
 
     def __post_init__(self) -> None:
         if self.tone not in ("srgb", "gamma", "linear"):
@@ -295,10 +301,16 @@ def _rows_dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def solve_matte(lin: np.ndarray, bg: np.ndarray, d: np.ndarray, weights: np.ndarray,
-                noise: tuple[float, float], config: KeyConfig) -> np.ndarray:
+                noise: tuple[float, float], config: KeyConfig,
+                smear: np.ndarray | None = None) -> np.ndarray:
     """(H, W) float32 soft matte of linear ``lin`` (H, W, 3) against the background ``bg``
     (H, W, 3) given the chroma distance ``d`` (H, W), per-channel ``weights`` (H, W, 3) and the
     noise model ``(gain, floor)``: var = gain * value + floor**2.
+
+    ``smear`` (H, W), optional: the width in pixels of the motion smear across the edge near
+    each pixel (0: none; :mod:`capture.keying.motion` measures it from the neighbouring
+    frames). Coarse-key pixels less deep than it plus the band are not sure foreground,
+    however strong their chroma: :func:`_smeared_coverage` unmixes them.
 
     Whole-image steps run on the box; per-pixel steps only on the uncertain band (and its
     3x3 neighbours), which is what makes it fast. :mod:`capture.keying.torch_key` computes
@@ -317,16 +329,52 @@ def solve_matte(lin: np.ndarray, bg: np.ndarray, d: np.ndarray, weights: np.ndar
     fg_core = erode(coarse, cfg.core_erode_px) & (d > cfg.chroma_fg)
     band = dilate(coarse, cfg.band_px) & ~erode(coarse, cfg.band_px) & ~fg_core \
         & ~(bg_core & ~coarse)
+    smeared = source = None
+    if smear is not None and np.any(smear > 0):
+        smeared, source = _smear_region(coarse, smear, cfg)
+        fg_core &= ~smeared
+        band |= smeared
     alpha = coarse.astype(np.float32)
     alpha[fg_core] = 1.0
     if not band.any():
         return alpha
-    terms = _band_terms(lin, res, band, fg_core, cfg)
+    terms = _band_terms(lin, res, band, fg_core, cfg, smeared, source)
     bi = np.flatnonzero(band)
     a, c, c_out = _unmix(terms, bi, d, res, cfg)
     a = np.where(_bounce_lit(terms, bi, a, c, c_out, res, cfg), np.float32(1.0), a)
+    if smeared is not None and source is not None and source.any():
+        sel = smeared.reshape(-1)[bi]
+        a[sel] = _smeared_coverage(terms, bi[sel], res)
     alpha.reshape(-1)[bi] = a
     return alpha
+
+
+def _smear_region(coarse: np.ndarray, smear: np.ndarray, cfg: KeyConfig
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """(smeared, source) (H, W) bool: the coarse-key pixels less deep than the smear width
+    ``smear`` (H, W) plus the band, and the coarse key beyond them (eroded by
+    ``smear_margin_px`` more) whose colours are their ``F``."""
+    depth = cv2.distanceTransform(coarse.astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    smeared = coarse & (smear > 0) & (depth <= smear + np.float32(cfg.band_px))
+    source = erode(coarse, cfg.core_erode_px) & ~dilate(smeared, cfg.smear_margin_px)
+    return smeared, source
+
+
+def _smeared_coverage(t: _BandTerms, idx: np.ndarray, res: _Residuals) -> np.ndarray:
+    """(n,) coverage of the motion-smeared pixels ``idx`` (n,) (flat indices): least squares
+    for ``a`` in ``p - b = a (F - b)`` over the three channels, ``F`` the colour of the nearest
+    coarse-key pixel beyond the smear (:func:`_band_terms`). Against the background model
+    itself, not a local shadow factor (that comes from sure background a few pixels away,
+    which a wide smear does not have), and with the channels equally weighted (a smear is wide
+    and smooth, so the demosaic's interpolated channels are as good as the measured one; the
+    weighting is for edges a pixel wide)."""
+    pos = np.full(res.s.size, -1, np.int64)
+    pos[t.near_set] = np.arange(t.near_set.size)
+    b = res.bg[idx]
+    contrast = t.fg_col[pos[idx]] - b
+    a = _rows_dot(res.lin[idx] - b, contrast) / np.maximum(_rows_dot(contrast, contrast),
+                                                           np.float32(1e-12))
+    return np.clip(a, 0.0, 1.0).astype(np.float32)
 
 
 class _Residuals:
@@ -392,7 +440,10 @@ class _BandTerms:
 
 
 def _band_terms(lin: np.ndarray, res: _Residuals, band: np.ndarray, fg_core: np.ndarray,
-                cfg: KeyConfig) -> _BandTerms:
+                cfg: KeyConfig, smeared: np.ndarray | None = None,
+                source: np.ndarray | None = None) -> _BandTerms:
+    """The band's terms; where ``smeared`` (H, W) bool, F is the colour of the nearest pixel
+    of ``source`` (H, W) bool (a smear is wider than the Gaussians reach)."""
     f_near, w_near = normalized_convolution(lin, fg_core, cfg.fg_sigma_px)
     f_far, w_far = normalized_convolution(lin, fg_core, cfg.fg_far_sigma_px)
     near_set = np.flatnonzero(dilate(band, 1))
@@ -401,6 +452,16 @@ def _band_terms(lin: np.ndarray, res: _Residuals, band: np.ndarray, fg_core: np.
     fg_col = np.where(near[:, None], f_near.reshape(-1, 3)[near_set],
                       f_far.reshape(-1, 3)[near_set])
     has_fg = (w_near.reshape(-1) > 0.02) | (w_far.reshape(-1) > 1e-3)
+    if smeared is not None and source is not None and source.any():
+        _, labels = cv2.distanceTransformWithLabels((~source).astype(np.uint8), cv2.DIST_L2, 5,
+                                                    labelType=cv2.DIST_LABEL_PIXEL)
+        labels = np.asarray(labels, np.int64).reshape(-1)
+        src = np.flatnonzero(source)
+        pixel_of_label = np.zeros(int(labels.max()) + 1, np.int64)
+        pixel_of_label[labels[src]] = src
+        in_smear = smeared.reshape(-1)[near_set]
+        fg_col = np.where(in_smear[:, None], res.lin[pixel_of_label[labels[near_set]]], fg_col)
+        has_fg = has_fg | dilate(smeared, 1).reshape(-1)
     return _BandTerms(near_set, r, sb, fg_col, has_fg)
 
 
@@ -532,7 +593,7 @@ def lowres_factor(h: int, w: int) -> int:
 
 
 def key_frame(image: np.ndarray, background: BackgroundModel, config: KeyConfig | None = None,
-              *, raw_pattern: str | None = None) -> KeyResult:
+              *, raw_pattern: str | None = None, smear: np.ndarray | None = None) -> KeyResult:
     """Key one frame of a camera against its background model.
 
     Args:
@@ -541,6 +602,9 @@ def key_frame(image: np.ndarray, background: BackgroundModel, config: KeyConfig 
         background: the camera's :class:`capture.keying.background.BackgroundModel` (its
             ``cfa`` serves RGB input when ``config.cfa`` is ``auto``).
         config: key parameters.
+        smear: (H, W) width of the motion smear across the edge near each pixel, in pixels
+            (:func:`solve_matte`; :func:`capture.keying.motion.key_moving` measures it), or
+            None: the frame keyed on its own.
     Returns:
         :class:`KeyResult` with alpha (H, W) float32, mask (H, W) bool.
     """
@@ -566,7 +630,11 @@ def key_frame(image: np.ndarray, background: BackgroundModel, config: KeyConfig 
         d = plate_corrected_distance(d, lin, bg, background.noise, cfg,
                                      bright_test=background.source == "plates")
     weights = channel_weights((h, w), cfa, cfg.interpolated_weight)[ys, xs]
-    alpha[ys, xs] = solve_matte(lin, bg, d, weights, background.noise, cfg)
+    if smear is not None and smear.shape != (h, w):
+        raise ShapeError(f"the smear widths are {smear.shape[1]}x{smear.shape[0]}, the frame "
+                         f"{w}x{h}")
+    alpha[ys, xs] = solve_matte(lin, bg, d, weights, background.noise, cfg,
+                                None if smear is None else smear[ys, xs])
     mask[ys, xs] = clean_mask(alpha[ys, xs], d, cfg, image_area=h * w)
     return KeyResult(alpha=alpha, mask=mask, box=box, cfa=cfa)
 

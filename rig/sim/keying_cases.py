@@ -108,10 +108,17 @@ class KeyingCasesConfig:
     skirt_srgb: tuple = GREEN_SKIRT
     """The skirt's base and two plaid line colours."""
     shoes_srgb: tuple = BLACK_SHOES
+    context_frames: int = 0
+    """Frames also rendered on each side of every scored frame, consecutive as a camera
+    records them (for a key that reads the neighbouring frames). They get their truth too,
+    the light of the frame they surround, and are listed as ``context`` in ``cases.json``,
+    not in ``frames``."""
 
     def __post_init__(self) -> None:
         if self.n_cameras < 2 or self.n_frames < 1 or self.blur_subframes < 1:
             raise ConfigError("need n_cameras >= 2 (a rig), n_frames >= 1, blur_subframes >= 1")
+        if self.context_frames < 0:
+            raise ConfigError(f"context_frames must be >= 0, got {self.context_frames}")
         if self.supersample < 1 or self.supersample % 2 == 0:
             raise ConfigError(f"supersample must be odd and >= 1, got {self.supersample}")
         if not 0 <= self.contact_strength <= 1:
@@ -364,9 +371,17 @@ def write_keying_cases(out_dir: str | Path, config: KeyingCasesConfig | None = N
                          rng=np.random.default_rng(motion_ss))
     seq = subject.pose_sequence(motion)
     n_all = seq.vertices_world.shape[0]
-    if n_all < 3:
-        raise ConfigError(f"motion {cfg.motion!r} has {n_all} frames at {cfg.fps} fps: need 3")
-    picks = np.unique(np.linspace(1, n_all - 2, cfg.n_frames).round().astype(int))
+    ctx = cfg.context_frames
+    if n_all < 3 + 2 * ctx:
+        raise ConfigError(f"motion {cfg.motion!r} has {n_all} frames at {cfg.fps} fps: need "
+                          f"{3 + 2 * ctx}")
+    picks = np.unique(np.linspace(1 + ctx, n_all - 2 - ctx, cfg.n_frames).round().astype(int))
+    # every rendered frame with the index of the scored frame whose light it has
+    light: dict[int, int] = {}
+    for k, f in enumerate(picks):
+        for d in range(-ctx, ctx + 1):
+            light.setdefault(int(f) + d, k)
+    rendered = sorted(light.items())
     split = seq.vertices_world[:, np.asarray(subject.uv_vertex)]  # (F, U, 3)
     w, h = cfg.image_size
     png = [cv2.IMWRITE_PNG_COMPRESSION, 1]
@@ -386,7 +401,7 @@ def write_keying_cases(out_dir: str | Path, config: KeyingCasesConfig | None = N
                 cv2.imwrite(str(tmp / "background" / name / "000000.png"),
                             cv2.cvtColor(plate.rgb, cv2.COLOR_RGB2BGR), png)
                 floor = _floor_points(renderer, cam, scenes[0])
-                for k, f in enumerate(picks):
+                for f, k in rendered:
                     fr = render_case_frame(renderer, cam, split[f], split[f - 1], split[f + 1],
                                            subject, dark, green, scenes[k % 2], cfg,
                                            plate.linear_rgb, floor,
@@ -400,9 +415,10 @@ def write_keying_cases(out_dir: str | Path, config: KeyingCasesConfig | None = N
                                 np.round(fr.coverage * 65535).astype(np.uint16), png)
                     cv2.imwrite(str(gt / "classes" / name / stem), fr.classes, png)
                 if progress is not None:
-                    progress(f"rendered {name}: {len(picks)} frames")
+                    progress(f"rendered {name}: {len(rendered)} frames")
         info = {"format": "studio-keying-cases/1", "seed": seed, "config": asdict(cfg),
                 "cameras": rig.names, "frames": [int(f) for f in picks],
+                "context": sorted({f for f, _ in rendered} - {int(f) for f in picks}),
                 "class_bits": CLASS_BITS, "truth": "mask = coverage >= 0.5"}
         (gt / "cases.json").write_text(json.dumps(info, indent=1) + "\n", encoding="utf-8")
     return out_dir

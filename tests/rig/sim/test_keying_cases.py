@@ -167,3 +167,23 @@ def test_bad_config() -> None:
         KeyingCasesConfig(contact_strength=1.5)
     with pytest.raises(ConfigError):
         KeyingCasesConfig(n_frames=0)
+
+
+def test_context_frames_are_the_neighbours(tmp_path) -> None:
+    """``context_frames=1`` renders each scored frame's neighbours too, consecutive frames of
+    the same motion with their truth, listed apart from the scored frames."""
+    cfg = replace(SMALL, n_cameras=2, n_frames=1, context_frames=1)
+    take = write_keying_cases(tmp_path / "ctx", cfg, seed=4)
+    info = json.loads((take / "ground_truth" / "cases.json").read_text())
+    (f,) = info["frames"]
+    assert info["context"] == [f - 1, f + 1]
+    cam = info["cameras"][0]
+    assert sorted(p.name for p in (take / cam).iterdir()) == [f"{g:06d}.png"
+                                                              for g in (f - 1, f, f + 1)]
+    masks = [_read(take / "ground_truth" / "masks" / cam / f"{g:06d}.png") > 127
+             for g in (f - 1, f, f + 1)]
+    for m in (masks[0], masks[2]):  # the subject moved, but not far
+        inter, union = (m & masks[1]).sum(), (m | masks[1]).sum()
+        assert 0.6 < inter / union < 1.0
+    with pytest.raises(ConfigError):
+        KeyingCasesConfig(context_frames=-1)
