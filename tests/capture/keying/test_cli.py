@@ -113,11 +113,15 @@ def test_usage_errors(capture, tmp_path) -> None:
 
 def test_raw_session_and_estimated_background(small_session, keyed, tmp_path) -> None:
     """The raw Bayer frames as a recorder session (no plates: each camera's background is
-    estimated from the take) key like the demosaiced image folder with plates."""
+    estimated from the take) key like the demosaiced image folder with plates; a camera
+    whose exposure the session records gets the motion key (its smears here are narrow)."""
     from rig.formats.session import CameraInfo, SessionWriter
 
     session = tmp_path / "session"
-    infos = [CameraInfo(c, (384, 384), "BayerRG8") for c in CAMERAS]
+    # cam00 records its exposure: 4 ms at 50 Hz, a fifth of the frame interval
+    infos = [CameraInfo(c, (384, 384), "BayerRG8",
+                        settings={"exposure_us": 4000.0} if c == "cam00" else {})
+             for c in CAMERAS]
     with SessionWriter(session, infos, host="test", compress="zstd", frame_rate_hz=50.0,
                        rig_cameras=list(CAMERAS)) as writer:
         for i, f in enumerate(FRAMES):
@@ -130,6 +134,9 @@ def test_raw_session_and_estimated_background(small_session, keyed, tmp_path) ->
     report = json.loads((out / "key.json").read_text())
     assert report["cameras"] == ["cam00", "cam02"]
     assert {b["source"] for b in report["backgrounds"]} == {"estimated"}
+    # --shutter auto: the motion key where the session says how long a frame was exposed
+    assert report["motion"]["cam00"]["shutter"] == pytest.approx(0.2)
+    assert report["motion"]["cam02"] is None
     for c in ("cam00", "cam02"):
         for f in FRAMES:
             a, b = read_mask(out / c / f), read_mask(keyed / c / f)
