@@ -24,11 +24,14 @@ the subject adds light of the screen's colour. The steps (docs/keying.md has the
    neighbours, across the silhouette where it matters: the coarse boundary is **peeled**
    where the measured channel agrees with the (shadow-scaled) background within
    ``peel_sigma`` noise sigmas.
-4. **Matte in the uncertain band** around the coarse boundary: least squares for ``a`` in
-   ``p - s b = a (F - s b)`` over the channels of the pixel and its 3x3 neighbours, weighted
-   by noise and by whether the channel was measured (the colour filter array is that of raw
-   input, or detected in RGB made by bilinear demosaicing, as OpenCV's and this suite's
-   recorder make it). ``F`` is the local foreground colour (normalised convolution over the
+4. **Matte in the uncertain band** around the coarse boundary: least squares for the
+   coverage ``a`` in ``p = alpha F + (1 - a) s b`` over the channels of the pixel and its 3x3
+   neighbours, weighted by noise and by whether the channel was measured; ``alpha``, the
+   foreground's share, is pulled towards ``a`` by ``brightness_prior`` but left free, so a
+   foreground darker or brighter at its edge than ``F`` (grazing shading, the shaded side of
+   a limb) is counted by how much of the background is left (:func:`unmix_coverage`; the
+   colour filter array is that of raw input, or detected in RGB made by bilinear
+   demosaicing, as OpenCV's and this suite's recorder make it). ``F`` is the local foreground colour (normalised convolution over the
    sure foreground, spill included), ``s`` the local shadow factor (the same over the sure
    background). A pixel that leaves the background (measured channel, or three of its four
    neighbours), misses the mixing line through ``F`` by ``offline_sigma`` and is darker than
@@ -41,7 +44,9 @@ the subject adds light of the screen's colour. The steps (docs/keying.md has the
    so it is off by default.
    With the width of the motion smear (:mod:`capture.keying.motion`, measured against the
    neighbouring frames), the coarse key less deep than the smear joins the band, strong
-   chroma or not, and is unmixed against the colour of the nearest coarse key beyond it.
+   chroma or not, and is unmixed against the colour furthest from the background's colour
+   line along the inward normal within the smear's reach (the most covered pixel of the
+   smear: a limb smeared across its whole width has no sure foreground at all).
 5. **Clean-up** of ``alpha > 0.5`` (the soft matte's 0.5 level is the mask edge):
    connected components smaller than ``min_area_frac`` of the image or without a
    sure-foreground core are dropped (sensor noise); components with a core are kept however
@@ -148,9 +153,23 @@ class KeyConfig:
     plate_rel_error: float = 0.02
     """Relative error of the background model's colour, added to the noise (plate smoothing,
     light drift between plate and take)."""
+    brightness_prior: float = 1.0
+    """Weight of the prior that a band pixel's foreground is as bright as its estimate ``F``
+    (relative to the contrast ``|F - s b|^2``; :func:`unmix_coverage`). Large values give the
+    one-parameter unmix ``p - s b = a (F - s b)``; on the hard-case take 0.01, 0.1 and 1 gave
+    mean IoU 0.9857, 0.9862 and 0.9865 against 0.9860 for the one-parameter unmix
+    (docs/keying.md)."""
     smear_margin_px: int = 2
-    """With a motion smear (:func:`solve_matte`'s ``smear``): ``F`` of a smeared pixel comes
-    from the coarse key at least this far beyond the smear (its last pixels are mixed too)."""
+    """With a motion smear (:func:`solve_matte`'s ``smear``): ``F`` of a smeared pixel is
+    searched up to this far beyond the smear along the inward normal (its last pixels are
+    mixed too)."""
+    smear_brightness_prior: float = 0.03
+    """:attr:`brightness_prior` of the smeared pixels, unmixed against the background model
+    itself: across a smear the limb's shading changes (0.03, 0.1 and 0.3 gave 0.9889,
+    0.9887 and 0.9882)."""
+    smear_normal_sigma_px: float = 2.0
+    """Smoothing of the coarse key's signed distance whose gradient gives the inward normal
+    along which a smeared pixel's ``F`` is searched."""
 
     def __post_init__(self) -> None:
         if self.tone not in ("srgb", "gamma", "linear"):
@@ -162,6 +181,9 @@ class KeyConfig:
                               f"{self.chroma_bg}, {self.chroma_key}, {self.chroma_fg}")
         if self.band_px < 1 or self.core_erode_px < 0:
             raise ConfigError("band_px must be >= 1 and core_erode_px >= 0")
+        if not (self.brightness_prior > 0 and self.smear_brightness_prior > 0):
+            raise ConfigError("brightness_prior and smear_brightness_prior must be > 0, got "
+                              f"{self.brightness_prior}, {self.smear_brightness_prior}")
 
 
 @dataclass
@@ -300,6 +322,26 @@ def _rows_dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.einsum("...c,...c->...", a, b)
 
 
+def unmix_coverage(cc, cb, bb, cr, br, prior: float):
+    """Coverage ``a`` (unclipped) of the mix ``p = alpha F + (1 - a) B`` from the (weighted,
+    aggregated) dot products of the contrast ``C = F - B``, the background ``B`` and the
+    residual ``r = p - B``: ``cc = C.C``, ``cb = C.B``, ``bb = B.B``, ``cr = C.r``,
+    ``br = B.r``, arrays of one shape (numpy or torch: only arithmetic is used).
+
+    Least squares for the foreground's share ``alpha`` and the coverage ``a`` (the
+    background's share is ``1 - a``) in ``r = alpha F - a B = alpha C + (alpha - a) B``, plus
+    ``prior |C|^2 (alpha - a)^2``: ``alpha = a`` is the one-parameter unmix ``r = a C``
+    (``a = cr / cc``), which ``prior`` -> infinity gives; a small prior lets the foreground be
+    darker or brighter than ``F`` (grazing shading, the shaded side of a smeared limb) and
+    counts the coverage by the background that is left. The normal equations' determinant is
+    the Gram determinant of ``C`` and ``B`` plus ``prior cc^2``, so ``prior`` > 0 keeps the
+    2x2 system regular wherever ``cc > 0`` (a foreground of the background's hue, darker or
+    brighter, has only the prior to go on)."""
+    b22 = bb + prior * cc
+    det = cc * b22 - cb * cb
+    return ((b22 + cb) * cr - (cb + cc) * br) / (det + 1e-30)
+
+
 def solve_matte(lin: np.ndarray, bg: np.ndarray, d: np.ndarray, weights: np.ndarray,
                 noise: tuple[float, float], config: KeyConfig,
                 smear: np.ndarray | None = None) -> np.ndarray:
@@ -329,51 +371,89 @@ def solve_matte(lin: np.ndarray, bg: np.ndarray, d: np.ndarray, weights: np.ndar
     fg_core = erode(coarse, cfg.core_erode_px) & (d > cfg.chroma_fg)
     band = dilate(coarse, cfg.band_px) & ~erode(coarse, cfg.band_px) & ~fg_core \
         & ~(bg_core & ~coarse)
-    smeared = source = None
+    smeared = smear_fg = None
     if smear is not None and np.any(smear > 0):
-        smeared, source = _smear_region(coarse, smear, cfg)
+        smeared = _smear_region(coarse, smear, cfg)
         fg_core &= ~smeared
         band |= smeared
     alpha = coarse.astype(np.float32)
     alpha[fg_core] = 1.0
     if not band.any():
         return alpha
-    terms = _band_terms(lin, res, band, fg_core, cfg, smeared, source)
+    if smeared is not None and smear is not None:
+        smear_fg = _smear_colour(lin, bg, coarse, smear, smeared, noise, cfg)
+    terms = _band_terms(lin, res, band, fg_core, cfg, smear_fg)
     bi = np.flatnonzero(band)
     a, c, c_out = _unmix(terms, bi, d, res, cfg)
     a = np.where(_bounce_lit(terms, bi, a, c, c_out, res, cfg), np.float32(1.0), a)
-    if smeared is not None and source is not None and source.any():
-        sel = smeared.reshape(-1)[bi]
-        a[sel] = _smeared_coverage(terms, bi[sel], res)
+    if smear_fg is not None:
+        sel = np.isin(bi, smear_fg[0])
+        a[sel] = _smeared_coverage(terms, bi[sel], res, cfg)
     alpha.reshape(-1)[bi] = a
     return alpha
 
 
-def _smear_region(coarse: np.ndarray, smear: np.ndarray, cfg: KeyConfig
-                  ) -> tuple[np.ndarray, np.ndarray]:
-    """(smeared, source) (H, W) bool: the coarse-key pixels less deep than the smear width
-    ``smear`` (H, W) plus the band, and the coarse key beyond them (eroded by
-    ``smear_margin_px`` more) whose colours are their ``F``."""
+def _smear_region(coarse: np.ndarray, smear: np.ndarray, cfg: KeyConfig) -> np.ndarray:
+    """(H, W) bool: the coarse-key pixels less deep than the smear width ``smear`` (H, W)
+    plus the band, and the pixels next to them outside the coarse key where the smear reaches
+    (its last mixed pixels, which the chroma of a dark limb does not lift above the key)."""
     depth = cv2.distanceTransform(coarse.astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
     smeared = coarse & (smear > 0) & (depth <= smear + np.float32(cfg.band_px))
-    source = erode(coarse, cfg.core_erode_px) & ~dilate(smeared, cfg.smear_margin_px)
-    return smeared, source
+    return smeared | (dilate(smeared, 1) & ~coarse & (smear > 0))
 
 
-def _smeared_coverage(t: _BandTerms, idx: np.ndarray, res: _Residuals) -> np.ndarray:
-    """(n,) coverage of the motion-smeared pixels ``idx`` (n,) (flat indices): least squares
-    for ``a`` in ``p - b = a (F - b)`` over the three channels, ``F`` the colour of the nearest
-    coarse-key pixel beyond the smear (:func:`_band_terms`). Against the background model
-    itself, not a local shadow factor (that comes from sure background a few pixels away,
-    which a wide smear does not have), and with the channels equally weighted (a smear is wide
-    and smooth, so the demosaic's interpolated channels are as good as the measured one; the
-    weighting is for edges a pixel wide)."""
+def _smear_colour(lin: np.ndarray, bg: np.ndarray, coarse: np.ndarray, smear: np.ndarray,
+                  smeared: np.ndarray, noise: tuple[float, float], cfg: KeyConfig
+                  ) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(idx (n,), F (n, 3))``: the foreground colour of the smeared pixels (flat indices
+    ``idx``), the 3x3 mean colour of the coarse-key pixel furthest from the background's
+    colour line (the plate test's ``D``: brightness-free, so a shadow is not foreground) on
+    the inward normal of the coarse key, up to the smear width plus ``band_px`` and
+    ``smear_margin_px`` in. Across a smear the coverage rises inwards to the limb's most
+    covered pixels, whose colour is the foreground's; they lie beyond the smear or, where the
+    limb is smeared across its whole width, inside it. None where no pixel has a coarse-key
+    pixel on its normal."""
+    from capture.keying.motion import outward_normal
+
+    h, w = coarse.shape
+    idx = np.flatnonzero(smeared)
+    if idx.size == 0:
+        return None
+    dist, _ = plate_distance(lin, bg, noise, cfg.plate_rel_error)
+    dist = np.where(coarse, dist, np.float32(-1.0))
+    normal = outward_normal(coarse, cfg.smear_normal_sigma_px).reshape(-1, 2)[idx]
+    reach = smear.reshape(-1)[idx] + np.float32(cfg.band_px + cfg.smear_margin_px)
+    steps = np.arange(int(np.ceil(reach.max())) + 1, dtype=np.float32)
+    y0, x0 = np.divmod(idx, w)
+    xs = np.clip(np.rint(x0[:, None] - steps * normal[:, :1]), 0, w - 1).astype(np.int64)
+    ys = np.clip(np.rint(y0[:, None] - steps * normal[:, 1:]), 0, h - 1).astype(np.int64)
+    along = np.where(steps <= reach[:, None], dist[ys, xs], np.float32(-1.0))
+    best = np.argmax(along, axis=1)
+    rows = np.arange(idx.size)
+    found = along[rows, best] >= 0
+    if not found.any():
+        return None
+    mean = cv2.blur(lin, (3, 3), borderType=cv2.BORDER_REFLECT_101)
+    return idx[found], mean[ys[rows, best], xs[rows, best]][found]
+
+
+def _smeared_coverage(t: _BandTerms, idx: np.ndarray, res: _Residuals, cfg: KeyConfig
+                      ) -> np.ndarray:
+    """(n,) coverage of the motion-smeared pixels ``idx`` (n,) (flat indices):
+    :func:`unmix_coverage` of ``p = alpha F + (1 - a) b`` over the three channels with
+    ``smear_brightness_prior``, ``F`` from :func:`_smear_colour`. Against the background
+    model itself, not a local shadow factor (that comes from sure background a few pixels
+    away, which a wide smear does not have), and with the channels equally weighted (a smear
+    is wide and smooth, so the demosaic's interpolated channels are as good as the measured
+    one; the weighting is for edges a pixel wide). In float64: the prior is small."""
     pos = np.full(res.s.size, -1, np.int64)
     pos[t.near_set] = np.arange(t.near_set.size)
-    b = res.bg[idx]
-    contrast = t.fg_col[pos[idx]] - b
-    a = _rows_dot(res.lin[idx] - b, contrast) / np.maximum(_rows_dot(contrast, contrast),
-                                                           np.float32(1e-12))
+    b = res.bg[idx].astype(np.float64)
+    f = t.fg_col[pos[idx]].astype(np.float64)
+    r = res.lin[idx] - b
+    c = f - b
+    a = unmix_coverage(_rows_dot(c, c), _rows_dot(c, b), _rows_dot(b, b), _rows_dot(c, r),
+                       _rows_dot(b, r), cfg.smear_brightness_prior)
     return np.clip(a, 0.0, 1.0).astype(np.float32)
 
 
@@ -440,10 +520,10 @@ class _BandTerms:
 
 
 def _band_terms(lin: np.ndarray, res: _Residuals, band: np.ndarray, fg_core: np.ndarray,
-                cfg: KeyConfig, smeared: np.ndarray | None = None,
-                source: np.ndarray | None = None) -> _BandTerms:
-    """The band's terms; where ``smeared`` (H, W) bool, F is the colour of the nearest pixel
-    of ``source`` (H, W) bool (a smear is wider than the Gaussians reach)."""
+                cfg: KeyConfig, smear_fg: tuple[np.ndarray, np.ndarray] | None = None
+                ) -> _BandTerms:
+    """The band's terms; ``smear_fg`` ``(idx (n,), F (n, 3))``: the foreground colour of the
+    smeared pixels (:func:`_smear_colour`; a smear is wider than the Gaussians reach)."""
     f_near, w_near = normalized_convolution(lin, fg_core, cfg.fg_sigma_px)
     f_far, w_far = normalized_convolution(lin, fg_core, cfg.fg_far_sigma_px)
     near_set = np.flatnonzero(dilate(band, 1))
@@ -452,46 +532,48 @@ def _band_terms(lin: np.ndarray, res: _Residuals, band: np.ndarray, fg_core: np.
     fg_col = np.where(near[:, None], f_near.reshape(-1, 3)[near_set],
                       f_far.reshape(-1, 3)[near_set])
     has_fg = (w_near.reshape(-1) > 0.02) | (w_far.reshape(-1) > 1e-3)
-    if smeared is not None and source is not None and source.any():
-        _, labels = cv2.distanceTransformWithLabels((~source).astype(np.uint8), cv2.DIST_L2, 5,
-                                                    labelType=cv2.DIST_LABEL_PIXEL)
-        labels = np.asarray(labels, np.int64).reshape(-1)
-        src = np.flatnonzero(source)
-        pixel_of_label = np.zeros(int(labels.max()) + 1, np.int64)
-        pixel_of_label[labels[src]] = src
-        in_smear = smeared.reshape(-1)[near_set]
-        fg_col = np.where(in_smear[:, None], res.lin[pixel_of_label[labels[near_set]]], fg_col)
-        has_fg = has_fg | dilate(smeared, 1).reshape(-1)
+    if smear_fg is not None:
+        idx, colour = smear_fg
+        pos = np.full(res.s.size, -1, np.int64)
+        pos[near_set] = np.arange(near_set.size)
+        fg_col[pos[idx]] = colour  # the smeared pixels are band pixels, so in near_set
+        has_fg[idx] = True
     return _BandTerms(near_set, r, sb, fg_col, has_fg)
 
 
 def _unmix(t: _BandTerms, bi: np.ndarray, d: np.ndarray, res: _Residuals, cfg: KeyConfig
            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Coverage ``a`` of the band pixels ``bi`` (B,): weighted least squares for a in
-    ``p - s b = a (F - s b)``, per channel, over 3x3; the chroma ramp where there is no
+    ``p = alpha F + (1 - a) s b``, per channel, over 3x3 (:func:`unmix_coverage` with
+    ``brightness_prior``); the chroma ramp where there is no
     foreground colour or contrast; at sharp edges the contrast relative to the strongest
     neighbour. Also returns the contrast to the background ``c`` and its 3x3 minimum ``c_out``
     at the band pixels."""
     h, w = res.shape
     gain, floor2 = res.gain, res.floor2
-    contrast = t.fg_col - t.sb
-    wt = res.weights[t.near_set] / (gain * (np.abs(t.fg_col) + t.sb) * np.float32(0.5) + floor2)
-    img = np.zeros((3, h * w), np.float32)
-    img[0, t.near_set] = _rows_dot(wt * t.r, contrast)
-    img[1, t.near_set] = _rows_dot(wt * contrast, contrast)
-    img[2, t.near_set] = np.sqrt(_rows_dot(t.r, t.r))
-    img = img.reshape(3, h, w)
-    num = cv2.filter2D(img[0], cv2.CV_32F, AGGREGATE_KERNEL, borderType=cv2.BORDER_REFLECT_101)
-    den = cv2.filter2D(img[1], cv2.CV_32F, AGGREGATE_KERNEL, borderType=cv2.BORDER_REFLECT_101)
+    f, sb = t.fg_col, t.sb
+    wt = res.weights[t.near_set] / (gain * (np.abs(f) + sb) * np.float32(0.5) + floor2)
+    img = np.zeros((6, h * w), np.float32)
+    contrast = f - sb
+    wc, wsb = wt * contrast, wt * sb
+    for k, v in enumerate((_rows_dot(wc, contrast), _rows_dot(wc, sb), _rows_dot(wsb, sb),
+                           _rows_dot(wc, t.r), _rows_dot(wsb, t.r))):
+        img[k, t.near_set] = v
+    img[5, t.near_set] = np.sqrt(_rows_dot(t.r, t.r))
+    img = img.reshape(6, h, w)
+    den, cb, bb, cr, br = (cv2.filter2D(img[k], cv2.CV_32F, AGGREGATE_KERNEL,
+                                        borderType=cv2.BORDER_REFLECT_101).reshape(-1)[bi]
+                           for k in range(5))  # den: the weighted contrast |F - s b|^2
     # sharp edges of pure samples: a surface darkening or catching the green rim towards its
     # silhouette moves towards the screen's colour without being mixed with it, and unmixing
     # against the brighter interior undercounts it. Where the contrast to the background
     # drops by more than ``step_ratio`` within one pixel outwards (an edge, not a blur ramp),
     # take the contrast relative to the strongest neighbour as the coverage.
-    c = img[2]
+    c = img[5]
     c_in, c_out = cv2.dilate(c, _square(1)), cv2.erode(c, _square(1))
-    num, den, c, c_in, c_out = (x.reshape(-1)[bi] for x in (num, den, c, c_in, c_out))
-    a = np.clip(num / np.maximum(den, np.float32(1e-12)), 0.0, 1.0)
+    c, c_in, c_out = (x.reshape(-1)[bi] for x in (c, c_in, c_out))
+    a = np.clip(unmix_coverage(den.astype(np.float64), cb, bb, cr, br, cfg.brightness_prior),
+                0.0, 1.0).astype(np.float32)
     ramp = np.clip((d.reshape(-1)[bi] - cfg.chroma_bg) / (cfg.chroma_fg - cfg.chroma_bg),
                    0.0, 1.0)
     a = np.where(t.has_fg[bi] & (den > np.float32(cfg.min_contrast ** 2)), a, ramp)

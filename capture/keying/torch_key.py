@@ -31,6 +31,7 @@ from capture.keying.matte import (
     clean_mask,
     context_margin,
     lowres_factor,
+    unmix_coverage,
 )
 from capture.keying.sensor import channel_weights, tone_to_linear_lut
 from rig.errors import ShapeError
@@ -167,11 +168,13 @@ def solve_matte(lin: torch.Tensor, bg: torch.Tensor, d: torch.Tensor, weights: t
     fg_col = torch.where(near[:, None], f_near, f_far)
     contrast = fg_col - sb
     wt = weights / (gain * (fg_col.abs() + sb) * 0.5 + floor2)
-    num = _aggregate((wt * resid * contrast).sum(dim=1))
-    den = _aggregate((wt * contrast * contrast).sum(dim=1))
+    wc, wsb = wt * contrast, wt * sb
+    den, cb, bb, cr, br = (_aggregate((x * y).sum(dim=1)) for x, y in (
+        (wc, contrast), (wc, sb), (wsb, sb), (wc, resid), (wsb, resid)))
     c = torch.sqrt((resid * resid).sum(dim=1))
     c_in, c_out = dilate(c, 1), erode(c, 1)
-    a = (num / den.clamp_min(1e-12)).clamp(0.0, 1.0)
+    a = unmix_coverage(den.double(), cb.double(), bb.double(), cr.double(), br.double(),
+                       cfg.brightness_prior).clamp(0.0, 1.0).to(lin.dtype)
     has_fg = near | (w_far > 1e-3)
     ramp = ((d - cfg.chroma_bg) / (cfg.chroma_fg - cfg.chroma_bg)).clamp(0.0, 1.0)
     a = torch.where(has_fg & (den > cfg.min_contrast ** 2), a, ramp)

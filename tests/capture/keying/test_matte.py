@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from capture.keying.background import background_from_plates
-from capture.keying.matte import KeyConfig, key_frame, suppress_spill
+from capture.keying.matte import KeyConfig, key_frame, suppress_spill, unmix_coverage
 from capture.keying.sensor import demosaic, linearize
 from rig.errors import ConfigError, ShapeError
 from rig.formats.studio import read_calibration
@@ -231,3 +231,37 @@ def test_bad_input() -> None:
         KeyConfig(cfa="XYZW")  # type: ignore[arg-type]
     empty = key_frame(np.full((64, 64, 3), (40, 140, 60), np.uint8), model)
     assert not empty.mask.any() and empty.box is None
+
+
+def test_unmix_coverage_against_lstsq() -> None:
+    """The two-parameter unmix of ``p = alpha F + (1 - a) B`` agrees with numpy's least
+    squares of the stacked system (the three channels plus the prior's row); with a small
+    prior it recovers the coverage of a foreground darker than ``F`` (alpha < a), which the
+    one-parameter unmix undercounts, and a large prior gives the one-parameter unmix."""
+    rng = np.random.default_rng(7)
+    n = 200
+    f = rng.uniform(0.05, 0.8, (n, 3))
+    b = rng.uniform(0.05, 0.5, (n, 3))
+    a_true = rng.uniform(0.1, 0.9, n)
+    shade = rng.uniform(0.5, 1.0, n)  # the edge's foreground is this much darker than F
+    r = (shade * a_true)[:, None] * f - a_true[:, None] * b
+    c = f - b
+
+    def dots(x, y):
+        return np.einsum("nc,nc->n", x, y)
+
+    terms = (dots(c, c), dots(c, b), dots(b, b), dots(c, r), dots(b, r))
+    for prior in (1e-6, 0.03, 1.0, 1e6):
+        got = unmix_coverage(*terms, prior)
+        for i in range(0, n, 37):
+            w = np.sqrt(prior * dots(c, c)[i])
+            m = np.array([[*f[i], w], [*-b[i], -w]]).T  # unknowns (alpha, a)
+            sol = np.linalg.lstsq(m, np.r_[r[i], 0.0], rcond=None)[0]
+            assert got[i] == pytest.approx(sol[1], rel=1e-6, abs=1e-9)
+    np.testing.assert_allclose(unmix_coverage(*terms, 1e-6), a_true, atol=2e-3)
+    one = terms[3] / terms[0]
+    np.testing.assert_allclose(unmix_coverage(*terms, 1e6), one, atol=1e-5)
+    assert np.mean(np.abs(one - a_true)) > 0.05  # the darker edge is undercounted without it
+    for bad in ({"brightness_prior": 0.0}, {"smear_brightness_prior": -1.0}):
+        with pytest.raises(ConfigError, match="brightness_prior"):
+            KeyConfig(**bad)

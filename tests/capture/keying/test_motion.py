@@ -135,7 +135,9 @@ def test_key_moving_places_the_smeared_edge() -> None:
     err_own = (own[1].mask ^ truth)[rows].sum(axis=1).mean()  # misclassified px per row
     err_moved = (moved.mask ^ truth)[rows].sum(axis=1).mean()
     assert err_own >= 10, err_own  # the frame alone: the smear kept (measured 20)
-    assert err_moved <= 3, err_moved  # about a pixel each side (measured 2.5)
+    # the smeared pixels unmixed against the bar's most covered colour inside the smear's
+    # reach: measured 0.14 (2.5 against the nearest coarse key beyond the smear)
+    assert err_moved <= 1, err_moved
     assert err_moved < 0.5 * err_own
     # the matte's 0.5 level is the mask edge
     assert ((moved.alpha > 0.5) != moved.mask).mean() < 0.002
