@@ -19,9 +19,9 @@ side of the middle), so the smear across it is
 
 wide: ``e |v . n|`` for steady motion, less where the edge turns back during the exposure.
 :func:`smear_width` computes ``W`` at every pixel from the frames' own keys (the flow of their
-soft mattes, where the subject is the only thing that moves); :func:`capture.keying.matte.
-solve_matte` then treats the coarse key less than ``W`` deep as unknown, not sure foreground,
-and unmixes it against the nearest sure foreground beyond.
+mattes' signed distances, :func:`matte_flow`: the subject is the only thing that moves);
+:func:`capture.keying.matte.solve_matte` then treats the coarse key less than ``W`` deep as
+unknown, not sure foreground, and unmixes it against the most covered colour of the smear.
 
 Shapes: H, W image rows and columns.
 """
@@ -35,6 +35,7 @@ import cv2
 import numpy as np
 
 from rig.errors import ConfigError, ShapeError
+from rig.geometry.distance_crops import signed_distance
 
 if TYPE_CHECKING:
     from capture.keying.background import BackgroundModel
@@ -56,6 +57,10 @@ class MotionConfig:
     motion of one edge."""
     normal_sigma_px: float = 2.0
     """Smoothing of the signed distance whose gradient gives the edge normal."""
+    flow_reach_px: float = 64.0
+    """The flow is computed between the mattes' signed distances clipped at this many pixels
+    (:func:`matte_flow`): an edge is found again up to about this far, further than the limb
+    is wide."""
 
     def __post_init__(self) -> None:
         if not 0 < self.shutter <= 1:
@@ -63,36 +68,39 @@ class MotionConfig:
                               f"{self.shutter}")
         if not 0 < self.min_smear_px <= self.max_smear_px:
             raise ConfigError("need 0 < min_smear_px <= max_smear_px")
-
-
-def signed_distance(mask: np.ndarray) -> np.ndarray:
-    """(H, W) float32 signed distance of every pixel centre to the boundary of ``mask`` (H, W)
-    bool, positive inside: a pixel next to the other label is 0.5 from it."""
-    m = mask.astype(np.uint8)
-    inside = cv2.distanceTransform(m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-    outside = cv2.distanceTransform(1 - m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-    return np.where(mask, inside - 0.5, 0.5 - outside).astype(np.float32)
+        if not self.flow_reach_px >= 1:
+            raise ConfigError(f"flow_reach_px must be >= 1, got {self.flow_reach_px}")
 
 
 def outward_normal(mask: np.ndarray, sigma_px: float) -> np.ndarray:
     """(H, W, 2) unit (x, y) normal pointing out of ``mask`` (H, W) bool at every pixel: the
-    negative gradient of its smoothed signed distance (zeros where that is flat)."""
+    gradient of its smoothed signed distance (negative inside,
+    :func:`rig.geometry.distance_crops.signed_distance`; zeros where that is flat)."""
     d = cv2.GaussianBlur(signed_distance(mask), (0, 0), sigma_px)
     gy, gx = np.gradient(d)
     norm = np.sqrt(gx * gx + gy * gy)
-    inv = np.where(norm > 1e-3, -1.0 / np.maximum(norm, 1e-3), 0.0)
+    inv = np.where(norm > 1e-3, 1.0 / np.maximum(norm, 1e-3), 0.0)
     return np.stack([gx * inv, gy * inv], axis=-1).astype(np.float32)
 
 
-def matte_flow(alpha_from: np.ndarray, alpha_to: np.ndarray) -> np.ndarray:
+def matte_flow(alpha_from: np.ndarray, alpha_to: np.ndarray, reach_px: float = 64.0
+               ) -> np.ndarray:
     """(H, W, 2) float32 optical flow (x, y pixels) from one soft matte (H, W) in [0, 1] to
-    another: OpenCV's DIS flow on the mattes as 8-bit images (the screen is flat 0, so only
-    the subject's outline moves)."""
+    another: OpenCV's DIS flow between the signed distances of their 0.5 levels, clipped at
+    ``reach_px`` and scaled to 8 bits. On the mattes themselves (flat 0 on the screen, flat 1
+    inside) the flow finds an edge only within the limb's width: a forearm 30 px wide that
+    moves 48 px has no overlap between the frames, and DIS's pyramid matched it backwards
+    (tests/capture/keying/test_motion.py); the distance ramps reach ``reach_px`` either side
+    of every edge."""
     dis = cv2.DISOpticalFlow.create(cv2.DISOpticalFlow_PRESET_MEDIUM)  # deterministic
-    a = np.round(np.clip(alpha_from, 0, 1) * 255).astype(np.uint8)
-    b = np.round(np.clip(alpha_to, 0, 1) * 255).astype(np.uint8)
+
+    def ramp(alpha: np.ndarray) -> np.ndarray:
+        sd = np.clip(signed_distance(alpha > 0.5), -reach_px, reach_px)  # +inf: no subject
+        return np.round((sd + reach_px) * np.float32(127.5 / reach_px)).astype(np.uint8)
+
     # the stub wants an output array; None asks OpenCV to allocate it
-    return np.asarray(dis.calc(a, b, None), np.float32)  # type: ignore[call-overload]
+    return np.asarray(dis.calc(ramp(alpha_from), ramp(alpha_to), None),  # type: ignore[call-overload]
+                      np.float32)
 
 
 def smear_width(mask: np.ndarray, alpha: np.ndarray, alpha_previous: np.ndarray | None,
@@ -111,7 +119,7 @@ def smear_width(mask: np.ndarray, alpha: np.ndarray, alpha_previous: np.ndarray 
     n = outward_normal(mask, motion.normal_sigma_px)
 
     def normal_flow(other: np.ndarray) -> np.ndarray:
-        flow = matte_flow(alpha, other)
+        flow = matte_flow(alpha, other, motion.flow_reach_px)
         return flow[..., 0] * n[..., 0] + flow[..., 1] * n[..., 1]
 
     f = normal_flow(alpha_next) if alpha_next is not None else None
@@ -146,5 +154,4 @@ def key_moving(image: np.ndarray, background: BackgroundModel, own: KeyResult,
     return key_frame(image, background, config, raw_pattern=raw_pattern, smear=w)
 
 
-__all__ = ["MotionConfig", "key_moving", "matte_flow", "outward_normal", "signed_distance",
-           "smear_width"]
+__all__ = ["MotionConfig", "key_moving", "matte_flow", "outward_normal", "smear_width"]

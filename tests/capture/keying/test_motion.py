@@ -114,9 +114,9 @@ def test_frame_neighbours() -> None:
     assert frame_neighbours(["000010", "000011"])["000011"] == ("000010", None)
 
 
-def _swept_take(v: float, rng: np.random.Generator):
+def _swept_take(v: float, rng: np.random.Generator, width: float = 34):
     """Three consecutive frames of a fast bar and their coverages."""
-    covs = [swept_coverage(120 + v * d, 34, v, v) for d in (-1, 0, 1)]
+    covs = [swept_coverage(120 + v * d, width, v, v) for d in (-1, 0, 1)]
     return covs, [frame_rgb(c, rng) for c in covs]
 
 
@@ -146,6 +146,29 @@ def test_key_moving_places_the_smeared_edge() -> None:
                       MotionConfig(shutter=SHUTTER)) is own[1]
     with pytest.raises(ShapeError, match="smear"):
         key_frame(frames[1], model, smear=np.zeros((H, W + 2), np.float32))
+
+
+def test_narrow_limb_faster_than_its_width() -> None:
+    """A bar 26 px wide moving 48 px a frame: consecutive frames do not overlap, so a flow of
+    the mattes themselves matched it backwards and the smear stayed (measured 20 px
+    misclassified per row); the flow of their signed distances finds it, and with a 24 px
+    smear no pixel beyond the smear is fully covered, so the foreground colour is the most
+    covered pixel within its reach (measured 0.19 px)."""
+    rng = np.random.default_rng(3)
+    covs, frames = _swept_take(48.0, rng, width=26)
+    model = background_from_plates("cam", [plate(rng)], KeyConfig())
+    own = [key_frame(f, model) for f in frames]
+    truth = covs[1] >= 0.5
+    moved = key_moving(frames[1], model, own[1], own[0], own[2], MotionConfig(shutter=SHUTTER))
+    rows = slice(40, 120)
+    assert (own[1].mask ^ truth)[rows].sum(axis=1).mean() >= 10
+    assert (moved.mask ^ truth)[rows].sum(axis=1).mean() <= 1
+    w = smear_width(own[1].mask, own[1].alpha, own[0].alpha, own[2].alpha,
+                    MotionConfig(shutter=SHUTTER))
+    assert w is not None
+    edge = own[1].mask & ~cv2.erode(own[1].mask.astype(np.uint8),
+                                    np.ones((3, 3), np.uint8)).astype(bool)
+    assert np.median(w[rows][edge[rows]]) == pytest.approx(SHUTTER * 48.0, rel=0.1)
 
 
 def test_still_frames_unchanged() -> None:
