@@ -220,14 +220,7 @@ def held_out(out: dict, raw: dict, cal: dict) -> dict:
 
 def bone_std_mm(kp: dict, cal: dict) -> dict:
     """Bone lengths triangulated from ``kp``'s own points in every view (module doc)."""
-    cams = kp["cameras"]
-    F, C, M, _ = kp["uv"].shape
-    P = projection_matrices(cal, cams)
-    xn = np.stack([undistort(kp["uv"][:, c], *cal[n][:2]) for c, n in enumerate(cams)], axis=1)
-    own = _confident(kp) & (kp["source"] == SOURCE_DETECTED)
-    use = own.transpose(0, 2, 1).reshape(F * M, C)
-    use = use & use.all(axis=1, keepdims=True)
-    X = dlt(xn.transpose(0, 2, 1, 3).reshape(F * M, C, 2), P, use).reshape(F, M, 3)
+    X = triangulate_own(kp, cal)
     lengths = np.stack([np.linalg.norm(X[:, a] - X[:, b], axis=-1) for a, b in BONES], axis=1)
     frames = np.isfinite(lengths).sum(axis=0)
     with np.errstate(invalid="ignore"):
@@ -248,6 +241,59 @@ def score(out: dict, raw: dict, cal: dict) -> dict:
     return res
 
 
+def triangulate_own(kp: dict, cal: dict) -> np.ndarray:
+    """(F, M, 3) landmarks triangulated from ``kp``'s own points in every view (NaN where a
+    view lacks one), as :func:`bone_std_mm` triangulates them."""
+    cams = kp["cameras"]
+    F, C, M, _ = kp["uv"].shape
+    P = projection_matrices(cal, cams)
+    xn = np.stack([undistort(kp["uv"][:, c], *cal[n][:2]) for c, n in enumerate(cams)], axis=1)
+    own = _confident(kp) & (kp["source"] == SOURCE_DETECTED)
+    use = own.transpose(0, 2, 1).reshape(F * M, C)
+    use = use & use.all(axis=1, keepdims=True)
+    return dlt(xn.transpose(0, 2, 1, 3).reshape(F * M, C, 2), P, use).reshape(F, M, 3)
+
+
+def held_out_floor(X: np.ndarray, cal: dict, cameras: list[str], sigma_px: float = 10.0,
+                   noise: str = "gauss", seed: int = 0) -> dict:
+    """What the held-out check gives an output without error: the points ``X`` (N, 3)
+    projected into ``cameras`` are the truth, the "raw detections" are the truth plus
+    independent noise of scale ``sigma_px`` in every view (``gauss``: normal per coordinate;
+    ``laplace``; ``t3``: Student's t with 3 degrees of freedom, heavy-tailed), and both are
+    scored by :func:`held_out` against those detections. Returns the medians and their
+    ratio: the reference is triangulated from noisy views, so even the truth is off it, and
+    ``ratio`` is the lowest held-out ratio any filter can reach on this rig and these poses
+    when the detector's errors are independent between views."""
+    rng = np.random.default_rng(seed)
+    X = X[np.all(np.isfinite(X), axis=-1)]
+    truth = np.stack([project(X, *cal[c]) for c in cameras], axis=1)  # (N, C, 2)
+    if noise == "gauss":
+        e = rng.normal(0.0, sigma_px, truth.shape)
+    elif noise == "laplace":
+        e = rng.laplace(0.0, sigma_px, truth.shape)
+    elif noise == "t3":
+        e = rng.standard_t(3, truth.shape) * sigma_px
+    else:
+        raise ValueError(f"noise must be gauss, laplace or t3, got {noise!r}")
+
+    def as_keypoints(uv: np.ndarray) -> dict:
+        n, c = uv.shape[:2]
+        return {"cameras": list(cameras), "frames": np.arange(n), "uv": uv[:, :, None],
+                "confidence": np.ones((n, c, 1)), "source": np.zeros((n, c, 1), np.uint8)}
+
+    raw = as_keypoints(truth + e)
+    h_raw = held_out(raw, raw, cal)
+    h_truth = held_out(as_keypoints(truth), raw, cal)
+    return {"points": int(len(X)), "noise": noise, "sigma_px": sigma_px,
+            "raw_median_px": h_raw["median_px"], "truth_median_px": h_truth["median_px"],
+            "ratio": h_truth["median_px"] / h_raw["median_px"],
+            "raw_mean_square_px2": float(np.mean(np.concatenate(
+                [np.sum(v * v, axis=-1) for v in held_out_vectors(raw, raw, cal).values()]))),
+            "truth_mean_square_px2": float(np.mean(np.concatenate(
+                [np.sum(v * v, axis=-1) for v in
+                 held_out_vectors(as_keypoints(truth), raw, cal).values()])))}
+
+
 def targets(raw_score: dict, filtered_score: dict) -> dict:
     """The issue's targets for the filtered output against the raw detections."""
     ratio = filtered_score["held_out"]["median_px"] / raw_score["held_out"]["median_px"]
@@ -259,3 +305,55 @@ def targets(raw_score: dict, filtered_score: dict) -> dict:
             "coverage_met": bool(filtered_score["coverage"] >= TARGET_COVERAGE),
             "filtered_bones_no_less_steady": bool(filtered_score["bone_std_mm"]
                                                   <= raw_score["bone_std_mm"])}
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """``python -m bench.real_keypoints KEYPOINTS.npz [--calibration QCA]``: the held-out
+    check's floor (:func:`held_out_floor`) on the rig of ``QCA`` (default the clip's lab
+    calibration) and the poses of ``KEYPOINTS.npz``, for the three noise shapes, and how an
+    output with a fraction of the detector's (independent) error scores."""
+    import argparse
+    import json
+    import sys
+
+    ap = argparse.ArgumentParser(description=main.__doc__)
+    ap.add_argument("keypoints", type=Path)
+    ap.add_argument("--calibration", type=Path, default=None)
+    args = ap.parse_args(argv)
+    qca = args.calibration
+    if qca is None:
+        for root in ROOTS:
+            if (root / SET / "Calib.qca.txt").is_file():
+                qca = root / SET / "Calib.qca.txt"
+                break
+    for path, what in ((args.keypoints, "a keypoints.npz"), (qca, "a Qualisys Calib.qca.txt")):
+        if path is None or not Path(path).is_file():
+            print(f"error: {path}: not found (expected {what})", file=sys.stderr)
+            raise SystemExit(2)
+    cal = read_qca(qca)
+    kp = load_keypoints(args.keypoints)
+    X = triangulate_own(kp, cal).reshape(-1, 3)
+    res = {"keypoints": str(args.keypoints), "calibration": str(qca),
+           "floor": {n: held_out_floor(X, cal, kp["cameras"], noise=n)
+                     for n in ("gauss", "laplace", "t3")},
+           "output_error_fraction": {}}
+    rng = np.random.default_rng(0)
+    X = X[np.all(np.isfinite(X), axis=-1)]
+    truth = np.stack([project(X, *cal[c]) for c in kp["cameras"]], axis=1)
+    n, c = truth.shape[:2]
+
+    def as_keypoints(uv: np.ndarray) -> dict:
+        return {"cameras": kp["cameras"], "frames": np.arange(n), "uv": uv[:, :, None],
+                "confidence": np.ones((n, c, 1)), "source": np.zeros((n, c, 1), np.uint8)}
+
+    raw = as_keypoints(truth + rng.normal(0.0, 10.0, truth.shape))
+    h_raw = held_out(raw, raw, cal)["median_px"]
+    for q in (0.0, 0.25, 0.4, 0.5, 0.6, 0.75, 1.0):
+        out = as_keypoints(truth + q * rng.normal(0.0, 10.0, truth.shape))
+        res["output_error_fraction"][str(q)] = held_out(out, raw, cal)["median_px"] / h_raw
+    print(json.dumps(res, indent=1))
+    return res
+
+
+if __name__ == "__main__":
+    main()
