@@ -173,7 +173,7 @@ def finetune(job: FinetuneJob, progress: Callable[[str, int, int, float], None] 
         opt = make_optimizer(net)
         for group in opt.param_groups:
             group["lr"] = st.learning_rate
-        losses = []
+        losses: list[float] = []
         for it in range(iterations):
             b = batch(st.posenet_batch if name == "posenet" else st.defnet_batch)
             loss = (_posenet_loss(posenet, layers, b, st, lam) if name == "posenet" else
@@ -181,6 +181,11 @@ def finetune(job: FinetuneJob, progress: Callable[[str, int, int, float], None] 
             if not torch.isfinite(loss):
                 raise ConfigError(f"fine-tuning {name}, iteration {it}: the loss is "
                                   f"{float(loss.detach())}; the model was not changed")
+            if losses and float(loss.detach()) > DIVERGED_FACTOR * max(losses[0], 1e-12):
+                raise ConfigError(f"fine-tuning {name}, iteration {it}: the loss grew from "
+                                  f"{losses[0]:.4g} to {float(loss.detach()):.4g} (diverged); "
+                                  f"lower the learning rate ({st.learning_rate:g}); the model "
+                                  f"was not changed")
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -193,6 +198,12 @@ def finetune(job: FinetuneJob, progress: Callable[[str, int, int, float], None] 
         defnet.eval()
     return _write_model(job, model, inputs, [s for s, _ in stages], log, has_masks="dt" in data,
                         frames=len(data["image"]), started=t0)
+
+
+DIVERGED_FACTOR = 1e4
+"""A stage whose loss grows to this many times its first has diverged: the adaptation stops
+before it writes a model (a learning rate 3000 times the paper's took the small test model's
+PoseNet loss from 468 to 1.7e9 in 8 iterations, its roots behind the camera)."""
 
 
 def _sampler(data: dict, seed: int, device: str) -> Callable[[int], dict]:

@@ -14,6 +14,7 @@ import pytest
 from deepcap.infer.run import InferJob, run_inference
 from deepcap.infer.smoothing import gaussian_kernel, smooth_sequence
 from rig.cli.main import main
+from rig.errors import ConfigError
 from rig.formats.studio import read_calibration
 from rig.formats.yamlio import load_yaml
 
@@ -230,7 +231,9 @@ def test_the_depth_prior_keeps_each_root_near_its_untuned_depth(trained, train_s
 
     cal = train_dataset / "calibration.yaml"
     masks = train_session / "ground_truth" / "masks"
-    free = FinetuneSettings(posenet_iterations=8, defnet_iterations=0, learning_rate=3e-3,
+    # 300 times the paper's rate: the free roots move 0.40 m, the prior's 0.065 m (measured;
+    # 3e-3 diverged with torch 2.16's Adam, which finetune now refuses)
+    free = FinetuneSettings(posenet_iterations=8, defnet_iterations=0, learning_rate=3e-4,
                             posenet_batch=4, defnet_batch=2, w_keypoints=1e-2, w_depth=0.0)
     first = {}
     for name, st in (("free", free), ("prior", dataclasses.replace(free, w_depth=1e4))):
@@ -251,6 +254,29 @@ def test_the_depth_prior_keeps_each_root_near_its_untuned_depth(trained, train_s
     moved = {k: float(np.abs(depth[k] - depth["before"]).mean()) for k in ("free", "prior")}
     assert moved["free"] > 1e-3, moved  # the adaptation did move the roots
     assert moved["prior"] < 0.5 * moved["free"], moved
+
+
+def test_a_diverging_adaptation_writes_no_model(trained, train_session, train_keypoints,
+                                                train_dataset, tmp_path, monkeypatch):
+    """A loss that grows ten-thousandfold stops the adaptation with the stage, the iteration
+    and the learning rate named, and no model folder is written."""
+    import deepcap.infer.finetune as ft
+
+    real, calls = ft._posenet_loss, [0]
+
+    def growing(*args, **kw):
+        calls[0] += 1
+        return real(*args, **kw) * (1.0 if calls[0] < 3 else 1e5)
+
+    monkeypatch.setattr(ft, "_posenet_loss", growing)
+    st = ft.FinetuneSettings(posenet_iterations=5, defnet_iterations=0, learning_rate=1e-6,
+                             posenet_batch=2, defnet_batch=2)
+    out = tmp_path / "diverged"
+    with pytest.raises(ConfigError, match=r"posenet, iteration 2: the loss grew .*\(diverged\)"):
+        ft.finetune(ft.FinetuneJob(trained, train_session, out, st, camera=CAMERA,
+                                   calibration=train_dataset / "calibration.yaml",
+                                   keypoints=train_keypoints))
+    assert not (out / "model.yaml").exists()
 
 
 def test_a_guessed_camera_is_said_and_exported_upright(trained, train_session, train_keypoints,
