@@ -116,6 +116,20 @@ def smear_width(mask: np.ndarray, alpha: np.ndarray, alpha_previous: np.ndarray 
                              f"this frame's {alpha.shape[1]}x{alpha.shape[0]}")
     if (alpha_previous is None and alpha_next is None) or not mask.any():
         return None
+    # the flow and the normal where an edge can be: the three frames' subjects and the
+    # distance ramps' reach round them (the subject covers a few % of a studio frame)
+    union = mask.copy()
+    for other in (alpha_previous, alpha_next):
+        if other is not None:
+            union |= other > 0.5
+    ys, xs = np.nonzero(union)
+    grow = int(np.ceil(motion.flow_reach_px)) + 8
+    h, w_img = mask.shape
+    box = (slice(max(ys.min() - grow, 0), min(ys.max() + grow + 1, h)),
+           slice(max(xs.min() - grow, 0), min(xs.max() + grow + 1, w_img)))
+    mask, alpha = mask[box], alpha[box]
+    alpha_previous = alpha_previous[box] if alpha_previous is not None else None
+    alpha_next = alpha_next[box] if alpha_next is not None else None
     n = outward_normal(mask, motion.normal_sigma_px)
 
     def normal_flow(other: np.ndarray) -> np.ndarray:
@@ -134,7 +148,11 @@ def smear_width(mask: np.ndarray, alpha: np.ndarray, alpha_previous: np.ndarray 
     lo = np.minimum(np.minimum(f, g), zero)
     w = np.minimum(np.float32(0.5 * motion.shutter) * (hi - lo), np.float32(motion.max_smear_px))
     w = np.where(w >= np.float32(motion.min_smear_px), w, np.float32(0.0)).astype(np.float32)
-    return w if w.any() else None
+    if not w.any():
+        return None
+    out = np.zeros((h, w_img), np.float32)
+    out[box] = w
+    return out
 
 
 def key_moving(image: np.ndarray, background: BackgroundModel, own: KeyResult,
