@@ -64,6 +64,7 @@ from typing import TYPE_CHECKING, Literal
 import cv2
 import numpy as np
 
+from capture.keying.motion import outward_normal
 from capture.keying.sensor import (
     CFA_PATTERNS,
     as_rgb,
@@ -413,8 +414,6 @@ def _smear_colour(lin: np.ndarray, bg: np.ndarray, coarse: np.ndarray, smear: np
     covered pixels, whose colour is the foreground's; they lie beyond the smear or, where the
     limb is smeared across its whole width, inside it. None where no pixel has a coarse-key
     pixel on its normal."""
-    from capture.keying.motion import outward_normal
-
     h, w = coarse.shape
     idx = np.flatnonzero(smeared)
     if idx.size == 0:
