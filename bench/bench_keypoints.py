@@ -118,8 +118,10 @@ def score_run(root: Path, run: dict, calibration: Path | None = None,
         raw, kp = (_frames(k, frames) for k in (raw, kp))
     s_raw, s_kp = rk.score(raw, raw, cal), rk.score(kp, raw, cal)
     info = _info(run["kp"])
+    # what an output without error would score here (the check's floor, rk.held_out_floor)
+    floor = rk.held_out_floor(rk.triangulate_own(kp, cal).reshape(-1, 3), cal, kp["cameras"])
     return {"command": run["command"], "wall_s": run["wall_s"], "raw": s_raw, "filtered": s_kp,
-            "targets": rk.targets(s_raw, s_kp),
+            "targets": rk.targets(s_raw, s_kp), "held_out_floor": floor,
             "swaps": info.get("filter", {}).get("report", {}).get("swaps"),
             "swaps_temporal": info.get("filter", {}).get("report", {}).get("swaps_temporal"),
             "filter_camera_offsets_px": info.get("filter", {}).get("report", {})
@@ -242,6 +244,10 @@ def print_row(row: dict) -> None:
           f"{rk.TARGET_HELD_OUT_RATIO}: {t['held_out_median_ratio_met']}), bones "
           f"{t['bone_std_mm']:.1f} mm (<= {rk.TARGET_BONE_STD_MM}: {t['bone_std_met']}), "
           f"coverage {t['coverage']:.3f} (>= {rk.TARGET_COVERAGE}: {t['coverage_met']})")
+    if row.get("held_out_floor"):
+        f = row["held_out_floor"]
+        print(f"  the check's floor: an output without error scores {f['ratio']:.2f} x detections "
+              f"with independent noise ({f['points']} landmarks of this output)")
     if row.get("held_out_frames"):
         h = row["held_out_frames"]
         print(f"  frames the refinement did not fit: raw {_fmt(h['raw'])}")
