@@ -503,8 +503,9 @@ def run_key(source: str | Path, out: str | Path, *, workers: int = 1, soft: bool
         if missing:
             todo[cam] = missing
             if motions[cam] is not None:
+                todo_set = set(missing)
                 neighbours[cam] = {f: n for f, n in frame_neighbours(frames).items()
-                                   if f in set(missing)}
+                                   if f in todo_set}
     total = sum(len(v) for v in todo.values())
     with Progress("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(),
                   TimeElapsedColumn(), disable=not progress) as bar:

@@ -262,14 +262,15 @@ photosites of the sparsest channel it reads): divides the noise variance."""
 
 
 def plate_distance(lin: np.ndarray, bg: np.ndarray, noise: tuple[float, float],
-                   rel_error: float) -> tuple[np.ndarray, np.ndarray]:
+                   rel_error: float, mean: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, np.ndarray]:
     """(D (H, W), s (H, W)) float32 of the 3x3 mean of ``lin`` (H, W, 3) against the background
     ``bg`` (H, W, 3): ``s = (p . b) / (b . b)`` the brightness along the background's colour
     (a shadow's factor) and ``D`` the distance of ``p`` from that line, ``|p - s b|``, in noise
     sigmas (variance ``(gain p + floor^2) / PLATE_NEFF + (rel_error s b)^2`` per channel).
     Unlike the chroma distance no intensity is added to tame dark pixels: the noise model says
-    how far a dark pixel may stray."""
-    p = cv2.blur(lin, (3, 3), borderType=cv2.BORDER_REFLECT_101)
+    how far a dark pixel may stray. ``mean``: that 3x3 mean where the caller has it."""
+    p = mean if mean is not None else cv2.blur(lin, (3, 3), borderType=cv2.BORDER_REFLECT_101)
     s = _rows_dot(p, bg) / (_rows_dot(bg, bg) + np.float32(1e-12))
     sb = s[..., None] * bg
     r = p - sb
@@ -418,7 +419,8 @@ def _smear_colour(lin: np.ndarray, bg: np.ndarray, coarse: np.ndarray, smear: np
     idx = np.flatnonzero(smeared)
     if idx.size == 0:
         return None
-    dist, _ = plate_distance(lin, bg, noise, cfg.plate_rel_error)
+    mean = cv2.blur(lin, (3, 3), borderType=cv2.BORDER_REFLECT_101)
+    dist, _ = plate_distance(lin, bg, noise, cfg.plate_rel_error, mean)
     dist = np.where(coarse, dist, np.float32(-1.0))
     normal = outward_normal(coarse, cfg.smear_normal_sigma_px).reshape(-1, 2)[idx]
     reach = smear.reshape(-1)[idx] + np.float32(cfg.band_px + cfg.smear_margin_px)
@@ -432,7 +434,6 @@ def _smear_colour(lin: np.ndarray, bg: np.ndarray, coarse: np.ndarray, smear: np
     found = along[rows, best] >= 0
     if not found.any():
         return None
-    mean = cv2.blur(lin, (3, 3), borderType=cv2.BORDER_REFLECT_101)
     return idx[found], mean[ys[rows, best], xs[rows, best]][found]
 
 
@@ -445,10 +446,8 @@ def _smeared_coverage(t: _BandTerms, idx: np.ndarray, res: _Residuals, cfg: KeyC
     away, which a wide smear does not have), and with the channels equally weighted (a smear
     is wide and smooth, so the demosaic's interpolated channels are as good as the measured
     one; the weighting is for edges a pixel wide). In float64: the prior is small."""
-    pos = np.full(res.s.size, -1, np.int64)
-    pos[t.near_set] = np.arange(t.near_set.size)
     b = res.bg[idx].astype(np.float64)
-    f = t.fg_col[pos[idx]].astype(np.float64)
+    f = t.fg_col[t.rows(idx)].astype(np.float64)
     r = res.lin[idx] - b
     c = f - b
     a = unmix_coverage(_rows_dot(c, c), _rows_dot(c, b), _rows_dot(b, b), _rows_dot(c, r),
@@ -517,6 +516,10 @@ class _BandTerms:
     has_fg: np.ndarray
     """(H W,) bool: a sure foreground is near enough to estimate F."""
 
+    def rows(self, idx: np.ndarray) -> np.ndarray:
+        """(k,) the rows of the flat pixel indices ``idx`` (k,), all in ``near_set`` (sorted)."""
+        return np.searchsorted(self.near_set, idx)
+
 
 def _band_terms(lin: np.ndarray, res: _Residuals, band: np.ndarray, fg_core: np.ndarray,
                 cfg: KeyConfig, smear_fg: tuple[np.ndarray, np.ndarray] | None = None
@@ -533,9 +536,8 @@ def _band_terms(lin: np.ndarray, res: _Residuals, band: np.ndarray, fg_core: np.
     has_fg = (w_near.reshape(-1) > 0.02) | (w_far.reshape(-1) > 1e-3)
     if smear_fg is not None:
         idx, colour = smear_fg
-        pos = np.full(res.s.size, -1, np.int64)
-        pos[near_set] = np.arange(near_set.size)
-        fg_col[pos[idx]] = colour  # the smeared pixels are band pixels, so in near_set
+        # the smeared pixels are band pixels, so in near_set (sorted: flatnonzero)
+        fg_col[np.searchsorted(near_set, idx)] = colour
         has_fg[idx] = True
     return _BandTerms(near_set, r, sb, fg_col, has_fg)
 
@@ -596,9 +598,7 @@ def _bounce_lit(t: _BandTerms, bi: np.ndarray, a: np.ndarray, c: np.ndarray, c_o
     nonbg[t.near_set] = z2 > np.float32(cfg.peel_sigma ** 2)
     votes = cv2.filter2D(nonbg.reshape(h, w), cv2.CV_32F, CROSS_KERNEL,
                          borderType=cv2.BORDER_REFLECT_101).reshape(-1)[bi]
-    pos = np.full(h * w, -1, np.int64)
-    pos[t.near_set] = np.arange(t.near_set.size)
-    j = pos[bi]
+    j = t.rows(bi)
     # all three channels here: a single measured channel always fits the line exactly
     miss = t.r[j] - a[:, None] * (t.fg_col[j] - t.sb[j])
     chi2 = np.sum(miss * miss / (gain * (np.abs(t.fg_col[j]) + t.sb[j]) * np.float32(0.5)
