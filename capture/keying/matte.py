@@ -301,8 +301,8 @@ def plate_corrected_distance(d: np.ndarray, lin: np.ndarray, bg: np.ndarray,
 
 
 
-def _bbox(mask: np.ndarray, margin: int, scale: int = 1, shape: tuple[int, int] | None = None
-          ) -> tuple[slice, slice] | None:
+def mask_box(mask: np.ndarray, margin: int, scale: int = 1,
+             shape: tuple[int, int] | None = None) -> tuple[slice, slice] | None:
     """Bounding box of ``mask`` (in pixels ``scale`` times larger), grown by ``margin``."""
     ys = np.flatnonzero(mask.any(axis=1))
     if ys.size == 0:
@@ -665,7 +665,7 @@ def locate_subject(rgb: np.ndarray, background: BackgroundModel, config: KeyConf
         noise = (background.noise[0] / f ** 2, background.noise[1] / f)
         d = plate_corrected_distance(d, lin, bg, noise, config,
                                      bright_test=background.source == "plates")
-    return _bbox(d > config.chroma_key, context_margin(config) + f, f, (h, w))
+    return mask_box(d > config.chroma_key, context_margin(config) + f, f, (h, w))
 
 
 def lowres_factor(h: int, w: int) -> int:
@@ -751,5 +751,5 @@ def foreground_rgba(image: np.ndarray, result: KeyResult, background: Background
 
 
 __all__ = ["KeyConfig", "KeyResult", "chroma_distance", "clean_mask", "foreground_rgba",
-           "key_frame", "locate_subject", "plate_corrected_distance", "plate_distance",
-           "solve_matte", "suppress_spill"]
+           "key_frame", "locate_subject", "mask_box", "plate_corrected_distance",
+           "plate_distance", "solve_matte", "suppress_spill"]

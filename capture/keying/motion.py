@@ -116,17 +116,17 @@ def smear_width(mask: np.ndarray, alpha: np.ndarray, alpha_previous: np.ndarray 
                              f"this frame's {alpha.shape[1]}x{alpha.shape[0]}")
     if (alpha_previous is None and alpha_next is None) or not mask.any():
         return None
+    from capture.keying.matte import mask_box
+
     # the flow and the normal where an edge can be: the three frames' subjects and the
     # distance ramps' reach round them (the subject covers a few % of a studio frame)
     union = mask.copy()
     for other in (alpha_previous, alpha_next):
         if other is not None:
             union |= other > 0.5
-    ys, xs = np.nonzero(union)
-    grow = int(np.ceil(motion.flow_reach_px)) + 8
+    box = mask_box(union, int(np.ceil(motion.flow_reach_px)) + 8)
+    assert box is not None  # the mask is not empty
     h, w_img = mask.shape
-    box = (slice(max(ys.min() - grow, 0), min(ys.max() + grow + 1, h)),
-           slice(max(xs.min() - grow, 0), min(xs.max() + grow + 1, w_img)))
     mask, alpha = mask[box], alpha[box]
     alpha_previous = alpha_previous[box] if alpha_previous is not None else None
     alpha_next = alpha_next[box] if alpha_next is not None else None
