@@ -1,7 +1,7 @@
 """Checks shared by the calibration file formats: the numbers of a line of a text format
 (COLMAP's ``cameras.txt`` / ``images.txt``, the Skeletool ``.calibration``), and the rule
-that no two cameras of a file share a name (calibration files and ``STUDIO.yaml``). Every failure is a
-:class:`~rig.errors.FileFormatError` naming the file, the camera and the field.
+that no two cameras of a file share a name (calibration files and ``STUDIO.yaml``). Every
+failure is a :class:`~rig.errors.FileFormatError` naming the file, the camera and the field.
 """
 
 from __future__ import annotations

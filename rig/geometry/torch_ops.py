@@ -71,7 +71,6 @@ def mat_mul(A: Tensor, B: Tensor) -> Tensor:
     return out
 
 
-
 def _skew(v: Tensor) -> Tensor:
     """(..., 3) -> (..., 3, 3) cross-product matrices ``[v]_x``."""
     x, y, z = v.unbind(-1)

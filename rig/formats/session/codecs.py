@@ -92,10 +92,9 @@ def decode(payload: bytes, record: FrameRecord) -> np.ndarray:
     return arr.reshape(shape).astype(np.dtype(record.dtype), copy=True)
 
 
-#: GenICam Bayer names -> OpenCV conversion codes. OpenCV names a pattern after the second row
-#: (its COLOR_BayerBG2RGB demosaics an R G / G B mosaic, GenICam's BayerRG); checked in tests.
 #: GenICam Bayer names (the pattern's top-left 2 x 2, row by row) -> OpenCV's name of the same
-#: pattern: OpenCV names a pattern after its second row (COLOR_BayerBG2RGB converts R G / G B).
+#: pattern: OpenCV names a pattern after its second row (COLOR_BayerBG2RGB converts R G / G B);
+#: checked in tests.
 _CV_BAYER = {"BayerRG": "BayerBG", "BayerGR": "BayerGB", "BayerGB": "BayerGR", "BayerBG": "BayerRG"}
 
 
