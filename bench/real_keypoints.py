@@ -254,44 +254,50 @@ def triangulate_own(kp: dict, cal: dict) -> np.ndarray:
     return dlt(xn.transpose(0, 2, 1, 3).reshape(F * M, C, 2), P, use).reshape(F, M, 3)
 
 
+def _noise(rng: np.random.Generator, shape: tuple, sigma_px: float, noise: str) -> np.ndarray:
+    if noise == "gauss":
+        return rng.normal(0.0, sigma_px, shape)
+    if noise == "laplace":
+        return rng.laplace(0.0, sigma_px, shape)
+    if noise == "t3":
+        return rng.standard_t(3, shape) * sigma_px
+    raise ValueError(f"noise must be gauss, laplace or t3, got {noise!r}")
+
+
+def _as_keypoints(uv: np.ndarray, cameras: list[str]) -> dict:
+    """(N, C, 2) points, one landmark a frame, all confident and detected, as a keypoints dict."""
+    n, c = uv.shape[:2]
+    return {"cameras": list(cameras), "frames": np.arange(n), "uv": uv[:, :, None],
+            "confidence": np.ones((n, c, 1)), "source": np.zeros((n, c, 1), np.uint8)}
+
+
 def held_out_floor(X: np.ndarray, cal: dict, cameras: list[str], sigma_px: float = 10.0,
-                   noise: str = "gauss", seed: int = 0) -> dict:
-    """What the held-out check gives an output without error: the points ``X`` (N, 3)
+                   noise: str = "gauss", seed: int = 0, output_error: float = 0.0) -> dict:
+    """What the held-out check gives an output of known error: the points ``X`` (N, 3)
     projected into ``cameras`` are the truth, the "raw detections" are the truth plus
     independent noise of scale ``sigma_px`` in every view (``gauss``: normal per coordinate;
-    ``laplace``; ``t3``: Student's t with 3 degrees of freedom, heavy-tailed), and both are
-    scored by :func:`held_out` against those detections. Returns the medians and their
-    ratio: the reference is triangulated from noisy views, so even the truth is off it, and
+    ``laplace``; ``t3``: Student's t with 3 degrees of freedom, heavy-tailed), the output the
+    truth plus ``output_error`` times another, independent draw of that noise; both are
+    scored by :func:`held_out` against those detections. Returns the medians, their ratio and
+    the mean squares of the held-out vectors. With ``output_error`` 0 the output is the truth:
+    the reference is triangulated from noisy views, so even the truth is off it, and
     ``ratio`` is the lowest held-out ratio any filter can reach on this rig and these poses
     when the detector's errors are independent between views."""
     rng = np.random.default_rng(seed)
     X = X[np.all(np.isfinite(X), axis=-1)]
     truth = np.stack([project(X, *cal[c]) for c in cameras], axis=1)  # (N, C, 2)
-    if noise == "gauss":
-        e = rng.normal(0.0, sigma_px, truth.shape)
-    elif noise == "laplace":
-        e = rng.laplace(0.0, sigma_px, truth.shape)
-    elif noise == "t3":
-        e = rng.standard_t(3, truth.shape) * sigma_px
-    else:
-        raise ValueError(f"noise must be gauss, laplace or t3, got {noise!r}")
-
-    def as_keypoints(uv: np.ndarray) -> dict:
-        n, c = uv.shape[:2]
-        return {"cameras": list(cameras), "frames": np.arange(n), "uv": uv[:, :, None],
-                "confidence": np.ones((n, c, 1)), "source": np.zeros((n, c, 1), np.uint8)}
-
-    raw = as_keypoints(truth + e)
-    h_raw = held_out(raw, raw, cal)
-    h_truth = held_out(as_keypoints(truth), raw, cal)
-    return {"points": int(len(X)), "noise": noise, "sigma_px": sigma_px,
-            "raw_median_px": h_raw["median_px"], "truth_median_px": h_truth["median_px"],
-            "ratio": h_truth["median_px"] / h_raw["median_px"],
-            "raw_mean_square_px2": float(np.mean(np.concatenate(
-                [np.sum(v * v, axis=-1) for v in held_out_vectors(raw, raw, cal).values()]))),
-            "truth_mean_square_px2": float(np.mean(np.concatenate(
-                [np.sum(v * v, axis=-1) for v in
-                 held_out_vectors(as_keypoints(truth), raw, cal).values()])))}
+    raw = _as_keypoints(truth + _noise(rng, truth.shape, sigma_px, noise), cameras)
+    out = truth
+    if output_error:
+        out = truth + output_error * _noise(rng, truth.shape, sigma_px, noise)
+    res: dict = {"points": int(len(X)), "noise": noise, "sigma_px": sigma_px,
+                 "output_error": output_error}
+    for name, kp in (("raw", raw), ("output", _as_keypoints(out, cameras))):
+        v = np.concatenate(list(held_out_vectors(kp, raw, cal).values()))
+        res[f"{name}_median_px"] = float(np.median(np.linalg.norm(v, axis=-1)))
+        res[f"{name}_mean_square_px2"] = float(np.mean(np.sum(v * v, axis=-1)))
+    res["ratio"] = res["output_median_px"] / res["raw_median_px"]
+    return res
 
 
 def targets(raw_score: dict, filtered_score: dict) -> dict:
@@ -336,21 +342,9 @@ def main(argv: list[str] | None = None) -> dict:
     res = {"keypoints": str(args.keypoints), "calibration": str(qca),
            "floor": {n: held_out_floor(X, cal, kp["cameras"], noise=n)
                      for n in ("gauss", "laplace", "t3")},
-           "output_error_fraction": {}}
-    rng = np.random.default_rng(0)
-    X = X[np.all(np.isfinite(X), axis=-1)]
-    truth = np.stack([project(X, *cal[c]) for c in kp["cameras"]], axis=1)
-    n, c = truth.shape[:2]
-
-    def as_keypoints(uv: np.ndarray) -> dict:
-        return {"cameras": kp["cameras"], "frames": np.arange(n), "uv": uv[:, :, None],
-                "confidence": np.ones((n, c, 1)), "source": np.zeros((n, c, 1), np.uint8)}
-
-    raw = as_keypoints(truth + rng.normal(0.0, 10.0, truth.shape))
-    h_raw = held_out(raw, raw, cal)["median_px"]
-    for q in (0.0, 0.25, 0.4, 0.5, 0.6, 0.75, 1.0):
-        out = as_keypoints(truth + q * rng.normal(0.0, 10.0, truth.shape))
-        res["output_error_fraction"][str(q)] = held_out(out, raw, cal)["median_px"] / h_raw
+           "output_error_fraction": {
+               str(q): held_out_floor(X, cal, kp["cameras"], output_error=q)["ratio"]
+               for q in (0.0, 0.25, 0.4, 0.5, 0.6, 0.75, 1.0)}}
     print(json.dumps(res, indent=1))
     return res
 

@@ -33,7 +33,7 @@ def test_floor_against_error_propagation(rig) -> None:
     for sigma in (4.0, 16.0):
         f = rk.held_out_floor(X, cal, cams, sigma_px=sigma, seed=1)
         assert f["points"] > 1000
-        gap = f["raw_mean_square_px2"] - f["truth_mean_square_px2"]
+        gap = f["raw_mean_square_px2"] - f["output_mean_square_px2"]
         assert gap == pytest.approx(2 * sigma ** 2, rel=0.05)
         ratios.append(f["ratio"])
     assert ratios[0] == pytest.approx(ratios[1], abs=0.02)
