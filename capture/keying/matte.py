@@ -97,7 +97,17 @@ class KeyConfig:
     chroma_fg: float = 0.12
     """Chroma distance above which a pixel may serve as sure foreground."""
     core_erode_px: int = 1
-    """Sure foreground and background lie at least this far inside their coarse regions."""
+    """Sure foreground lies at least this far inside the coarse key."""
+    bg_clear_px: int = 1
+    """Sure background (the shadow factor's samples, never in the band) lies at least this far
+    outside the coarse key. A spill-lit rim (a dark underside lit by the screen's bounce, a
+    surface catching the screen at grazing angles) has the screen's chroma and can miss the
+    coarse key by a pixel or two; counted as sure background it is keyed out and darkens the
+    shadow factor of the edge next to it. A contact shadow next to the feet looks the same, and
+    further out it leaves the shadow factor too bright for it. With the motion key, 1 and 2
+    gave mean IoU 0.9894 and 0.9898 on the hard-case take at 1024 px, 0.9799 and 0.9795 at
+    384 px, where 2 also keys 0.8 % of the contact shadows' pixels as foreground (1: 0.4 %;
+    docs/keying.md)."""
     peel_px: int = 2
     """Coarse-boundary pixels peeled where the measured channel agrees with the background."""
     peel_sigma: float = 5.0
@@ -180,8 +190,9 @@ class KeyConfig:
         if not 0 < self.chroma_bg < self.chroma_key < self.chroma_fg:
             raise ConfigError("need 0 < chroma_bg < chroma_key < chroma_fg, got "
                               f"{self.chroma_bg}, {self.chroma_key}, {self.chroma_fg}")
-        if self.band_px < 1 or self.core_erode_px < 0:
-            raise ConfigError("band_px must be >= 1 and core_erode_px >= 0")
+        if self.band_px < 1 or self.core_erode_px < 0 or self.bg_clear_px < 0:
+            raise ConfigError("band_px must be >= 1, core_erode_px and bg_clear_px >= 0, got "
+                              f"{self.band_px}, {self.core_erode_px}, {self.bg_clear_px}")
         if not (self.brightness_prior > 0 and self.smear_brightness_prior > 0):
             raise ConfigError("brightness_prior and smear_brightness_prior must be > 0, got "
                               f"{self.brightness_prior}, {self.smear_brightness_prior}")
@@ -316,7 +327,8 @@ def mask_box(mask: np.ndarray, margin: int, scale: int = 1,
 def context_margin(config: KeyConfig) -> int:
     """Pixels of context around the uncertain band that the band's estimates depend on."""
     sig = max(config.fg_far_sigma_px, config.shadow_sigma_px)
-    return int(np.ceil(4 * sig)) + config.band_px + config.core_erode_px + 2
+    return int(np.ceil(4 * sig)) + config.band_px \
+        + max(config.core_erode_px, config.bg_clear_px) + 2
 
 
 def _rows_dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -481,7 +493,7 @@ def _shadow_factor(lin: np.ndarray, bg: np.ndarray, d: np.ndarray, coarse: np.nd
                    cfg: KeyConfig) -> tuple[np.ndarray, np.ndarray]:
     """The local shadow factor s (H, W): the least-squares scale of the background colour at
     sure background (``bg_core``, returned too), smoothly filled in between (1 far from it)."""
-    bg_core = ~dilate(coarse, cfg.core_erode_px) & (d < cfg.chroma_bg)
+    bg_core = ~dilate(coarse, cfg.bg_clear_px) & (d < cfg.chroma_bg)
     ratio = _rows_dot(lin, bg) / (_rows_dot(bg, bg) + np.float32(1e-12))
     s, s_w = normalized_convolution(ratio, bg_core, cfg.shadow_sigma_px)
     return np.where(s_w > 1e-3, s, np.float32(1.0)), bg_core

@@ -48,10 +48,11 @@ class MotionConfig:
 
     shutter: float
     """Exposure time over the frame interval, in (0, 1]: ``exposure_us * 1e-6 * rate_hz``."""
-    min_smear_px: float = 8.0
+    min_smear_px: float = 5.0
     """Narrower smears are left to the frame's own matte, whose band and local foreground
-    colour reach a few pixels (docs/keying.md, "Motion blur": on the hard-case take 3, 5, 8
-    and 12 px gave mean IoU 0.9848, 0.9855, 0.9860 and 0.9859)."""
+    colour reach a few pixels (docs/keying.md, "Motion blur": on the hard-case take 3, 4, 5,
+    6 and 8 px gave mean IoU 0.9892, 0.9893, 0.9894, 0.9893 and 0.9890; at 384 px 0.9801,
+    0.9800, 0.9799, 0.9794 and 0.9787)."""
     max_smear_px: float = 40.0
     """Widths are capped here: a longer flow is an occlusion or a limb that appears, not the
     motion of one edge."""

@@ -146,7 +146,7 @@ def solve_matte(lin: torch.Tensor, bg: torch.Tensor, d: torch.Tensor, weights: t
     gain = noise[:, 0].view(-1, 1, 1, 1)
     floor2 = (noise[:, 1] ** 2).view(-1, 1, 1, 1)
     coarse = d > cfg.chroma_key
-    bg_core = ~dilate(coarse, cfg.core_erode_px) & (d < cfg.chroma_bg)
+    bg_core = ~dilate(coarse, cfg.bg_clear_px) & (d < cfg.chroma_bg)
     ratio = (lin * bg).sum(dim=1) / ((bg * bg).sum(dim=1) + 1e-12)
     s, s_w = normalized_convolution(ratio[:, None], bg_core, cfg.shadow_sigma_px)
     s = torch.where(s_w > 1e-3, s[:, 0], torch.ones_like(s_w))
