@@ -229,6 +229,8 @@ def test_bad_input() -> None:
         KeyConfig(chroma_bg=0.2, chroma_key=0.1)
     with pytest.raises(ConfigError):
         KeyConfig(cfa="XYZW")  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="bg_clear_px"):
+        KeyConfig(bg_clear_px=-1)
     empty = key_frame(np.full((64, 64, 3), (40, 140, 60), np.uint8), model)
     assert not empty.mask.any() and empty.box is None
 
