@@ -98,16 +98,15 @@ class KeyConfig:
     """Chroma distance above which a pixel may serve as sure foreground."""
     core_erode_px: int = 1
     """Sure foreground lies at least this far inside the coarse key."""
-    bg_clear_px: int = 1
-    """Sure background (the shadow factor's samples, never in the band) lies at least this far
-    outside the coarse key. A spill-lit rim (a dark underside lit by the screen's bounce, a
+    bg_clear_px: int = 2
+    """Sure background (the shadow factor's samples, never in the band) lies more than this
+    many pixels outside the coarse key. A spill-lit rim (a dark underside lit by the screen's bounce, a
     surface catching the screen at grazing angles) has the screen's chroma and can miss the
     coarse key by a pixel or two; counted as sure background it is keyed out and darkens the
-    shadow factor of the edge next to it. A contact shadow next to the feet looks the same, and
-    further out it leaves the shadow factor too bright for it. With the motion key, 1 and 2
-    gave mean IoU 0.9894 and 0.9898 on the hard-case take at 1024 px, 0.9799 and 0.9795 at
-    384 px, where 2 also keys 0.8 % of the contact shadows' pixels as foreground (1: 0.4 %;
-    docs/keying.md)."""
+    shadow factor of the edge next to it. Measured with the motion key (docs/keying.md,
+    "Motion blur"): 1 px (with ``shadow_sigma_px`` 4, the old default) 0.9894 mean IoU on the
+    hard-case take and 0.9799 at 384 px; 2 px with 4 px 0.9898 and 0.9795, keying twice the
+    contact shadows' pixels as foreground; 2 px with 2 px 0.9896 and 0.9801."""
     peel_px: int = 2
     """Coarse-boundary pixels peeled where the measured channel agrees with the background."""
     peel_sigma: float = 5.0
@@ -118,8 +117,10 @@ class KeyConfig:
     """Gaussian scale of the local foreground colour estimate."""
     fg_far_sigma_px: float = 3.0
     """Fallback scale where no sure foreground lies within a few ``fg_sigma_px``."""
-    shadow_sigma_px: float = 4.0
-    """Gaussian scale of the local shadow factor estimate."""
+    shadow_sigma_px: float = 2.0
+    """Gaussian scale of the local shadow factor estimate, from the sure background
+    ``bg_clear_px`` out: the background nearest the edge says most about its shadow (a
+    contact shadow darkens within a few pixels of the feet; 4 px left it too bright there)."""
     interpolated_weight: float = 0.05
     """Weight of demosaiced (interpolated) channels relative to the measured one."""
     step_ratio: float = 0.0
