@@ -18,6 +18,7 @@ from rig.errors import ConfigError, ShapeError
 from rig.formats.studio import read_calibration
 from rig.formats.subject import read_subject
 from rig.geometry.projection import project, world_to_camera
+from rig.render import linear_to_srgb
 from rig.sim.studio_scene import bayer_mosaic
 from tests.capture.keying.conftest import boundary_error_px, iou, read_mask, read_rgb
 
@@ -267,3 +268,57 @@ def test_unmix_coverage_against_lstsq() -> None:
     for bad in ({"brightness_prior": 0.0}, {"smear_brightness_prior": -1.0}):
         with pytest.raises(ConfigError, match="brightness_prior"):
             KeyConfig(**bad)
+
+
+# a column of the hard-case take's arm underside (rig.sim.keying_cases, docs/keying.md "Motion
+# blur"): linear colour and coverage of each row from the arm's shaded interior down across its
+# spill-lit rim (the screen's chroma, darker than the screen) to the screen
+_SCREEN = np.array([0.015, 0.235, 0.038], np.float32)
+_RIM = [((0.007, 0.050, 0.007), 1.0), ((0.007, 0.056, 0.009), 1.0), ((0.007, 0.068, 0.011), 1.0),
+        ((0.007, 0.084, 0.014), 1.0), ((0.009, 0.130, 0.021), 0.78), ((0.011, 0.198, 0.031), 0.31),
+        ((0.013, 0.216, 0.034), 0.0)]
+# a contact shadow under a dark shoe: the screen's colour at these fractions of its brightness
+_CONTACT = [(tuple(_SCREEN * f), 0.0) for f in (0.28, 0.3, 0.34, 0.42, 0.55, 0.7, 0.85, 0.95)]
+
+
+def _profile_frame(rng: np.random.Generator, rows, above) -> tuple[np.ndarray, np.ndarray]:
+    """(96, 96, 3) uint8 sRGB of the screen with, in columns 24-71, ``above`` (linear RGB) in
+    rows 20-47 and ``rows`` (colour, coverage) from row 48 down (the screen elsewhere), with
+    shot noise; and the (96, 96) coverage."""
+    lin = np.broadcast_to(_SCREEN, (96, 96, 3)).copy()
+    cov = np.zeros((96, 96), np.float32)
+    if rows:
+        lin[20:48, 24:72], cov[20:48, 24:72] = above, 1.0
+        for i, (colour, c) in enumerate(rows):
+            lin[48 + i, 24:72], cov[48 + i, 24:72] = colour, c
+    lin += rng.normal(0.0, 1.0, lin.shape).astype(np.float32) * np.sqrt(4e-4 * lin + 2e-3 ** 2)
+    return (np.clip(linear_to_srgb(lin), 0, 1) * 255 + 0.5).astype(np.uint8), cov
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_spill_lit_rim_and_contact_shadow(seed: int) -> None:
+    """A rim of the screen's chroma at full coverage (an underside lit by the screen's bounce)
+    stays foreground: the sure background keeps ``bg_clear_px`` clear of the coarse key, which
+    the rim misses (with the old 1 px and a 4 px shadow factor about a covered row, 48 pixels,
+    was keyed out: 43-62 over seeds 0-7, now 1-23). A contact shadow under a dark shoe stays
+    background from its fourth row on; the darkest rows next to the shoe are keyed as a mix
+    with it (29-65 pixels over seeds 0-19, 72-95 with the old settings)."""
+    rng = np.random.default_rng(seed)
+    plate, _ = _profile_frame(rng, [], None)
+    old = KeyConfig(bg_clear_px=1, shadow_sigma_px=4.0)
+    img, cov = _profile_frame(rng, _RIM, (0.30, 0.16, 0.10))
+    truth = cov >= 0.5
+    missed = {}
+    for name, cfg in (("default", KeyConfig()), ("old", old)):
+        res = key_frame(img, background_from_plates("c", [plate], cfg), cfg)
+        missed[name] = int((truth & ~res.mask).sum())
+        assert not (~truth & res.mask).any()
+    assert missed["default"] <= 24 and missed["old"] >= 40, missed
+    img, cov = _profile_frame(rng, _CONTACT, (0.03, 0.03, 0.032))
+    extra = {}
+    for name, cfg in (("default", KeyConfig()), ("old", old)):
+        res = key_frame(img, background_from_plates("c", [plate], cfg), cfg)
+        assert res.mask[20:48, 24:72].all()
+        assert res.mask[51:].sum() <= 2  # the shadow from its fourth row
+        extra[name] = int((res.mask & (cov < 0.5)).sum())
+    assert extra["default"] <= 72 and extra["default"] < extra["old"], extra
