@@ -100,10 +100,10 @@ class KeyConfig:
     """Sure foreground lies at least this far inside the coarse key."""
     bg_clear_px: int = 2
     """Sure background (the shadow factor's samples, never in the band) lies more than this
-    many pixels outside the coarse key. A spill-lit rim (a dark underside lit by the screen's bounce, a
-    surface catching the screen at grazing angles) has the screen's chroma and can miss the
-    coarse key by a pixel or two; counted as sure background it is keyed out and darkens the
-    shadow factor of the edge next to it. Measured with the motion key (docs/keying.md,
+    many pixels outside the coarse key. A spill-lit rim (a dark underside lit by the screen's
+    bounce, a surface catching the screen at grazing angles) has the screen's chroma and can
+    miss the coarse key by a pixel or two; counted as sure background it is keyed out and
+    darkens the shadow factor of the edge next to it. Measured with the motion key (docs/keying.md,
     "Motion blur"): 1 px (with ``shadow_sigma_px`` 4, the old default) 0.9894 mean IoU on the
     hard-case take and 0.9799 at 384 px; 2 px with 4 px 0.9898 and 0.9795, keying twice the
     contact shadows' pixels as foreground; 2 px with 2 px 0.9896 and 0.9801."""
