@@ -19,7 +19,9 @@ its IoU; mean, worst). Also: mean and worst IoU, the boundary error (misclassifi
 pixel of the true outline) and the soft matte's mean absolute error against the true coverage on
 the pixels the edge crosses (0 < coverage < 1). Then, on the motion-blurred pixels, what the
 linear-mix model can give with what the keyer cannot know taken from the truth
-(:func:`blur_limit`).
+(:func:`blur_limit`). And the errors by the way the true edge faces (:func:`edge_facing`: up,
+down or sideways in the image), missed foreground and extra foreground apart: light from above
+and the floor's bounce bias the matte differently on upper and lower rims.
 
     .venv/bin/python -m bench.bench_keying_cases [--take DIR] [--out bench/results] [--quick]
         [--seed 0] [--no-motion-blur] [--markdown] [--before OTHER.json]
@@ -116,6 +118,28 @@ def attribute_errors(pred: np.ndarray, truth: np.ndarray, classes: np.ndarray
     return out
 
 
+FACINGS = ("up", "down", "side")
+
+
+def edge_facing(truth: np.ndarray, sigma_px: float = 2.0) -> np.ndarray:
+    """(H, W) int8 index into :data:`FACINGS` of the way the true edge near each pixel faces,
+    -1 where it is diagonal or undefined: the outward normal is the gradient of the truth's
+    signed distance (OpenCV's distance transforms, smoothed ``sigma_px``); "up" where its image
+    y component is below -0.7 (the edge faces the top of the image), "down" above 0.7, "side"
+    where its x component exceeds 0.7 in size."""
+    t8 = truth.astype(np.uint8)
+    sd = (cv2.distanceTransform(1 - t8, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+          - cv2.distanceTransform(t8, cv2.DIST_L2, cv2.DIST_MASK_PRECISE))
+    gy, gx = np.gradient(cv2.GaussianBlur(sd, (0, 0), sigma_px))
+    norm = np.maximum(np.hypot(gx, gy), 1e-6)
+    nx, ny = gx / norm, gy / norm
+    out = np.full(truth.shape, -1, np.int8)
+    out[np.abs(nx) > 0.7] = 2
+    out[ny < -0.7] = 0
+    out[ny > 0.7] = 1
+    return out
+
+
 def score_frame(pred: np.ndarray, truth: np.ndarray, classes: np.ndarray,
                 alpha: np.ndarray | None, coverage: np.ndarray) -> dict:
     """Scores of one frame (see the module docstring)."""
@@ -134,6 +158,10 @@ def score_frame(pred: np.ndarray, truth: np.ndarray, classes: np.ndarray,
         fixed[sel] = truth[sel]
         row["errors"][name] = n
         row["iou_loss"][name] = float((fixed & truth).sum() / max((fixed | truth).sum(), 1)) - iou
+    facing = edge_facing(truth)
+    row["by_facing"] = {name: {"missed": int((truth & ~pred & (facing == i)).sum()),
+                               "extra": int((pred & ~truth & (facing == i)).sum())}
+                        for i, name in enumerate(FACINGS)}
     if alpha is not None:
         band = (coverage > 0) & (coverage < 1)
         row["alpha_mae_edge"] = float(np.mean(np.abs(alpha[band] - coverage[band])))
@@ -263,6 +291,9 @@ def summarise(rows: list[dict]) -> dict:
            "classes": {}}
     if all("alpha_mae_edge" in r for r in rows):
         out["alpha_mae_edge"] = float(np.mean([r["alpha_mae_edge"] for r in rows]))
+    if all("by_facing" in r for r in rows):
+        out["by_facing"] = {f: {k: float(np.mean([r["by_facing"][f][k] for r in rows]))
+                                for k in ("missed", "extra")} for f in FACINGS}
     for name in CLASSES:
         e = np.array([r["errors"][name] for r in rows])
         loss = np.array([r["iou_loss"][name] for r in rows])
@@ -326,6 +357,10 @@ def print_table(res: dict) -> None:
         for name, c in s["classes"].items():
             print(f"  {name:16s} {c['errors_mean']:12.0f} {c['errors_worst']:8d} "
                   f"{c['iou_loss_mean']:14.4f} {c['iou_loss_worst']:8.4f}")
+        if "by_facing" in s:
+            print("  errors a frame by the true edge's facing (missed / extra foreground): "
+                  + ", ".join(f"{f} {v['missed']:.0f} / {v['extra']:.0f}"
+                              for f, v in s["by_facing"].items()))
     if "blur_limit" in res:
         b = res["blur_limit"]
         print("\nmotion-blurred pixels (plates), IoU mean / worst: keyed "

@@ -13,7 +13,9 @@ import pytest
 
 from bench.bench_keying_cases import (
     CLASSES,
+    FACINGS,
     attribute_errors,
+    edge_facing,
     nearest_colour,
     take_config,
     unmix_alpha,
@@ -135,3 +137,24 @@ def test_blur_limit_unmixes_a_linear_mix() -> None:
     off = lin.copy()
     off[:, 20] = (0.3, 0.3, 0.3)  # grey: not between the screen and either foreground colour
     assert np.all(np.abs(unmix_alpha(off, bg, near)[:, 20] - alpha[:, 20]) > 0.05)
+
+
+def test_edge_facing_of_a_disc() -> None:
+    """The benchmark's edge facing on a disc: the outline's top, bottom and sides (by the angle
+    of the outward normal, 45 degrees about each axis less the diagonals' margin) get up, down
+    and side; every labelled outline pixel lies where the true normal says."""
+    h = w = 96
+    yy, xx = np.mgrid[0:h, 0:w]
+    disc = (xx - 48.0) ** 2 + (yy - 48.0) ** 2 <= 30.0 ** 2
+    facing = edge_facing(disc)
+    outline = disc & ~cv2.erode(disc.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    ny = (yy - 48.0) / np.hypot(xx - 48.0, yy - 48.0).clip(1e-6)
+    nx = (xx - 48.0) / np.hypot(xx - 48.0, yy - 48.0).clip(1e-6)
+    want = np.full(disc.shape, -1)
+    want[np.abs(nx) > 0.75] = FACINGS.index("side")
+    want[ny < -0.75] = FACINGS.index("up")
+    want[ny > 0.75] = FACINGS.index("down")
+    clear = outline & (want >= 0)  # away from the 0.7 boundaries
+    assert clear.sum() > 100
+    assert np.all(facing[clear] == want[clear])
+    assert facing[18, 48] == FACINGS.index("up") and facing[78, 48] == FACINGS.index("down")
