@@ -47,6 +47,7 @@ import cv2
 import numpy as np
 
 from rig.fileio import atomic_write_text
+from rig.geometry.distance_crops import signed_distance
 
 CLASSES = ("motion_blur", "boundary", "dark_clothing", "green_clothing", "shadow", "other")
 MODES = {"plates": (False, False), "estimated": (True, False),
@@ -124,13 +125,12 @@ FACINGS = ("up", "down", "side")
 def edge_facing(truth: np.ndarray, sigma_px: float = 2.0) -> np.ndarray:
     """(H, W) int8 index into :data:`FACINGS` of the way the true edge near each pixel faces,
     -1 where it is diagonal or undefined: the outward normal is the gradient of the truth's
-    signed distance (OpenCV's distance transforms, smoothed ``sigma_px``); "up" where its image
-    y component is below -0.7 (the edge faces the top of the image), "down" above 0.7, "side"
-    where its x component exceeds 0.7 in size."""
-    t8 = truth.astype(np.uint8)
-    sd = (cv2.distanceTransform(1 - t8, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-          - cv2.distanceTransform(t8, cv2.DIST_L2, cv2.DIST_MASK_PRECISE))
-    gy, gx = np.gradient(cv2.GaussianBlur(sd, (0, 0), sigma_px))
+    signed distance (:func:`rig.geometry.distance_crops.signed_distance`, negative inside,
+    smoothed ``sigma_px``); "up" where its image y component is below -0.7 (the edge faces the
+    top of the image), "down" above 0.7, "side" where its x component exceeds 0.7 in size."""
+    if not truth.any():
+        return np.full(truth.shape, -1, np.int8)
+    gy, gx = np.gradient(cv2.GaussianBlur(signed_distance(truth), (0, 0), sigma_px))
     norm = np.maximum(np.hypot(gx, gy), 1e-6)
     nx, ny = gx / norm, gy / norm
     out = np.full(truth.shape, -1, np.int8)
@@ -149,8 +149,9 @@ def score_frame(pred: np.ndarray, truth: np.ndarray, classes: np.ndarray,
     cls = attribute_errors(pred, truth, classes)
     cross = np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], np.uint8)
     outline = truth & ~cv2.erode(truth.astype(np.uint8), cross).astype(bool)
-    row: dict[str, Any] = {"iou": iou, "boundary_error_px": float((pred ^ truth).sum() / max(outline.sum(), 1)),
-           "errors": {}, "iou_loss": {}}
+    row: dict[str, Any] = {"iou": iou, "errors": {}, "iou_loss": {},
+                           "boundary_error_px": float((pred ^ truth).sum()
+                                                      / max(outline.sum(), 1))}
     for i, name in enumerate(CLASSES):
         sel = cls == i
         n = int(sel.sum())

@@ -31,10 +31,11 @@ the subject adds light of the screen's colour. The steps (docs/keying.md has the
    foreground darker or brighter at its edge than ``F`` (grazing shading, the shaded side of
    a limb) is counted by how much of the background is left (:func:`unmix_coverage`; the
    colour filter array is that of raw input, or detected in RGB made by bilinear
-   demosaicing, as OpenCV's and this suite's recorder make it). ``F`` is the local foreground colour (normalised convolution over the
-   sure foreground, spill included), ``s`` the local shadow factor (the same over the sure
-   background). A pixel that leaves the background (measured channel, or three of its four
-   neighbours), misses the mixing line through ``F`` by ``offline_sigma`` and is darker than
+   demosaicing, as OpenCV's and this suite's recorder make it). ``F`` is the local
+   foreground colour (normalised convolution over the sure foreground, spill included),
+   ``s`` the local shadow factor (the same over the sure background). A pixel that leaves
+   the background (measured channel, or three of its four neighbours), misses the mixing
+   line through ``F`` by ``offline_sigma`` and is darker than
    both the background and ``F`` (no mix of the two is) is a **spill-lit** dark surface
    (undersides of arms and hands lit by the green floor) and foreground. For point-sampled
    colour (``step_ratio`` > 0; the studio sessions of the simulator) a **sharp edge** (the
