@@ -2,10 +2,12 @@
 
 Input: an image folder (``CAPTURE/<camera>/<frame>.png``, as ``studio session export`` and
 ``studio sim session --format images`` write; ``--raw`` keys ``CAPTURE/raw/<camera>/`` Bayer
-frames instead) or a recorder session folder (read through :mod:`capture.session`, raw Bayer
-frames demosaiced here). Background plates: ``SOURCE/background/<camera>/`` when present,
-``--background DIR|SESSION`` otherwise, else each camera's background is estimated from the
-take itself.
+frames instead), a recorder session folder (read through :mod:`capture.session`, raw Bayer
+frames demosaiced here) or videos (``CAPTURE/<camera>.mp4`` side by side, one video a camera
+folder, or one file; read by :class:`rig.formats.frames.VideoSource`, frame ``i`` written as
+``<i:06d>.png``). Background plates: ``SOURCE/background/<camera>/`` (images, or for videos
+also ``SOURCE/background/<camera>.mp4``) when present, ``--background DIR|SESSION|VIDEOS``
+otherwise, else each camera's background is estimated from the take itself.
 
 Output (docs/keying.md)::
 
@@ -81,7 +83,7 @@ class SourceSpec:
     """A picklable description of the input, opened in every worker process."""
 
     kind: str
-    """'images' or 'session'."""
+    """'images', 'session' or 'video'."""
     path: str
     raw: bool = False
     """Image folders: key ``path/raw/<camera>/`` Bayer frames."""
@@ -176,17 +178,96 @@ class SessionSource:
         return min(float(exposure) * 1e-6 * float(rate), 1.0)
 
 
-def open_source(spec: SourceSpec) -> ImageFolderSource | SessionSource:
-    return SessionSource(spec) if spec.kind == "session" else ImageFolderSource(spec)
+class VideoFolderSource:
+    """Frames of video files (:class:`rig.formats.frames.VideoSource`: ``ROOT/<camera>.mp4``,
+    ``ROOT/<camera>/<name>.mp4`` or one file; frame names ``<index:06d>``, the decoded position
+    or the sync index of a ``timestamps.csv``). Plates: ``ROOT/background/<camera>/`` images or
+    ``ROOT/background/<camera>.mp4``'s first frames."""
+
+    PLATE_FRAMES = 10
+    """Frames of a plate video averaged into the background model."""
+
+    def __init__(self, spec: SourceSpec) -> None:
+        from rig.formats.frames import VideoSource
+
+        self.spec = spec
+        self.root = Path(spec.path)
+        self.video = VideoSource(self.root)
+        self.cameras = list(self.video.cameras)
+
+    def frames(self, camera: str) -> list[str]:
+        return [f"{int(i):06d}" for i in self.video.frames() if self.video.has(camera, int(i))]
+
+    def read(self, camera: str, frame: str) -> np.ndarray:
+        """(H, W, 3) RGB; subsampled chroma rebuilt from the luma (uint16 then:
+        :func:`capture.keying.codec.restore_chroma`)."""
+        from capture.keying.codec import restore_chroma
+
+        rgb, luma, factors = self.video.read_rgb_luma(camera, int(Path(frame).stem))
+        if luma is None or factors == (1, 1):
+            return rgb
+        return restore_chroma(rgb, luma, factors)
+
+    def raw_pattern(self, camera: str) -> str | None:
+        return None
+
+    def lossy(self, camera: str) -> bool:
+        """Whether the camera's video codec leaves coding error (:func:`capture.keying.codec
+        .is_lossy`)."""
+        from capture.keying.codec import is_lossy
+
+        return is_lossy(self.video.codec(camera))
+
+    def plates(self, camera: str) -> list[np.ndarray]:
+        folder = self.root / "background"
+        if not self.root.is_dir() or not folder.is_dir():
+            return []
+        images = _images_in(folder / camera)
+        if images:
+            return [read_image(p) for p in images]
+        from rig.formats.frames import VIDEO_SUFFIXES, VideoSource
+
+        if not any((folder / f"{camera}{ext}").is_file() for ext in VIDEO_SUFFIXES):
+            return []
+        from capture.keying.codec import restore_chroma
+
+        plate = VideoSource(folder, [camera])
+        try:
+            out = []
+            for i in plate.frames()[:self.PLATE_FRAMES]:
+                rgb, luma, factors = plate.read_rgb_luma(camera, int(i))
+                out.append(rgb if luma is None or factors == (1, 1)
+                           else restore_chroma(rgb, luma, factors))
+            return out
+        finally:
+            plate.close()
+
+    def shutter(self, camera: str) -> float | None:
+        """A video file does not say how long its frames were exposed."""
+        return None
+
+
+def open_source(spec: SourceSpec) -> ImageFolderSource | SessionSource | VideoFolderSource:
+    if spec.kind == "session":
+        return SessionSource(spec)
+    if spec.kind == "video":
+        return VideoFolderSource(spec)
+    return ImageFolderSource(spec)
 
 
 def source_spec(path: Path, raw: bool = False, pattern: str = "RGGB") -> SourceSpec:
+    from rig.formats.frames import is_video
+
     if not path.exists():
         raise ConfigError(f"{path} does not exist")
     if is_session(path):
         if raw:
             raise ConfigError("--raw is for image folders; sessions hold raw frames already")
         return SourceSpec("session", str(path))
+    if is_video(path):
+        if raw:
+            raise ConfigError(f"{path}: --raw is for image folders of Bayer frames, not videos")
+        return SourceSpec("video", str(path))
     return SourceSpec("images", str(path), raw=raw, pattern=pattern)
 
 
@@ -203,6 +284,9 @@ class KeyJobOptions:
     background: SourceSpec | None = None
     key: Any = None
     """capture.keying.matte.KeyConfig."""
+    codec_noise: float | None = None
+    """Coding error in 8-bit codes added to every camera's noise model; None: ``auto``
+    (:data:`AUTO_CODEC_NOISE` for cameras of lossy video, 0 otherwise)."""
 
     def outputs(self, camera: str, frame: str) -> list[Path]:
         out, stem = Path(self.out), Path(frame).stem
@@ -278,12 +362,37 @@ def background_job(spec: SourceSpec, camera: str, opts: KeyJobOptions) -> dict[s
                 except StudioError as err:
                     corrupt.append({"camera": camera, "frame": f, "error": str(err)})
             model = estimate_background(camera, images, opts.key, raw_pattern=pattern)
+        sigma = codec_sigma(src, camera, opts)
+        if sigma > 0:
+            from dataclasses import replace
+
+            from capture.keying.codec import code_noise
+
+            gain, floor = code_noise(sigma, opts.key.tone, opts.key.gamma)
+            model = replace(model, noise=(model.noise[0] + gain,
+                                          float(np.hypot(model.noise[1], floor))))
         save_background(model, path)
     w, h = model.image_size
     return {"camera": camera, "source": model.source, "frames": model.n_frames,
             "coverage": round(model.coverage, 4),
             "unseen_px": int(round((1.0 - model.coverage) * w * h)), "cfa": model.cfa,
-            "corrupt": corrupt}
+            "noise": [float(model.noise[0]), float(model.noise[1])], "corrupt": corrupt}
+
+
+AUTO_CODEC_NOISE = 3.0
+"""``--codec-noise auto``: the coding error (8-bit codes) assumed for cameras of lossy video
+(H.264, HEVC, ...). On the hard-case take encoded with x264 (docs/keying.md, "Compressed
+video") 2, 3 and 4 codes gave mean IoU 0.9806, 0.9828 and 0.9832 at crf 18 and the worst frame
+fell beyond 4; a setting, not a measurement of the codec at hand."""
+
+
+def codec_sigma(src, camera: str, opts: KeyJobOptions) -> float:
+    """The coding error (8-bit codes) added to ``camera``'s noise model (``opts.codec_noise``,
+    or with ``auto`` :data:`AUTO_CODEC_NOISE` where the source is lossy video)."""
+    if opts.codec_noise is not None:
+        return float(opts.codec_noise)
+    lossy = getattr(src, "lossy", None)
+    return AUTO_CODEC_NOISE if lossy is not None and lossy(camera) else 0.0
 
 
 def frame_neighbours(frames: list[str]) -> dict[str, tuple[str | None, str | None]]:
@@ -390,6 +499,21 @@ def key_job(spec: SourceSpec, camera: str, frames: list[str], opts: KeyJobOption
 
 
 # --------------------------------------------------------------------------------- the run
+def parse_codec_noise(text: str) -> float | str:
+    """``--codec-noise``'s value: ``auto``, ``off`` (0) or codes in [0, 255)."""
+    t = text.strip().lower()
+    if t in ("auto", "off"):
+        return "auto" if t == "auto" else 0.0
+    try:
+        value = float(t)
+    except ValueError:
+        value = float("nan")
+    if not 0 <= value < 255:
+        raise ConfigError(f"--codec-noise: expected auto, off or the coding error in 8-bit "
+                          f"codes (0-255), got {text!r}")
+    return value
+
+
 def parse_shutter(text: str) -> float | str | None:
     """``--shutter``'s value: ``auto``, ``off`` (None) or a fraction in (0, 1]."""
     t = text.strip().lower()
@@ -463,12 +587,14 @@ def run_key(source: str | Path, out: str | Path, *, workers: int = 1, soft: bool
             dt: bool = False, foreground: bool = False, background: str | Path | None = None,
             estimate: bool = False, raw: bool = False, cameras: list[str] | None = None,
             key_config=None, progress: bool = True, chunk_frames: int = 8,
-            shutter: float | str | None = "auto") -> KeySummary:
+            shutter: float | str | None = "auto", codec_noise: float | str = "auto"
+            ) -> KeySummary:
     """Key a take (see the module docstring); the library side of ``studio key``.
 
     ``shutter``: the exposure over the frame interval for the motion-blur key: a fraction in
     (0, 1], ``"auto"`` (each camera's own where the source records it: sessions) or None
-    (every frame keyed on its own)."""
+    (every frame keyed on its own). ``codec_noise``: the coding error in 8-bit codes added to
+    every camera's noise model, or ``"auto"`` (:data:`AUTO_CODEC_NOISE` for lossy video)."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
 
     from capture.keying.matte import KeyConfig
@@ -490,8 +616,12 @@ def run_key(source: str | Path, out: str | Path, *, workers: int = 1, soft: bool
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     remove_temporaries(out, recursive=True)  # what a killed run left half-written
+    if codec_noise != "auto" and not (isinstance(codec_noise, int | float)
+                                      and 0 <= codec_noise < 255):
+        raise ConfigError(f"codec_noise: expected auto or 0-255 codes, got {codec_noise!r}")
     opts = KeyJobOptions(out=str(out), soft=soft, dt=dt, foreground=foreground,
-                         estimate=estimate, background=bg_spec, key=kcfg)
+                         estimate=estimate, background=bg_spec, key=kcfg,
+                         codec_noise=None if codec_noise == "auto" else float(codec_noise))
     summary = KeySummary(cameras=names)
     motions = _motion_configs(src, names, shutter)
     todo: dict[str, list[str]] = {}
@@ -523,6 +653,9 @@ def run_key(source: str | Path, out: str | Path, *, workers: int = 1, soft: bool
         for cam, frames in todo.items():
             # a chunk keys its two outer neighbours as well: longer chunks with motion
             step = chunk_frames * (4 if motions[cam] is not None else 1)
+            if spec.kind == "video":  # decoded in order: a chunk decodes every frame before it
+                per_camera = -(-max(workers, 1) // len(todo))
+                step = max(step, -(-len(frames) // per_camera))
             for i in range(0, len(frames), step):
                 part = frames[i:i + step]
                 near = {f: neighbours[cam][f] for f in part} if cam in neighbours else None
@@ -544,15 +677,17 @@ def run_key(source: str | Path, out: str | Path, *, workers: int = 1, soft: bool
     report = {"format": "studio-key/1", "source": str(source), **asdict(summary),
               "config": asdict(kcfg), "outputs": {"soft": soft, "dt": dt,
                                                   "foreground": foreground},
-              "motion": {cam: None if m is None else asdict(m) for cam, m in motions.items()}}
+              "motion": {cam: None if m is None else asdict(m) for cam, m in motions.items()},
+              "codec_noise": codec_noise}
     atomic_write_text(out / "key.json", json.dumps(report, indent=1) + "\n")
     return summary
 
 
 # -------------------------------------------------------------------------------- command
 def key(
-    source: Annotated[Path, typer.Argument(help="Session folder or image folder "
-                                           "(SOURCE/<camera>/<frame>.png).",
+    source: Annotated[Path, typer.Argument(help="Session folder, image folder "
+                                           "(SOURCE/<camera>/<frame>.png) or videos "
+                                           "(SOURCE/<camera>.mp4, or one file).",
                                            show_default=False)],
     out: Annotated[Path, typer.Option("-o", "--out", help="Output folder.",
                                       show_default=False)],
@@ -565,7 +700,8 @@ def key(
     foreground: Annotated[bool, typer.Option("--foreground", help="Also write despilled RGBA "
                                              "foregrounds.")] = False,
     background: Annotated[Path | None, typer.Option("--background", help="Empty-studio "
-                                                    "plates: an image folder or a session.")]
+                                                    "plates: an image folder, a session or "
+                                                    "videos of the empty studio.")]
     = None,
     estimate: Annotated[bool, typer.Option("--estimate", help="Estimate the background from "
                                            "the take even where plates exist.")] = False,
@@ -587,6 +723,10 @@ def key(
                                          "off, or a fraction in (0, 1]. Frames are then keyed "
                                          "again with their smear measured against the frames "
                                          "one trigger before and after.")] = "auto",
+    codec_noise: Annotated[str, typer.Option("--codec-noise", help="Coding error of the "
+                                             "frames in 8-bit codes, added to the noise "
+                                             "model: auto (3 for lossy video such as H.264 "
+                                             "or HEVC, else 0), off, or a number.")] = "auto",
 ) -> None:
     """Key green-screen frames into masks (and soft mattes, DT crops, foregrounds).
 
@@ -607,7 +747,8 @@ def key(
     names = camera_names(cameras)
     summary = run_key(source, out, workers=workers or os.cpu_count() or 1, soft=soft, dt=dt,
                       foreground=foreground, background=background, estimate=estimate,
-                      raw=raw, cameras=names, key_config=kcfg, shutter=parse_shutter(shutter))
+                      raw=raw, cameras=names, key_config=kcfg, shutter=parse_shutter(shutter),
+                      codec_noise=parse_codec_noise(codec_noise))
     console = Console(stderr=False)
     sources = sorted({b["source"] for b in summary.backgrounds})
     console.print(f"keyed {summary.keyed} frames of {len(summary.cameras)} cameras into {out} "

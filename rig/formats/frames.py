@@ -277,6 +277,42 @@ def _luma(frame) -> np.ndarray:
     return cv2.LUT(np.ascontiguousarray(y), _LIMITED_TO_FULL)
 
 
+_HIGH_BIT_LUMA = re.compile(r"^yuvj?4[0-4][0-4]p(9|10|12|14|16)le$")
+
+
+def luma_codes(frame) -> np.ndarray | None:
+    """(H, W) float32 luma of a decoded PyAV frame in full-range 8-bit code values (limited
+    range expanded, 9-16-bit formats scaled to 0-255, no rounding), or None for pixel formats
+    without a luma plane (RGB, packed YUV)."""
+    name = frame.format.name
+    plane = frame.planes[0]
+    m = _HIGH_BIT_LUMA.match(name)
+    if m:
+        bits = int(m.group(1))
+        raw = np.frombuffer(plane, "<u2").reshape(frame.height, plane.line_size // 2)
+        y = raw[:, : frame.width].astype(np.float32)
+        lo, span = 16.0 * 2 ** (bits - 8), 219.0 * 2 ** (bits - 8)
+        top = 2.0 ** bits - 1.0
+    elif name in _LUMA_FORMATS:
+        y = np.frombuffer(plane, np.uint8).reshape(frame.height, plane.line_size)[
+            :, : frame.width].astype(np.float32)
+        lo, span, top = 16.0, 219.0, 255.0
+    else:
+        return None
+    full = name.startswith("yuvj") or name == "gray" or int(frame.color_range or 0) == 2
+    return y * np.float32(255.0 / top) if full else (y - np.float32(lo)) * np.float32(255.0 / span)
+
+
+def chroma_factors(frame) -> tuple[int, int]:
+    """``(fx, fy)`` chroma subsampling of a decoded PyAV frame with a luma plane: (2, 2) for
+    4:2:0, (2, 1) for 4:2:2, (1, 1) without subsampling (or without chroma planes)."""
+    planes = frame.planes
+    if len(planes) < 2 or frame.format.name.startswith(("rgb", "bgr", "gbr", "argb", "abgr")):
+        return 1, 1
+    return (max(1, round(planes[0].width / planes[1].width)),
+            max(1, round(planes[0].height / planes[1].height)))
+
+
 class VideoSource:
     """Video files as cameras: one file (camera = its stem) or a folder of them. Frames are
     decoded with PyAV in order; reading frame i after frame i - 1 costs one decode, a jump back
@@ -308,6 +344,7 @@ class VideoSource:
         self._counts: dict[str, int] = {}
         self._rates: dict[str, float | None] = {}
         self._sizes: dict[str, tuple[int, int]] = {}
+        self._codecs: dict[str, str] = {}
         for c in names:
             self._counts[c], self._rates[c], self._sizes[c] = self._probe(c, files[c])
         self._sync: dict[str, dict[int, int]] | None = None
@@ -424,6 +461,22 @@ class VideoSource:
         """(H, W) uint8 grey image (the luma, :func:`_luma`)."""
         return _luma(self._decode(camera, frame))
 
+    def read_rgb_luma(self, camera: str, frame: int
+                      ) -> tuple[np.ndarray, np.ndarray | None, tuple[int, int]]:
+        """One decode: the (H, W, 3) uint8 RGB, the (H, W) float32 luma it was converted from
+        (:func:`luma_codes`, None without one) and the chroma subsampling (:func:`chroma_factors`)."""
+        img = self._decode(camera, frame)
+        luma = luma_codes(img)
+        return (np.ascontiguousarray(img.to_ndarray(format="rgb24")), luma,
+                chroma_factors(img) if luma is not None else (1, 1))
+
+    def codec(self, camera: str) -> str:
+        """The FFmpeg decoder name of the camera's video stream (``h264``, ``hevc``, ``ffv1``)."""
+        if camera not in self._codecs:
+            with self._container(camera) as c:
+                self._codecs[camera] = str(c.streams.video[0].codec_context.name)
+        return self._codecs[camera]
+
     @property
     def calibration_path(self) -> Path | None:
         base = self.path if self.path.is_dir() else self.path.parent
@@ -446,17 +499,21 @@ def is_session(path: str | Path) -> bool:
     return any((Path(path) / "parts").glob("*/manifest.json"))
 
 
+_NOT_CAMERAS = ("background", "ground_truth")
+
+
 def _videos_in(d: Path) -> list[Path]:
     return sorted(q for q in d.iterdir() if q.is_file() and q.suffix.lower() in VIDEO_SUFFIXES
                   and not q.name.startswith("."))
 
 
 def _camera_folder_videos(root: Path) -> dict[str, Path]:
-    """``CAPTURE/<camera>/<video>``: camera folder -> its one video. Raises FileFormatError
-    for a camera folder holding several (one recording a camera; join segments first)."""
+    """``CAPTURE/<camera>/<video>``: camera folder -> its one video (``background/``, the
+    empty-studio plates, and ``ground_truth/`` are not cameras). Raises FileFormatError for a
+    camera folder holding several (one recording a camera; join segments first)."""
     out = {}
     for d in sorted(root.iterdir()):
-        if not d.is_dir() or d.name == "ground_truth" or d.name.startswith("."):
+        if not d.is_dir() or d.name in _NOT_CAMERAS or d.name.startswith("."):
             continue
         videos = _videos_in(d)
         if len(videos) > 1:
@@ -476,7 +533,7 @@ def is_video(path: str | Path) -> bool:
         return p.suffix.lower() in VIDEO_SUFFIXES
     if not p.is_dir():
         return False
-    subs = [q for q in p.iterdir() if q.is_dir() and q.name != "ground_truth"]
+    subs = [q for q in p.iterdir() if q.is_dir() and q.name not in _NOT_CAMERAS]
     if any(_image_files(q) for q in subs):
         return False
     return bool(_videos_in(p)) or any(_videos_in(q) for q in subs)

@@ -1,0 +1,119 @@
+"""What a video codec did to the frames, undone where it can be: chroma subsampling and coding
+error (docs/keying.md, "Compressed video").
+
+Most cameras and recorders store green-screen takes as H.264 or HEVC in 4:2:0: the luma ``Y`` at
+every pixel, the two chroma channels at one sample per 2 x 2 block, all of it quantised in
+blocks. Decoded to RGB (PyAV / FFmpeg's converter repeats each chroma sample over its block),
+``RGB - Y`` is constant over every block: the chroma edge of the silhouette is a block wide and
+sits up to a pixel from the luma edge, and the key puts the mask there. The coding error itself
+is several codes next to every strong edge (ringing), where a sensor-noise model measured on a
+smooth, well-compressed plate calls it foreground.
+
+- :func:`restore_chroma`: the chroma rebuilt from the full-resolution luma (guided filter, He
+  et al., "Guided Image Filtering", TPAMI 2013): in every small window ``RGB - Y`` is fitted as a
+  linear function of the luma as the decoder saw it (block means repeated over the block, the
+  chroma's own resolution) and evaluated on the full-resolution luma. At an edge between two
+  colours chroma and luma are both linear in the coverage, so the fit is exact there and the
+  chroma edge lands on the luma edge; where luma does not change (an edge between two colours of
+  the same luma) the chroma stays as decoded.
+- :func:`code_noise`: a coding error of ``sigma`` codes in the tone-curve domain as the
+  ``(gain, floor)`` of the key's linear-light noise model (``var = gain * value + floor**2``),
+  added to the sensor noise of the camera's background model.
+
+Shapes: H, W image rows and columns; images are RGB (never BGR).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from rig.errors import ConfigError, ShapeError
+
+LOSSLESS_CODECS = frozenset({"ffv1", "ffvhuff", "huffyuv", "utvideo", "magicyuv", "rawvideo",
+                             "png", "apng", "qtrle", "tiff", "dpx", "v210", "v410", "r210",
+                             "r10k", "ayuv", "y41p", "yuv4", "v308", "v408", "012v",
+                             "cllc", "lagarith", "zlib", "zmbv"})
+"""FFmpeg decoder names of lossless codecs (their frames carry no coding error). Every other
+codec is taken as lossy, H.264 and HEVC included (their rarely used lossless modes can be keyed
+with ``--codec-noise off``)."""
+
+CHROMA_EPS = 10.0
+"""Regularisation of the guided filter's slope, in squared 8-bit codes of luma variance: windows
+whose luma varies by less than about 3 codes keep the decoded chroma."""
+
+
+def is_lossy(codec: str) -> bool:
+    """Whether frames of the FFmpeg decoder ``codec`` carry coding error."""
+    return codec.lower() not in LOSSLESS_CODECS
+
+
+def _box(x: np.ndarray, rx: int, ry: int) -> np.ndarray:
+    return cv2.boxFilter(x, -1, (2 * rx + 1, 2 * ry + 1), borderType=cv2.BORDER_REFLECT_101)
+
+
+def restore_chroma(rgb: np.ndarray, luma: np.ndarray, factors: tuple[int, int],
+                   eps: float = CHROMA_EPS) -> np.ndarray:
+    """The chroma of a decoded frame rebuilt from its full-resolution luma (module doc).
+
+    Args:
+        rgb: (H, W, 3) uint8 RGB as decoded (each chroma sample repeated over its block).
+        luma: (H, W) the decoded luma in full-range 8-bit code values (float; limited range
+            expanded), the ``Y`` that ``rgb`` was converted from.
+        factors: ``(fx, fy)`` chroma subsampling: (2, 2) for 4:2:0, (2, 1) for 4:2:2, (4, 1)
+            for 4:1:1; (1, 1) returns ``rgb`` unchanged (as uint16).
+        eps: :data:`CHROMA_EPS`.
+    Returns:
+        (H, W, 3) uint16 RGB (codes times 257: the fit's fractions kept).
+    """
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+        raise ShapeError(f"expected an (H, W, 3) uint8 RGB frame, got {rgb.shape} {rgb.dtype}")
+    h, w = rgb.shape[:2]
+    if luma.shape != (h, w):
+        raise ShapeError(f"luma is {luma.shape}, the frame {(h, w)}")
+    fx, fy = (int(f) for f in factors)
+    if fx < 1 or fy < 1:
+        raise ConfigError(f"chroma subsampling factors must be >= 1, got {factors}")
+    out = rgb.astype(np.float32)
+    if (fx, fy) != (1, 1):
+        y = luma.astype(np.float32)
+        d = out - y[..., None]  # (H, W, 3) chroma only, whatever the codec's matrix
+        # the luma at the chroma's resolution, repeated over each block as the decoder did
+        hb, wb = -(-h // fy), -(-w // fx)
+        pad = np.pad(y, ((0, hb * fy - h), (0, wb * fx - w)), mode="edge")
+        blocks = pad.reshape(hb, fy, wb, fx).mean(axis=(1, 3))
+        yb = np.repeat(np.repeat(blocks, fy, axis=0), fx, axis=1)[:h, :w]
+        rx, ry = max(fx // 2, 1) if fx > 1 else 0, max(fy // 2, 1) if fy > 1 else 0
+        my = _box(yb, rx, ry)
+        var = _box(yb * yb, rx, ry) - my * my
+        for k in range(3):
+            md = _box(d[..., k], rx, ry)
+            a = (_box(yb * d[..., k], rx, ry) - my * md) / (var + np.float32(eps))
+            b = md - a * my
+            out[..., k] = y + _box(a, rx, ry) * y + _box(b, rx, ry)
+    return np.clip(np.rint(out * 257.0), 0, 65535).astype(np.uint16)
+
+
+def code_noise(sigma_codes: float, tone: str = "srgb", gamma: float = 2.2
+               ) -> tuple[float, float]:
+    """``(gain, floor)``: a coding error of ``sigma_codes`` 8-bit codes (standard deviation) in
+    the tone-curve domain, as linear-light variance ``gain * value + floor**2``: the exact
+    ``(sigma / 255 * dlinear/dcode)**2`` fitted by least squares (relative) over linear values
+    0.002-1 (for sRGB within a factor of 0.7-2 of it, the largest
+    just above the curve's linear toe). (0, 0) for ``sigma_codes`` 0."""
+    if not sigma_codes >= 0:
+        raise ConfigError(f"the coding error must be >= 0 codes, got {sigma_codes}")
+    if sigma_codes == 0:
+        return 0.0, 0.0
+    from capture.keying.sensor import tone_to_linear_lut
+
+    lut = tone_to_linear_lut(tone, float(gamma), 16).astype(np.float64)
+    slope = np.gradient(lut) * 65535.0 / 255.0  # dlinear / d(8-bit code)
+    keep = (lut >= 0.002) & (lut <= 1.0)
+    v, var = lut[keep], (sigma_codes * slope[keep]) ** 2
+    A = np.stack([v, np.ones_like(v)], axis=1) / var[:, None]
+    gain, f2 = np.linalg.lstsq(A, np.ones_like(v), rcond=None)[0]
+    return float(max(gain, 0.0)), float(np.sqrt(max(f2, 0.0)))
+
+
+__all__ = ["CHROMA_EPS", "LOSSLESS_CODECS", "code_noise", "is_lossy", "restore_chroma"]

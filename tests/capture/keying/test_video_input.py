@@ -1,0 +1,204 @@
+"""``studio key`` on videos: the same masks as the image folder for a lossless codec; 4:2:0
+H.264 keyed with the chroma rebuilt from the luma and the coding error in the noise model
+(capture.keying.codec), scored against the simulator's truth."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import av
+import cv2
+import numpy as np
+import pytest
+
+from capture.keying.codec import code_noise, is_lossy, restore_chroma
+from capture.keying.sensor import tone_to_linear_lut
+from rig.cli.main import main
+from rig.formats.frames import VideoSource, chroma_factors, luma_codes
+from tests.capture.keying.conftest import iou, read_mask, read_rgb
+from tests.capture.keying.test_matte import MIN_IOU
+
+CAMERAS = ("cam00", "cam01", "cam02")
+N_FRAMES = 6
+
+
+def write_video(path: Path, frames: list[np.ndarray], codec: str, pix_fmt: str,
+                options: dict[str, str] | None = None) -> None:
+    """(H, W, 3) uint8 RGB frames as a video: ``codec`` (an FFmpeg encoder) in ``pix_fmt``."""
+    h, w = frames[0].shape[:2]
+    with av.open(str(path), "w") as out:
+        st = out.add_stream(codec, rate=25)
+        cc = st.codec_context
+        cc.width, cc.height, cc.pix_fmt = w, h, pix_fmt
+        cc.options = options or {}
+        for rgb in frames:
+            frame = av.VideoFrame.from_ndarray(rgb, format="rgb24").reformat(format=pix_fmt)
+            for packet in st.encode(frame):
+                out.mux(packet)
+        for packet in st.encode():
+            out.mux(packet)
+
+
+def video_take(session: Path, root: Path, codec: str, pix_fmt: str, ext: str,
+               options: dict[str, str] | None = None) -> Path:
+    """The session's frames as ``root/<camera><ext>`` and its plates as
+    ``root/background/<camera><ext>`` (no truth)."""
+    (root / "background").mkdir(parents=True)
+    for cam in CAMERAS:
+        frames = [read_rgb(session / cam / f"{i:06d}.png") for i in range(N_FRAMES)]
+        write_video(root / f"{cam}{ext}", frames, codec, pix_fmt, options)
+        plates = [read_rgb(p) for p in sorted((session / "background" / cam).glob("*.png"))]
+        write_video(root / "background" / f"{cam}{ext}", plates, codec, pix_fmt, options)
+    return root
+
+
+def mean_iou(keyed: Path, session: Path) -> float:
+    return float(np.mean([iou(read_mask(keyed / cam / f"{i:06d}.png"),
+                              read_mask(session / "ground_truth" / "masks" / cam
+                                        / f"{i:06d}.png"))
+                          for cam in CAMERAS for i in range(N_FRAMES)]))
+
+
+@pytest.fixture(scope="module")
+def image_capture(small_session, tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("images") / "take"
+    for cam in CAMERAS:
+        shutil.copytree(small_session / cam, root / cam)
+        shutil.copytree(small_session / "background" / cam, root / "background" / cam)
+    return root
+
+
+@pytest.fixture(scope="module")
+def image_keyed(image_capture, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("images_keyed") / "out"
+    assert main(["key", str(image_capture), "-o", str(out), "--workers", "2"]) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def h264_take(small_session, tmp_path_factory) -> Path:
+    """4:2:0 H.264 at crf 18 (x264's "visually lossless"), as cameras and recorders write."""
+    return video_take(small_session, tmp_path_factory.mktemp("h264") / "take", "libx264",
+                      "yuv420p", ".mp4", {"crf": "18", "preset": "medium"})
+
+
+def test_lossless_video_keys_like_its_images(small_session, image_keyed, tmp_path) -> None:
+    """FFV1 in RGB carries the PNGs' bytes: the same masks, file for file."""
+    take = video_take(small_session, tmp_path / "ffv1", "ffv1", "bgr0", ".mkv")
+    out = tmp_path / "out"
+    assert main(["key", str(take), "-o", str(out), "--workers", "2"]) == 0
+    report = json.loads((out / "key.json").read_text())
+    assert report["keyed"] == len(CAMERAS) * N_FRAMES and report["corrupt"] == []
+    assert {b["source"] for b in report["backgrounds"]} == {"plates"}
+    for cam in CAMERAS:
+        names = sorted(p.name for p in (out / cam).iterdir())
+        assert names == [f"{i:06d}.png" for i in range(N_FRAMES)]
+        for name in names:
+            assert np.array_equal(read_mask(out / cam / name), read_mask(image_keyed / cam / name))
+
+
+def test_h264_420_keyed_against_the_truth(small_session, image_keyed, h264_take, tmp_path
+                                          ) -> None:
+    """Measured: the PNGs 0.980 mean IoU; the H.264 take 0.972 as keyed by default, 0.893
+    with the coding error left out of the noise model (``--codec-noise off``)."""
+    auto, off = tmp_path / "auto", tmp_path / "off"
+    assert main(["key", str(h264_take), "-o", str(auto), "--workers", "2"]) == 0
+    assert main(["key", str(h264_take), "-o", str(off), "--workers", "2",
+                 "--codec-noise", "off"]) == 0
+    images, a, o = (mean_iou(k, small_session) for k in (image_keyed, auto, off))
+    assert a >= MIN_IOU and a >= images - 0.015, (images, a, o)
+    assert a > o + 0.04, (a, o)
+    report = json.loads((auto / "key.json").read_text())
+    gain, floor = code_noise(3.0)
+    assert all(b["noise"][0] >= gain and b["noise"][1] >= floor for b in report["backgrounds"])
+
+
+def _edge_scene(size: int = 96) -> np.ndarray:
+    """(size, size, 3) uint8: an anti-aliased skin-coloured disc and a dark bar on green."""
+    ss = 4
+    yy, xx = (np.mgrid[0:size * ss, 0:size * ss] + 0.5) / ss
+    disc = ((xx - 40.3) ** 2 + (yy - 47.1) ** 2 < 23.0 ** 2).astype(np.float64)
+    bar = ((xx > 70.6) & (xx < 83.2) & (yy > 10.4) & (yy < 88.9)).astype(np.float64)
+    a_disc = disc.reshape(size, ss, size, ss).mean(axis=(1, 3))[..., None]
+    a_bar = bar.reshape(size, ss, size, ss).mean(axis=(1, 3))[..., None]
+    green, skin, dark = np.array([40, 150, 60.]), np.array([200, 150, 120.]), np.array([30, 25, 35.])
+    img = green * (1 - a_disc) + skin * a_disc
+    img = img * (1 - a_bar) + dark * a_bar
+    return np.round(img).astype(np.uint8)
+
+
+def test_restore_chroma_puts_the_chroma_edge_on_the_luma_edge(tmp_path) -> None:
+    """4:2:0 without coding error (x264 at qp 0): the decoded colour of the edge pixels is off
+    the scene's by the chroma blocks; rebuilt from the luma it is within a third of that."""
+    scene = _edge_scene()
+    path = tmp_path / "edge.mp4"
+    write_video(path, [scene], "libx264", "yuv420p", {"qp": "0", "preset": "ultrafast"})
+    video = VideoSource(path)
+    assert video.codec("edge") == "h264" and is_lossy("h264") and not is_lossy("ffv1")
+    rgb, luma, factors = video.read_rgb_luma("edge", 0)
+    video.close()
+    assert factors == (2, 2) and luma is not None
+    restored = restore_chroma(rgb, luma, factors).astype(np.float64) / 257.0
+    g = cv2.morphologyEx(scene.astype(np.float32).mean(-1), cv2.MORPH_GRADIENT,
+                         np.ones((3, 3), np.uint8)) > 10
+    before = np.abs(rgb.astype(np.float64) - scene)[g].mean()
+    after = np.abs(restored - scene)[g].mean()
+    assert before > 3.0 and after < before / 3, (before, after)
+    # away from edges the colour stays what the decoder gave (up to its 8-bit rounding)
+    flat = ~cv2.dilate(g.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+    assert np.abs(restored - rgb)[flat].max() < 2.0
+    assert np.abs(restored - rgb)[flat].mean() < 0.5
+    # no subsampling: unchanged
+    assert np.array_equal(restore_chroma(scene, luma, (1, 1)), scene.astype(np.uint16) * 257)
+
+
+def test_luma_and_chroma_factors_of_decoded_frames() -> None:
+    rgb = _edge_scene(64)
+    for fmt, factors in (("yuv420p", (2, 2)), ("yuvj420p", (2, 2)), ("yuv422p", (2, 1)),
+                         ("yuv444p", (1, 1)), ("nv12", (2, 2)), ("yuv420p10le", (2, 2))):
+        frame = av.VideoFrame.from_ndarray(rgb, format="rgb24").reformat(format=fmt)
+        assert chroma_factors(frame) == factors, fmt
+        y = luma_codes(frame)
+        assert y is not None and y.shape == (64, 64)
+        grey = frame.reformat(format="gray").to_ndarray().astype(np.float64)
+        assert np.abs(y - grey).max() <= 1.0, fmt  # swscale's own grey, rounded
+    assert luma_codes(av.VideoFrame.from_ndarray(rgb, format="rgb24")) is None
+
+
+def test_code_noise_against_the_tone_curve() -> None:
+    lut = tone_to_linear_lut("srgb", 2.2, 16).astype(np.float64)
+    slope = np.gradient(lut) * 65535.0 / 255.0
+    gain, floor = code_noise(3.0)
+    for v in (0.005, 0.02, 0.1, 0.3, 0.7, 1.0):
+        i = int(np.searchsorted(lut, v))
+        exact = (3.0 * slope[i]) ** 2
+        assert 0.7 <= (gain * v + floor ** 2) / exact <= 2.0, v
+    assert code_noise(0.0) == (0.0, 0.0)
+    g1, f1 = code_noise(1.0)
+    assert gain == pytest.approx(9 * g1) and floor == pytest.approx(3 * f1)
+
+
+def test_video_usage_errors(h264_take, tmp_path, capsys) -> None:
+    capsys.readouterr()
+    assert main(["key", str(h264_take), "-o", str(tmp_path / "o"), "--codec-noise", "-1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--codec-noise" in err[0]
+    assert main(["key", str(h264_take), "-o", str(tmp_path / "o"), "--raw"]) == 2
+    assert not (tmp_path / "o" / "key.json").exists()
+
+
+def test_camera_folders_of_videos_beside_plate_videos(h264_take, tmp_path) -> None:
+    """``CAPTURE/<camera>/<name>.mp4`` with ``CAPTURE/background/<camera>.mp4``: background/
+    is not a camera."""
+    root = tmp_path / "take"
+    for cam in CAMERAS:
+        (root / cam).mkdir(parents=True)
+        shutil.copy(h264_take / f"{cam}.mp4", root / cam / "take.mp4")
+    shutil.copytree(h264_take / "background", root / "background")
+    assert VideoSource(root).cameras == list(CAMERAS)
+    out = tmp_path / "out"
+    assert main(["key", str(root), "-o", str(out), "--workers", "1", "--cameras", "cam01"]) == 0
+    report = json.loads((out / "key.json").read_text())
+    assert report["cameras"] == ["cam01"] and report["backgrounds"][0]["source"] == "plates"
