@@ -23,8 +23,16 @@ linear-mix model can give with what the keyer cannot know taken from the truth
 down or sideways in the image), missed foreground and extra foreground apart: light from above
 and the floor's bounce bias the matte differently on upper and lower rims.
 
+With ``--video CRF [CRF ...]`` the take is also encoded as a user's cameras would record it,
+H.264 in 4:2:0 with x264 (preset medium) at each constant rate factor (18 is x264's "visually
+lossless", 23 its default), the plates as ``background/<camera>.mp4``, and keyed from the
+videos (:func:`encode_take`): with the plates and the motion key as ``studio key`` runs by
+default (the chroma rebuilt from the luma, the coding error in the noise model:
+:mod:`capture.keying.codec`), the same with ``--codec-noise off``, and with the estimated
+background.
+
     .venv/bin/python -m bench.bench_keying_cases [--take DIR] [--out bench/results] [--quick]
-        [--seed 0] [--no-motion-blur] [--markdown] [--before OTHER.json]
+        [--seed 0] [--no-motion-blur] [--video 18 23] [--markdown] [--before OTHER.json]
 
 Writes ``OUT/keying_cases.json`` (``--quick``: ``keying_cases_quick.json``; ``--no-motion-blur``:
 ``..._noblur.json``, the take rendered with one sub-frame) and prints a table.
@@ -312,8 +320,77 @@ def _commit() -> str | None:
         return None
 
 
+def encode_take(take: Path, out: Path, crf: int) -> dict[str, list[str]]:
+    """The take's frames as ``out/<camera>.mp4`` and its plates as
+    ``out/background/<camera>.mp4``: H.264 4:2:0, x264 preset medium at ``crf``, 25 fps
+    (nothing of ``ground_truth/``). Returns each camera's frame file names in video order (the
+    keyed video's frame ``i`` is the take's ``names[i]``)."""
+    import av
+
+    def write(path: Path, files: list[Path]) -> None:
+        with av.open(str(path), "w") as container:
+            st = container.add_stream("libx264", rate=25)
+            cc = st.codec_context
+            first = _read(files[0])
+            cc.height, cc.width = first.shape[:2]
+            cc.pix_fmt, cc.options = "yuv420p", {"crf": str(crf), "preset": "medium"}
+            for f in files:
+                rgb = np.ascontiguousarray(_read(f, cv2.IMREAD_COLOR)[..., ::-1])
+                frame = av.VideoFrame.from_ndarray(rgb, format="rgb24").reformat(format="yuv420p")
+                for packet in st.encode(frame):
+                    container.mux(packet)
+            for packet in st.encode():
+                container.mux(packet)
+
+    (out / "background").mkdir(parents=True, exist_ok=True)
+    info = json.loads((take / "ground_truth" / "cases.json").read_text())
+    names = {}
+    for cam in info["cameras"]:
+        files = sorted((take / cam).glob("*.png"))
+        names[cam] = [f.name for f in files]
+        write(out / f"{cam}.mp4", files)
+        write(out / "background" / f"{cam}.mp4", sorted((take / "background" / cam).glob("*.png")))
+    return names
+
+
+def _video_modes(take: Path, keyed_root: Path, crfs: list[int], shutter: float) -> dict:
+    """``--video``'s rows (module doc): mode -> the same record as the image modes'."""
+    import shutil
+
+    from capture.keying.cli import run_key
+
+    out: dict = {}
+    for crf in crfs:
+        videos = keyed_root / f"h264_crf{crf}"
+        if videos.exists():
+            shutil.rmtree(videos)
+        names = encode_take(take, videos, crf)
+        for label, estimate, noise in (("plates+motion", False, "auto"),
+                                       ("plates+motion, --codec-noise off", False, 0.0),
+                                       ("estimated+motion", True, "auto")):
+            mode = f"h264 crf {crf}: {label}"
+            keyed = keyed_root / mode.replace(" ", "_").replace(":", "").replace(",", "")
+            renamed = keyed.with_name(keyed.name + "_frames")
+            for d in (keyed, renamed):
+                if d.exists():
+                    shutil.rmtree(d)
+            t0 = time.perf_counter()
+            n = run_key(videos, keyed, workers=1, soft=True, progress=False, estimate=estimate,
+                        shutter=shutter, codec_noise=noise).keyed
+            sec = time.perf_counter() - t0
+            for cam, files in names.items():  # the video's frame i is the take's files[i]
+                for sub in ("", "alpha"):
+                    (renamed / sub / cam).mkdir(parents=True)
+                    for i, name in enumerate(files):
+                        shutil.copy(keyed / sub / cam / f"{i:06d}.png", renamed / sub / cam / name)
+            rows = score_keyed(take, renamed)
+            out[mode] = {"summary": summarise(rows), "per_frame": rows,
+                         "key_s_per_frame": sec / max(n, 1)}
+    return out
+
+
 def run(take: Path, quick: bool = False, seed: int = 0, keyed_root: Path | None = None,
-        motion_blur: bool = True) -> dict:
+        motion_blur: bool = True, video_crfs: list[int] | None = None) -> dict:
     from capture.keying.cli import run_key
 
     ensure_take(take, quick, seed, motion_blur)
@@ -342,6 +419,9 @@ def run(take: Path, quick: bool = False, seed: int = 0, keyed_root: Path | None 
     if motion_blur:
         res["blur_limit"] = blur_limit(take, keyed_root / "plates")
         res["blur_limit_motion"] = blur_limit(take, keyed_root / "plates+motion")
+    if video_crfs:
+        res["modes"].update(_video_modes(take, keyed_root, video_crfs,
+                                         shutter if motion_blur else None))
     return res
 
 
@@ -406,6 +486,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--no-motion-blur", action="store_true",
                     help="render the take with one sub-frame per frame (no motion blur; "
                          "files named ..._noblur)")
+    ap.add_argument("--video", type=int, nargs="*", default=None, metavar="CRF",
+                    help="also key the take encoded as H.264 4:2:0 at these x264 crf values")
     ap.add_argument("--markdown", action="store_true", help="also print the doc's table")
     ap.add_argument("--before", type=Path, default=None,
                     help="a keying_cases.json of another keyer on the same take: its rows "
@@ -413,7 +495,8 @@ def main(argv: list[str] | None = None) -> dict:
     args = ap.parse_args(argv)
     suffix = ("_quick" if args.quick else "") + ("_noblur" if args.no_motion_blur else "")
     take = args.take or args.out / f"keying_cases_take{suffix}"
-    res = run(take, quick=args.quick, seed=args.seed, motion_blur=not args.no_motion_blur)
+    res = run(take, quick=args.quick, seed=args.seed, motion_blur=not args.no_motion_blur,
+              video_crfs=args.video)
     out = args.out / f"keying_cases{suffix}.json"
     atomic_write_text(out, json.dumps(res, indent=1) + "\n")
     print_table(res)
@@ -431,7 +514,7 @@ def main(argv: list[str] | None = None) -> dict:
 
 def bench(out_dir: Path | str = Path("bench/results"), quick: bool = False) -> dict:
     """``make bench``'s entry (bench/run_all.py): the take rendered and keyed into ``out_dir``."""
-    return main(["--out", str(out_dir)] + (["--quick"] if quick else []))
+    return main(["--out", str(out_dir), "--video", "18"] + (["--quick"] if quick else []))
 
 
 if __name__ == "__main__":

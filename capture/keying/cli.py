@@ -47,6 +47,7 @@ from rig.fileio import atomic_path, atomic_write_image, atomic_write_text, remov
 
 EXIT_CORRUPT = 1
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
+JPEG_EXTS = (".jpg", ".jpeg")
 _BAYER = {"BayerRG": "RGGB", "BayerGR": "GRBG", "BayerGB": "GBRG", "BayerBG": "BGGR"}
 
 
@@ -137,6 +138,10 @@ class ImageFolderSource:
     def shutter(self, camera: str) -> float | None:
         """An image folder does not say how long its frames were exposed."""
         return None
+
+    def lossy(self, camera: str) -> bool:
+        """Whether the camera's frames are JPEG files (coding error: ``--codec-noise``)."""
+        return any(p.suffix.lower() in JPEG_EXTS for p in _images_in(self.base / camera)[:1])
 
 
 class SessionSource:
@@ -286,7 +291,7 @@ class KeyJobOptions:
     """capture.keying.matte.KeyConfig."""
     codec_noise: float | None = None
     """Coding error in 8-bit codes added to every camera's noise model; None: ``auto``
-    (:data:`AUTO_CODEC_NOISE` for cameras of lossy video, 0 otherwise)."""
+    (:data:`AUTO_CODEC_NOISE` for cameras of lossy video or JPEG frames, 0 otherwise)."""
 
     def outputs(self, camera: str, frame: str) -> list[Path]:
         out, stem = Path(self.out), Path(frame).stem
@@ -381,14 +386,15 @@ def background_job(spec: SourceSpec, camera: str, opts: KeyJobOptions) -> dict[s
 
 AUTO_CODEC_NOISE = 3.0
 """``--codec-noise auto``: the coding error (8-bit codes) assumed for cameras of lossy video
-(H.264, HEVC, ...). On the hard-case take encoded with x264 (docs/keying.md, "Compressed
-video") 2, 3 and 4 codes gave mean IoU 0.9806, 0.9828 and 0.9832 at crf 18 and the worst frame
-fell beyond 4; a setting, not a measurement of the codec at hand."""
+(H.264, HEVC, ...) and of JPEG frames. On the hard-case take encoded with x264 (docs/keying.md,
+"Compressed video") 2, 3 and 4 codes gave mean IoU 0.9806, 0.9828 and 0.9832 at crf 18 and the
+worst frame fell beyond 4; a setting, not a measurement of the codec at hand."""
 
 
 def codec_sigma(src, camera: str, opts: KeyJobOptions) -> float:
     """The coding error (8-bit codes) added to ``camera``'s noise model (``opts.codec_noise``,
-    or with ``auto`` :data:`AUTO_CODEC_NOISE` where the source is lossy video)."""
+    or with ``auto`` :data:`AUTO_CODEC_NOISE` where the camera's frames are lossy video or
+    JPEG files)."""
     if opts.codec_noise is not None:
         return float(opts.codec_noise)
     lossy = getattr(src, "lossy", None)
@@ -594,7 +600,8 @@ def run_key(source: str | Path, out: str | Path, *, workers: int = 1, soft: bool
     ``shutter``: the exposure over the frame interval for the motion-blur key: a fraction in
     (0, 1], ``"auto"`` (each camera's own where the source records it: sessions) or None
     (every frame keyed on its own). ``codec_noise``: the coding error in 8-bit codes added to
-    every camera's noise model, or ``"auto"`` (:data:`AUTO_CODEC_NOISE` for lossy video)."""
+    every camera's noise model, or ``"auto"`` (:data:`AUTO_CODEC_NOISE` for lossy video and
+    JPEG frames)."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
 
     from capture.keying.matte import KeyConfig
@@ -726,7 +733,8 @@ def key(
     codec_noise: Annotated[str, typer.Option("--codec-noise", help="Coding error of the "
                                              "frames in 8-bit codes, added to the noise "
                                              "model: auto (3 for lossy video such as H.264 "
-                                             "or HEVC, else 0), off, or a number.")] = "auto",
+                                             "or HEVC and for JPEG frames, else 0), off, or a "
+                                             "number.")] = "auto",
 ) -> None:
     """Key green-screen frames into masks (and soft mattes, DT crops, foregrounds).
 

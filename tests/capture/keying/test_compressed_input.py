@@ -1,6 +1,6 @@
-"""``studio key`` on videos: the same masks as the image folder for a lossless codec; 4:2:0
-H.264 keyed with the chroma rebuilt from the luma and the coding error in the noise model
-(capture.keying.codec), scored against the simulator's truth."""
+"""``studio key`` on compressed frames: videos (the same masks as the image folder for a lossless
+codec; 4:2:0 H.264 keyed with the chroma rebuilt from the luma and the coding error in the noise
+model, capture.keying.codec) and JPEG images, scored against the simulator's truth."""
 
 from __future__ import annotations
 
@@ -113,6 +113,22 @@ def test_h264_420_keyed_against_the_truth(small_session, image_keyed, h264_take,
     report = json.loads((auto / "key.json").read_text())
     gain, floor = code_noise(3.0)
     assert all(b["noise"][0] >= gain and b["noise"][1] >= floor for b in report["backgrounds"])
+
+
+def test_jpeg_frames_get_the_coding_error(small_session, image_keyed, tmp_path) -> None:
+    """The session's frames and plates as JPEG at quality 90 (OpenCV's 4:2:0). Measured: the
+    PNGs 0.980 mean IoU, the JPEGs 0.965 by default, 0.917 with ``--codec-noise off``."""
+    root = tmp_path / "jpeg"
+    for sub in [*CAMERAS, *(f"background/{c}" for c in CAMERAS)]:
+        (root / sub).mkdir(parents=True)
+        for p in sorted((small_session / sub).glob("*.png")):
+            cv2.imwrite(str(root / sub / f"{p.stem}.jpg"), cv2.imread(str(p)),
+                        [cv2.IMWRITE_JPEG_QUALITY, 90])
+    auto, off = tmp_path / "auto", tmp_path / "off"
+    assert main(["key", str(root), "-o", str(auto), "--workers", "2"]) == 0
+    assert main(["key", str(root), "-o", str(off), "--workers", "2", "--codec-noise", "off"]) == 0
+    images, a, o = (mean_iou(k, small_session) for k in (image_keyed, auto, off))
+    assert a >= MIN_IOU and a >= images - 0.02 and a > o + 0.03, (images, a, o)
 
 
 def _edge_scene(size: int = 96) -> np.ndarray:
