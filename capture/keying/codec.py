@@ -84,13 +84,12 @@ def restore_chroma(rgb: np.ndarray, luma: np.ndarray, factors: tuple[int, int],
         blocks = pad.reshape(hb, fy, wb, fx).mean(axis=(1, 3))
         yb = np.repeat(np.repeat(blocks, fy, axis=0), fx, axis=1)[:h, :w]
         rx, ry = max(fx // 2, 1) if fx > 1 else 0, max(fy // 2, 1) if fy > 1 else 0
-        my = _box(yb, rx, ry)
-        var = _box(yb * yb, rx, ry) - my * my
-        for k in range(3):
-            md = _box(d[..., k], rx, ry)
-            a = (_box(yb * d[..., k], rx, ry) - my * md) / (var + np.float32(eps))
-            b = md - a * my
-            out[..., k] = y + _box(a, rx, ry) * y + _box(b, rx, ry)
+        my = _box(yb, rx, ry)[..., None]
+        var = _box(yb * yb, rx, ry)[..., None] - my * my
+        md = _box(d, rx, ry)  # the three channels at once
+        slope = (_box(yb[..., None] * d, rx, ry) - my * md) / (var + np.float32(eps))
+        offset = md - slope * my
+        out = y[..., None] + _box(slope, rx, ry) * y[..., None] + _box(offset, rx, ry)
     return np.clip(np.rint(out * 257.0), 0, 65535).astype(np.uint16)
 
 
