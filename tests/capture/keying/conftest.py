@@ -8,7 +8,11 @@ import cv2
 import numpy as np
 import pytest
 
+from rig.cli.main import main
 from tests.capture.keying.simsession import BLUR, SMALL, render
+
+#: the cameras of ``small_session``
+CAMERAS = ("cam00", "cam01", "cam02")
 
 
 @pytest.fixture(scope="session")
@@ -21,6 +25,26 @@ def small_session(tmp_path_factory) -> Path:
 def blur_session(tmp_path_factory) -> Path:
     """2 cameras x 4 frames at 384 px with motion blur."""
     return render(tmp_path_factory, "blur", BLUR)
+
+
+@pytest.fixture(scope="session")
+def capture(small_session, tmp_path_factory) -> Path:
+    """An image-folder take: ``small_session``'s frames and plates, without its truth."""
+    import shutil
+
+    root = tmp_path_factory.mktemp("capture") / "take"
+    for cam in CAMERAS:
+        shutil.copytree(small_session / cam, root / cam)
+        shutil.copytree(small_session / "background" / cam, root / "background" / cam)
+    return root
+
+
+@pytest.fixture(scope="session")
+def keyed(capture, tmp_path_factory) -> Path:
+    """``capture`` keyed by ``studio key --soft --dt`` (plates)."""
+    out = tmp_path_factory.mktemp("keyed") / "out"
+    assert main(["key", str(capture), "-o", str(out), "--workers", "2", "--soft", "--dt"]) == 0
+    return out
 
 
 def read_rgb(path: Path) -> np.ndarray:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import shutil
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -12,28 +11,10 @@ import pytest
 
 from rig.cli.main import main
 from rig.geometry.distance_crops import DT_SIZE, CropParams
-from tests.capture.keying.conftest import iou, read_mask
+from tests.capture.keying.conftest import CAMERAS, iou, read_mask
 from tests.capture.keying.test_matte import MIN_IOU
 
-CAMERAS = ("cam00", "cam01", "cam02")
 FRAMES = [f"{i:06d}.png" for i in range(6)]
-
-
-@pytest.fixture(scope="module")
-def capture(small_session, tmp_path_factory) -> Path:
-    """An image-folder take: the session's frames and plates, without its truth."""
-    root = tmp_path_factory.mktemp("capture") / "take"
-    for cam in CAMERAS:
-        shutil.copytree(small_session / cam, root / cam)
-        shutil.copytree(small_session / "background" / cam, root / "background" / cam)
-    return root
-
-
-@pytest.fixture(scope="module")
-def keyed(capture, tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("keyed") / "out"
-    assert main(["key", str(capture), "-o", str(out), "--workers", "2", "--soft", "--dt"]) == 0
-    return out
 
 
 def test_outputs(keyed, small_session) -> None:

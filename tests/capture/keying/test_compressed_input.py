@@ -17,10 +17,9 @@ from capture.keying.codec import code_noise, is_lossy, restore_chroma
 from capture.keying.sensor import tone_to_linear_lut
 from rig.cli.main import main
 from rig.formats.frames import VideoSource, chroma_factors, luma_codes
-from tests.capture.keying.conftest import iou, read_mask, read_rgb
+from tests.capture.keying.conftest import CAMERAS, iou, read_mask, read_rgb
 from tests.capture.keying.test_matte import MIN_IOU
 
-CAMERAS = ("cam00", "cam01", "cam02")
 N_FRAMES = 6
 
 
@@ -62,29 +61,13 @@ def mean_iou(keyed: Path, session: Path) -> float:
 
 
 @pytest.fixture(scope="module")
-def image_capture(small_session, tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("images") / "take"
-    for cam in CAMERAS:
-        shutil.copytree(small_session / cam, root / cam)
-        shutil.copytree(small_session / "background" / cam, root / "background" / cam)
-    return root
-
-
-@pytest.fixture(scope="module")
-def image_keyed(image_capture, tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("images_keyed") / "out"
-    assert main(["key", str(image_capture), "-o", str(out), "--workers", "2"]) == 0
-    return out
-
-
-@pytest.fixture(scope="module")
 def h264_take(small_session, tmp_path_factory) -> Path:
     """4:2:0 H.264 at crf 18 (x264's "visually lossless"), as cameras and recorders write."""
     return video_take(small_session, tmp_path_factory.mktemp("h264") / "take", "libx264",
                       "yuv420p", ".mp4", {"crf": "18", "preset": "medium"})
 
 
-def test_lossless_video_keys_like_its_images(small_session, image_keyed, tmp_path) -> None:
+def test_lossless_video_keys_like_its_images(small_session, keyed, tmp_path) -> None:
     """FFV1 in RGB carries the PNGs' bytes: the same masks, file for file."""
     take = video_take(small_session, tmp_path / "ffv1", "ffv1", "bgr0", ".mkv")
     out = tmp_path / "out"
@@ -96,10 +79,10 @@ def test_lossless_video_keys_like_its_images(small_session, image_keyed, tmp_pat
         names = sorted(p.name for p in (out / cam).iterdir())
         assert names == [f"{i:06d}.png" for i in range(N_FRAMES)]
         for name in names:
-            assert np.array_equal(read_mask(out / cam / name), read_mask(image_keyed / cam / name))
+            assert np.array_equal(read_mask(out / cam / name), read_mask(keyed / cam / name))
 
 
-def test_h264_420_keyed_against_the_truth(small_session, image_keyed, h264_take, tmp_path
+def test_h264_420_keyed_against_the_truth(small_session, keyed, h264_take, tmp_path
                                           ) -> None:
     """Measured: the PNGs 0.980 mean IoU; the H.264 take 0.972 as keyed by default, 0.893
     with the coding error left out of the noise model (``--codec-noise off``)."""
@@ -107,7 +90,7 @@ def test_h264_420_keyed_against_the_truth(small_session, image_keyed, h264_take,
     assert main(["key", str(h264_take), "-o", str(auto), "--workers", "2"]) == 0
     assert main(["key", str(h264_take), "-o", str(off), "--workers", "2",
                  "--codec-noise", "off"]) == 0
-    images, a, o = (mean_iou(k, small_session) for k in (image_keyed, auto, off))
+    images, a, o = (mean_iou(k, small_session) for k in (keyed, auto, off))
     assert a >= MIN_IOU and a >= images - 0.015, (images, a, o)
     assert a > o + 0.04, (a, o)
     report = json.loads((auto / "key.json").read_text())
@@ -115,7 +98,7 @@ def test_h264_420_keyed_against_the_truth(small_session, image_keyed, h264_take,
     assert all(b["noise"][0] >= gain and b["noise"][1] >= floor for b in report["backgrounds"])
 
 
-def test_jpeg_frames_get_the_coding_error(small_session, image_keyed, tmp_path) -> None:
+def test_jpeg_frames_get_the_coding_error(small_session, keyed, tmp_path) -> None:
     """The session's frames and plates as JPEG at quality 90 (OpenCV's 4:2:0). Measured: the
     PNGs 0.980 mean IoU, the JPEGs 0.965 by default, 0.917 with ``--codec-noise off``."""
     root = tmp_path / "jpeg"
@@ -127,7 +110,7 @@ def test_jpeg_frames_get_the_coding_error(small_session, image_keyed, tmp_path) 
     auto, off = tmp_path / "auto", tmp_path / "off"
     assert main(["key", str(root), "-o", str(auto), "--workers", "2"]) == 0
     assert main(["key", str(root), "-o", str(off), "--workers", "2", "--codec-noise", "off"]) == 0
-    images, a, o = (mean_iou(k, small_session) for k in (image_keyed, auto, off))
+    images, a, o = (mean_iou(k, small_session) for k in (keyed, auto, off))
     assert a >= MIN_IOU and a >= images - 0.02 and a > o + 0.03, (images, a, o)
 
 
