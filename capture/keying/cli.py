@@ -349,6 +349,7 @@ def background_job(spec: SourceSpec, camera: str, opts: KeyJobOptions) -> dict[s
     corrupt: list[dict[str, str]] = []
     if path.is_file():
         model = load_background(path)
+        _check_plate_size(open_source(spec), camera, model, opts, path)
     else:
         src = open_source(spec)
         plates = _plates_for(camera, src, opts)
@@ -376,6 +377,7 @@ def background_job(spec: SourceSpec, camera: str, opts: KeyJobOptions) -> dict[s
             gain, floor = code_noise(sigma, opts.key.tone, opts.key.gamma)
             model = replace(model, noise=(model.noise[0] + gain,
                                           float(np.hypot(model.noise[1], floor))))
+        _check_plate_size(src, camera, model, opts, None)
         save_background(model, path)
     w, h = model.image_size
     return {"camera": camera, "source": model.source, "frames": model.n_frames,
@@ -399,6 +401,29 @@ def codec_sigma(src, camera: str, opts: KeyJobOptions) -> float:
         return float(opts.codec_noise)
     lossy = getattr(src, "lossy", None)
     return AUTO_CODEC_NOISE if lossy is not None and lossy(camera) else 0.0
+
+
+def _check_plate_size(src, camera: str, model, opts: KeyJobOptions, reused: Path | None
+                      ) -> None:
+    """ConfigError when ``camera``'s first readable frame differs in size from its background
+    model (plates of another camera or resolution; a model reused from an earlier run)."""
+    for f in src.frames(camera)[:5]:
+        try:
+            h, w = src.read(camera, f).shape[:2]
+        except StudioError:
+            continue  # listed as corrupt when keyed
+        if (w, h) == tuple(model.image_size):
+            return
+        mw, mh = model.image_size
+        if reused is not None:
+            where = f"{reused} (from an earlier run: remove it to build it again)"
+        elif opts.background is not None:
+            where = f"from --background {opts.background.path}"
+        else:
+            where = f"from the {model.source} of {Path(src.root) / 'background'}"
+        raise ConfigError(f"camera {camera!r}: the frames are {w}x{h} px, the background "
+                          f"model {where} {mw}x{mh} px: plates of the same camera at the "
+                          f"recording's resolution are needed")
 
 
 def frame_neighbours(frames: list[str]) -> dict[str, tuple[str | None, str | None]]:

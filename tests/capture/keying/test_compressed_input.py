@@ -201,3 +201,18 @@ def test_camera_folders_of_videos_beside_plate_videos(h264_take, tmp_path) -> No
     assert main(["key", str(root), "-o", str(out), "--workers", "1", "--cameras", "cam01"]) == 0
     report = json.loads((out / "key.json").read_text())
     assert report["cameras"] == ["cam01"] and report["backgrounds"][0]["source"] == "plates"
+
+
+def test_plates_of_another_size_are_refused(h264_take, tmp_path, capsys) -> None:
+    """A plate video at another resolution: one line naming the camera, exit 2, no model."""
+    root = tmp_path / "take"
+    shutil.copytree(h264_take, root)
+    plate = np.full((240, 320, 3), (40, 150, 60), np.uint8)
+    write_video(root / "background" / "cam01.mp4", [plate, plate], "libx264", "yuv420p")
+    out = tmp_path / "out"
+    capsys.readouterr()
+    assert main(["key", str(root), "-o", str(out), "--workers", "1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "'cam01'" in err[0] and "320x240" in err[0], err
+    assert not (out / "background" / "cam01.npz").exists()
+    assert not (out / "key.json").exists()
