@@ -11,8 +11,8 @@ smooth, well-compressed plate calls it foreground.
 
 - :func:`restore_chroma`: the chroma rebuilt from the full-resolution luma (guided filter, He
   et al., "Guided Image Filtering", TPAMI 2013): in every small window ``RGB - Y`` is fitted as a
-  linear function of the luma as the decoder saw it (block means repeated over the block, the
-  chroma's own resolution) and evaluated on the full-resolution luma. At an edge between two
+  linear function of the luma as the decoder's chroma saw it (block means, repeated over the
+  block or interpolated as the frame's chroma is) and evaluated on the full-resolution luma. At an edge between two
   colours chroma and luma are both linear in the coverage, so the fit is exact there and the
   chroma edge lands on the luma edge; where luma does not change (an edge between two colours of
   the same luma) the chroma stays as decoded.
@@ -57,7 +57,8 @@ def restore_chroma(rgb: np.ndarray, luma: np.ndarray, factors: tuple[int, int],
     """The chroma of a decoded frame rebuilt from its full-resolution luma (module doc).
 
     Args:
-        rgb: (H, W, 3) uint8 RGB as decoded (each chroma sample repeated over its block).
+        rgb: (H, W, 3) uint8 RGB as decoded (each chroma sample repeated over its block, or
+            interpolated: :func:`chroma_repeated` tells which).
         luma: (H, W) the decoded luma in full-range 8-bit code values (float; limited range
             expanded), the ``Y`` that ``rgb`` was converted from.
         factors: ``(fx, fy)`` chroma subsampling: (2, 2) for 4:2:0, (2, 1) for 4:2:2, (4, 1)
@@ -78,11 +79,15 @@ def restore_chroma(rgb: np.ndarray, luma: np.ndarray, factors: tuple[int, int],
     if (fx, fy) != (1, 1):
         y = luma.astype(np.float32)
         d = out - y[..., None]  # (H, W, 3) chroma only, whatever the codec's matrix
-        # the luma at the chroma's resolution, repeated over each block as the decoder did
+        # the luma at the chroma's resolution, brought back to full size the way the decoder
+        # brought the chroma: repeated over each block (FFmpeg's converter) or interpolated
         hb, wb = -(-h // fy), -(-w // fx)
         pad = np.pad(y, ((0, hb * fy - h), (0, wb * fx - w)), mode="edge")
         blocks = pad.reshape(hb, fy, wb, fx).mean(axis=(1, 3))
-        yb = np.repeat(np.repeat(blocks, fy, axis=0), fx, axis=1)[:h, :w]
+        if chroma_repeated(d, fx, fy):
+            yb = np.repeat(np.repeat(blocks, fy, axis=0), fx, axis=1)[:h, :w]
+        else:
+            yb = cv2.resize(blocks, (wb * fx, hb * fy), interpolation=cv2.INTER_LINEAR)[:h, :w]
         rx, ry = max(fx // 2, 1) if fx > 1 else 0, max(fy // 2, 1) if fy > 1 else 0
         my = _box(yb, rx, ry)[..., None]
         var = _box(yb * yb, rx, ry)[..., None] - my * my
@@ -91,6 +96,19 @@ def restore_chroma(rgb: np.ndarray, luma: np.ndarray, factors: tuple[int, int],
         offset = md - slope * my
         out = y[..., None] + _box(slope, rx, ry) * y[..., None] + _box(offset, rx, ry)
     return np.clip(np.rint(out * 257.0), 0, 65535).astype(np.uint16)
+
+
+def chroma_repeated(chroma: np.ndarray, fx: int, fy: int, tolerance: float = 0.5) -> bool:
+    """Whether the (H, W, 3) chroma ``RGB - Y`` of a decoded frame is constant over its
+    ``fx`` x ``fy`` blocks (each sample repeated, as FFmpeg's converter does) rather than
+    interpolated between them: the mean spread within a block below ``tolerance`` codes (8-bit
+    rounding alone leaves about 0.05)."""
+    h, w = chroma.shape[:2]
+    hb, wb = h // fy, w // fx
+    if hb == 0 or wb == 0:
+        return True
+    blocks = chroma[:hb * fy, :wb * fx].reshape(hb, fy, wb, fx, -1)
+    return float(np.mean(blocks.max(axis=(1, 3)) - blocks.min(axis=(1, 3)))) < tolerance
 
 
 def code_noise(sigma_codes: float, tone: str = "srgb", gamma: float = 2.2
@@ -115,4 +133,5 @@ def code_noise(sigma_codes: float, tone: str = "srgb", gamma: float = 2.2
     return float(max(gain, 0.0)), float(np.sqrt(max(f2, 0.0)))
 
 
-__all__ = ["CHROMA_EPS", "LOSSLESS_CODECS", "code_noise", "is_lossy", "restore_chroma"]
+__all__ = ["CHROMA_EPS", "LOSSLESS_CODECS", "chroma_repeated", "code_noise", "is_lossy",
+           "restore_chroma"]

@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 import pytest
 
-from capture.keying.codec import code_noise, is_lossy, restore_chroma
+from capture.keying.codec import chroma_repeated, code_noise, is_lossy, restore_chroma
 from capture.keying.sensor import tone_to_linear_lut
 from rig.cli.main import main
 from rig.formats.frames import VideoSource, chroma_factors, luma_codes
@@ -151,6 +151,31 @@ def test_restore_chroma_puts_the_chroma_edge_on_the_luma_edge(tmp_path) -> None:
     assert np.abs(restored - rgb)[flat].mean() < 0.5
     # no subsampling: unchanged
     assert np.array_equal(restore_chroma(scene, luma, (1, 1)), scene.astype(np.uint16) * 257)
+
+
+def test_restore_chroma_when_the_decoder_interpolated_it() -> None:
+    """A 4:2:0 round trip done by hand (BT.601 full range, chroma averaged over 2x2 blocks,
+    brought back by bilinear interpolation as other decoders do): detected as interpolated,
+    and the edge pixels' colour error at most half the decoded one."""
+    scene = _edge_scene().astype(np.float64)
+    m = np.array([[0.299, 0.587, 0.114], [-0.168736, -0.331264, 0.5],
+                  [0.5, -0.418688, -0.081312]])
+    ycc = scene @ m.T
+    h, w = scene.shape[:2]
+    low = ycc[..., 1:].reshape(h // 2, 2, w // 2, 2, 2).mean(axis=(1, 3)).astype(np.float32)
+    ycc[..., 1:] = cv2.resize(low, (w, h), interpolation=cv2.INTER_LINEAR)
+    rgb = np.clip(np.rint(ycc @ np.linalg.inv(m).T), 0, 255).astype(np.uint8)
+    luma = ycc[..., 0].astype(np.float32)
+    chroma = rgb.astype(np.float32) - luma[..., None]
+    assert not chroma_repeated(chroma, 2, 2)
+    blocky = np.repeat(np.repeat(chroma[::2, ::2], 2, axis=0), 2, axis=1)
+    assert chroma_repeated(blocky, 2, 2)
+    restored = restore_chroma(rgb, luma, (2, 2)).astype(np.float64) / 257.0
+    g = cv2.morphologyEx(scene.astype(np.float32).mean(-1), cv2.MORPH_GRADIENT,
+                         np.ones((3, 3), np.uint8)) > 10
+    before = np.abs(rgb - scene)[g].mean()
+    after = np.abs(restored - scene)[g].mean()
+    assert before > 2.0 and after < before / 2, (before, after)
 
 
 def test_luma_and_chroma_factors_of_decoded_frames() -> None:
