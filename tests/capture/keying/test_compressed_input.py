@@ -241,3 +241,43 @@ def test_plates_of_another_size_are_refused(h264_take, tmp_path, capsys) -> None
     assert len(err) == 1 and "'cam01'" in err[0] and "320x240" in err[0], err
     assert not (out / "background" / "cam01.npz").exists()
     assert not (out / "key.json").exists()
+
+
+def test_restore_chroma_on_real_h264_footage() -> None:
+    """A frame of a real H.264 4:2:0 recording (Pose2Sim's multi-person demo, cam01, 1088 x
+    1920; ../shared/data/real): PyAV gives its chroma repeated over 2x2 blocks; rebuilt, every
+    block keeps its colour (measured: 0.24 codes mean, 1.6 p99) and more of the chroma's
+    gradient sits on the luma's strongest edges (measured: 0.53 -> 0.67 of its energy within a
+    pixel of the top 5 % of luma gradients)."""
+    from bench.real_keypoints import find_data
+
+    root = find_data()
+    if root is None:
+        pytest.skip("../shared/data/real/pose2sim_multiperson_4cam is not installed")
+    video = VideoSource(root / "cam01.mp4")
+    rgb, luma, factors = video.read_rgb_luma("cam01", 10)
+    video.close()
+    assert video.codec("cam01") == "h264" and factors == (2, 2) and luma is not None
+    d = rgb.astype(np.float32) - luma[..., None]
+    assert chroma_repeated(d, 2, 2)
+    dr = restore_chroma(rgb, luma, factors).astype(np.float32) / 257.0 - luma[..., None]
+    h, w = luma.shape
+
+    def block_means(x: np.ndarray) -> np.ndarray:
+        return x[: h // 2 * 2, : w // 2 * 2].reshape(h // 2, 2, w // 2, 2, 3).mean(axis=(1, 3))
+
+    shift = np.abs(block_means(dr) - block_means(d))
+    assert shift.mean() < 0.5 and np.percentile(shift, 99) < 3.0
+
+    def grad(x: np.ndarray) -> np.ndarray:
+        return np.hypot(cv2.Sobel(x, cv2.CV_32F, 1, 0), cv2.Sobel(x, cv2.CV_32F, 0, 1))
+
+    gy = grad(luma)
+    near = cv2.dilate((gy > np.percentile(gy, 95)).astype(np.uint8),
+                      np.ones((3, 3), np.uint8)).astype(bool)
+
+    def on_edges(c: np.ndarray) -> float:
+        g2 = sum(grad(np.ascontiguousarray(c[..., k])) ** 2 for k in range(3))
+        return float(g2[near].sum() / g2.sum())
+
+    assert on_edges(dr) > on_edges(d) + 0.08
