@@ -50,6 +50,9 @@ class BackgroundModel:
     """Fraction of pixels seen as screen in at least one frame (1 for plates)."""
     cfa: str | None = None
     """Bayer pattern behind the camera's RGB (raw input, or detected bilinear demosaic)."""
+    coding_error: float = 0.0
+    """The codec's error (8-bit codes) included in :attr:`noise` (``studio key
+    --codec-noise``; :func:`capture.keying.codec.code_noise`)."""
     _lowres: dict = field(default_factory=dict, repr=False, compare=False)
 
     def lowres(self, factor: int) -> np.ndarray:
@@ -285,7 +288,8 @@ def save_background(model: BackgroundModel, path: str | Path) -> None:
             np.savez(fh, format=np.array("studio-key-background/1"), camera=np.array(model.camera),
                      linear=model.linear.astype(np.float16), noise=np.asarray(model.noise),
                      source=np.array(model.source), n_frames=np.int64(model.n_frames),
-                     coverage=np.float64(model.coverage), cfa=np.array(model.cfa or ""))
+                     coverage=np.float64(model.coverage), cfa=np.array(model.cfa or ""),
+                     coding_error=np.float64(model.coding_error))
 
 
 def load_background(path: str | Path) -> BackgroundModel:
@@ -297,13 +301,15 @@ def load_background(path: str | Path) -> BackgroundModel:
                         "noise": ArraySpec((2,), kind="f", finite=True), "source": text,
                         "n_frames": ArraySpec((), kind="iu"),
                         "coverage": ArraySpec((), kind="f", finite=True), "cfa": text},
+                 {"coding_error": ArraySpec((), kind="f", finite=True)},
                  expected="a keying background model written by `studio key`")
     if str(z["format"]) != "studio-key-background/1":
         raise FileFormatError(path, "not a keying background model", field="format")
     return BackgroundModel(camera=str(z["camera"]), linear=z["linear"].astype(np.float32),
                            noise=(float(z["noise"][0]), float(z["noise"][1])),
                            source=str(z["source"]), n_frames=int(z["n_frames"]),
-                           coverage=float(z["coverage"]), cfa=str(z["cfa"]) or None)
+                           coverage=float(z["coverage"]), cfa=str(z["cfa"]) or None,
+                           coding_error=float(z.get("coding_error", 0.0)))
 
 
 __all__ = ["BackgroundConfig", "BackgroundModel", "background_from_plates",

@@ -349,7 +349,14 @@ def background_job(spec: SourceSpec, camera: str, opts: KeyJobOptions) -> dict[s
     corrupt: list[dict[str, str]] = []
     if path.is_file():
         model = load_background(path)
-        _check_plate_size(open_source(spec), camera, model, opts, path)
+        src = open_source(spec)
+        _check_plate_size(src, camera, model, opts, path)
+        sigma = codec_sigma(src, camera, opts)
+        if abs(model.coding_error - sigma) > 1e-9:
+            raise ConfigError(f"camera {camera!r}: {path} (from an earlier run) includes a "
+                              f"coding error of {model.coding_error:g} codes, this run "
+                              f"{sigma:g} (--codec-noise): remove it to build it again, or "
+                              f"key into another folder")
     else:
         src = open_source(spec)
         plates = _plates_for(camera, src, opts)
@@ -376,14 +383,16 @@ def background_job(spec: SourceSpec, camera: str, opts: KeyJobOptions) -> dict[s
 
             gain, floor = code_noise(sigma, opts.key.tone, opts.key.gamma)
             model = replace(model, noise=(model.noise[0] + gain,
-                                          float(np.hypot(model.noise[1], floor))))
+                                          float(np.hypot(model.noise[1], floor))),
+                            coding_error=sigma)
         _check_plate_size(src, camera, model, opts, None)
         save_background(model, path)
     w, h = model.image_size
     return {"camera": camera, "source": model.source, "frames": model.n_frames,
             "coverage": round(model.coverage, 4),
             "unseen_px": int(round((1.0 - model.coverage) * w * h)), "cfa": model.cfa,
-            "noise": [float(model.noise[0]), float(model.noise[1])], "corrupt": corrupt}
+            "noise": [float(model.noise[0]), float(model.noise[1])],
+            "coding_error": model.coding_error, "corrupt": corrupt}
 
 
 AUTO_CODEC_NOISE = 3.0

@@ -82,7 +82,7 @@ def test_lossless_video_keys_like_its_images(small_session, keyed, tmp_path) -> 
             assert np.array_equal(read_mask(out / cam / name), read_mask(keyed / cam / name))
 
 
-def test_h264_420_keyed_against_the_truth(small_session, keyed, h264_take, tmp_path
+def test_h264_420_keyed_against_the_truth(small_session, keyed, h264_take, tmp_path, capsys
                                           ) -> None:
     """Measured: the PNGs 0.980 mean IoU; the H.264 take 0.972 as keyed by default, 0.893
     with the coding error left out of the noise model (``--codec-noise off``)."""
@@ -95,7 +95,15 @@ def test_h264_420_keyed_against_the_truth(small_session, keyed, h264_take, tmp_p
     assert a > o + 0.04, (a, o)
     report = json.loads((auto / "key.json").read_text())
     gain, floor = code_noise(3.0)
-    assert all(b["noise"][0] >= gain and b["noise"][1] >= floor for b in report["backgrounds"])
+    assert all(b["noise"][0] >= gain and b["noise"][1] >= floor and b["coding_error"] == 3.0
+               for b in report["backgrounds"])
+    # a resumed run keeps its models: one built with another coding error is refused
+    capsys.readouterr()
+    assert main(["key", str(h264_take), "-o", str(off), "--workers", "1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "coding error of 0 codes, this run 3" in err[0], err
+    assert main(["key", str(h264_take), "-o", str(off), "--workers", "1",
+                 "--codec-noise", "0"]) == 0
 
 
 def test_jpeg_frames_get_the_coding_error(small_session, keyed, tmp_path) -> None:
