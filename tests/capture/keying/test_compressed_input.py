@@ -289,3 +289,21 @@ def test_restore_chroma_on_real_h264_footage() -> None:
         return float(g2[near].sum() / g2.sum())
 
     assert on_edges(dr) > on_edges(d) + 0.08
+
+
+def test_background_option_with_plate_videos(h264_take, tmp_path) -> None:
+    """``--background DIR`` holding the empty studio as ``<camera>.mp4``: its first frames
+    are the plates (here the same plates as ``background/``: the same masks)."""
+    take = tmp_path / "take"
+    take.mkdir()
+    for cam in CAMERAS:
+        shutil.copy(h264_take / f"{cam}.mp4", take / f"{cam}.mp4")
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert main(["key", str(take), "-o", str(a), "--workers", "1", "--cameras", "cam02",
+                 "--background", str(h264_take / "background")]) == 0
+    assert main(["key", str(h264_take), "-o", str(b), "--workers", "1", "--cameras",
+                 "cam02"]) == 0
+    assert json.loads((a / "key.json").read_text())["backgrounds"][0]["source"] == "plates"
+    for i in range(N_FRAMES):
+        name = f"{i:06d}.png"
+        assert np.array_equal(read_mask(a / "cam02" / name), read_mask(b / "cam02" / name))
