@@ -15,6 +15,7 @@ Output (docs/keying.md)::
     OUT/alpha/<camera>/<frame>.png      soft matte, 0..255 (--soft)
     OUT/dt/<camera>/<frame>.npz         350 x 350 distance-transform crop + crop parameters (--dt)
     OUT/foreground/<camera>/<frame>.png despilled RGBA foreground (--foreground)
+    OUT/preview/<camera>.png            the middle frame, mask outlined (--preview)
     OUT/background/<camera>.npz         the camera's background model
     OUT/key.json                        summary: counts, skipped corrupt images, settings
 
@@ -292,10 +293,18 @@ class KeyJobOptions:
     codec_noise: float | None = None
     """Coding error in 8-bit codes added to every camera's noise model; None: ``auto``
     (:data:`AUTO_CODEC_NOISE` for cameras of lossy video or JPEG frames, 0 otherwise)."""
+    preview: tuple[tuple[str, str], ...] = ()
+    """(camera, frame) pairs: the frame whose :func:`preview_image` is written as
+    ``OUT/preview/<camera>.png`` (``--preview``)."""
+
+    def preview_frame(self, camera: str) -> str | None:
+        return next((f for c, f in self.preview if c == camera), None)
 
     def outputs(self, camera: str, frame: str) -> list[Path]:
         out, stem = Path(self.out), Path(frame).stem
         paths = [out / camera / f"{stem}.png"]
+        if frame == self.preview_frame(camera):
+            paths.append(out / "preview" / f"{camera}.png")
         if self.soft:
             paths.append(out / "alpha" / camera / f"{stem}.png")
         if self.dt:
@@ -307,6 +316,29 @@ class KeyJobOptions:
 
 def _write_png(path: Path, image: np.ndarray) -> None:
     atomic_write_image(path, image)
+
+
+PREVIEW_OUTLINE_BGR = (255, 0, 255)
+"""The mask's outline in a preview: magenta, which a green screen never is."""
+
+
+def preview_image(image: np.ndarray, mask: np.ndarray, key_config, raw_pattern: str | None
+                  ) -> np.ndarray:
+    """(H, W, 3) uint8 BGR: the frame as read (RGB, 16-bit or a Bayer mosaic) with what the key
+    calls background dimmed to a third and the mask's outline drawn (2 px from 1000 px up)."""
+    import cv2
+
+    from capture.keying.sensor import as_rgb
+
+    rgb, _ = as_rgb(image, key_config, raw_pattern)
+    if rgb.dtype == np.uint16:
+        rgb = (rgb >> 8).astype(np.uint8)
+    bgr = np.ascontiguousarray(rgb[..., ::-1])
+    out = np.where(mask[..., None], bgr, (bgr // 3).astype(np.uint8))
+    contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_LIST,
+                                   cv2.CHAIN_APPROX_NONE)
+    cv2.drawContours(out, contours, -1, PREVIEW_OUTLINE_BGR, 2 if min(mask.shape) >= 1000 else 1)
+    return out
 
 
 def _plates_for(camera: str, src, opts: KeyJobOptions) -> list[np.ndarray]:
@@ -534,6 +566,10 @@ def key_job(spec: SourceSpec, camera: str, frames: list[str], opts: KeyJobOption
         if opts.foreground and not fg_png.is_file():
             rgba = foreground_rgba(image, result, model, opts.key)
             _write_png(fg_png, cv2.cvtColor(rgba, cv2.COLOR_RGBA2BGRA))
+        preview_png = out / "preview" / f"{camera}.png"
+        if f == opts.preview_frame(camera) and not preview_png.is_file():
+            atomic_write_image(preview_png, preview_image(image, result.mask, opts.key,
+                                                          pattern))
         done += 1
     return {"camera": camera, "keyed": done, "corrupt": corrupt}
 
@@ -626,7 +662,7 @@ def _run_jobs(fn, jobs: list[tuple], workers: int, on_done) -> list[Any]:
 def run_key(source: str | Path, out: str | Path, *, workers: int = 1, soft: bool = False,
             dt: bool = False, foreground: bool = False, background: str | Path | None = None,
             estimate: bool = False, raw: bool = False, cameras: list[str] | None = None,
-            key_config=None, progress: bool = True, chunk_frames: int = 8,
+            key_config=None, progress: bool = True, chunk_frames: int = 8, preview: bool = False,
             shutter: float | str | None = "auto", codec_noise: float | str = "auto"
             ) -> KeySummary:
     """Key a take (see the module docstring); the library side of ``studio key``.
@@ -660,9 +696,13 @@ def run_key(source: str | Path, out: str | Path, *, workers: int = 1, soft: bool
     if codec_noise != "auto" and not (isinstance(codec_noise, int | float)
                                       and 0 <= codec_noise < 255):
         raise ConfigError(f"codec_noise: expected auto or 0-255 codes, got {codec_noise!r}")
+    previews: tuple[tuple[str, str], ...] = ()
+    if preview:  # each camera's middle frame
+        previews = tuple((cam, fs[len(fs) // 2]) for cam in names if (fs := src.frames(cam)))
     opts = KeyJobOptions(out=str(out), soft=soft, dt=dt, foreground=foreground,
                          estimate=estimate, background=bg_spec, key=kcfg,
-                         codec_noise=None if codec_noise == "auto" else float(codec_noise))
+                         codec_noise=None if codec_noise == "auto" else float(codec_noise),
+                         preview=previews)
     summary = KeySummary(cameras=names)
     motions = _motion_configs(src, names, shutter)
     todo: dict[str, list[str]] = {}
@@ -717,7 +757,8 @@ def run_key(source: str | Path, out: str | Path, *, workers: int = 1, soft: bool
     summary.corrupt = unique
     report = {"format": "studio-key/1", "source": str(source), **asdict(summary),
               "config": asdict(kcfg), "outputs": {"soft": soft, "dt": dt,
-                                                  "foreground": foreground},
+                                                  "foreground": foreground,
+                                                  "preview": dict(opts.preview)},
               "motion": {cam: None if m is None else asdict(m) for cam, m in motions.items()},
               "codec_noise": codec_noise}
     atomic_write_text(out / "key.json", json.dumps(report, indent=1) + "\n")
@@ -740,6 +781,9 @@ def key(
                                      "crops OUT/dt/<camera>/<frame>.npz.")] = False,
     foreground: Annotated[bool, typer.Option("--foreground", help="Also write despilled RGBA "
                                              "foregrounds.")] = False,
+    preview: Annotated[bool, typer.Option("--preview", help="Also write OUT/preview/<camera>"
+                                          ".png: each camera's middle frame with the mask's "
+                                          "outline and the background dimmed.")] = False,
     background: Annotated[Path | None, typer.Option("--background", help="Empty-studio "
                                                     "plates: an image folder, a session or "
                                                     "videos of the empty studio.")]
@@ -788,7 +832,8 @@ def key(
         raise ConfigError(f"--workers must be >= 0, got {workers}")
     names = camera_names(cameras)
     summary = run_key(source, out, workers=workers or os.cpu_count() or 1, soft=soft, dt=dt,
-                      foreground=foreground, background=background, estimate=estimate,
+                      foreground=foreground, preview=preview, background=background,
+                      estimate=estimate,
                       raw=raw, cameras=names, key_config=kcfg, shutter=parse_shutter(shutter),
                       codec_noise=parse_codec_noise(codec_noise))
     console = Console(stderr=False)

@@ -166,3 +166,28 @@ def test_sharp_edges_option(capture, tmp_path) -> None:
     report = json.loads((out / "key.json").read_text())
     assert report["config"]["step_ratio"] == 0.5 and report["config"]["plate_test"]
     assert report["keyed"] == len(FRAMES)
+
+
+def test_preview(capture, keyed, tmp_path) -> None:
+    """``--preview``: each camera's middle frame with the mask's outline drawn in magenta and
+    the background dimmed; a rerun writes a missing preview again."""
+    out = tmp_path / "out"
+    shutil.copytree(keyed, out)
+    assert main(["key", str(capture), "-o", str(out), "--workers", "1", "--soft", "--dt",
+                 "--preview"]) == 0
+    report = json.loads((out / "key.json").read_text())
+    assert report["keyed"] == 3 and report["outputs"]["preview"] == {
+        c: "000003.png" for c in CAMERAS}  # only the preview frames were keyed again
+    for cam in CAMERAS:
+        view = cv2.imread(str(out / "preview" / f"{cam}.png"))
+        frame = cv2.imread(str(capture / cam / "000003.png"))
+        mask = read_mask(out / cam / "000003.png")
+        assert view.shape == frame.shape
+        cross = np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], np.uint8)
+        edge = mask & ~cv2.erode(mask.astype(np.uint8), cross).astype(bool)
+        magenta = np.all(view == (255, 0, 255), axis=-1)
+        assert magenta[edge].mean() > 0.95 and not magenta[~mask].any()  # the outline
+        far = ~cv2.dilate(mask.astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
+        assert view[far].mean() < 0.45 * frame[far].mean()  # the background dimmed
+        inner = cv2.erode(mask.astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
+        assert np.array_equal(view[inner], frame[inner])  # as read
