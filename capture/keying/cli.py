@@ -47,6 +47,10 @@ from rig.errors import ConfigError, FileFormatError, StudioError
 from rig.fileio import atomic_path, atomic_write_image, atomic_write_text, remove_temporaries
 
 EXIT_CORRUPT = 1
+VIDEO_CHUNK_FRAMES = 96
+"""Frames of a seekable video keyed by one job: each job decodes from the key frame before its
+first frame (a group of pictures is up to 250 frames with x264's defaults, 10 ms a 1024 px
+frame against 0.4 s to key it)."""
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
 JPEG_EXTS = (".jpg", ".jpeg")
 _BAYER = {"BayerRG": "RGGB", "BayerGR": "GRBG", "BayerGB": "GBRG", "BayerBG": "BGGR"}
@@ -216,6 +220,11 @@ class VideoFolderSource:
 
     def raw_pattern(self, camera: str) -> str | None:
         return None
+
+    def seekable(self, camera: str) -> bool:
+        """Whether a frame is reached from the key frame before it
+        (:meth:`rig.formats.frames.VideoSource.seekable`), not from the video's start."""
+        return self.video.seekable(camera)
 
     def lossy(self, camera: str) -> bool:
         """Whether the camera's video codec leaves coding error (:func:`capture.keying.codec
@@ -734,9 +743,12 @@ def run_key(source: str | Path, out: str | Path, *, workers: int = 1, soft: bool
         for cam, frames in todo.items():
             # a chunk keys its two outer neighbours as well: longer chunks with motion
             step = chunk_frames * (4 if motions[cam] is not None else 1)
-            if spec.kind == "video":  # decoded in order: a chunk decodes every frame before it
-                per_camera = -(-max(workers, 1) // len(todo))
-                step = max(step, -(-len(frames) // per_camera))
+            if isinstance(src, VideoFolderSource):
+                if src.seekable(cam):  # a chunk decodes from the key frame before it
+                    step = max(step, VIDEO_CHUNK_FRAMES)
+                else:  # decoded from the start: a chunk decodes every frame before it
+                    per_camera = -(-max(workers, 1) // len(todo))
+                    step = max(step, -(-len(frames) // per_camera))
             for i in range(0, len(frames), step):
                 part = frames[i:i + step]
                 near = {f: neighbours[cam][f] for f in part} if cam in neighbours else None

@@ -315,12 +315,19 @@ def chroma_factors(frame) -> tuple[int, int]:
 
 class VideoSource:
     """Video files as cameras: one file (camera = its stem) or a folder of them. Frames are
-    decoded with PyAV in order; reading frame i after frame i - 1 costs one decode, a jump back
-    reopens the file and decodes forward.
+    decoded with PyAV in order; reading frame i after frame i - 1 costs one decode. A jump back,
+    or more than :attr:`SEEK_AHEAD` frames ahead, seeks to the key frame before it (by the
+    presentation timestamps of the stream's packets, :meth:`seekable`) and decodes forward
+    from there; a stream whose timestamps cannot address every frame is reopened and decoded
+    from its start instead.
 
     Frame numbers are decoded positions, or with a ``timestamps.csv`` beside the videos sync
     indices (:func:`read_sync_timestamps`): ``frames()`` lists them, ``has`` says whether a
     camera has the frame (a camera may drop one)."""
+
+    SEEK_AHEAD = 48
+    """Frames ahead of the decoder's position beyond which a read seeks instead of decoding
+    every frame in between."""
 
     def __init__(self, path: str | Path, cameras: list[str] | None = None) -> None:
         self.path = Path(path)
@@ -341,6 +348,7 @@ class VideoSource:
         self.cameras = names
         self._files = {c: files[c] for c in names}
         self._open: dict[str, tuple] = {}
+        self._pts: dict[str, list[int] | None] = {}
         self._counts: dict[str, int] = {}
         self._rates: dict[str, float | None] = {}
         self._sizes: dict[str, tuple[int, int]] = {}
@@ -425,13 +433,60 @@ class VideoSource:
                                   camera=camera)
         return self._sync[camera][frame] if self._sync is not None else frame
 
+    def seekable(self, camera: str) -> bool:
+        """Whether the camera's frames can be reached by seeking: every packet of its video
+        stream has a presentation timestamp, all different, one per frame (the sorted
+        timestamps are the frames' in display order; read once, without decoding)."""
+        if camera not in self._pts:
+            pts: list[int] | None = None
+            try:
+                with self._container(camera) as c:
+                    st = c.streams.video[0]
+                    stamps = [p.pts for p in c.demux(st) if p.size > 0]
+                if all(t is not None for t in stamps):
+                    ordered = sorted(int(t) for t in stamps)
+                    if len(set(ordered)) == len(ordered) == self._counts[camera]:
+                        pts = ordered
+            except Exception:  # noqa: BLE001 - a stream that cannot be demuxed: decode it
+                pts = None
+            self._pts[camera] = pts
+        return self._pts[camera] is not None
+
+    def _seek(self, camera: str, pos: int):
+        """``(container, decoder, img)`` with ``img`` the frame at ``pos``, decoded from the key
+        frame before it; None where the stream lands elsewhere (then it is decoded from its
+        start)."""
+        pts = self._pts[camera]
+        assert pts is not None
+        c = self._container(camera)
+        try:
+            st = c.streams.video[0]
+            c.seek(pts[pos], stream=st, backward=True, any_frame=False)
+            decoder = c.decode(st)
+            for img in decoder:
+                if img.pts is None or img.pts > pts[pos]:
+                    break
+                if img.pts == pts[pos]:
+                    return c, decoder, img
+        except Exception:  # noqa: BLE001 - the seek failed: decode from the start
+            pass
+        c.close()
+        return None
+
     def _decode(self, camera: str, frame: int):
-        """The PyAV frame of ``frame``, decoding forward from the last frame read."""
+        """The PyAV frame of ``frame``, decoding forward from the last frame read (or from the
+        key frame before it: class doc)."""
         pos = self.position(camera, frame)
         state = self._open.get(camera)
-        if state is None or state[2] > pos:
+        if state is None or state[2] > pos or pos - state[2] > self.SEEK_AHEAD:
             if state is not None:
                 state[0].close()
+                self._open.pop(camera, None)
+            if pos > 0 and self.seekable(camera):
+                found = self._seek(camera, pos)
+                if found is not None:
+                    self._open[camera] = (found[0], found[1], pos + 1)
+                    return found[2]
             c = self._container(camera)
             state = (c, c.decode(video=0), 0)
         container, decoder, at = state
