@@ -16,6 +16,7 @@ repeated to three channels and Bayer recordings demosaiced.
 
 from __future__ import annotations
 
+import bisect
 import csv
 import re
 from pathlib import Path
@@ -316,18 +317,18 @@ def chroma_factors(frame) -> tuple[int, int]:
 class VideoSource:
     """Video files as cameras: one file (camera = its stem) or a folder of them. Frames are
     decoded with PyAV in order; reading frame i after frame i - 1 costs one decode. A jump back,
-    or more than :attr:`SEEK_AHEAD` frames ahead, seeks to the key frame before it (by the
-    presentation timestamps of the stream's packets, :meth:`seekable`) and decodes forward
-    from there; a stream whose timestamps cannot address every frame is reopened and decoded
-    from its start instead.
+    or more than :attr:`SEEK_AHEAD` frames ahead past a key frame, seeks to the key frame
+    before it (by the presentation timestamps of the stream's packets, :meth:`seekable`) and
+    decodes forward from there; a stream whose timestamps cannot address every frame is
+    reopened and decoded from its start instead.
 
     Frame numbers are decoded positions, or with a ``timestamps.csv`` beside the videos sync
     indices (:func:`read_sync_timestamps`): ``frames()`` lists them, ``has`` says whether a
     camera has the frame (a camera may drop one)."""
 
     SEEK_AHEAD = 48
-    """Frames ahead of the decoder's position beyond which a read seeks instead of decoding
-    every frame in between."""
+    """Frames ahead of the decoder's position beyond which a read seeks (where a key frame lies
+    in between) instead of decoding every frame in between."""
 
     def __init__(self, path: str | Path, cameras: list[str] | None = None) -> None:
         self.path = Path(path)
@@ -349,6 +350,7 @@ class VideoSource:
         self._files = {c: files[c] for c in names}
         self._open: dict[str, tuple] = {}
         self._pts: dict[str, list[int] | None] = {}
+        self._keys: dict[str, list[int]] = {}
         self._counts: dict[str, int] = {}
         self._rates: dict[str, float | None] = {}
         self._sizes: dict[str, tuple[int, int]] = {}
@@ -439,18 +441,28 @@ class VideoSource:
         timestamps are the frames' in display order; read once, without decoding)."""
         if camera not in self._pts:
             pts: list[int] | None = None
+            keys: list[int] = []
             try:
                 with self._container(camera) as c:
                     st = c.streams.video[0]
-                    stamps = [p.pts for p in c.demux(st) if p.size > 0]
-                if all(t is not None for t in stamps):
-                    ordered = sorted(int(t) for t in stamps)
+                    packets = [(p.pts, p.is_keyframe) for p in c.demux(st) if p.size > 0]
+                if all(t is not None for t, _ in packets):
+                    ordered = sorted(int(t) for t, _ in packets)
                     if len(set(ordered)) == len(ordered) == self._counts[camera]:
                         pts = ordered
+                        at = {t: i for i, t in enumerate(ordered)}
+                        keys = sorted(at[int(t)] for t, k in packets if k)
             except Exception:  # noqa: BLE001 - a stream that cannot be demuxed: decode it
                 pts = None
             self._pts[camera] = pts
+            self._keys[camera] = keys
         return self._pts[camera] is not None
+
+    def _key_before(self, camera: str, pos: int) -> int:
+        """The position of the last key frame at or before ``pos`` (0 when none is known)."""
+        keys = self._keys.get(camera) or [0]
+        i = bisect.bisect_right(keys, pos) - 1
+        return keys[i] if i >= 0 else 0
 
     def _seek(self, camera: str, pos: int):
         """``(container, decoder, img)`` with ``img`` the frame at ``pos``, decoded from the key
@@ -478,7 +490,10 @@ class VideoSource:
         key frame before it: class doc)."""
         pos = self.position(camera, frame)
         state = self._open.get(camera)
-        if state is None or state[2] > pos or pos - state[2] > self.SEEK_AHEAD:
+        # far ahead: seek only where a key frame lies between the decoder and the frame
+        far = (state is not None and pos - state[2] > self.SEEK_AHEAD and self.seekable(camera)
+               and self._key_before(camera, pos) > state[2])
+        if state is None or state[2] > pos or far:
             if state is not None:
                 state[0].close()
                 self._open.pop(camera, None)
