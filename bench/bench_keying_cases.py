@@ -323,8 +323,9 @@ def _commit() -> str | None:
 def encode_take(take: Path, out: Path, crf: int) -> dict[str, list[str]]:
     """The take's frames as ``out/<camera>.mp4`` and its plates as
     ``out/background/<camera>.mp4``: H.264 4:2:0, x264 preset medium at ``crf``, 25 fps
-    (nothing of ``ground_truth/``). Returns each camera's frame file names in video order (the
-    keyed video's frame ``i`` is the take's ``names[i]``)."""
+    (the cameras as the frame readers list them; nothing of ``ground_truth/``). Returns each
+    camera's frame file names in video order (the keyed video's frame ``i`` is the take's
+    ``names[i]``)."""
     import av
 
     def write(path: Path, files: list[Path]) -> None:
@@ -342,10 +343,11 @@ def encode_take(take: Path, out: Path, crf: int) -> dict[str, list[str]]:
             for packet in st.encode():
                 container.mux(packet)
 
+    from rig.formats.frames import ImageFolderSource
+
     (out / "background").mkdir(parents=True, exist_ok=True)
-    info = json.loads((take / "ground_truth" / "cases.json").read_text())
     names = {}
-    for cam in info["cameras"]:
+    for cam in ImageFolderSource(take).cameras:  # as studio key finds them
         files = sorted((take / cam).glob("*.png"))
         names[cam] = [f.name for f in files]
         write(out / f"{cam}.mp4", files)

@@ -188,6 +188,18 @@ class SessionSource:
         return min(float(exposure) * 1e-6 * float(rate), 1.0)
 
 
+def _decoded_rgb(video, camera: str, index: int) -> np.ndarray:
+    """(H, W, 3) RGB of frame ``index`` of a :class:`rig.formats.frames.VideoSource` camera:
+    uint8 as decoded, or uint16 with subsampled chroma rebuilt from the luma
+    (:func:`capture.keying.codec.restore_chroma`)."""
+    from capture.keying.codec import restore_chroma
+
+    rgb, luma, factors = video.read_rgb_luma(camera, index)
+    if luma is None or factors == (1, 1):
+        return rgb
+    return restore_chroma(rgb, luma, factors)
+
+
 class VideoFolderSource:
     """Frames of video files (:class:`rig.formats.frames.VideoSource`: ``ROOT/<camera>.mp4``,
     ``ROOT/<camera>/<name>.mp4`` or one file; frame names ``<index:06d>``, the decoded position
@@ -209,14 +221,7 @@ class VideoFolderSource:
         return [f"{int(i):06d}" for i in self.video.frames() if self.video.has(camera, int(i))]
 
     def read(self, camera: str, frame: str) -> np.ndarray:
-        """(H, W, 3) RGB; subsampled chroma rebuilt from the luma (uint16 then:
-        :func:`capture.keying.codec.restore_chroma`)."""
-        from capture.keying.codec import restore_chroma
-
-        rgb, luma, factors = self.video.read_rgb_luma(camera, int(Path(frame).stem))
-        if luma is None or factors == (1, 1):
-            return rgb
-        return restore_chroma(rgb, luma, factors)
+        return _decoded_rgb(self.video, camera, int(Path(frame).stem))
 
     def raw_pattern(self, camera: str) -> str | None:
         return None
@@ -244,16 +249,10 @@ class VideoFolderSource:
 
         if not any((folder / f"{camera}{ext}").is_file() for ext in VIDEO_SUFFIXES):
             return []
-        from capture.keying.codec import restore_chroma
-
         plate = VideoSource(folder, [camera])
         try:
-            out = []
-            for i in plate.frames()[:self.PLATE_FRAMES]:
-                rgb, luma, factors = plate.read_rgb_luma(camera, int(i))
-                out.append(rgb if luma is None or factors == (1, 1)
-                           else restore_chroma(rgb, luma, factors))
-            return out
+            return [_decoded_rgb(plate, camera, int(i))
+                    for i in plate.frames()[:self.PLATE_FRAMES]]
         finally:
             plate.close()
 
@@ -585,7 +584,8 @@ def key_job(spec: SourceSpec, camera: str, frames: list[str], opts: KeyJobOption
 
 # --------------------------------------------------------------------------------- the run
 def parse_codec_noise(text: str) -> float | str:
-    """``--codec-noise``'s value: ``auto``, ``off`` (0) or codes in [0, 255)."""
+    """``--codec-noise``'s value (and :func:`run_key`'s, as text): ``auto``, ``off`` (0) or
+    codes in [0, 255)."""
     t = text.strip().lower()
     if t in ("auto", "off"):
         return "auto" if t == "auto" else 0.0
@@ -702,9 +702,7 @@ def run_key(source: str | Path, out: str | Path, *, workers: int = 1, soft: bool
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     remove_temporaries(out, recursive=True)  # what a killed run left half-written
-    if codec_noise != "auto" and not (isinstance(codec_noise, int | float)
-                                      and 0 <= codec_noise < 255):
-        raise ConfigError(f"codec_noise: expected auto or 0-255 codes, got {codec_noise!r}")
+    codec_noise = parse_codec_noise(str(codec_noise))
     previews: tuple[tuple[str, str], ...] = ()
     if preview:  # each camera's middle frame
         previews = tuple((cam, fs[len(fs) // 2]) for cam in names if (fs := src.frames(cam)))
