@@ -29,6 +29,7 @@ import numpy as np
 
 from rig.camera import Camera
 from rig.errors import ConfigError, StudioError
+from rig.geometry.distance_crops import signed_distance
 
 _FAR = 1.0e3
 """Field value (metres) where no camera constrains a point."""
@@ -185,7 +186,8 @@ class SilhouetteField:
         # canvas pixels outside the real image do not constrain the hull (+FAR)
         self.sdf = []
         for view, mask in zip(self.views, masks, strict=True):
-            sdf = view.warp(signed_distance_px(mask))
+            # positive inside; the frame's edge does not close the silhouette
+            sdf = view.warp(np.clip(-signed_distance(mask, border="unknown"), -_FAR, _FAR))
             sdf[~view.valid] = _FAR
             self.sdf.append(sdf)
         self.focal = [0.5 * (v.K[0, 0] + v.K[1, 1]) for v in self.views]
@@ -208,18 +210,6 @@ class SilhouetteField:
         """``(P,)`` number of cameras whose image contains each point."""
         points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         return np.sum([v.inside(v.project(points)[0]) for v in self.views], axis=0)
-
-
-def signed_distance_px(mask: np.ndarray) -> np.ndarray:
-    """``(H, W)`` float32 signed distance to the silhouette edge, pixels, positive inside.
-
-    The edge lies half-way between neighbouring foreground and background pixel centres.
-    """
-    m = np.asarray(mask).astype(bool)
-    inside = cv2.distanceTransform(m.astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-    outside = cv2.distanceTransform((~m).astype(np.uint8), cv2.DIST_L2,
-                                    cv2.DIST_MASK_PRECISE)
-    return np.where(m, inside - 0.5, 0.5 - outside).astype(np.float32)
 
 
 def sample_bilinear(image: np.ndarray, uv: np.ndarray, border: float | None = None

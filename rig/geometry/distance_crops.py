@@ -98,6 +98,7 @@ class CropParams:
 
 
 Mode = Literal["boundary", "signed", "outside"]
+Border = Literal["background", "unknown"]
 
 
 def _fold(signed: np.ndarray, mode: Mode) -> np.ndarray:
@@ -110,14 +111,27 @@ def _fold(signed: np.ndarray, mode: Mode) -> np.ndarray:
     raise ConfigError(f"mode must be boundary, signed or outside, got {mode!r}")
 
 
-def signed_distance(mask: np.ndarray) -> np.ndarray:
+def signed_distance(mask: np.ndarray, border: Border = "background") -> np.ndarray:
     """(H, W) float32 signed DT of a boolean mask (H, W), image pixels (module docstring).
 
-    Outside the image counts as background: foreground pixels on the image border are 1/2
-    from the outline. An all-background mask gives +inf everywhere.
+    ``border="background"``: outside the image counts as background, so foreground pixels on
+    the image border are 1/2 from the outline (a silhouette is closed at the frame's edge). An
+    all-background mask gives +inf everywhere. ``border="unknown"``: outside the image says
+    nothing, distances go to the image's own pixels of the other label only (a silhouette cut
+    by the frame's edge stays open there, as a visual hull needs); a mask without pixels of
+    one label gives +-inf on the other's.
     """
     check_shape(mask, (None, None), "mask")
+    if border not in ("background", "unknown"):
+        raise ConfigError(f"border must be background or unknown, got {border!r}")
     m = np.ascontiguousarray(mask, dtype=bool)
+    if border == "unknown":
+        if m.all() or not m.any():
+            return np.full(m.shape, -np.inf if m.all() else np.inf, np.float32)
+        u = m.astype(np.uint8)
+        d_bg = _exact(cv2.distanceTransform(u, cv2.DIST_L2, cv2.DIST_MASK_PRECISE))
+        d_fg = _exact(cv2.distanceTransform(1 - u, cv2.DIST_L2, cv2.DIST_MASK_PRECISE))
+        return np.where(m, -(d_bg - 0.5), d_fg - 0.5).astype(np.float32)
     if not m.any():
         return np.full(m.shape, np.inf, np.float32)
     padded = np.pad(m, 1, constant_values=False).astype(np.uint8)

@@ -21,13 +21,15 @@ from rig.geometry.distance_crops import (
 EXACT_PX = 1e-4
 
 
-def _brute_signed(mask: np.ndarray) -> np.ndarray:
+def _brute_signed(mask: np.ndarray, border_background: bool = True) -> np.ndarray:
     """The module's definition, literally: +(distance to the nearest foreground centre - 1/2)
     on background pixels, -(distance to the nearest background centre - 1/2) on foreground
-    pixels, outside the image counting as background."""
+    pixels, outside the image counting as background (or, without ``border_background``, as
+    nothing)."""
     h, w = mask.shape
-    pad = np.pad(mask, 1)
-    ys, xs = np.mgrid[-1:h + 1, -1:w + 1]
+    pad = np.pad(mask, 1) if border_background else mask
+    o = 1 if border_background else 0
+    ys, xs = np.mgrid[-o:h + o, -o:w + o]
     fg = np.stack([ys[pad], xs[pad]], -1)
     bg = np.stack([ys[~pad], xs[~pad]], -1)
     out = np.zeros((h, w))
@@ -49,6 +51,17 @@ def tiny_mask() -> np.ndarray:
     m[0, 14:17] = True  # touching the image border
     m |= rng.random(m.shape) < 0.05
     return m
+
+
+def test_unknown_border_against_brute_force(tiny_mask) -> None:
+    """``border="unknown"`` (the visual hull's): the image's own pixels only."""
+    m = tiny_mask.copy()
+    m[:, -4:] = True  # a silhouette cut by the frame
+    ref = _brute_signed(m, border_background=False)
+    np.testing.assert_allclose(signed_distance(m, border="unknown"), ref, atol=EXACT_PX)
+    assert np.abs(ref - _brute_signed(m)).max() >= 2.0  # not closed at the frame
+    with pytest.raises(ConfigError):
+        signed_distance(tiny_mask, border="outside")
 
 
 def test_values_against_brute_force(tiny_mask) -> None:

@@ -8,7 +8,6 @@ import pytest
 from capture.template.hull import (
     HullConfig,
     check_silhouettes,
-    signed_distance_px,
     visual_hull,
 )
 from capture.template.reconstruct import load_photo_set
@@ -16,6 +15,7 @@ from capture.template.report import chamfer, surface_distance
 from rig.errors import StudioError
 from rig.formats.studio import read_calibration
 from rig.formats.subject import read_subject
+from rig.geometry.distance_crops import signed_distance
 from rig.mesh.triangle_mesh import closedness
 
 # the hull is an outer bound: near the truth where silhouettes touch, far in concavities, under
@@ -36,11 +36,16 @@ def hull(photos):
     return visual_hull(photos.cameras, photos.masks, HullConfig(voxel_m=0.01))
 
 
-def test_signed_distance_edge_half_way():
+def test_signed_distance_edge_half_way_and_open_at_the_frame():
+    """The hull's distance image: the edge half-way between pixel centres, and a silhouette
+    cut by the image's edge not closed there (the subject goes on beyond the frame)."""
     m = np.zeros((9, 9), bool)
     m[:, 4:] = True
-    d = signed_distance_px(m)
-    np.testing.assert_allclose(d[4, 3:6], [-0.5, 0.5, 1.5])
+    d = -signed_distance(m, border="unknown")
+    np.testing.assert_allclose(d[4], [-3.5, -2.5, -1.5, -0.5, 0.5, 1.5, 2.5, 3.5, 4.5])
+    np.testing.assert_allclose(-signed_distance(m)[4, 8], 0.5)  # closed at the frame
+    assert np.all(signed_distance(np.ones((4, 4), bool), border="unknown") == -np.inf)
+    assert np.all(signed_distance(np.zeros((4, 4), bool), border="unknown") == np.inf)
 
 
 def test_hull_closed_and_oriented(hull):
