@@ -29,10 +29,14 @@ lossless", 23 its default), the plates as ``background/<camera>.mp4``, and keyed
 videos (:func:`encode_take`): with the plates and the motion key as ``studio key`` runs by
 default (the chroma rebuilt from the luma, the coding error in the noise model:
 :mod:`capture.keying.codec`), the same with ``--codec-noise off``, and with the estimated
-background.
+background. With ``--jpeg QUALITY [...]`` the frames and plates are written as JPEG files
+(OpenCV's libjpeg, 4:2:0) and keyed as ``studio key`` reads them (FFmpeg's decode, the chroma
+rebuilt), with ``--codec-noise off``, and, for comparison, as libjpeg decodes them (its
+interpolated chroma) with the same coding error.
 
     .venv/bin/python -m bench.bench_keying_cases [--take DIR] [--out bench/results] [--quick]
-        [--seed 0] [--no-motion-blur] [--video 18 23] [--markdown] [--before OTHER.json]
+        [--seed 0] [--no-motion-blur] [--video 18 23] [--jpeg 90] [--markdown]
+        [--before OTHER.json]
 
 Writes ``OUT/keying_cases.json`` (``--quick``: ``keying_cases_quick.json``; ``--no-motion-blur``:
 ``..._noblur.json``, the take rendered with one sub-frame) and prints a table.
@@ -355,11 +359,56 @@ def encode_take(take: Path, out: Path, crf: int) -> dict[str, list[str]]:
     return names
 
 
-def _video_modes(take: Path, keyed_root: Path, crfs: list[int], shutter: float) -> dict:
-    """``--video``'s rows (module doc): mode -> the same record as the image modes'."""
+def encode_jpeg(take: Path, out: Path, quality: int, decode: bool = False) -> None:
+    """The take's frames and plates as JPEG files at ``quality`` (OpenCV's libjpeg, 4:2:0),
+    the same names with ``.jpg`` (cameras as the frame readers list them). ``decode``: as PNG
+    files of libjpeg's decode of those JPEGs instead (its interpolated chroma), what keying
+    JPEGs read by OpenCV gives."""
+    from rig.formats.frames import ImageFolderSource
+
+    for cam in ImageFolderSource(take).cameras:
+        for sub in (cam, f"background/{cam}"):
+            (out / sub).mkdir(parents=True, exist_ok=True)
+            for f in sorted((take / sub).glob("*.png")):
+                ok, buf = cv2.imencode(".jpg", _read(f, cv2.IMREAD_COLOR),
+                                       [cv2.IMWRITE_JPEG_QUALITY, quality])
+                assert ok, f
+                if decode:
+                    cv2.imwrite(str(out / sub / f.name), cv2.imdecode(buf, cv2.IMREAD_COLOR))
+                else:
+                    (out / sub / f"{f.stem}.jpg").write_bytes(buf.tobytes())
+
+
+def _key_and_score(source: Path, keyed: Path, take: Path, names: dict[str, list[str]] | None,
+                   **options) -> dict:
+    """Key ``source`` into ``keyed`` (``studio key``'s library entry) and score it; ``names``:
+    each camera's take file names in video order (a video's frame ``i`` is ``names[i]``)."""
     import shutil
 
     from capture.keying.cli import run_key
+
+    renamed = keyed.with_name(keyed.name + "_frames")
+    for d in (keyed, renamed):
+        if d.exists():
+            shutil.rmtree(d)
+    t0 = time.perf_counter()
+    n = run_key(source, keyed, workers=1, soft=True, progress=False, **options).keyed
+    sec = time.perf_counter() - t0
+    scored = keyed
+    if names is not None:
+        for cam, files in names.items():
+            for sub in ("", "alpha"):
+                (renamed / sub / cam).mkdir(parents=True)
+                for i, name in enumerate(files):
+                    shutil.copy(keyed / sub / cam / f"{i:06d}.png", renamed / sub / cam / name)
+        scored = renamed
+    rows = score_keyed(take, scored)
+    return {"summary": summarise(rows), "per_frame": rows, "key_s_per_frame": sec / max(n, 1)}
+
+
+def _video_modes(take: Path, keyed_root: Path, crfs: list[int], shutter: float) -> dict:
+    """``--video``'s rows (module doc): mode -> the same record as the image modes'."""
+    import shutil
 
     out: dict = {}
     for crf in crfs:
@@ -372,27 +421,40 @@ def _video_modes(take: Path, keyed_root: Path, crfs: list[int], shutter: float) 
                                        ("estimated+motion", True, "auto")):
             mode = f"h264 crf {crf}: {label}"
             keyed = keyed_root / mode.replace(" ", "_").replace(":", "").replace(",", "")
-            renamed = keyed.with_name(keyed.name + "_frames")
-            for d in (keyed, renamed):
-                if d.exists():
-                    shutil.rmtree(d)
-            t0 = time.perf_counter()
-            n = run_key(videos, keyed, workers=1, soft=True, progress=False, estimate=estimate,
-                        shutter=shutter, codec_noise=noise).keyed
-            sec = time.perf_counter() - t0
-            for cam, files in names.items():  # the video's frame i is the take's files[i]
-                for sub in ("", "alpha"):
-                    (renamed / sub / cam).mkdir(parents=True)
-                    for i, name in enumerate(files):
-                        shutil.copy(keyed / sub / cam / f"{i:06d}.png", renamed / sub / cam / name)
-            rows = score_keyed(take, renamed)
-            out[mode] = {"summary": summarise(rows), "per_frame": rows,
-                         "key_s_per_frame": sec / max(n, 1)}
+            out[mode] = _key_and_score(videos, keyed, take, names, estimate=estimate,
+                                       shutter=shutter, codec_noise=noise)
+    return out
+
+
+def _jpeg_modes(take: Path, keyed_root: Path, qualities: list[int], shutter: float) -> dict:
+    """``--jpeg``'s rows (module doc): mode -> the same record as the image modes'."""
+    import shutil
+
+    from capture.keying.cli import AUTO_CODEC_NOISE
+
+    out: dict = {}
+    for q in qualities:
+        jpegs, decoded = keyed_root / f"jpeg_q{q}", keyed_root / f"jpeg_q{q}_libjpeg"
+        for d in (jpegs, decoded):
+            if d.exists():
+                shutil.rmtree(d)
+        encode_jpeg(take, jpegs, q)
+        encode_jpeg(take, decoded, q, decode=True)
+        for label, source, noise in (
+                ("plates+motion", jpegs, "auto"),
+                ("plates+motion, --codec-noise off", jpegs, 0.0),
+                (f"plates+motion, decoded by libjpeg, --codec-noise {AUTO_CODEC_NOISE:g}",
+                 decoded, AUTO_CODEC_NOISE)):
+            mode = f"jpeg q{q}: {label}"
+            keyed = keyed_root / mode.replace(" ", "_").replace(":", "").replace(",", "")
+            out[mode] = _key_and_score(source, keyed, take, None, shutter=shutter,
+                                       codec_noise=noise)
     return out
 
 
 def run(take: Path, quick: bool = False, seed: int = 0, keyed_root: Path | None = None,
-        motion_blur: bool = True, video_crfs: list[int] | None = None) -> dict:
+        motion_blur: bool = True, video_crfs: list[int] | None = None,
+        jpeg_qualities: list[int] | None = None) -> dict:
     from capture.keying.cli import run_key
 
     ensure_take(take, quick, seed, motion_blur)
@@ -424,6 +486,9 @@ def run(take: Path, quick: bool = False, seed: int = 0, keyed_root: Path | None 
     if video_crfs:
         res["modes"].update(_video_modes(take, keyed_root, video_crfs,
                                          shutter if motion_blur else None))
+    if jpeg_qualities:
+        res["modes"].update(_jpeg_modes(take, keyed_root, jpeg_qualities,
+                                        shutter if motion_blur else None))
     return res
 
 
@@ -490,6 +555,9 @@ def main(argv: list[str] | None = None) -> dict:
                          "files named ..._noblur)")
     ap.add_argument("--video", type=int, nargs="*", default=None, metavar="CRF",
                     help="also key the take encoded as H.264 4:2:0 at these x264 crf values")
+    ap.add_argument("--jpeg", type=int, nargs="*", default=None, metavar="QUALITY",
+                    help="also key the take written as JPEG files (OpenCV, 4:2:0) at these "
+                         "qualities")
     ap.add_argument("--markdown", action="store_true", help="also print the doc's table")
     ap.add_argument("--before", type=Path, default=None,
                     help="a keying_cases.json of another keyer on the same take: its rows "
@@ -498,7 +566,7 @@ def main(argv: list[str] | None = None) -> dict:
     suffix = ("_quick" if args.quick else "") + ("_noblur" if args.no_motion_blur else "")
     take = args.take or args.out / f"keying_cases_take{suffix}"
     res = run(take, quick=args.quick, seed=args.seed, motion_blur=not args.no_motion_blur,
-              video_crfs=args.video)
+              video_crfs=args.video, jpeg_qualities=args.jpeg)
     out = args.out / f"keying_cases{suffix}.json"
     atomic_write_text(out, json.dumps(res, indent=1) + "\n")
     print_table(res)
@@ -516,7 +584,8 @@ def main(argv: list[str] | None = None) -> dict:
 
 def bench(out_dir: Path | str = Path("bench/results"), quick: bool = False) -> dict:
     """``make bench``'s entry (bench/run_all.py): the take rendered and keyed into ``out_dir``."""
-    return main(["--out", str(out_dir), "--video", "18"] + (["--quick"] if quick else []))
+    return main(["--out", str(out_dir), "--video", "18", "--jpeg", "90"]
+                + (["--quick"] if quick else []))
 
 
 if __name__ == "__main__":

@@ -68,11 +68,37 @@ def _images_in(folder: Path) -> list[Path]:
                    and not p.name.startswith(".")), key=lambda p: _natural(p.stem))
 
 
+def _jpeg_complete(path: Path) -> bool:
+    """Whether a JPEG file ends with its end-of-image marker (trailing zero padding allowed):
+    a truncated file decodes without error in libjpeg and FFmpeg alike, its lost rows grey."""
+    with open(path, "rb") as f:
+        f.seek(0, 2)
+        f.seek(max(f.tell() - 4096, 0))
+        tail = f.read().rstrip(b"\x00")
+    return tail.endswith(b"\xff\xd9")
+
+
 def read_image(path: Path) -> np.ndarray:
     """An image file as RGB (H, W, 3) or a single-channel (H, W) array; FileFormatError when
-    it cannot be decoded."""
+    it cannot be decoded. A JPEG with subsampled chroma is decoded by FFmpeg
+    (:func:`rig.formats.frames.read_jpeg_planes`) and its chroma rebuilt from the luma as for
+    video (:func:`capture.keying.codec.restore_chroma`): (H, W, 3) uint16 RGB; others (4:4:4,
+    grey, CMYK, or a JPEG FFmpeg cannot decode) are read by OpenCV as they are."""
     import cv2
 
+    path = Path(path)
+    if path.suffix.lower() in JPEG_EXTS:
+        if not _jpeg_complete(path):
+            raise FileFormatError(path, "the JPEG is truncated (no end-of-image marker)")
+        from capture.keying.codec import restore_chroma
+        from rig.formats.frames import read_jpeg_planes
+
+        try:
+            rgb, luma, factors = read_jpeg_planes(path)
+        except FileFormatError:  # a JPEG FFmpeg cannot decode: libjpeg's, as it is
+            luma, factors = None, (1, 1)
+        if luma is not None and factors != (1, 1):
+            return restore_chroma(rgb, luma, factors)
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None or img.size == 0:
         raise FileFormatError(path, "cannot decode the image (corrupt or truncated)")

@@ -314,6 +314,29 @@ def chroma_factors(frame) -> tuple[int, int]:
             max(1, round(planes[0].height / planes[1].height)))
 
 
+def read_jpeg_planes(path: str | Path) -> tuple[np.ndarray, np.ndarray | None, tuple[int, int]]:
+    """A JPEG file decoded by FFmpeg's JPEG decoder (PyAV), the way :meth:`VideoSource
+    .read_rgb_luma` gives a video frame: the (H, W, 3) uint8 RGB with each chroma sample
+    repeated over its block (libjpeg, and so OpenCV and Pillow, interpolate it instead), the
+    (H, W) float32 luma in 8-bit codes (:func:`luma_codes`; None for a JPEG without one, CMYK)
+    and the chroma subsampling (:func:`chroma_factors`: (2, 2) for the usual 4:2:0).
+
+    Raises FileFormatError naming the file when FFmpeg cannot decode it."""
+    path = Path(path)
+    try:
+        import av
+    except ModuleNotFoundError:
+        raise FileFormatError(path, "reading JPEG planes needs PyAV (pip install av)") from None
+    try:
+        with av.open(str(path)) as c:
+            frame = next(c.decode(video=0))
+            rgb = np.ascontiguousarray(frame.to_ndarray(format="rgb24"))
+    except Exception as err:  # noqa: BLE001 - any FFmpeg failure: not a decodable JPEG
+        raise FileFormatError(path, f"cannot decode the JPEG ({err})") from None
+    luma = luma_codes(frame)
+    return rgb, luma, chroma_factors(frame) if luma is not None else (1, 1)
+
+
 class VideoSource:
     """Video files as cameras: one file (camera = its stem) or a folder of them. Frames are
     decoded with PyAV in order; reading frame i after frame i - 1 costs one decode. A jump back,

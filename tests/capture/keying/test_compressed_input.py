@@ -108,18 +108,43 @@ def test_h264_420_keyed_against_the_truth(small_session, keyed, h264_take, tmp_p
 
 def test_jpeg_frames_get_the_coding_error(small_session, keyed, tmp_path) -> None:
     """The session's frames and plates as JPEG at quality 90 (OpenCV's 4:2:0). Measured: the
-    PNGs 0.980 mean IoU, the JPEGs 0.965 by default, 0.917 with ``--codec-noise off``."""
-    root = tmp_path / "jpeg"
+    PNGs 0.980 mean IoU; the JPEGs 0.975 by default (FFmpeg's decode, the chroma rebuilt from
+    the luma), 0.933 with ``--codec-noise off``; decoded by libjpeg (its interpolated chroma,
+    the same coding error) 0.965."""
+    root, libjpeg = tmp_path / "jpeg", tmp_path / "libjpeg"
     for sub in [*CAMERAS, *(f"background/{c}" for c in CAMERAS)]:
         (root / sub).mkdir(parents=True)
+        (libjpeg / sub).mkdir(parents=True)
         for p in sorted((small_session / sub).glob("*.png")):
-            cv2.imwrite(str(root / sub / f"{p.stem}.jpg"), cv2.imread(str(p)),
-                        [cv2.IMWRITE_JPEG_QUALITY, 90])
-    auto, off = tmp_path / "auto", tmp_path / "off"
+            jpg = root / sub / f"{p.stem}.jpg"
+            cv2.imwrite(str(jpg), cv2.imread(str(p)), [cv2.IMWRITE_JPEG_QUALITY, 90])
+            cv2.imwrite(str(libjpeg / sub / p.name), cv2.imread(str(jpg)))
+    auto, off, lib = tmp_path / "auto", tmp_path / "off", tmp_path / "lib"
     assert main(["key", str(root), "-o", str(auto), "--workers", "2"]) == 0
     assert main(["key", str(root), "-o", str(off), "--workers", "2", "--codec-noise", "off"]) == 0
-    images, a, o = (mean_iou(k, small_session) for k in (keyed, auto, off))
-    assert a >= MIN_IOU and a >= images - 0.02 and a > o + 0.03, (images, a, o)
+    assert main(["key", str(libjpeg), "-o", str(lib), "--workers", "2", "--codec-noise", "3"]) == 0
+    images, a, o, b = (mean_iou(k, small_session) for k in (keyed, auto, off, lib))
+    assert a >= MIN_IOU and a >= images - 0.01 and a > o + 0.03, (images, a, o)
+    assert a > b + 0.005, (a, b)
+
+
+def test_truncated_jpeg_is_listed_as_corrupt(small_session, tmp_path, capsys) -> None:
+    """libjpeg and FFmpeg both decode a truncated JPEG without an error (its lost rows grey):
+    the missing end-of-image marker lists it as corrupt instead of keying it."""
+    root = tmp_path / "jpeg"
+    for sub in (CAMERAS[0], f"background/{CAMERAS[0]}"):
+        (root / sub).mkdir(parents=True)
+        for p in sorted((small_session / sub).glob("*.png"))[:3]:
+            cv2.imwrite(str(root / sub / f"{p.stem}.jpg"), cv2.imread(str(p)))
+    bad = sorted((root / CAMERAS[0]).glob("*.jpg"))[1]
+    data = bad.read_bytes()
+    bad.write_bytes(data[: len(data) // 2])
+    out = tmp_path / "out"
+    assert main(["key", str(root), "-o", str(out), "--workers", "1"]) == 1
+    report = json.loads((out / "key.json").read_text())
+    assert "no end-of-image marker" in report["corrupt"][0]["error"], report["corrupt"]
+    assert [(c["camera"], c["frame"]) for c in report["corrupt"]] == [(CAMERAS[0], bad.name)]
+    assert report["keyed"] == 2 and not (out / CAMERAS[0] / f"{bad.stem}.png").exists()
 
 
 def _edge_scene(size: int = 96) -> np.ndarray:
@@ -307,3 +332,30 @@ def test_background_option_with_plate_videos(h264_take, tmp_path) -> None:
     for i in range(N_FRAMES):
         name = f"{i:06d}.png"
         assert np.array_equal(read_mask(a / "cam02" / name), read_mask(b / "cam02" / name))
+
+
+@pytest.mark.parametrize("sampling, factors", [
+    (cv2.IMWRITE_JPEG_SAMPLING_FACTOR_420, (2, 2)), (cv2.IMWRITE_JPEG_SAMPLING_FACTOR_422, (2, 1)),
+    (cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444, (1, 1))])
+def test_jpeg_planes_against_libjpeg(tmp_path, sampling, factors) -> None:
+    """FFmpeg's JPEG decode (rig.formats.frames.read_jpeg_planes) against libjpeg's through
+    Pillow: the same luma plane (the two IDCTs round apart by a code at most) and subsampling,
+    and each chroma sample repeated over its block, which libjpeg interpolates."""
+    from PIL import Image
+
+    from rig.formats.frames import read_jpeg_planes
+
+    path = tmp_path / "edge.jpg"
+    cv2.imwrite(str(path), _edge_scene(96)[..., ::-1],
+                [cv2.IMWRITE_JPEG_QUALITY, 90, cv2.IMWRITE_JPEG_SAMPLING_FACTOR, sampling])
+    rgb, luma, got = read_jpeg_planes(path)
+    with Image.open(path) as im:
+        im.draft("YCbCr", im.size)  # libjpeg's own output colour space: no conversion
+        y = np.asarray(im.getchannel(0), dtype=np.float64)
+    assert got == factors and rgb.shape == (96, 96, 3) and luma is not None
+    assert np.abs(luma - y).max() <= 1.0 and np.abs(luma - y).mean() < 0.05
+    chroma = rgb.astype(np.float32) - luma[..., None]
+    assert chroma_repeated(chroma, *factors)
+    if factors != (1, 1):
+        assert not chroma_repeated(read_rgb(path).astype(np.float32) - y[..., None].astype(
+            np.float32), *factors)
