@@ -258,7 +258,11 @@ def read_sync_timestamps(path: str | Path, cameras: list[str], counts: dict[str,
 
 #: 8-bit pixel formats whose first plane is the luma (grey) image
 _LUMA_FORMATS = frozenset({"yuv420p", "yuvj420p", "yuv422p", "yuvj422p", "yuv444p", "yuvj444p",
-                           "yuv440p", "yuvj440p", "yuv411p", "yuv410p", "nv12", "nv21", "gray"})
+                           "yuv440p", "yuvj440p", "yuv411p", "yuv410p", "nv12", "nv21", "nv16",
+                           "nv24", "nv42", "gray"})
+#: packed 8-bit 4:2:2 formats (what V4L2 webcams send, rawvideo in AVI): the luma's byte of
+#: each 2-byte pixel
+_PACKED_LUMA = {"yuyv422": 0, "yvyu422": 0, "uyvy422": 1}
 #: limited-range luma (16-235) to 0-255, as swscale converts it to grey
 _LIMITED_TO_FULL = np.clip(np.rint((np.arange(256) - 16.0) * 255.0 / 219.0), 0, 255).astype(np.uint8)
 
@@ -283,8 +287,8 @@ _HIGH_BIT_LUMA = re.compile(r"^yuvj?4[0-4][0-4]p(9|10|12|14|16)le$")
 
 def luma_codes(frame) -> np.ndarray | None:
     """(H, W) float32 luma of a decoded PyAV frame in full-range 8-bit code values (limited
-    range expanded, 9-16-bit formats scaled to 0-255, no rounding), or None for pixel formats
-    without a luma plane (RGB, packed YUV)."""
+    range expanded, 9-16-bit formats scaled to 0-255, no rounding; the luma bytes of packed
+    4:2:2), or None for pixel formats without a luma (RGB, ...)."""
     name = frame.format.name
     plane = frame.planes[0]
     m = _HIGH_BIT_LUMA.match(name)
@@ -298,6 +302,10 @@ def luma_codes(frame) -> np.ndarray | None:
         y = np.frombuffer(plane, np.uint8).reshape(frame.height, plane.line_size)[
             :, : frame.width].astype(np.float32)
         lo, span, top = 16.0, 219.0, 255.0
+    elif name in _PACKED_LUMA:
+        packed = np.frombuffer(plane, np.uint8).reshape(frame.height, plane.line_size)
+        y = packed[:, _PACKED_LUMA[name]: 2 * frame.width: 2].astype(np.float32)
+        lo, span, top = 16.0, 219.0, 255.0
     else:
         return None
     full = name.startswith("yuvj") or name == "gray" or int(frame.color_range or 0) == 2
@@ -306,7 +314,10 @@ def luma_codes(frame) -> np.ndarray | None:
 
 def chroma_factors(frame) -> tuple[int, int]:
     """``(fx, fy)`` chroma subsampling of a decoded PyAV frame with a luma plane: (2, 2) for
-    4:2:0, (2, 1) for 4:2:2, (1, 1) without subsampling (or without chroma planes)."""
+    4:2:0, (2, 1) for 4:2:2 (planar or packed), (1, 1) without subsampling (or without chroma
+    planes)."""
+    if frame.format.name in _PACKED_LUMA:
+        return 2, 1
     planes = frame.planes
     if len(planes) < 2 or frame.format.name.startswith(("rgb", "bgr", "gbr", "argb", "abgr")):
         return 1, 1

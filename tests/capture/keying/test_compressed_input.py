@@ -82,6 +82,20 @@ def test_lossless_video_keys_like_its_images(small_session, keyed, tmp_path) -> 
             assert np.array_equal(read_mask(out / cam / name), read_mask(keyed / cam / name))
 
 
+def test_raw_yuyv_video_keyed_against_the_truth(small_session, keyed, tmp_path) -> None:
+    """Packed 4:2:2 as a V4L2 webcam sends it, stored uncompressed (FFmpeg's ``rawvideo`` in
+    AVI, what ``ffmpeg -f v4l2 -c copy`` writes): no coding error, the chroma rebuilt from the
+    luma bytes. Measured: 0.975 mean IoU against the PNGs' 0.980 (as decoded, the chroma
+    repeated over pixel pairs: 0.968; planar 4:2:2 in FFV1 the same to 0.0002)."""
+    take = video_take(small_session, tmp_path / "yuyv", "rawvideo", "yuyv422", ".avi")
+    out = tmp_path / "out"
+    assert main(["key", str(take), "-o", str(out), "--workers", "2"]) == 0
+    report = json.loads((out / "key.json").read_text())
+    assert all(b["coding_error"] == 0.0 for b in report["backgrounds"])
+    images, a = mean_iou(keyed, small_session), mean_iou(out, small_session)
+    assert a >= MIN_IOU and a >= images - 0.01, (images, a)
+
+
 def test_h264_420_keyed_against_the_truth(small_session, keyed, h264_take, tmp_path, capsys
                                           ) -> None:
     """Measured: the PNGs 0.980 mean IoU; the H.264 take 0.972 as keyed by default, 0.893
@@ -214,7 +228,9 @@ def test_restore_chroma_when_the_decoder_interpolated_it() -> None:
 def test_luma_and_chroma_factors_of_decoded_frames() -> None:
     rgb = _edge_scene(64)
     for fmt, factors in (("yuv420p", (2, 2)), ("yuvj420p", (2, 2)), ("yuv422p", (2, 1)),
-                         ("yuv444p", (1, 1)), ("nv12", (2, 2)), ("yuv420p10le", (2, 2))):
+                         ("yuv444p", (1, 1)), ("nv12", (2, 2)), ("yuv420p10le", (2, 2)),
+                         ("yuyv422", (2, 1)), ("uyvy422", (2, 1)), ("nv16", (2, 1)),
+                         ("nv24", (1, 1))):
         frame = av.VideoFrame.from_ndarray(rgb, format="rgb24").reformat(format=fmt)
         assert chroma_factors(frame) == factors, fmt
         y = luma_codes(frame)
