@@ -101,14 +101,34 @@ def restore_chroma(rgb: np.ndarray, luma: np.ndarray, factors: tuple[int, int],
 def chroma_repeated(chroma: np.ndarray, fx: int, fy: int, tolerance: float = 0.5) -> bool:
     """Whether the (H, W, 3) chroma ``RGB - Y`` of a decoded frame is constant over its
     ``fx`` x ``fy`` blocks (each sample repeated, as FFmpeg's converter does) rather than
-    interpolated between them: the mean spread within a block below ``tolerance`` codes (8-bit
-    rounding alone leaves about 0.05)."""
+    interpolated between them.
+
+    Judged where the chroma changes: at the blocks whose mean differs from a neighbour's by
+    more than 16 codes (at least 50 of them), repeated chroma keeps each block flat (median
+    spread 0 from FFmpeg's JPEG decoder, 0.5 on real H.264 footage, against jumps of about 22
+    codes) and interpolated chroma spreads half the jump over it (12 from libjpeg's): the
+    median spread there below a quarter of the median jump. A frame with fewer such blocks
+    (a flat screen) is judged by the mean spread of all blocks, below ``tolerance`` codes
+    (8-bit rounding alone leaves about 0.05)."""
     h, w = chroma.shape[:2]
     hb, wb = h // fy, w // fx
     if hb == 0 or wb == 0:
         return True
     blocks = chroma[:hb * fy, :wb * fx].reshape(hb, fy, wb, fx, -1)
-    return float(np.mean(blocks.max(axis=(1, 3)) - blocks.min(axis=(1, 3)))) < tolerance
+    spread = (blocks.max(axis=(1, 3)) - blocks.min(axis=(1, 3))).max(axis=-1)  # (hb, wb)
+    means = blocks.mean(axis=(1, 3))
+    jump = np.zeros((hb, wb), np.float32)
+    if wb > 1:
+        dx = np.abs(np.diff(means, axis=1)).max(axis=-1)
+        jump[:, :-1], jump[:, 1:] = np.maximum(jump[:, :-1], dx), np.maximum(jump[:, 1:], dx)
+    if hb > 1:
+        dy = np.abs(np.diff(means, axis=0)).max(axis=-1)
+        jump[:-1], jump[1:] = np.maximum(jump[:-1], dy), np.maximum(jump[1:], dy)
+    edges = jump > 16.0
+    if np.count_nonzero(edges) >= 50:
+        return float(np.median(spread[edges])) < 0.25 * float(np.median(jump[edges]))
+    spreads = blocks.max(axis=(1, 3)) - blocks.min(axis=(1, 3))
+    return float(np.mean(spreads)) < tolerance
 
 
 def code_noise(sigma_codes: float, tone: str = "srgb", gamma: float = 2.2

@@ -375,3 +375,26 @@ def test_jpeg_planes_against_libjpeg(tmp_path, sampling, factors) -> None:
     if factors != (1, 1):
         assert not chroma_repeated(read_rgb(path).astype(np.float32) - y[..., None].astype(
             np.float32), *factors)
+
+
+def test_chroma_repeated_on_a_mostly_flat_frame(small_session, tmp_path) -> None:
+    """A green-screen frame is mostly flat screen, where repeated and interpolated chroma look
+    alike, so the test looks where the chroma changes. The subject's frame in a corner of its
+    plate tiled 2 x 2 (768 px, as a 1080p frame with a smaller subject): FFmpeg's decode of its
+    JPEG repeats the chroma, libjpeg's interpolates it, and the mean spread within all blocks,
+    the flat-frame rule, would call libjpeg's repeated (0.34 codes, measured)."""
+    from rig.formats.frames import read_jpeg_planes
+
+    frame = cv2.imread(str(small_session / CAMERAS[0] / "000002.png"))
+    plate = cv2.imread(str(sorted((small_session / "background" / CAMERAS[0]).glob("*.png"))[0]))
+    big = np.tile(plate, (2, 2, 1))
+    big[:frame.shape[0], :frame.shape[1]] = frame
+    path = tmp_path / "frame.jpg"
+    cv2.imwrite(str(path), big, [cv2.IMWRITE_JPEG_QUALITY, 90])
+    rgb, luma, factors = read_jpeg_planes(path)
+    assert luma is not None and factors == (2, 2)
+    libjpeg = read_rgb(path).astype(np.float32) - luma[..., None]
+    blocks = libjpeg.reshape(big.shape[0] // 2, 2, big.shape[1] // 2, 2, 3)
+    assert np.mean(blocks.max(axis=(1, 3)) - blocks.min(axis=(1, 3))) < 0.5
+    assert chroma_repeated(rgb.astype(np.float32) - luma[..., None], 2, 2)
+    assert not chroma_repeated(libjpeg, 2, 2)
