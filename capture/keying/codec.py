@@ -11,8 +11,10 @@ smooth, well-compressed plate calls it foreground.
 
 - :func:`restore_chroma`: the chroma rebuilt from the full-resolution luma (guided filter, He
   et al., "Guided Image Filtering", TPAMI 2013): in every small window ``RGB - Y`` is fitted as a
-  linear function of the luma as the decoder's chroma saw it (block means, repeated over the
-  block or interpolated as the frame's chroma is) and evaluated on the full-resolution luma. At an edge between two
+  linear function of the luma at the chroma's resolution (each block's luma low-passed by the
+  triangle filter over it and half a block around, as encoders low-pass the chroma before
+  decimating it, repeated over the block or interpolated as the frame's chroma is) and
+  evaluated on the full-resolution luma. At an edge between two
   colours chroma and luma are both linear in the coverage, so the fit is exact there and the
   chroma edge lands on the luma edge; where luma does not change (an edge between two colours of
   the same luma) the chroma stays as decoded.
@@ -52,6 +54,37 @@ def _box(x: np.ndarray, rx: int, ry: int) -> np.ndarray:
     return cv2.boxFilter(x, -1, (2 * rx + 1, 2 * ry + 1), borderType=cv2.BORDER_REFLECT_101)
 
 
+def _taps(f: int) -> np.ndarray:
+    """(2 f,) weights of the triangle (linear) filter of half-width ``f`` over the pixels
+    ``-f // 2 .. f + f // 2 - 1`` of a block of ``f`` (for 2: 1/8, 3/8, 3/8, 1/8); (1,) for 1."""
+    if f == 1:
+        return np.ones(1, np.float32)
+    x = np.arange(2 * f) - f // 2
+    t = np.maximum(0.0, 1.0 - np.abs(x - (f - 1) / 2.0) / f)
+    return (t / t.sum()).astype(np.float32)
+
+
+def _block_luma(y: np.ndarray, fx: int, fy: int) -> np.ndarray:
+    """(ceil(H / fy), ceil(W / fx)) the luma (H, W) at the chroma's resolution, the guide of
+    :func:`restore_chroma`: the triangle filter (:func:`_taps`) over each block and half a
+    block of its neighbours, separable, at the block's centre (module doc)."""
+    h, w = y.shape
+    hb, wb = -(-h // fy), -(-w // fx)
+    out = y
+    for axis, f, n in ((0, fy, hb), (1, fx, wb)):
+        k = _taps(f)
+        lo = f // 2 if f > 1 else 0
+        widths = [(0, 0), (0, 0)]
+        widths[axis] = (lo, n * f - out.shape[axis] + len(k))
+        pad = np.pad(out, widths, mode="edge")
+        acc = np.zeros((n, out.shape[1]) if axis == 0 else (out.shape[0], n), np.float32)
+        for j, kj in enumerate(k):
+            sl = slice(j, j + n * f, f)
+            acc += kj * (pad[sl] if axis == 0 else pad[:, sl])
+        out = acc
+    return out
+
+
 def restore_chroma(rgb: np.ndarray, luma: np.ndarray, factors: tuple[int, int],
                    eps: float = CHROMA_EPS) -> np.ndarray:
     """The chroma of a decoded frame rebuilt from its full-resolution luma (module doc).
@@ -82,8 +115,7 @@ def restore_chroma(rgb: np.ndarray, luma: np.ndarray, factors: tuple[int, int],
         # the luma at the chroma's resolution, brought back to full size the way the decoder
         # brought the chroma: repeated over each block (FFmpeg's converter) or interpolated
         hb, wb = -(-h // fy), -(-w // fx)
-        pad = np.pad(y, ((0, hb * fy - h), (0, wb * fx - w)), mode="edge")
-        blocks = pad.reshape(hb, fy, wb, fx).mean(axis=(1, 3))
+        blocks = _block_luma(y, fx, fy)
         if chroma_repeated(d, fx, fy):
             yb = np.repeat(np.repeat(blocks, fy, axis=0), fx, axis=1)[:h, :w]
         else:

@@ -85,8 +85,8 @@ def test_lossless_video_keys_like_its_images(small_session, keyed, tmp_path) -> 
 def test_raw_yuyv_video_keyed_against_the_truth(small_session, keyed, tmp_path) -> None:
     """Packed 4:2:2 as a V4L2 webcam sends it, stored uncompressed (FFmpeg's ``rawvideo`` in
     AVI, what ``ffmpeg -f v4l2 -c copy`` writes): no coding error, the chroma rebuilt from the
-    luma bytes. Measured: 0.975 mean IoU against the PNGs' 0.980 (as decoded, the chroma
-    repeated over pixel pairs: 0.968; planar 4:2:2 in FFV1 the same to 0.0002)."""
+    luma bytes. Measured: 0.977 mean IoU against the PNGs' 0.980 (as decoded, the chroma
+    repeated over pixel pairs: 0.968)."""
     take = video_take(small_session, tmp_path / "yuyv", "rawvideo", "yuyv422", ".avi")
     out = tmp_path / "out"
     assert main(["key", str(take), "-o", str(out), "--workers", "2"]) == 0
@@ -98,7 +98,7 @@ def test_raw_yuyv_video_keyed_against_the_truth(small_session, keyed, tmp_path) 
 
 def test_h264_420_keyed_against_the_truth(small_session, keyed, h264_take, tmp_path, capsys
                                           ) -> None:
-    """Measured: the PNGs 0.980 mean IoU; the H.264 take 0.972 as keyed by default, 0.893
+    """Measured: the PNGs 0.980 mean IoU; the H.264 take 0.974 as keyed by default, 0.902
     with the coding error left out of the noise model (``--codec-noise off``)."""
     auto, off = tmp_path / "auto", tmp_path / "off"
     assert main(["key", str(h264_take), "-o", str(auto), "--workers", "2"]) == 0
@@ -123,7 +123,7 @@ def test_h264_420_keyed_against_the_truth(small_session, keyed, h264_take, tmp_p
 def test_jpeg_frames_get_the_coding_error(small_session, keyed, tmp_path) -> None:
     """The session's frames and plates as JPEG at quality 90 (OpenCV's 4:2:0). Measured: the
     PNGs 0.980 mean IoU; the JPEGs 0.975 by default (FFmpeg's decode, the chroma rebuilt from
-    the luma), 0.933 with ``--codec-noise off``; decoded by libjpeg (its interpolated chroma,
+    the luma), 0.939 with ``--codec-noise off``; decoded by libjpeg (its interpolated chroma,
     the same coding error) 0.965."""
     root, libjpeg = tmp_path / "jpeg", tmp_path / "libjpeg"
     for sub in [*CAMERAS, *(f"background/{c}" for c in CAMERAS)]:
@@ -295,8 +295,8 @@ def test_plates_of_another_size_are_refused(h264_take, tmp_path, capsys) -> None
 def test_restore_chroma_on_real_h264_footage() -> None:
     """A frame of a real H.264 4:2:0 recording (Pose2Sim's multi-person demo, cam01, 1088 x
     1920; ../shared/data/real): PyAV gives its chroma repeated over 2x2 blocks; rebuilt, every
-    block keeps its colour (measured: 0.24 codes mean, 1.6 p99) and more of the chroma's
-    gradient sits on the luma's strongest edges (measured: 0.53 -> 0.67 of its energy within a
+    block keeps its colour (measured: 0.25 codes mean, 1.7 p99) and more of the chroma's
+    gradient sits on the luma's strongest edges (measured: 0.52 -> 0.69 of its energy within a
     pixel of the top 5 % of luma gradients)."""
     from bench.real_keypoints import find_data
 
