@@ -214,16 +214,16 @@ class SessionSource:
         return min(float(exposure) * 1e-6 * float(rate), 1.0)
 
 
-def _decoded_rgb(video, camera: str, index: int) -> np.ndarray:
+def _decoded_rgb(video, camera: str, index: int, siting: str = "centre") -> np.ndarray:
     """(H, W, 3) RGB of frame ``index`` of a :class:`rig.formats.frames.VideoSource` camera:
     uint8 as decoded, or uint16 with subsampled chroma rebuilt from the luma
-    (:func:`capture.keying.codec.restore_chroma`)."""
+    (:func:`capture.keying.codec.restore_chroma`, chroma samples sited at ``siting``)."""
     from capture.keying.codec import restore_chroma
 
     rgb, luma, factors = video.read_rgb_luma(camera, index)
     if luma is None or factors == (1, 1):
         return rgb
-    return restore_chroma(rgb, luma, factors)
+    return restore_chroma(rgb, luma, factors, siting=siting)
 
 
 class VideoFolderSource:
@@ -242,12 +242,31 @@ class VideoFolderSource:
         self.root = Path(spec.path)
         self.video = VideoSource(self.root)
         self.cameras = list(self.video.cameras)
+        self._siting: dict[str, str] = {}
 
     def frames(self, camera: str) -> list[str]:
         return [f"{int(i):06d}" for i in self.video.frames() if self.video.has(camera, int(i))]
 
     def read(self, camera: str, frame: str) -> np.ndarray:
-        return _decoded_rgb(self.video, camera, int(Path(frame).stem))
+        return _decoded_rgb(self.video, camera, int(Path(frame).stem),
+                            self.chroma_siting(camera))
+
+    def chroma_siting(self, camera: str) -> str:
+        """Where the camera's chroma samples sit (:func:`capture.keying.codec.chroma_siting`),
+        told from its first frame, a key frame (the encoder's blur of the chroma in the
+        frames predicted from it hides the siting), and used for its plates too."""
+        if camera not in self._siting:
+            from capture.keying.codec import chroma_siting
+
+            first = next((int(i) for i in self.video.frames() if self.video.has(camera, int(i))),
+                         None)
+            siting = "centre"
+            if first is not None:
+                rgb, luma, factors = self.video.read_rgb_luma(camera, first)
+                if luma is not None and factors != (1, 1):
+                    siting = chroma_siting(rgb, luma, factors)
+            self._siting[camera] = siting
+        return self._siting[camera]
 
     def raw_pattern(self, camera: str) -> str | None:
         return None
@@ -277,7 +296,8 @@ class VideoFolderSource:
             return []
         plate = VideoSource(folder, [camera])
         try:
-            return [_decoded_rgb(plate, camera, int(i))
+            siting = self.chroma_siting(camera)
+            return [_decoded_rgb(plate, camera, int(i), siting)
                     for i in plate.frames()[:self.PLATE_FRAMES]]
         finally:
             plate.close()
@@ -458,7 +478,16 @@ def background_job(spec: SourceSpec, camera: str, opts: KeyJobOptions) -> dict[s
             "coverage": round(model.coverage, 4),
             "unseen_px": int(round((1.0 - model.coverage) * w * h)), "cfa": model.cfa,
             "noise": [float(model.noise[0]), float(model.noise[1])],
-            "coding_error": model.coding_error, "corrupt": corrupt}
+            "coding_error": model.coding_error, "chroma_siting": _siting_of(src, camera),
+            "corrupt": corrupt}
+
+
+def _siting_of(src, camera: str) -> str | None:
+    """The camera's chroma siting where its frames are video
+    (:meth:`VideoFolderSource.chroma_siting`; ``"centre"`` where nothing is subsampled), else
+    None."""
+    siting = getattr(src, "chroma_siting", None)
+    return siting(camera) if siting is not None else None
 
 
 AUTO_CODEC_NOISE = 3.0

@@ -54,28 +54,39 @@ def _box(x: np.ndarray, rx: int, ry: int) -> np.ndarray:
     return cv2.boxFilter(x, -1, (2 * rx + 1, 2 * ry + 1), borderType=cv2.BORDER_REFLECT_101)
 
 
-def _taps(f: int) -> np.ndarray:
-    """(2 f,) weights of the triangle (linear) filter of half-width ``f`` over the pixels
-    ``-f // 2 .. f + f // 2 - 1`` of a block of ``f`` (for 2: 1/8, 3/8, 3/8, 1/8); (1,) for 1."""
+SITINGS = ("centre", "left")
+"""Where a chroma sample sits horizontally: at the centre of its block (JPEG, swscale) or on
+its block's first column (MPEG-2 and H.264's default for 4:2:0 and 4:2:2)."""
+
+
+def _taps(f: int, left: bool = False) -> tuple[int, np.ndarray]:
+    """``(first, weights)``: the triangle (linear) filter of half-width ``f`` for the chroma
+    sample of a block of ``f`` pixels, centred on the block (``2 f`` weights from pixel
+    ``-(f // 2)``; for 2: 1/8, 3/8, 3/8, 1/8) or on its first pixel (``left``: ``2 f - 1``
+    weights from pixel ``1 - f``; for 2: 1/4, 1/2, 1/4); (0, [1]) for 1."""
     if f == 1:
-        return np.ones(1, np.float32)
-    x = np.arange(2 * f) - f // 2
-    t = np.maximum(0.0, 1.0 - np.abs(x - (f - 1) / 2.0) / f)
-    return (t / t.sum()).astype(np.float32)
+        return 0, np.ones(1, np.float32)
+    if left:
+        x = np.arange(1 - f, f)
+        t = 1.0 - np.abs(x) / f
+    else:
+        x = np.arange(2 * f) - f // 2
+        t = np.maximum(0.0, 1.0 - np.abs(x - (f - 1) / 2.0) / f)
+    return int(x[0]), (t / t.sum()).astype(np.float32)
 
 
-def _block_luma(y: np.ndarray, fx: int, fy: int) -> np.ndarray:
+def _block_luma(y: np.ndarray, fx: int, fy: int, siting: str = "centre") -> np.ndarray:
     """(ceil(H / fy), ceil(W / fx)) the luma (H, W) at the chroma's resolution, the guide of
     :func:`restore_chroma`: the triangle filter (:func:`_taps`) over each block and half a
-    block of its neighbours, separable, at the block's centre (module doc)."""
+    block of its neighbours, separable, at the chroma sample's place (``siting``, along the
+    rows; down the columns always the block's centre) (module doc)."""
     h, w = y.shape
     hb, wb = -(-h // fy), -(-w // fx)
     out = y
-    for axis, f, n in ((0, fy, hb), (1, fx, wb)):
-        k = _taps(f)
-        lo = f // 2 if f > 1 else 0
+    for axis, f, n, left in ((0, fy, hb, False), (1, fx, wb, siting == "left")):
+        first, k = _taps(f, left)
         widths = [(0, 0), (0, 0)]
-        widths[axis] = (lo, n * f - out.shape[axis] + len(k))
+        widths[axis] = (-first, n * f - out.shape[axis] + len(k))
         pad = np.pad(out, widths, mode="edge")
         acc = np.zeros((n, out.shape[1]) if axis == 0 else (out.shape[0], n), np.float32)
         for j, kj in enumerate(k):
@@ -85,8 +96,59 @@ def _block_luma(y: np.ndarray, fx: int, fy: int) -> np.ndarray:
     return out
 
 
+def _block_chroma(d: np.ndarray, fx: int, fy: int) -> np.ndarray:
+    """(ceil(H / fy), ceil(W / fx), 3) the mean of each block of the (H, W, 3) chroma."""
+    h, w = d.shape[:2]
+    hb, wb = -(-h // fy), -(-w // fx)
+    pad = np.pad(d, ((0, hb * fy - h), (0, wb * fx - w), (0, 0)), mode="edge")
+    return pad.reshape(hb, fy, wb, fx, -1).mean(axis=(1, 3))
+
+
+SITING_MARGIN = 0.85
+""":func:`chroma_siting` takes the chroma for left-sited where the left guide's median fit
+residual is below this fraction of the centred guide's."""
+
+
+def chroma_siting(rgb: np.ndarray, luma: np.ndarray, factors: tuple[int, int]) -> str:
+    """Where the chroma samples of a decoded frame (repeated over their blocks) sit
+    horizontally, told from the frame (docs/keying.md, "Compressed video"): the block chroma
+    is fitted in every 3 x 3 window of blocks as a linear function of the block luma made by
+    each siting's guide (:func:`_block_luma`); across a two-colour edge the fit is exact with
+    the encoder's siting. Over the windows whose luma and chroma vary and that one of the
+    guides fits within 5 % of the chroma's variance, the left guide's median relative
+    residual below :data:`SITING_MARGIN` of the centred one's says ``"left"``; fewer than 200
+    such windows, horizontal factors other than 2, or interpolated chroma say ``"centre"``."""
+    fx, fy = (int(f) for f in factors)
+    y = luma.astype(np.float32)
+    d = rgb.astype(np.float32) - y[..., None]
+    if fx != 2 or not chroma_repeated(d, fx, fy):
+        return "centre"
+    cb = _block_chroma(d, fx, fy).astype(np.float32)
+
+    def box(x: np.ndarray) -> np.ndarray:
+        return _box(x, 1, 1)
+
+    mc = box(cb)
+    var_c = (box(cb * cb) - mc * mc).sum(axis=-1)
+    residual, var_y = [], []
+    for siting in SITINGS:
+        yb = _block_luma(y, fx, fy, siting)
+        my = box(yb)
+        vy = box(yb * yb) - my * my
+        cov = box(yb[..., None] * cb) - my[..., None] * mc
+        a = cov / (vy[..., None] + np.float32(1.0))
+        residual.append(var_c - (2 * a * cov - a * a * vy[..., None]).sum(axis=-1))
+        var_y.append(vy)
+    r = np.stack(residual, axis=-1)
+    keep = (var_y[0] > 100.0) & (var_c > 50.0) & (r.min(axis=-1) < 0.05 * var_c)
+    if np.count_nonzero(keep) < 200:
+        return "centre"
+    rel = np.median(r[keep] / var_c[keep, None], axis=0)
+    return "left" if rel[1] < SITING_MARGIN * rel[0] else "centre"
+
+
 def restore_chroma(rgb: np.ndarray, luma: np.ndarray, factors: tuple[int, int],
-                   eps: float = CHROMA_EPS) -> np.ndarray:
+                   eps: float = CHROMA_EPS, siting: str = "centre") -> np.ndarray:
     """The chroma of a decoded frame rebuilt from its full-resolution luma (module doc).
 
     Args:
@@ -97,6 +159,8 @@ def restore_chroma(rgb: np.ndarray, luma: np.ndarray, factors: tuple[int, int],
         factors: ``(fx, fy)`` chroma subsampling: (2, 2) for 4:2:0, (2, 1) for 4:2:2, (4, 1)
             for 4:1:1; (1, 1) returns ``rgb`` unchanged (as uint16).
         eps: :data:`CHROMA_EPS`.
+        siting: where the chroma samples sit along the rows (:data:`SITINGS`;
+            :func:`chroma_siting` tells from the frame).
     Returns:
         (H, W, 3) uint16 RGB (codes times 257: the fit's fractions kept).
     """
@@ -115,7 +179,9 @@ def restore_chroma(rgb: np.ndarray, luma: np.ndarray, factors: tuple[int, int],
         # the luma at the chroma's resolution, brought back to full size the way the decoder
         # brought the chroma: repeated over each block (FFmpeg's converter) or interpolated
         hb, wb = -(-h // fy), -(-w // fx)
-        blocks = _block_luma(y, fx, fy)
+        if siting not in SITINGS:
+            raise ConfigError(f"chroma siting must be one of {', '.join(SITINGS)}, got {siting!r}")
+        blocks = _block_luma(y, fx, fy, siting)
         if chroma_repeated(d, fx, fy):
             yb = np.repeat(np.repeat(blocks, fy, axis=0), fx, axis=1)[:h, :w]
         else:
@@ -185,5 +251,5 @@ def code_noise(sigma_codes: float, tone: str = "srgb", gamma: float = 2.2
     return float(max(gain, 0.0)), float(np.sqrt(max(f2, 0.0)))
 
 
-__all__ = ["CHROMA_EPS", "LOSSLESS_CODECS", "chroma_repeated", "code_noise", "is_lossy",
-           "restore_chroma"]
+__all__ = ["CHROMA_EPS", "LOSSLESS_CODECS", "SITINGS", "chroma_repeated", "chroma_siting",
+           "code_noise", "is_lossy", "restore_chroma"]

@@ -96,6 +96,60 @@ def test_raw_yuyv_video_keyed_against_the_truth(small_session, keyed, tmp_path) 
     assert a >= MIN_IOU and a >= images - 0.01, (images, a)
 
 
+def write_left_sited_video(path: Path, frames: list[np.ndarray]) -> None:
+    """(H, W, 3) uint8 RGB frames as H.264 4:2:0 at qp 0 with the chroma made here, sited as
+    MPEG-2 and H.264 define by default: each sample on its block's first column, filtered
+    [1 2 1] / 4 along the row about it and averaged over the block's 2 rows (BT.601, limited
+    range)."""
+    m = np.array([[65.481, 128.553, 24.966], [-37.797, -74.203, 112.0],
+                  [112.0, -93.786, -18.214]]) / 255.0
+    h, w = frames[0].shape[:2]
+    with av.open(str(path), "w") as out:
+        st = out.add_stream("libx264", rate=25)
+        cc = st.codec_context
+        cc.width, cc.height, cc.pix_fmt = w, h, "yuv420p"
+        cc.options = {"qp": "0", "preset": "ultrafast"}
+        for rgb in frames:
+            ycc = rgb.astype(np.float64) @ m.T
+            planes = [np.clip(np.rint(ycc[..., 0] + 16), 0, 255)]
+            for k in (1, 2):
+                c = np.pad(ycc[..., k], ((0, 0), (1, 1)), mode="edge")
+                row = (c[:, 0:-2:2] + 2 * c[:, 1:-1:2] + c[:, 2::2]) / 4  # (H, W / 2)
+                planes.append(np.clip(np.rint(row.reshape(h // 2, 2, w // 2).mean(axis=1)
+                                              + 128), 0, 255))
+            frame = av.VideoFrame(w, h, "yuv420p")
+            for plane, a in zip(frame.planes, planes, strict=True):
+                buf = np.frombuffer(plane, np.uint8).reshape(-1, plane.line_size)
+                buf[: a.shape[0], : a.shape[1]] = a.astype(np.uint8)
+            for packet in st.encode(frame):
+                out.mux(packet)
+        for packet in st.encode():
+            out.mux(packet)
+
+
+def test_left_sited_chroma_found_and_rebuilt(small_session, tmp_path, monkeypatch) -> None:
+    """Chroma sited on the left column (H.264's default) is told from the first frame and
+    rebuilt with a guide sited there. Measured: 0.9735 mean IoU, 0.9712 with the centred
+    guide (the PNGs 0.980)."""
+    import capture.keying.codec as codec
+
+    take = tmp_path / "left"
+    (take / "background").mkdir(parents=True)
+    for cam in CAMERAS:
+        write_left_sited_video(take / f"{cam}.mp4", [read_rgb(small_session / cam / f"{i:06d}.png")
+                                                     for i in range(N_FRAMES)])
+        write_left_sited_video(take / "background" / f"{cam}.mp4", [
+            read_rgb(p) for p in sorted((small_session / "background" / cam).glob("*.png"))])
+    found, centred = tmp_path / "found", tmp_path / "centred"
+    assert main(["key", str(take), "-o", str(found), "--workers", "1"]) == 0
+    report = json.loads((found / "key.json").read_text())
+    assert [b["chroma_siting"] for b in report["backgrounds"]] == ["left"] * len(CAMERAS)
+    monkeypatch.setattr(codec, "chroma_siting", lambda rgb, luma, factors: "centre")
+    assert main(["key", str(take), "-o", str(centred), "--workers", "1"]) == 0
+    a, c = mean_iou(found, small_session), mean_iou(centred, small_session)
+    assert a >= MIN_IOU and a > c + 0.0015, (a, c)
+
+
 def test_h264_420_keyed_against_the_truth(small_session, keyed, h264_take, tmp_path, capsys
                                           ) -> None:
     """Measured: the PNGs 0.980 mean IoU; the H.264 take 0.974 as keyed by default, 0.902
@@ -110,7 +164,7 @@ def test_h264_420_keyed_against_the_truth(small_session, keyed, h264_take, tmp_p
     report = json.loads((auto / "key.json").read_text())
     gain, floor = code_noise(3.0)
     assert all(b["noise"][0] >= gain and b["noise"][1] >= floor and b["coding_error"] == 3.0
-               for b in report["backgrounds"])
+               and b["chroma_siting"] == "centre" for b in report["backgrounds"])  # swscale's
     # a resumed run keeps its models: one built with another coding error is refused
     capsys.readouterr()
     assert main(["key", str(h264_take), "-o", str(off), "--workers", "1"]) == 2
@@ -398,3 +452,21 @@ def test_chroma_repeated_on_a_mostly_flat_frame(small_session, tmp_path) -> None
     assert np.mean(blocks.max(axis=(1, 3)) - blocks.min(axis=(1, 3))) < 0.5
     assert chroma_repeated(rgb.astype(np.float32) - luma[..., None], 2, 2)
     assert not chroma_repeated(libjpeg, 2, 2)
+
+
+def test_chroma_siting_of_real_footage() -> None:
+    """Pose2Sim's 4 real H.264 videos (../shared/data/real) are not called left-sited from
+    their frame 0: the left guide's median residual is 0.98-1.07 times the centred one's
+    (measured), short of the :data:`capture.keying.codec.SITING_MARGIN` (0.85) a left call
+    needs; the simulator's centred videos give 1.15-1.19, its left-sited ones 0.79-0.92."""
+    from bench.real_keypoints import find_data
+    from capture.keying.codec import chroma_siting
+
+    root = find_data()
+    if root is None:
+        pytest.skip("../shared/data/real/pose2sim_multiperson_4cam is not installed")
+    for cam in ("cam01", "cam02", "cam03", "cam04"):
+        video = VideoSource(root / f"{cam}.mp4")
+        rgb, luma, factors = video.read_rgb_luma(cam, 0)
+        video.close()
+        assert chroma_siting(rgb, luma, factors) == "centre", cam
