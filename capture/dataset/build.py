@@ -32,6 +32,7 @@ from rig.camera import Camera
 from rig.errors import ConfigError, FileFormatError
 from rig.fileio import atomic_dir, atomic_path, atomic_write_text, remove_temporaries, sha256_file
 from rig.formats.arrays import ArraySpec, read_npy
+from rig.formats.images import read_mask
 from rig.formats.keypoints import CONFIDENCE_THRESHOLD, LANDMARK_NAMES, N_LANDMARKS, Keypoints
 from rig.formats.yamlio import dump_yaml, load_yaml
 from rig.geometry.crops import crop_camera, crop_padded, input_box
@@ -169,16 +170,6 @@ def mask_files(masks: Path, camera: str) -> dict[int, Path]:
             if p.suffix.lower() in (".png", ".tif", ".tiff") and p.stem.isdigit()}
 
 
-def read_mask(path: Path, camera: str, size: tuple[int, int]) -> np.ndarray:
-    m = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    if m is None:
-        raise FileFormatError(path, "cannot decode the mask", camera=camera)
-    if (m.shape[1], m.shape[0]) != tuple(size):
-        raise FileFormatError(path, f"mask is {m.shape[1]}x{m.shape[0]}, the image "
-                                    f"{size[0]}x{size[1]}", camera=camera)
-    return m > 127
-
-
 def build_shard(job: ShardJob, tick: Callable[[int], None] | None = None) -> dict:
     """Build one shard folder (atomically); returns its summary (also its ``shard.json``)."""
     from rig.formats.frames import open_frames
@@ -210,7 +201,7 @@ def build_shard(job: ShardJob, tick: Callable[[int], None] | None = None) -> dic
                                               f"frame {f} is {image.shape[1]}x{image.shape[0]}, "
                                               f"the calibration says {cam.width}x{cam.height}",
                                               camera=name)
-                    mask = read_mask(mfiles[c][f], name, cam.image_size)
+                    mask = read_mask(mfiles[c][f], camera=name, size=cam.image_size)
                     res = make_sample(image, mask, job.keypoints_uv[i, c],
                                       job.keypoints_confidence[i, c], cam, cfg)
                     if isinstance(res, str):

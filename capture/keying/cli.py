@@ -83,8 +83,9 @@ def read_image(path: Path) -> np.ndarray:
     it cannot be decoded. A JPEG with subsampled chroma is decoded by FFmpeg
     (:func:`rig.formats.frames.read_jpeg_planes`) and its chroma rebuilt from the luma as for
     video (:func:`capture.keying.codec.restore_chroma`): (H, W, 3) uint16 RGB; others (4:4:4,
-    grey, CMYK, or a JPEG FFmpeg cannot decode) are read by OpenCV as they are."""
-    import cv2
+    grey, CMYK, or a JPEG FFmpeg cannot decode) are read by OpenCV as they are
+    (:func:`rig.formats.images.read_image`)."""
+    from rig.formats.images import read_image as rig_read_image
 
     path = Path(path)
     if path.suffix.lower() in JPEG_EXTS:
@@ -99,14 +100,7 @@ def read_image(path: Path) -> np.ndarray:
             luma, factors = None, (1, 1)
         if luma is not None and factors != (1, 1):
             return restore_chroma(rgb, luma, factors)
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None or img.size == 0:
-        raise FileFormatError(path, "cannot decode the image (corrupt or truncated)")
-    if img.ndim == 3 and img.shape[2] == 4:
-        img = img[..., :3]
-    if img.ndim == 3:
-        img = np.ascontiguousarray(img[..., ::-1])
-    return img
+    return rig_read_image(path)
 
 
 # ---------------------------------------------------------------------------------- sources

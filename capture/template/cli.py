@@ -31,6 +31,7 @@ from capture.template.inputs import prepare_inputs
 from capture.template.reconstruct import SparseConfig
 from capture.template.surface_refinement import RefineConfig
 from rig.errors import ConfigError, FileFormatError, StudioError
+from rig.formats.images import read_image
 from rig.names import check_plain_name
 
 MIN_MASK_IOU = 0.85
@@ -122,7 +123,6 @@ def _labels(labels: Path | None, vertices: np.ndarray, faces: np.ndarray, photos
         lab = transfer_labels(vertices, d["points"], d["labels"])
         return lab.astype(np.int64), table, f"painted points {labels}"
     if labels.is_dir():
-        import cv2
 
         from rig.formats.yamlio import load_yaml
 
@@ -140,8 +140,8 @@ def _labels(labels: Path | None, vertices: np.ndarray, faces: np.ndarray, photos
             p = _find_image(labels, cam.name, frame)
             if p is None:
                 raise FileFormatError(labels / cam.name, "no label image", camera=cam.name)
-            img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
-            if img is None or img.ndim != 2:
+            img = read_image(p, camera=cam.name)
+            if img.ndim != 2:
                 raise FileFormatError(p, "expected a single-channel image of label indices",
                                       camera=cam.name)
             images.append(img.astype(np.int64))

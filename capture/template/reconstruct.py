@@ -34,6 +34,7 @@ import numpy as np
 
 from rig.camera import Camera
 from rig.errors import ConfigError, FileFormatError
+from rig.formats.images import read_mask, read_rgb
 from rig.rig import Rig
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
@@ -77,20 +78,6 @@ def _find_image(folder: Path, camera: str, frame: int) -> Path | None:
     return None
 
 
-def _read_rgb(path: Path, camera: str) -> np.ndarray:
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise FileFormatError(path, "cannot be read as an image", camera=camera)
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-
-
-def _read_mask(path: Path, camera: str) -> np.ndarray:
-    m = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    if m is None:
-        raise FileFormatError(path, "cannot be read as a mask image", camera=camera)
-    return m > 127
-
-
 def load_photo_set(tpose_dir: str | Path, rig: Rig, masks_dir: str | Path, *,
                    frame: int = 0) -> PhotoSet:
     """Read the T-pose images and masks of every rig camera.
@@ -120,7 +107,7 @@ def load_photo_set(tpose_dir: str | Path, rig: Rig, masks_dir: str | Path, *,
         if mp is None:
             raise FileFormatError(masks_dir / cam.name, f"no mask for camera {cam.name!r} "
                                   f"(expected {cam.name}/{frame:06d}.png)", camera=cam.name)
-        img, mask = _read_rgb(ip, cam.name), _read_mask(mp, cam.name)
+        img, mask = read_rgb(ip, camera=cam.name), read_mask(mp, camera=cam.name)
         for what, path, arr in (("image", ip, img), ("mask", mp, mask)):
             if (arr.shape[1], arr.shape[0]) != tuple(cam.image_size):
                 raise FileFormatError(path, f"{what} is {arr.shape[1]}x{arr.shape[0]} px, the "

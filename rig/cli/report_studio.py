@@ -30,6 +30,7 @@ from rig.cli.report_html import (
 )
 from rig.cli.report_inputs import CONFIDENCE_THRESHOLD, Demo, read_mapping
 from rig.errors import FileFormatError
+from rig.formats.images import read_rgb
 
 KEY_HEIGHT_PX = 320
 """Height of the keying examples: the errors are one or two pixels wide at the boundary."""
@@ -367,10 +368,7 @@ def section_template(demo: Demo) -> Section:
                         f"{esc(str(k).replace('_', ' '))}" for k, v in counts.items()) + ".</p>")
     pic = sub / "report.png"
     if pic.is_file():
-        img = cv2.imread(str(pic), cv2.IMREAD_COLOR)
-        if img is None:
-            raise FileFormatError(pic, "cannot decode the image")
-        img = resize_to_width(cv2.cvtColor(img, cv2.COLOR_BGR2RGB), 1100)
+        img = resize_to_width(read_rgb(pic), 1100)
         body += ("<figure>" + demo.images.jpeg(img, "template and character") +
                  "<figcaption>The built template with its photo colours and skeleton, the "
                  "skinning weights and the embedded graph, front and back (subject/report.png, "

@@ -26,6 +26,7 @@ import cv2
 import numpy as np
 
 from rig.errors import ConfigError, FileFormatError
+from rig.formats.images import read_rgb, to_rgb8
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff")
 VIDEO_SUFFIXES = (".mp4", ".mov", ".mkv", ".avi", ".webm", ".m4v", ".mpg", ".mpeg")
@@ -56,14 +57,6 @@ class FrameSource(Protocol):
 
     @property
     def frame_rate_hz(self) -> float | None: ...
-
-
-def _to_rgb(image: np.ndarray) -> np.ndarray:
-    if image.ndim == 2:
-        image = np.repeat(image[:, :, None], 3, axis=2)
-    if image.dtype == np.uint16:
-        image = (image >> 8).astype(np.uint8)
-    return np.ascontiguousarray(image)
 
 
 def _image_files(d: Path) -> dict[int, Path]:
@@ -113,13 +106,7 @@ class ImageFolderSource:
         if p is None:
             raise FileFormatError(self.path / camera, f"no image for frame {frame}",
                                   camera=camera)
-        img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
-        if img is None:
-            raise FileFormatError(p, "cannot decode the image", camera=camera)
-        if img.ndim == 3:
-            img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB if img.shape[2] == 4 else
-                               cv2.COLOR_BGR2RGB)
-        return _to_rgb(img)
+        return read_rgb(p, camera=camera)
 
     @property
     def calibration_path(self) -> Path | None:
@@ -155,7 +142,7 @@ class SessionSource:
         return self._session.has(camera, int(frame))
 
     def read_rgb(self, camera: str, frame: int) -> np.ndarray:
-        return _to_rgb(self._session.read(camera, int(frame), demosaic=True))
+        return to_rgb8(self._session.read(camera, int(frame), demosaic=True))
 
     @property
     def calibration_path(self) -> Path | None:
