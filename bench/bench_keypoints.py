@@ -229,10 +229,12 @@ def real_rows(out_dir: Path, quick: bool, workers: int = 1) -> dict:
 
 def _fmt(s: dict) -> str:
     h = s["held_out"]
+    own = s.get("held_out_own")
     return (f"held-out {h['median_px']:5.1f} / {h['p90_px']:5.1f} px "
             f"(offsets out: {h['median_without_offsets_px']:4.1f} / "
-            f"{h['p90_without_offsets_px']:4.1f}), bones {s['bone_std_mm']:5.1f} mm, coverage "
-            f"{s['coverage']:.3f}")
+            f"{h['p90_without_offsets_px']:4.1f}"
+            + (f"; own views {own['median_px']:4.1f} / {own['p90_px']:5.1f}" if own else "")
+            + f"), bones {s['bone_std_mm']:5.1f} mm, coverage {s['coverage']:.3f}")
 
 
 def print_row(row: dict) -> None:
@@ -241,7 +243,9 @@ def print_row(row: dict) -> None:
     print(f"  filtered  {_fmt(row['filtered'])}")
     t = row["targets"]
     print(f"  targets: held-out ratio {t['held_out_median_ratio']:.2f} (<= "
-          f"{rk.TARGET_HELD_OUT_RATIO}: {t['held_out_median_ratio_met']}), bones "
+          f"{rk.TARGET_HELD_OUT_RATIO}: {t['held_out_median_ratio_met']}; against its own "
+          f"views {t.get('held_out_own_median_ratio', float('nan')):.2f}: "
+          f"{t.get('held_out_own_median_ratio_met')}), bones "
           f"{t['bone_std_mm']:.1f} mm (<= {rk.TARGET_BONE_STD_MM}: {t['bone_std_met']}), "
           f"coverage {t['coverage']:.3f} (>= {rk.TARGET_COVERAGE}: {t['coverage_met']})")
     if row.get("held_out_floor"):
@@ -263,13 +267,17 @@ def markdown(res: dict) -> str:
     if "skipped" in r:
         return f"Real data: skipped ({r['skipped']}).\n"
     lines = ["| input | held-out median / p90 px | same, each camera's offset taken out | "
-             "bone-length std mm | coverage (own detections) |", "|---|---|---|---|---|"]
+             "against its own views | bone-length std mm | coverage (own detections) |",
+             "|---|---|---|---|---|---|"]
     for row in r["rows"].values():
         for key, what in (("raw", "raw detections (`--raw`)"), ("filtered", "filtered output")):
             s, h = row[key], row[key]["held_out"]
+            own = s.get("held_out_own")
             lines.append(f"| {row['label']}: {what} | {h['median_px']:.1f} / {h['p90_px']:.1f} | "
                          f"{h['median_without_offsets_px']:.1f} / "
-                         f"{h['p90_without_offsets_px']:.1f} | {s['bone_std_mm']:.1f} | "
+                         f"{h['p90_without_offsets_px']:.1f} | "
+                         + (f"{own['median_px']:.1f} / {own['p90_px']:.1f}" if own else "-")
+                         + f" | {s['bone_std_mm']:.1f} | "
                          f"{s['coverage']:.3f} ({s['coverage_detected']:.3f}) |")
     for key, row in r["rows"].items():
         ref = row.get("held_out_frames")

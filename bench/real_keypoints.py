@@ -26,6 +26,16 @@ own detections of the same run, ``studio keypoints --raw``):
 
 The same reference (raw detections of the other views) scores the raw detections and the
 filtered output, so the two rows differ only in what is compared with it.
+
+- **held-out error against its own views** (``held_out_own``): the same, with the reference
+  triangulated from ``out``'s *own* detections in the other views (confident, ``source``
+  detected) instead of the raw ones: each output judged by its own views, as issue 16's table
+  scored each row ("triangulate from 3 views, project into the 4th, points the suite filled
+  in excluded"). For the raw detections the two are one. It credits a correction made in every
+  view (mirrored arms relabelled in all four), which the raw reference scores as an error
+  where the other views' raw detections were wrong, and it shares the raw reference's
+  weakness: points an output drops from its own detections leave both the scored and the
+  reference set.
 """
 
 from __future__ import annotations
@@ -232,10 +242,17 @@ def bone_std_mm(kp: dict, cal: dict) -> dict:
                                  for v in np.nanmedian(lengths, axis=0)]}
 
 
+def own_detections(kp: dict) -> dict:
+    """``kp`` with only its own detections confident (the points it filled in at confidence 0):
+    the reference of :func:`held_out` for ``held_out_own`` (module doc)."""
+    return {**kp, "confidence": np.where(kp["source"] == SOURCE_DETECTED, kp["confidence"], 0.0)}
+
+
 def score(out: dict, raw: dict, cal: dict) -> dict:
     """Every figure of the module doc for ``out`` (raw detections: ``out`` = ``raw``)."""
     ok = _confident(out)
-    res = {"held_out": held_out(out, raw, cal), "coverage": float(ok.mean()),
+    res = {"held_out": held_out(out, raw, cal),
+           "held_out_own": held_out(out, own_detections(out), cal), "coverage": float(ok.mean()),
            "coverage_detected": float((ok & (out["source"] == SOURCE_DETECTED)).mean())}
     res.update(bone_std_mm(out, cal))
     return res
@@ -303,8 +320,11 @@ def held_out_floor(X: np.ndarray, cal: dict, cameras: list[str], sigma_px: float
 def targets(raw_score: dict, filtered_score: dict) -> dict:
     """The issue's targets for the filtered output against the raw detections."""
     ratio = filtered_score["held_out"]["median_px"] / raw_score["held_out"]["median_px"]
+    own = filtered_score["held_out_own"]["median_px"] / raw_score["held_out_own"]["median_px"]
     return {"held_out_median_ratio": ratio,
             "held_out_median_ratio_met": bool(ratio <= TARGET_HELD_OUT_RATIO),
+            "held_out_own_median_ratio": own,
+            "held_out_own_median_ratio_met": bool(own <= TARGET_HELD_OUT_RATIO),
             "bone_std_mm": filtered_score["bone_std_mm"],
             "bone_std_met": bool(filtered_score["bone_std_mm"] <= TARGET_BONE_STD_MM),
             "coverage": filtered_score["coverage"],

@@ -43,3 +43,27 @@ def test_floor_against_error_propagation(rig) -> None:
             ratios[0], abs=0.04)
     with pytest.raises(ValueError, match="noise"):
         rk.held_out_floor(X, cal, cams, noise="uniform")
+
+
+def test_held_out_against_own_views(rig) -> None:
+    """``held_out_own`` triangulates the reference from the scored output's own detections:
+    for raw detections it is the raw-reference check itself; points an output filled in
+    (here: far off, marked interpolated) are neither scored nor a reference; and an output
+    corrected in every view (the truth) scores 0 against its own views while the raw
+    reference still puts it at the check's floor."""
+    cal, cams, X = rig
+    X = X[np.all(np.isfinite(X), axis=1)][:400]
+    truth = np.stack([rk.project(X, *cal[c]) for c in cams], axis=1)  # (N, C, 2)
+    rng = np.random.default_rng(3)
+    raw = rk._as_keypoints(truth + rng.normal(0.0, 8.0, truth.shape), cams)
+    assert rk.held_out(raw, rk.own_detections(raw), cal) == rk.held_out(raw, raw, cal)
+    filled = {**raw, "uv": raw["uv"].copy(), "source": raw["source"].copy()}
+    filled["uv"][::7, 1] += 300.0
+    filled["source"][::7, 1] = 2  # interpolated
+    own = rk.held_out(filled, rk.own_detections(filled), cal)
+    base = rk.held_out(raw, raw, cal)
+    assert own["median_px"] < 1.2 * base["median_px"] and own["p90_px"] < 1.2 * base["p90_px"]
+    assert own["points"] < base["points"]
+    exact = rk._as_keypoints(truth, cams)
+    assert rk.held_out(exact, rk.own_detections(exact), cal)["median_px"] < 1e-3
+    assert rk.held_out(exact, raw, cal)["median_px"] > 3.0
