@@ -571,7 +571,9 @@ def read_gray_image(path) -> np.ndarray | None:
                 code = {2: None, 3: cv2.COLOR_RGB2GRAY, 4: cv2.COLOR_RGBA2GRAY}[img.shape[2]]
                 img = np.ascontiguousarray(img[..., 0]) if code is None else cv2.cvtColor(img, code)
             return img
-    return cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    # pixels as stored, an EXIF orientation ignored, as every reader of the suite does
+    # (rig.formats.images)
+    return cv2.imread(str(path), cv2.IMREAD_GRAYSCALE | cv2.IMREAD_IGNORE_ORIENTATION)
 
 
 def _detect_item(args: tuple) -> tuple[str, str, Detection | None, str | None, tuple[int, int] | None]:

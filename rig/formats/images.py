@@ -1,7 +1,10 @@
 """Single image files (PNG, JPEG, TIFF, BMP): the one reader of frames, plates, masks and
 label images kept as files, with one error for a file that cannot be decoded.
 
-Images are returned RGB (never BGR). Video and recorder sessions are read by
+Images are returned RGB (never BGR), with their pixels as stored: an EXIF orientation tag (a
+phone's portrait JPEG) is ignored by every reader of the suite, as FFmpeg, COLMAP and video
+decoders ignore it, so the keyer, the template, the training set and the calibration all see
+the sensor's pixel grid the calibration describes. Video and recorder sessions are read by
 :mod:`rig.formats.frames`; the calibration detector's fast grey decode
 (``calibrate.detect``) is its own.
 
@@ -20,7 +23,7 @@ from rig.errors import FileFormatError
 
 def read_image(path: str | Path, *, camera: str | None = None) -> np.ndarray:
     """The image as stored: (H, W, 3) RGB or (H, W) single channel, uint8 or uint16 (an alpha
-    channel dropped). FileFormatError naming the file (and ``camera``) when it cannot be
+    channel dropped; no EXIF orientation applied). FileFormatError naming the file (and ``camera``) when it cannot be
     decoded."""
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None or img.size == 0:
@@ -53,7 +56,7 @@ def read_mask(path: str | Path, *, camera: str | None = None,
     """(H, W) bool foreground of a mask image (grey above 127; a colour mask by its luma).
     ``size``: the ``(width, height)`` the mask must have (the camera's image), else
     FileFormatError naming both sizes."""
-    m = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    m = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE | cv2.IMREAD_IGNORE_ORIENTATION)
     if m is None or m.size == 0:
         raise FileFormatError(Path(path), "cannot decode the mask image", camera=camera)
     if size is not None and (m.shape[1], m.shape[0]) != tuple(size):

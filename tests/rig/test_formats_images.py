@@ -41,3 +41,25 @@ def test_undecodable_files_name_the_file(tmp_path) -> None:
     for reader in (read_image, read_rgb, read_mask):
         with pytest.raises(FileFormatError, match="x.png"):
             reader(tmp_path / "x.png", camera="cam02")
+
+
+def test_exif_orientation_is_ignored_by_every_reader(tmp_path) -> None:
+    """A phone's portrait JPEG (EXIF orientation 6: rotate 90 degrees to display): every
+    reader gives the pixels as stored, the grid the calibration describes (OpenCV's colour
+    and grey reads would rotate it by default)."""
+    from PIL import Image
+
+    from calibrate.detect import read_gray_image
+    from capture.keying.cli import read_image as key_read_image
+    from rig.formats.frames import read_jpeg_planes
+
+    img = np.zeros((40, 60, 3), np.uint8)
+    img[:10, :20] = 255
+    exif = Image.Exif()
+    exif[0x0112] = 6
+    path = tmp_path / "portrait.jpg"
+    Image.fromarray(img).save(path, exif=exif.tobytes())
+    assert cv2.imread(str(path), cv2.IMREAD_COLOR).shape[:2] == (60, 40)  # OpenCV's default
+    for got in (read_image(path), read_rgb(path), read_mask(path), read_gray_image(path),
+                read_jpeg_planes(path)[0], key_read_image(path)):
+        assert got.shape[:2] == (40, 60)
