@@ -18,6 +18,9 @@ smooth, well-compressed plate calls it foreground.
   colours chroma and luma are both linear in the coverage, so the fit is exact there and the
   chroma edge lands on the luma edge; where luma does not change (an edge between two colours of
   the same luma) the chroma stays as decoded.
+- :func:`chroma_siting`: whether the chroma samples sit at their blocks' centres (JPEG,
+  swscale) or on the blocks' first columns (MPEG-2 and H.264's default), told from a decoded
+  frame by which guide the block chroma fits better; :func:`restore_chroma` takes the siting.
 - :func:`code_noise`: a coding error of ``sigma`` codes in the tone-curve domain as the
   ``(gain, floor)`` of the key's linear-light noise model (``var = gain * value + floor**2``),
   added to the sensor noise of the camera's background model.
