@@ -127,19 +127,27 @@ def write_left_sited_video(path: Path, frames: list[np.ndarray]) -> None:
             out.mux(packet)
 
 
-def test_left_sited_chroma_found_and_rebuilt(small_session, tmp_path, monkeypatch) -> None:
-    """Chroma sited on the left column (H.264's default) is told from the first frame and
-    rebuilt with a guide sited there. Measured: 0.9735 mean IoU, 0.9712 with the centred
-    guide (the PNGs 0.980)."""
-    import capture.keying.codec as codec
-
-    take = tmp_path / "left"
+@pytest.fixture(scope="module")
+def left_take(small_session, tmp_path_factory) -> Path:
+    """The session's frames and plates as left-sited 4:2:0 H.264 (:func:`write_left_sited_video`)."""
+    take = tmp_path_factory.mktemp("left") / "take"
     (take / "background").mkdir(parents=True)
     for cam in CAMERAS:
         write_left_sited_video(take / f"{cam}.mp4", [read_rgb(small_session / cam / f"{i:06d}.png")
                                                      for i in range(N_FRAMES)])
         write_left_sited_video(take / "background" / f"{cam}.mp4", [
             read_rgb(p) for p in sorted((small_session / "background" / cam).glob("*.png"))])
+    return take
+
+
+def test_left_sited_chroma_found_and_rebuilt(small_session, left_take, tmp_path, monkeypatch
+                                             ) -> None:
+    """Chroma sited on the left column (H.264's default) is told from the first frame and
+    rebuilt with a guide sited there. Measured: 0.9735 mean IoU, 0.9712 with the centred
+    guide (the PNGs 0.980)."""
+    import capture.keying.codec as codec
+
+    take = left_take
     found, centred = tmp_path / "found", tmp_path / "centred"
     assert main(["key", str(take), "-o", str(found), "--workers", "1"]) == 0
     report = json.loads((found / "key.json").read_text())
