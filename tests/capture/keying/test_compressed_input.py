@@ -96,6 +96,22 @@ def test_raw_yuyv_video_keyed_against_the_truth(small_session, keyed, tmp_path) 
     assert a >= MIN_IOU and a >= images - 0.01, (images, a)
 
 
+def test_mjpeg_video_keyed_against_the_truth(small_session, keyed, tmp_path) -> None:
+    """Motion JPEG in AVI, what a USB webcam's MJPG mode gives recorded as it comes
+    (``ffmpeg -f v4l2 -input_format mjpeg -c copy``): 4:2:2 JPEG frames, taken as lossy and
+    their chroma rebuilt. Measured at a fixed quantiser of 3: 0.9775 mean IoU, 0.9530 with
+    ``--codec-noise off`` (the PNGs 0.980)."""
+    take = video_take(small_session, tmp_path / "mjpeg", "mjpeg", "yuvj422p", ".avi",
+                      {"qmin": "3", "qmax": "3"})
+    auto, off = tmp_path / "auto", tmp_path / "off"
+    assert main(["key", str(take), "-o", str(auto), "--workers", "2"]) == 0
+    assert main(["key", str(take), "-o", str(off), "--workers", "2", "--codec-noise", "off"]) == 0
+    report = json.loads((auto / "key.json").read_text())
+    assert all(b["coding_error"] == 3.0 for b in report["backgrounds"])
+    images, a, o = (mean_iou(k, small_session) for k in (keyed, auto, off))
+    assert a >= MIN_IOU and a >= images - 0.01 and a > o + 0.015, (images, a, o)
+
+
 def write_left_sited_video(path: Path, frames: list[np.ndarray]) -> None:
     """(H, W, 3) uint8 RGB frames as H.264 4:2:0 at qp 0 with the chroma made here, sited as
     MPEG-2 and H.264 define by default: each sample on its block's first column, filtered
