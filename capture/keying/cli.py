@@ -68,14 +68,23 @@ def _images_in(folder: Path) -> list[Path]:
                    and not p.name.startswith(".")), key=lambda p: _natural(p.stem))
 
 
-def _jpeg_complete(path: Path) -> bool:
-    """Whether a JPEG file ends with its end-of-image marker (trailing zero padding allowed):
-    a truncated file decodes without error in libjpeg and FFmpeg alike, its lost rows grey."""
-    with open(path, "rb") as f:
-        f.seek(0, 2)
-        f.seek(max(f.tell() - 4096, 0))
-        tail = f.read().rstrip(b"\x00")
-    return tail.endswith(b"\xff\xd9")
+def _jpeg_problem(path: Path) -> str | None:
+    """What is wrong with a JPEG file's markers, or None: it must start with the start-of-image
+    marker and end with the end-of-image one (trailing zero padding allowed), since a truncated
+    file decodes without error in libjpeg and FFmpeg alike, its lost rows grey."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(2)
+            f.seek(0, 2)
+            f.seek(max(f.tell() - 4096, 0))
+            tail = f.read().rstrip(b"\x00")
+    except OSError as err:
+        return f"cannot be read ({err.strerror or err})"
+    if head != b"\xff\xd8":
+        return "not a JPEG (no start-of-image marker)"
+    if not tail.endswith(b"\xff\xd9"):
+        return "the JPEG is truncated (no end-of-image marker)"
+    return None
 
 
 def read_image(path: Path) -> np.ndarray:
@@ -89,8 +98,9 @@ def read_image(path: Path) -> np.ndarray:
 
     path = Path(path)
     if path.suffix.lower() in JPEG_EXTS:
-        if not _jpeg_complete(path):
-            raise FileFormatError(path, "the JPEG is truncated (no end-of-image marker)")
+        problem = _jpeg_problem(path)
+        if problem:
+            raise FileFormatError(path, problem)
         from capture.keying.codec import restore_chroma
         from rig.formats.frames import read_jpeg_planes
 

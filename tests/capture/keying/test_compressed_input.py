@@ -222,21 +222,25 @@ def test_jpeg_frames_get_the_coding_error(small_session, keyed, tmp_path) -> Non
 
 def test_truncated_jpeg_is_listed_as_corrupt(small_session, tmp_path, capsys) -> None:
     """libjpeg and FFmpeg both decode a truncated JPEG without an error (its lost rows grey):
-    the missing end-of-image marker lists it as corrupt instead of keying it."""
+    the missing end-of-image marker lists it as corrupt instead of keying it; a file named
+    .jpg that is no JPEG is listed as one."""
     root = tmp_path / "jpeg"
     for sub in (CAMERAS[0], f"background/{CAMERAS[0]}"):
         (root / sub).mkdir(parents=True)
         for p in sorted((small_session / sub).glob("*.png"))[:3]:
             cv2.imwrite(str(root / sub / f"{p.stem}.jpg"), cv2.imread(str(p)))
-    bad = sorted((root / CAMERAS[0]).glob("*.jpg"))[1]
+    bad, junk = sorted((root / CAMERAS[0]).glob("*.jpg"))[1:3]
     data = bad.read_bytes()
     bad.write_bytes(data[: len(data) // 2])
+    junk.write_bytes(b"not an image")
     out = tmp_path / "out"
     assert main(["key", str(root), "-o", str(out), "--workers", "1"]) == 1
     report = json.loads((out / "key.json").read_text())
-    assert "no end-of-image marker" in report["corrupt"][0]["error"], report["corrupt"]
-    assert [(c["camera"], c["frame"]) for c in report["corrupt"]] == [(CAMERAS[0], bad.name)]
-    assert report["keyed"] == 2 and not (out / CAMERAS[0] / f"{bad.stem}.png").exists()
+    errors = {c["frame"]: c["error"] for c in report["corrupt"]}
+    assert set(errors) == {bad.name, junk.name}, report["corrupt"]
+    assert "no end-of-image marker" in errors[bad.name]
+    assert "not a JPEG" in errors[junk.name]
+    assert report["keyed"] == 1 and not (out / CAMERAS[0] / f"{bad.stem}.png").exists()
 
 
 def _edge_scene(size: int = 96) -> np.ndarray:
