@@ -53,6 +53,9 @@ class BackgroundModel:
     coding_error: float = 0.0
     """The codec's error (8-bit codes) included in :attr:`noise` (``studio key
     --codec-noise``; :func:`capture.keying.codec.code_noise`)."""
+    chroma_siting: str | None = None
+    """Where the chroma samples of the video the model was built from sit (``studio key
+    --chroma-siting``; :func:`capture.keying.codec.chroma_siting`); None for other input."""
     _lowres: dict = field(default_factory=dict, repr=False, compare=False)
 
     def lowres(self, factor: int) -> np.ndarray:
@@ -289,7 +292,8 @@ def save_background(model: BackgroundModel, path: str | Path) -> None:
                      linear=model.linear.astype(np.float16), noise=np.asarray(model.noise),
                      source=np.array(model.source), n_frames=np.int64(model.n_frames),
                      coverage=np.float64(model.coverage), cfa=np.array(model.cfa or ""),
-                     coding_error=np.float64(model.coding_error))
+                     coding_error=np.float64(model.coding_error),
+                     chroma_siting=np.array(model.chroma_siting or ""))
 
 
 def load_background(path: str | Path) -> BackgroundModel:
@@ -301,7 +305,7 @@ def load_background(path: str | Path) -> BackgroundModel:
                         "noise": ArraySpec((2,), kind="f", finite=True), "source": text,
                         "n_frames": ArraySpec((), kind="iu"),
                         "coverage": ArraySpec((), kind="f", finite=True), "cfa": text},
-                 {"coding_error": ArraySpec((), kind="f", finite=True)},
+                 {"coding_error": ArraySpec((), kind="f", finite=True), "chroma_siting": text},
                  expected="a keying background model written by `studio key`")
     if str(z["format"]) != "studio-key-background/1":
         raise FileFormatError(path, "not a keying background model", field="format")
@@ -309,7 +313,8 @@ def load_background(path: str | Path) -> BackgroundModel:
                            noise=(float(z["noise"][0]), float(z["noise"][1])),
                            source=str(z["source"]), n_frames=int(z["n_frames"]),
                            coverage=float(z["coverage"]), cfa=str(z["cfa"]) or None,
-                           coding_error=float(z.get("coding_error", 0.0)))
+                           coding_error=float(z.get("coding_error", 0.0)),
+                           chroma_siting=str(z.get("chroma_siting", "")) or None)
 
 
 __all__ = ["BackgroundConfig", "BackgroundModel", "background_from_plates",

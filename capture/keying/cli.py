@@ -35,7 +35,7 @@ import json
 import os
 import re
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -125,6 +125,9 @@ class SourceSpec:
     """Image folders: key ``path/raw/<camera>/`` Bayer frames."""
     pattern: str = "RGGB"
     """Bayer pattern of raw image folders."""
+    chroma_siting: str = "auto"
+    """Videos: where the chroma samples sit, ``auto`` (told from each camera's first frame),
+    ``centre`` or ``left`` (``--chroma-siting``)."""
 
 
 def is_session(path: Path) -> bool:
@@ -259,6 +262,8 @@ class VideoFolderSource:
         """Where the camera's chroma samples sit (:func:`capture.keying.codec.chroma_siting`),
         told from its first frame, a key frame (the encoder's blur of the chroma in the
         frames predicted from it hides the siting), and used for its plates too."""
+        if self.spec.chroma_siting != "auto":
+            return self.spec.chroma_siting
         if camera not in self._siting:
             from capture.keying.codec import chroma_siting
 
@@ -319,7 +324,8 @@ def open_source(spec: SourceSpec) -> ImageFolderSource | SessionSource | VideoFo
     return ImageFolderSource(spec)
 
 
-def source_spec(path: Path, raw: bool = False, pattern: str = "RGGB") -> SourceSpec:
+def source_spec(path: Path, raw: bool = False, pattern: str = "RGGB",
+                chroma_siting: str = "auto") -> SourceSpec:
     from rig.formats.frames import is_video
 
     if not path.exists():
@@ -331,7 +337,7 @@ def source_spec(path: Path, raw: bool = False, pattern: str = "RGGB") -> SourceS
     if is_video(path):
         if raw:
             raise ConfigError(f"{path}: --raw is for image folders of Bayer frames, not videos")
-        return SourceSpec("video", str(path))
+        return SourceSpec("video", str(path), chroma_siting=chroma_siting)
     return SourceSpec("images", str(path), raw=raw, pattern=pattern)
 
 
@@ -447,6 +453,12 @@ def background_job(spec: SourceSpec, camera: str, opts: KeyJobOptions) -> dict[s
                               f"coding error of {model.coding_error:g} codes, this run "
                               f"{sigma:g} (--codec-noise): remove it to build it again, or "
                               f"key into another folder")
+        siting = _siting_of(src, camera)
+        if model.chroma_siting != siting:
+            raise ConfigError(f"camera {camera!r}: {path} (from an earlier run) was built "
+                              f"with the chroma sited {model.chroma_siting or 'as decoded'}, "
+                              f"this run {siting or 'as decoded'} (--chroma-siting): remove it "
+                              f"to build it again, or key into another folder")
     else:
         src = open_source(spec)
         plates = _plates_for(camera, src, opts)
@@ -467,8 +479,6 @@ def background_job(spec: SourceSpec, camera: str, opts: KeyJobOptions) -> dict[s
             model = estimate_background(camera, images, opts.key, raw_pattern=pattern)
         sigma = codec_sigma(src, camera, opts)
         if sigma > 0:
-            from dataclasses import replace
-
             from capture.keying.codec import code_noise
 
             gain, floor = code_noise(sigma, opts.key.tone, opts.key.gamma)
@@ -476,13 +486,14 @@ def background_job(spec: SourceSpec, camera: str, opts: KeyJobOptions) -> dict[s
                                           float(np.hypot(model.noise[1], floor))),
                             coding_error=sigma)
         _check_plate_size(src, camera, model, opts, None)
+        model = replace(model, chroma_siting=_siting_of(src, camera))
         save_background(model, path)
     w, h = model.image_size
     return {"camera": camera, "source": model.source, "frames": model.n_frames,
             "coverage": round(model.coverage, 4),
             "unseen_px": int(round((1.0 - model.coverage) * w * h)), "cfa": model.cfa,
             "noise": [float(model.noise[0]), float(model.noise[1])],
-            "coding_error": model.coding_error, "chroma_siting": _siting_of(src, camera),
+            "coding_error": model.coding_error, "chroma_siting": model.chroma_siting,
             "corrupt": corrupt}
 
 
@@ -727,19 +738,31 @@ def _run_jobs(fn, jobs: list[tuple], workers: int, on_done) -> list[Any]:
     return results
 
 
+def parse_chroma_siting(text: str) -> str:
+    """``--chroma-siting``'s value: ``auto``, ``centre`` (or ``center``) or ``left``."""
+    from capture.keying.codec import SITINGS
+
+    t = text.strip().lower()
+    t = "centre" if t == "center" else t
+    if t != "auto" and t not in SITINGS:
+        raise ConfigError(f"--chroma-siting: expected auto, {', '.join(SITINGS)}, got {text!r}")
+    return t
+
+
 def run_key(source: str | Path, out: str | Path, *, workers: int = 1, soft: bool = False,
             dt: bool = False, foreground: bool = False, background: str | Path | None = None,
             estimate: bool = False, raw: bool = False, cameras: list[str] | None = None,
             key_config=None, progress: bool = True, chunk_frames: int = 8, preview: bool = False,
-            shutter: float | str | None = "auto", codec_noise: float | str = "auto"
-            ) -> KeySummary:
+            shutter: float | str | None = "auto", codec_noise: float | str = "auto",
+            chroma_siting: str = "auto") -> KeySummary:
     """Key a take (see the module docstring); the library side of ``studio key``.
 
     ``shutter``: the exposure over the frame interval for the motion-blur key: a fraction in
     (0, 1], ``"auto"`` (each camera's own where the source records it: sessions) or None
     (every frame keyed on its own). ``codec_noise``: the coding error in 8-bit codes added to
     every camera's noise model, or ``"auto"`` (:data:`AUTO_CODEC_NOISE` for lossy video and
-    JPEG frames)."""
+    JPEG frames). ``chroma_siting``: where the chroma samples of videos sit (``auto``: told from
+    each camera's first frame; ``centre``, ``left``: :func:`parse_chroma_siting`)."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
 
     from capture.keying.matte import KeyConfig
@@ -747,8 +770,10 @@ def run_key(source: str | Path, out: str | Path, *, workers: int = 1, soft: bool
 
     kcfg = key_config or KeyConfig()
     pattern = kcfg.cfa if kcfg.cfa in CFA_PATTERNS else "RGGB"
-    spec = source_spec(Path(source), raw=raw, pattern=pattern)
-    bg_spec = source_spec(Path(background), pattern=pattern) if background is not None else None
+    siting = parse_chroma_siting(chroma_siting)
+    spec = source_spec(Path(source), raw=raw, pattern=pattern, chroma_siting=siting)
+    bg_spec = (source_spec(Path(background), pattern=pattern, chroma_siting=siting)
+               if background is not None else None)
     src = open_source(spec)
     names = list(src.cameras)
     if cameras:
@@ -829,7 +854,7 @@ def run_key(source: str | Path, out: str | Path, *, workers: int = 1, soft: bool
                                                   "foreground": foreground,
                                                   "preview": dict(opts.preview)},
               "motion": {cam: None if m is None else asdict(m) for cam, m in motions.items()},
-              "codec_noise": codec_noise}
+              "codec_noise": codec_noise, "chroma_siting": siting}
     atomic_write_text(out / "key.json", json.dumps(report, indent=1) + "\n")
     return summary
 
@@ -882,6 +907,12 @@ def key(
                                              "model: auto (3 for lossy video such as H.264 "
                                              "or HEVC and for JPEG frames, else 0), off, or a "
                                              "number.")] = "auto",
+    chroma_siting: Annotated[str, typer.Option("--chroma-siting", help="Videos: where the "
+                                               "chroma samples sit, for rebuilding the "
+                                               "chroma from the luma: auto (told from each "
+                                               "camera's first frame), centre (JPEG, "
+                                               "swscale) or left (MPEG-2 and H.264's "
+                                               "default).")] = "auto",
 ) -> None:
     """Key green-screen frames into masks (and soft mattes, DT crops, foregrounds).
 
@@ -904,7 +935,8 @@ def key(
                       foreground=foreground, preview=preview, background=background,
                       estimate=estimate,
                       raw=raw, cameras=names, key_config=kcfg, shutter=parse_shutter(shutter),
-                      codec_noise=parse_codec_noise(codec_noise))
+                      codec_noise=parse_codec_noise(codec_noise),
+                      chroma_siting=parse_chroma_siting(chroma_siting))
     console = Console(stderr=False)
     sources = sorted({b["source"] for b in summary.backgrounds})
     console.print(f"keyed {summary.keyed} frames of {len(summary.cameras)} cameras into {out} "

@@ -156,22 +156,28 @@ def left_take(small_session, tmp_path_factory) -> Path:
     return take
 
 
-def test_left_sited_chroma_found_and_rebuilt(small_session, left_take, tmp_path, monkeypatch
+def test_left_sited_chroma_found_and_rebuilt(small_session, left_take, tmp_path, capsys
                                              ) -> None:
     """Chroma sited on the left column (H.264's default) is told from the first frame and
-    rebuilt with a guide sited there. Measured: 0.9735 mean IoU, 0.9712 with the centred
-    guide (the PNGs 0.980)."""
-    import capture.keying.codec as codec
-
-    take = left_take
+    rebuilt with a guide sited there. Measured: 0.9735 mean IoU, 0.9712 with
+    ``--chroma-siting centre`` (the PNGs 0.980). A resumed run with another siting is
+    refused: the background models were decoded with the first."""
     found, centred = tmp_path / "found", tmp_path / "centred"
-    assert main(["key", str(take), "-o", str(found), "--workers", "1"]) == 0
+    assert main(["key", str(left_take), "-o", str(found), "--workers", "1"]) == 0
     report = json.loads((found / "key.json").read_text())
     assert [b["chroma_siting"] for b in report["backgrounds"]] == ["left"] * len(CAMERAS)
-    monkeypatch.setattr(codec, "chroma_siting", lambda rgb, luma, factors: "centre")
-    assert main(["key", str(take), "-o", str(centred), "--workers", "1"]) == 0
+    assert report["chroma_siting"] == "auto"
+    assert main(["key", str(left_take), "-o", str(centred), "--workers", "2",
+                 "--chroma-siting", "center"]) == 0
+    report = json.loads((centred / "key.json").read_text())
+    assert [b["chroma_siting"] for b in report["backgrounds"]] == ["centre"] * len(CAMERAS)
     a, c = mean_iou(found, small_session), mean_iou(centred, small_session)
     assert a >= MIN_IOU and a > c + 0.0015, (a, c)
+    capsys.readouterr()
+    assert main(["key", str(left_take), "-o", str(centred), "--workers", "1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "sited centre, this run left" in err[0], err
+    assert main(["key", str(left_take), "-o", str(centred), "--chroma-siting", "top"]) == 2
 
 
 def test_h264_420_keyed_against_the_truth(small_session, keyed, h264_take, tmp_path, capsys
