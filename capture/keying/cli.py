@@ -772,6 +772,9 @@ def run_key(source: str | Path, out: str | Path, *, workers: int = 1, soft: bool
     pattern = kcfg.cfa if kcfg.cfa in CFA_PATTERNS else "RGGB"
     siting = parse_chroma_siting(chroma_siting)
     spec = source_spec(Path(source), raw=raw, pattern=pattern, chroma_siting=siting)
+    if siting != "auto" and spec.kind != "video":
+        raise ConfigError(f"--chroma-siting {siting}: {source} is not video (a JPEG's chroma is "
+                          f"sited at the centre of its blocks, as the format defines)")
     bg_spec = (source_spec(Path(background), pattern=pattern, chroma_siting=siting)
                if background is not None else None)
     src = open_source(spec)

@@ -178,6 +178,14 @@ def test_left_sited_chroma_found_and_rebuilt(small_session, left_take, tmp_path,
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "sited centre, this run left" in err[0], err
     assert main(["key", str(left_take), "-o", str(centred), "--chroma-siting", "top"]) == 2
+    frames = tmp_path / "frames" / "cam00"
+    frames.mkdir(parents=True)
+    shutil.copy(small_session / "cam00" / "000000.png", frames / "000000.png")
+    capsys.readouterr()
+    assert main(["key", str(frames.parent), "-o", str(tmp_path / "x"), "--chroma-siting",
+                 "left"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "is not video" in err[0], err
 
 
 def test_h264_420_keyed_against_the_truth(small_session, keyed, h264_take, tmp_path, capsys
