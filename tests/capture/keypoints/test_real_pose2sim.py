@@ -92,8 +92,11 @@ def test_targets_not_met_are_as_documented(result) -> None:
     """Not met on this clip with the lab calibration (docs/keypoints.md, "Real video"):
     held-out median <= 0.7 x the raw detections' (measured 0.88 x: 23.6 against 26.8 px),
     bone-length std <= 10 mm (11.6 mm); coverage >= 0.95 is (0.978; 0.948 before the
-    association's consensus check). Guarded here only against getting worse than measured."""
+    association's consensus check); against the output's own views (``held_out_own``,
+    measured 0.76 x: 20.5 against 26.8 px). Guarded here only against getting worse than
+    measured."""
     t = result["targets"]
     assert t["held_out_median_ratio"] < 0.9, t
+    assert t["held_out_own_median_ratio"] < 0.8, t
     assert t["bone_std_mm"] < 13.0, t
     assert t["coverage"] > 0.93, t
