@@ -68,25 +68,6 @@ def _images_in(folder: Path) -> list[Path]:
                    and not p.name.startswith(".")), key=lambda p: _natural(p.stem))
 
 
-def _jpeg_problem(path: Path) -> str | None:
-    """What is wrong with a JPEG file's markers, or None: it must start with the start-of-image
-    marker and end with the end-of-image one (trailing zero padding allowed), since a truncated
-    file decodes without error in libjpeg and FFmpeg alike, its lost rows grey."""
-    try:
-        with open(path, "rb") as f:
-            head = f.read(2)
-            f.seek(0, 2)
-            f.seek(max(f.tell() - 4096, 0))
-            tail = f.read().rstrip(b"\x00")
-    except OSError as err:
-        return f"cannot be read ({err.strerror or err})"
-    if head != b"\xff\xd8":
-        return "not a JPEG (no start-of-image marker)"
-    if not tail.endswith(b"\xff\xd9"):
-        return "the JPEG is truncated (no end-of-image marker)"
-    return None
-
-
 def read_image(path: Path) -> np.ndarray:
     """An image file as RGB (H, W, 3) or a single-channel (H, W) array; FileFormatError when
     it cannot be decoded. A JPEG with subsampled chroma is decoded by FFmpeg
@@ -94,11 +75,12 @@ def read_image(path: Path) -> np.ndarray:
     video (:func:`capture.keying.codec.restore_chroma`): (H, W, 3) uint16 RGB; others (4:4:4,
     grey, CMYK, or a JPEG FFmpeg cannot decode) are read by OpenCV as they are
     (:func:`rig.formats.images.read_image`)."""
+    from rig.formats.images import jpeg_problem
     from rig.formats.images import read_image as rig_read_image
 
     path = Path(path)
     if path.suffix.lower() in JPEG_EXTS:
-        problem = _jpeg_problem(path)
+        problem = jpeg_problem(path)
         if problem:
             raise FileFormatError(path, problem)
         from capture.keying.codec import restore_chroma

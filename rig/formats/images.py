@@ -65,4 +65,59 @@ def read_mask(path: str | Path, *, camera: str | None = None,
     return m > 127
 
 
-__all__ = ["read_image", "read_mask", "read_rgb", "to_rgb8"]
+_TRUNCATED = "the JPEG is truncated (it ends before its end-of-image marker)"
+
+
+def jpeg_problem(path: str | Path) -> str | None:
+    """What is wrong with a JPEG file's structure, or None when it is whole.
+
+    libjpeg and FFmpeg decode a truncated JPEG without an error, its lost rows grey, so the
+    file is walked marker by marker from its start-of-image marker: each segment's length
+    must fit in the file, and after each scan's entropy-coded data (byte-stuffed ``FF 00``,
+    restart markers ``FF D0``-``FF D7``) the next marker must follow, until the end-of-image
+    marker ``FF D9``. What comes after that marker is not read: a phone's trailer (a motion
+    photo's video, maker notes) is no error, nor is an embedded thumbnail's own end marker
+    earlier in the file."""
+    try:
+        data = Path(path).read_bytes()
+    except OSError as err:
+        return f"cannot be read ({err.strerror or err})"
+    if data[:2] != b"\xff\xd8":
+        return "not a JPEG (no start-of-image marker)"
+    n, pos = len(data), 2
+    while True:
+        if pos + 2 > n:
+            return _TRUNCATED
+        if data[pos] != 0xFF:
+            return f"the JPEG is corrupt (no marker at byte {pos})"
+        marker = data[pos + 1]
+        if marker == 0xFF:  # fill byte before a marker
+            pos += 1
+            continue
+        if marker == 0xD9:
+            return None
+        if marker == 0x01 or 0xD0 <= marker <= 0xD7:  # markers without a segment
+            pos += 2
+            continue
+        if pos + 4 > n:
+            return _TRUNCATED
+        end = pos + 2 + int.from_bytes(data[pos + 2:pos + 4], "big")
+        if end > n:
+            return _TRUNCATED
+        pos = end
+        if marker == 0xDA:  # start of scan: entropy-coded data up to the next marker
+            while True:
+                q = data.find(b"\xff", pos)
+                if q < 0 or q + 1 >= n:
+                    return _TRUNCATED
+                nxt = data[q + 1]
+                if nxt == 0x00 or 0xD0 <= nxt <= 0xD7:
+                    pos = q + 2
+                elif nxt == 0xFF:
+                    pos = q + 1
+                else:
+                    pos = q
+                    break
+
+
+__all__ = ["jpeg_problem", "read_image", "read_mask", "read_rgb", "to_rgb8"]

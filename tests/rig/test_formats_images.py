@@ -63,3 +63,40 @@ def test_exif_orientation_is_ignored_by_every_reader(tmp_path) -> None:
     for got in (read_image(path), read_rgb(path), read_mask(path), read_gray_image(path),
                 read_jpeg_planes(path)[0], key_read_image(path)):
         assert got.shape[:2] == (40, 60)
+
+
+def _jpeg(params: list[int]) -> bytes:
+    rng = np.random.default_rng(1)
+    img = cv2.GaussianBlur(rng.integers(0, 256, (64, 80, 3), dtype=np.uint8), (5, 5), 0)
+    ok, buf = cv2.imencode(".jpg", img, params)
+    assert ok
+    return buf.tobytes()
+
+
+def test_jpeg_structure(tmp_path) -> None:
+    """``jpeg_problem`` walks the markers: baseline, progressive and restart-marker JPEGs are
+    whole; cut anywhere they are truncated; a trailer after the end marker (a phone's motion
+    photo) and a thumbnail with its own end marker inside an APP1 segment are no error."""
+    from rig.formats.images import jpeg_problem
+
+    path = tmp_path / "x.jpg"
+    for params in ([], [cv2.IMWRITE_JPEG_PROGRESSIVE, 1], [cv2.IMWRITE_JPEG_RST_INTERVAL, 2]):
+        data = _jpeg(params)
+        path.write_bytes(data)
+        assert jpeg_problem(path) is None, params
+        for cut in (3, 100, len(data) // 3, len(data) // 2, len(data) - 2, len(data) - 1):
+            path.write_bytes(data[:cut])
+            assert "truncated" in jpeg_problem(path), (params, cut)
+        path.write_bytes(data + b"\x00\x00\x00\x18ftypmp42" + bytes(300))
+        assert jpeg_problem(path) is None
+    thumb = _jpeg([cv2.IMWRITE_JPEG_QUALITY, 50])
+    whole = _jpeg([])
+    app1 = b"\xff\xe1" + (len(thumb) + 2 + 6).to_bytes(2, "big") + b"Exif\x00\x00" + thumb
+    with_thumb = whole[:2] + app1 + whole[2:]
+    path.write_bytes(with_thumb)
+    assert jpeg_problem(path) is None
+    assert cv2.imdecode(np.frombuffer(with_thumb, np.uint8), cv2.IMREAD_COLOR).shape == (64, 80, 3)
+    path.write_bytes(with_thumb[: len(app1) + 2 + (len(whole) - 2) // 2])
+    assert "truncated" in jpeg_problem(path)
+    path.write_bytes(b"not a jpeg at all")
+    assert jpeg_problem(path) == "not a JPEG (no start-of-image marker)"

@@ -252,7 +252,7 @@ def test_truncated_jpeg_is_listed_as_corrupt(small_session, tmp_path, capsys) ->
     report = json.loads((out / "key.json").read_text())
     errors = {c["frame"]: c["error"] for c in report["corrupt"]}
     assert set(errors) == {bad.name, junk.name}, report["corrupt"]
-    assert "no end-of-image marker" in errors[bad.name]
+    assert "truncated" in errors[bad.name]
     assert "not a JPEG" in errors[junk.name]
     assert report["keyed"] == 1 and not (out / CAMERAS[0] / f"{bad.stem}.png").exists()
 
