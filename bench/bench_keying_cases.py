@@ -379,6 +379,11 @@ def encode_jpeg(take: Path, out: Path, quality: int, decode: bool = False) -> No
                     (out / sub / f"{f.stem}.jpg").write_bytes(buf.tobytes())
 
 
+def _folder(mode: str) -> str:
+    """The folder a mode's masks are keyed into (its label without spaces and punctuation)."""
+    return mode.replace(" ", "_").replace(":", "").replace(",", "")
+
+
 def _key_and_score(source: Path, keyed: Path, take: Path, names: dict[str, list[str]] | None,
                    **options) -> dict:
     """Key ``source`` into ``keyed`` (``studio key``'s library entry) and score it; ``names``:
@@ -420,8 +425,8 @@ def _video_modes(take: Path, keyed_root: Path, crfs: list[int], shutter: float) 
                                        ("plates+motion, --codec-noise off", False, 0.0),
                                        ("estimated+motion", True, "auto")):
             mode = f"h264 crf {crf}: {label}"
-            keyed = keyed_root / mode.replace(" ", "_").replace(":", "").replace(",", "")
-            out[mode] = _key_and_score(videos, keyed, take, names, estimate=estimate,
+            out[mode] = _key_and_score(videos, keyed_root / _folder(mode), take, names,
+                                       estimate=estimate,
                                        shutter=shutter, codec_noise=noise)
     return out
 
@@ -446,16 +451,14 @@ def _jpeg_modes(take: Path, keyed_root: Path, qualities: list[int], shutter: flo
                 (f"plates+motion, decoded by libjpeg, --codec-noise {AUTO_CODEC_NOISE:g}",
                  decoded, AUTO_CODEC_NOISE)):
             mode = f"jpeg q{q}: {label}"
-            keyed = keyed_root / mode.replace(" ", "_").replace(":", "").replace(",", "")
-            out[mode] = _key_and_score(source, keyed, take, None, shutter=shutter,
-                                       codec_noise=noise)
+            out[mode] = _key_and_score(source, keyed_root / _folder(mode), take, None,
+                                       shutter=shutter, codec_noise=noise)
     return out
 
 
 def run(take: Path, quick: bool = False, seed: int = 0, keyed_root: Path | None = None,
         motion_blur: bool = True, video_crfs: list[int] | None = None,
         jpeg_qualities: list[int] | None = None) -> dict:
-    from capture.keying.cli import run_key
 
     ensure_take(take, quick, seed, motion_blur)
     keyed_root = keyed_root or take.parent / f"{take.name}_keyed"
@@ -468,18 +471,9 @@ def run(take: Path, quick: bool = False, seed: int = 0, keyed_root: Path | None 
     for mode, (estimate, motion) in MODES.items():
         if motion and not motion_blur:
             continue
-        out = keyed_root / mode
-        if out.exists():
-            import shutil
-
-            shutil.rmtree(out)
-        t0 = time.perf_counter()
-        keyed = run_key(take, out, workers=1, soft=True, progress=False, estimate=estimate,
-                        shutter=shutter if motion else None).keyed
-        sec = time.perf_counter() - t0
-        rows = score_keyed(take, out)
-        res["modes"][mode] = {"summary": summarise(rows), "per_frame": rows,
-                              "key_s_per_frame": sec / max(keyed, 1)}
+        res["modes"][mode] = _key_and_score(take, keyed_root / mode, take, None,
+                                            estimate=estimate,
+                                            shutter=shutter if motion else None)
     if motion_blur:
         res["blur_limit"] = blur_limit(take, keyed_root / "plates")
         res["blur_limit_motion"] = blur_limit(take, keyed_root / "plates+motion")
