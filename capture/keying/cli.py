@@ -71,7 +71,7 @@ def _images_in(folder: Path) -> list[Path]:
 def read_image(path: Path) -> np.ndarray:
     """An image file as RGB (H, W, 3) or a single-channel (H, W) array; FileFormatError when
     it cannot be decoded. A JPEG with subsampled chroma is decoded by FFmpeg
-    (:func:`rig.formats.frames.read_jpeg_planes`) and its chroma rebuilt from the luma as for
+    (:func:`rig.formats.images.read_jpeg_planes`) and its chroma rebuilt from the luma as for
     video (:func:`capture.keying.codec.restore_chroma`): (H, W, 3) uint16 RGB; others (4:4:4,
     grey, CMYK, or a JPEG FFmpeg cannot decode) are read by OpenCV as they are
     (:func:`rig.formats.images.read_image`)."""
@@ -84,7 +84,7 @@ def read_image(path: Path) -> np.ndarray:
         if problem:
             raise FileFormatError(path, problem)
         from capture.keying.codec import restore_chroma
-        from rig.formats.frames import read_jpeg_planes
+        from rig.formats.images import read_jpeg_planes
 
         try:
             rgb, luma, factors = read_jpeg_planes(path)

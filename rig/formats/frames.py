@@ -254,6 +254,13 @@ _PACKED_LUMA = {"yuyv422": 0, "yvyu422": 0, "uyvy422": 1}
 _LIMITED_TO_FULL = np.clip(np.rint((np.arange(256) - 16.0) * 255.0 / 219.0), 0, 255).astype(np.uint8)
 
 
+def _full_range(frame) -> bool:
+    """Whether a decoded PyAV frame's luma spans 0-255 (JPEG's ``yuvj`` formats, grey, or
+    signalled full range) rather than the limited 16-235."""
+    name = frame.format.name
+    return name.startswith("yuvj") or name == "gray" or int(frame.color_range or 0) == 2
+
+
 def _luma(frame) -> np.ndarray:
     """(H, W) uint8 grey image of a decoded PyAV frame: the luma plane itself where the pixel
     format has one (expanded from limited range as swscale does: the same bytes, measured; at
@@ -263,8 +270,7 @@ def _luma(frame) -> np.ndarray:
         return np.ascontiguousarray(frame.to_ndarray(format="gray"))
     plane = frame.planes[0]
     y = np.frombuffer(plane, np.uint8).reshape(frame.height, plane.line_size)[:, : frame.width]
-    full = name.startswith("yuvj") or name == "gray" or int(frame.color_range or 0) == 2
-    if full:
+    if _full_range(frame):
         return np.ascontiguousarray(y)
     return cv2.LUT(np.ascontiguousarray(y), _LIMITED_TO_FULL)
 
@@ -295,8 +301,7 @@ def luma_codes(frame) -> np.ndarray | None:
         lo, span, top = 16.0, 219.0, 255.0
     else:
         return None
-    full = name.startswith("yuvj") or name == "gray" or int(frame.color_range or 0) == 2
-    return y * np.float32(255.0 / top) if full else (y - np.float32(lo)) * np.float32(255.0 / span)
+    return y * np.float32(255.0 / top) if _full_range(frame) else (y - np.float32(lo)) * np.float32(255.0 / span)
 
 
 def chroma_factors(frame) -> tuple[int, int]:
@@ -310,29 +315,6 @@ def chroma_factors(frame) -> tuple[int, int]:
         return 1, 1
     return (max(1, round(planes[0].width / planes[1].width)),
             max(1, round(planes[0].height / planes[1].height)))
-
-
-def read_jpeg_planes(path: str | Path) -> tuple[np.ndarray, np.ndarray | None, tuple[int, int]]:
-    """A JPEG file decoded by FFmpeg's JPEG decoder (PyAV), the way :meth:`VideoSource
-    .read_rgb_luma` gives a video frame: the (H, W, 3) uint8 RGB with each chroma sample
-    repeated over its block (libjpeg, and so OpenCV and Pillow, interpolate it instead), the
-    (H, W) float32 luma in 8-bit codes (:func:`luma_codes`; None for a JPEG without one, CMYK)
-    and the chroma subsampling (:func:`chroma_factors`: (2, 2) for the usual 4:2:0).
-
-    Raises FileFormatError naming the file when FFmpeg cannot decode it."""
-    path = Path(path)
-    try:
-        import av
-    except ModuleNotFoundError:
-        raise FileFormatError(path, "reading JPEG planes needs PyAV (pip install av)") from None
-    try:
-        with av.open(str(path)) as c:
-            frame = next(c.decode(video=0))
-            rgb = np.ascontiguousarray(frame.to_ndarray(format="rgb24"))
-    except Exception as err:  # noqa: BLE001 - any FFmpeg failure: not a decodable JPEG
-        raise FileFormatError(path, f"cannot decode the JPEG ({err})") from None
-    luma = luma_codes(frame)
-    return rgb, luma, chroma_factors(frame) if luma is not None else (1, 1)
 
 
 class VideoSource:

@@ -65,6 +65,32 @@ def read_mask(path: str | Path, *, camera: str | None = None,
     return m > 127
 
 
+def read_jpeg_planes(path: str | Path) -> tuple[np.ndarray, np.ndarray | None, tuple[int, int]]:
+    """A JPEG file decoded by FFmpeg's JPEG decoder (PyAV), the way
+    :meth:`rig.formats.frames.VideoSource.read_rgb_luma` gives a video frame: the (H, W, 3)
+    uint8 RGB with each chroma sample repeated over its block (libjpeg, and so OpenCV and
+    Pillow, interpolate it instead), the (H, W) float32 luma in 8-bit codes
+    (:func:`rig.formats.frames.luma_codes`; None for a JPEG without one, CMYK) and the chroma
+    subsampling (:func:`rig.formats.frames.chroma_factors`: (2, 2) for the usual 4:2:0).
+
+    Raises FileFormatError naming the file when FFmpeg cannot decode it."""
+    path = Path(path)
+    try:
+        import av
+    except ModuleNotFoundError:
+        raise FileFormatError(path, "reading JPEG planes needs PyAV (pip install av)") from None
+    try:
+        with av.open(str(path)) as c:
+            frame = next(c.decode(video=0))
+            rgb = np.ascontiguousarray(frame.to_ndarray(format="rgb24"))
+    except Exception as err:  # noqa: BLE001 - any FFmpeg failure: not a decodable JPEG
+        raise FileFormatError(path, f"cannot decode the JPEG ({err})") from None
+    from rig.formats.frames import chroma_factors, luma_codes
+
+    luma = luma_codes(frame)
+    return rgb, luma, chroma_factors(frame) if luma is not None else (1, 1)
+
+
 _TRUNCATED = "the JPEG is truncated (it ends before its end-of-image marker)"
 
 
@@ -120,4 +146,5 @@ def jpeg_problem(path: str | Path) -> str | None:
                     break
 
 
-__all__ = ["jpeg_problem", "read_image", "read_mask", "read_rgb", "to_rgb8"]
+__all__ = ["jpeg_problem", "read_image", "read_jpeg_planes", "read_mask", "read_rgb",
+           "to_rgb8"]

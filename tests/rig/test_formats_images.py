@@ -51,7 +51,7 @@ def test_exif_orientation_is_ignored_by_every_reader(tmp_path) -> None:
 
     from calibrate.detect import read_gray_image
     from capture.keying.cli import read_image as key_read_image
-    from rig.formats.frames import read_jpeg_planes
+    from rig.formats.images import read_jpeg_planes
 
     img = np.zeros((40, 60, 3), np.uint8)
     img[:10, :20] = 255

@@ -450,12 +450,12 @@ def test_background_option_with_plate_videos(h264_take, tmp_path) -> None:
     (cv2.IMWRITE_JPEG_SAMPLING_FACTOR_420, (2, 2)), (cv2.IMWRITE_JPEG_SAMPLING_FACTOR_422, (2, 1)),
     (cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444, (1, 1))])
 def test_jpeg_planes_against_libjpeg(tmp_path, sampling, factors) -> None:
-    """FFmpeg's JPEG decode (rig.formats.frames.read_jpeg_planes) against libjpeg's through
+    """FFmpeg's JPEG decode (rig.formats.images.read_jpeg_planes) against libjpeg's through
     Pillow: the same luma plane (the two IDCTs round apart by a code at most) and subsampling,
     and each chroma sample repeated over its block, which libjpeg interpolates."""
     from PIL import Image
 
-    from rig.formats.frames import read_jpeg_planes
+    from rig.formats.images import read_jpeg_planes
 
     path = tmp_path / "edge.jpg"
     cv2.imwrite(str(path), _edge_scene(96)[..., ::-1],
@@ -479,7 +479,7 @@ def test_chroma_repeated_on_a_mostly_flat_frame(small_session, tmp_path) -> None
     plate tiled 2 x 2 (768 px, as a 1080p frame with a smaller subject): FFmpeg's decode of its
     JPEG repeats the chroma, libjpeg's interpolates it, and the mean spread within all blocks,
     the flat-frame rule, would call libjpeg's repeated (0.34 codes, measured)."""
-    from rig.formats.frames import read_jpeg_planes
+    from rig.formats.images import read_jpeg_planes
 
     frame = cv2.imread(str(small_session / CAMERAS[0] / "000002.png"))
     plate = cv2.imread(str(sorted((small_session / "background" / CAMERAS[0]).glob("*.png"))[0]))
