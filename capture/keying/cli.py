@@ -806,8 +806,13 @@ def run_key(source: str | Path, out: str | Path, *, workers: int = 1, soft: bool
         for b in summary.backgrounds:
             summary.corrupt.extend(b.pop("corrupt"))
         t_key = bar.add_task(f"keying {total} frames", total=total)
+        # a video camera's frames are decoded with the siting its background model was, told
+        # once rather than again by every job
+        sitings = {b["camera"]: b["chroma_siting"] for b in summary.backgrounds
+                   if b.get("chroma_siting")}
         jobs = []
         for cam, frames in todo.items():
+            cam_spec = replace(spec, chroma_siting=sitings[cam]) if cam in sitings else spec
             # a chunk keys its two outer neighbours as well: longer chunks with motion
             step = chunk_frames * (4 if motions[cam] is not None else 1)
             if isinstance(src, VideoFolderSource):
@@ -819,7 +824,7 @@ def run_key(source: str | Path, out: str | Path, *, workers: int = 1, soft: bool
             for i in range(0, len(frames), step):
                 part = frames[i:i + step]
                 near = {f: neighbours[cam][f] for f in part} if cam in neighbours else None
-                jobs.append((spec, cam, part, opts, motions[cam], near))
+                jobs.append((cam_spec, cam, part, opts, motions[cam], near))
 
         def done(job, r):
             bar.advance(t_key, len(job[2]))
