@@ -216,7 +216,8 @@ def chroma_repeated(chroma: np.ndarray, fx: int, fy: int, tolerance: float = 0.5
     if hb == 0 or wb == 0:
         return True
     blocks = chroma[:hb * fy, :wb * fx].reshape(hb, fy, wb, fx, -1)
-    spread = (blocks.max(axis=(1, 3)) - blocks.min(axis=(1, 3))).max(axis=-1)  # (hb, wb)
+    per_channel = blocks.max(axis=(1, 3)) - blocks.min(axis=(1, 3))  # (hb, wb, 3)
+    spread = per_channel.max(axis=-1)
     means = blocks.mean(axis=(1, 3))
     jump = np.zeros((hb, wb), np.float32)
     if wb > 1:
@@ -228,8 +229,7 @@ def chroma_repeated(chroma: np.ndarray, fx: int, fy: int, tolerance: float = 0.5
     edges = jump > 16.0
     if np.count_nonzero(edges) >= 50:
         return float(np.median(spread[edges])) < 0.25 * float(np.median(jump[edges]))
-    spreads = blocks.max(axis=(1, 3)) - blocks.min(axis=(1, 3))
-    return float(np.mean(spreads)) < tolerance
+    return float(np.mean(per_channel)) < tolerance
 
 
 def code_noise(sigma_codes: float, tone: str = "srgb", gamma: float = 2.2
