@@ -33,7 +33,7 @@ import numpy as np
 
 from rig.errors import FileFormatError, StudioError
 from rig.formats.frames import natural_key
-from rig.formats.session.codecs import bayer_conversion, demosaic
+from rig.formats.session.codecs import bayer_conversion, demosaic, is_yuv422, yuv422_luma
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm")
 NOT_CAMERAS = frozenset({"ground_truth"})
@@ -192,7 +192,8 @@ def to_gray(image: np.ndarray, pixel_format: str, bayer: str = "white-balance") 
     bilinear demosaicing to grey). On 60 board views of the benchmark capture mosaicked with
     raw red and blue gains of 0.55 and 0.75, white balance found the same 58 views and corners
     as the grey originals; demosaicing found 48 (interpolation blurs the bits of markers under
-    about 20 px), with the same corner errors on the views it found."""
+    about 20 px), with the same corner errors on the views it found. Packed 4:2:2
+    (``YUV422_8``): its luma, at every pixel."""
     import cv2
 
     if pixel_format.startswith("Bayer"):
@@ -204,6 +205,8 @@ def to_gray(image: np.ndarray, pixel_format: str, bayer: str = "white-balance") 
         if bayer == "demosaic":
             return demosaic(image, pixel_format, to="GRAY")
         raise StudioError(f"bayer must be one of {', '.join(BAYER_MODES)}, got {bayer!r}")
+    if is_yuv422(pixel_format):  # packed 4:2:2: the luma itself, full range
+        return np.clip(np.rint(yuv422_luma(image)), 0, 255).astype(np.uint8)
     if image.ndim == 3:
         return cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)  # session frames are RGB, not BGR
     return image

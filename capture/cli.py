@@ -202,7 +202,8 @@ def export(
                                                       "all).")] = None,
     frames: Annotated[str | None, typer.Option("--frames", help="Trigger indices A:B (B "
                                                "excluded), A:, :B or N.")] = None,
-    raw: Annotated[bool, typer.Option("--raw", help="Keep Bayer mosaics (no demosaicing).")]
+    raw: Annotated[bool, typer.Option("--raw", help="Keep Bayer mosaics (no demosaicing; "
+                                                     "YUV422_8 is written as RGB).")]
     = False,
     force: Annotated[bool, typer.Option("--force", help="Write into a non-empty folder.")]
     = False,

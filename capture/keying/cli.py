@@ -108,8 +108,8 @@ class SourceSpec:
     pattern: str = "RGGB"
     """Bayer pattern of raw image folders."""
     chroma_siting: str = "auto"
-    """Videos: where the chroma samples sit, ``auto`` (told from each camera's first frame),
-    ``centre`` or ``left`` (``--chroma-siting``)."""
+    """Videos and packed 4:2:2 session cameras: where the chroma samples sit, ``auto`` (told
+    from each camera's first frame), ``centre`` or ``left`` (``--chroma-siting``)."""
 
 
 def is_session(path: Path) -> bool:
@@ -165,19 +165,56 @@ class ImageFolderSource:
 
 
 class SessionSource:
-    """Frames of a recorder session (trigger indices as ``<index:06d>`` frame names)."""
+    """Frames of a recorder session (trigger indices as ``<index:06d>`` frame names). Bayer
+    cameras are keyed as mosaics (:meth:`raw_pattern`); packed 4:2:2 cameras (``YUV422_8``, a
+    webcam's YUYV) with their chroma rebuilt from the full-resolution luma, as for video."""
 
     def __init__(self, spec: SourceSpec) -> None:
         self.spec = spec
         self.root = Path(spec.path)
         self.session = _open_session(self.root)
         self.cameras = list(self.session.cameras)
+        self._siting: dict[str, str] = {}
 
     def frames(self, camera: str) -> list[str]:
         return [f"{int(t):06d}" for t in self.session.trigger_indices(camera)]
 
+    def is_yuv422(self, camera: str) -> bool:
+        """Whether the camera records packed 4:2:2 (``YUV422_8``)."""
+        from rig.formats.session.codecs import is_yuv422
+
+        return is_yuv422(self.session.camera_info(camera).pixel_format)
+
+    def _rgb_luma(self, camera: str, frame: str) -> tuple[np.ndarray, np.ndarray]:
+        from rig.formats.session.codecs import yuv422_luma, yuv422_to_rgb
+
+        packed = self.session.read(camera, int(frame))
+        return yuv422_to_rgb(packed), yuv422_luma(packed)
+
     def read(self, camera: str, frame: str) -> np.ndarray:
+        if self.is_yuv422(camera):
+            rgb, luma = self._rgb_luma(camera, frame)
+            return _rebuilt(rgb, luma, (2, 1), self.chroma_siting(camera) or "centre")
         return self.session.read(camera, int(frame))
+
+    def chroma_siting(self, camera: str) -> str | None:
+        """Where a packed 4:2:2 camera's chroma samples sit (``--chroma-siting``, or told from
+        its first frame: :func:`capture.keying.codec.chroma_siting`; V4L2 defines YUYV's
+        between the pair's two pixels); None for cameras without subsampled chroma."""
+        if not self.is_yuv422(camera):
+            return None
+        if self.spec.chroma_siting != "auto":
+            return self.spec.chroma_siting
+        if camera not in self._siting:
+            from capture.keying.codec import chroma_siting
+
+            tis = self.session.trigger_indices(camera)
+            siting = "centre"
+            if len(tis):
+                rgb, luma = self._rgb_luma(camera, f"{int(tis[0]):06d}")
+                siting = chroma_siting(rgb, luma, (2, 1))
+            self._siting[camera] = siting
+        return self._siting[camera]
 
     def raw_pattern(self, camera: str) -> str | None:
         fmt = self.session.camera_info(camera).pixel_format
@@ -203,16 +240,23 @@ class SessionSource:
         return min(float(exposure) * 1e-6 * float(rate), 1.0)
 
 
-def _decoded_rgb(video, camera: str, index: int, siting: str = "centre") -> np.ndarray:
-    """(H, W, 3) RGB of frame ``index`` of a :class:`rig.formats.frames.VideoSource` camera:
-    uint8 as decoded, or uint16 with subsampled chroma rebuilt from the luma
-    (:func:`capture.keying.codec.restore_chroma`, chroma samples sited at ``siting``)."""
+def _rebuilt(rgb: np.ndarray, luma: np.ndarray | None, factors: tuple[int, int],
+             siting: str) -> np.ndarray:
+    """(H, W, 3) RGB converted from luma and chroma: uint8 as converted, or uint16 with
+    subsampled chroma rebuilt from the luma (:func:`capture.keying.codec.restore_chroma`,
+    chroma samples sited at ``siting``)."""
     from capture.keying.codec import restore_chroma
 
-    rgb, luma, factors = video.read_rgb_luma(camera, index)
     if luma is None or factors == (1, 1):
         return rgb
     return restore_chroma(rgb, luma, factors, siting=siting)
+
+
+def _decoded_rgb(video, camera: str, index: int, siting: str = "centre") -> np.ndarray:
+    """(H, W, 3) RGB of frame ``index`` of a :class:`rig.formats.frames.VideoSource` camera
+    (:func:`_rebuilt`)."""
+    rgb, luma, factors = video.read_rgb_luma(camera, index)
+    return _rebuilt(rgb, luma, factors, siting)
 
 
 class VideoFolderSource:
@@ -315,7 +359,7 @@ def source_spec(path: Path, raw: bool = False, pattern: str = "RGGB",
     if is_session(path):
         if raw:
             raise ConfigError("--raw is for image folders; sessions hold raw frames already")
-        return SourceSpec("session", str(path))
+        return SourceSpec("session", str(path), chroma_siting=chroma_siting)
     if is_video(path):
         if raw:
             raise ConfigError(f"{path}: --raw is for image folders of Bayer frames, not videos")
@@ -481,8 +525,8 @@ def background_job(spec: SourceSpec, camera: str, opts: KeyJobOptions) -> dict[s
 
 def _siting_of(src, camera: str) -> str | None:
     """The camera's chroma siting where its frames are video
-    (:meth:`VideoFolderSource.chroma_siting`; ``"centre"`` where nothing is subsampled), else
-    None."""
+    (:meth:`VideoFolderSource.chroma_siting`; ``"centre"`` where nothing is subsampled) or a
+    session's packed 4:2:2 (:meth:`SessionSource.chroma_siting`), else None."""
     siting = getattr(src, "chroma_siting", None)
     return siting(camera) if siting is not None else None
 
@@ -754,12 +798,16 @@ def run_key(source: str | Path, out: str | Path, *, workers: int = 1, soft: bool
     pattern = kcfg.cfa if kcfg.cfa in CFA_PATTERNS else "RGGB"
     siting = parse_chroma_siting(chroma_siting)
     spec = source_spec(Path(source), raw=raw, pattern=pattern, chroma_siting=siting)
-    if siting != "auto" and spec.kind != "video":
+    if siting != "auto" and spec.kind not in ("video", "session"):
         raise ConfigError(f"--chroma-siting {siting}: {source} is not video (a JPEG's chroma is "
                           f"sited at the centre of its blocks, as the format defines)")
     bg_spec = (source_spec(Path(background), pattern=pattern, chroma_siting=siting)
                if background is not None else None)
     src = open_source(spec)
+    if siting != "auto" and isinstance(src, SessionSource) and not any(
+            src.is_yuv422(c) for c in src.cameras):
+        raise ConfigError(f"--chroma-siting {siting}: no camera of the session {source} records "
+                          f"subsampled chroma (only YUV422_8 cameras and videos have a siting)")
     names = list(src.cameras)
     if cameras:
         unknown = [c for c in cameras if c not in names]
@@ -897,7 +945,8 @@ def key(
                                              "model: auto (3 for lossy video such as H.264 "
                                              "or HEVC and for JPEG frames, else 0), off, or a "
                                              "number.")] = "auto",
-    chroma_siting: Annotated[str, typer.Option("--chroma-siting", help="Videos: where the "
+    chroma_siting: Annotated[str, typer.Option("--chroma-siting", help="Videos and "
+                                               "YUV422_8 session cameras: where the "
                                                "chroma samples sit, for rebuilding the "
                                                "chroma from the luma: auto (told from each "
                                                "camera's first frame), centre (JPEG, "

@@ -1,6 +1,7 @@
 """``studio session export``: a session's frames as ``OUT/<camera>/<frame:06d>.png`` (frame =
 trigger index), the layout the calibration and training stages read. Missing frames stay
-missing files; Bayer mosaics are demosaiced to RGB unless ``raw``. Cameras that never started
+missing files; Bayer mosaics are demosaiced to RGB unless ``raw``; packed 4:2:2 (``YUV422_8``)
+is converted to RGB either way. Cameras that never started
 (:attr:`rig.formats.session.Session.not_started`) have no frames and get no folder."""
 
 from __future__ import annotations
@@ -63,8 +64,10 @@ def export_images(session: Session, out: str | Path, *, cameras: Sequence[str] |
         if stop is not None:
             tis = tis[tis < stop]
         (out / cam).mkdir(parents=True, exist_ok=True)
+        fmt = session.camera_info(cam).pixel_format
         for ti in tis:
-            img = session.read(cam, int(ti), demosaic=not raw)
+            # --raw keeps a Bayer mosaic; packed 4:2:2 has no image file of its own: RGB
+            img = session.read(cam, int(ti), demosaic=not raw or fmt == "YUV422_8")
             _write_png(out / cam / f"{int(ti):06d}.png", img)
         counts[cam] = int(tis.size)
         if on_progress is not None:

@@ -45,6 +45,7 @@ from rig.drivers.base import (
     Frame,
     FrameIdUnwrapper,
     FrameStatus,
+    frame_shape,
 )
 from rig.drivers.streaming import StreamingCamera, int_tuple
 from rig.errors import ConfigError
@@ -453,11 +454,12 @@ class AravisCamera(StreamingCamera):
                            **extra)
 
     def _image(self, buf, status: FrameStatus) -> tuple[np.ndarray, FrameStatus]:
-        """(H, W) or (H, W, 3) pixels of ``buf``; zeros with SIZE_MISMATCH if they do not fit."""
+        """(H, W), (H, W, 3) or (H, W, 2) pixels of ``buf`` (:func:`~rig.drivers.base
+        .frame_shape`); zeros with SIZE_MISMATCH if they do not fit."""
         fmt = self._pixel_format
         dtype, channels = PIXEL_FORMATS.get(fmt, (np.uint8, 1))
         w, h = self._image_size
-        shape = (h, w) if channels == 1 else (h, w, 3)
+        shape = frame_shape(fmt, (w, h)) if fmt in PIXEL_FORMATS else (h, w)
         nbytes = w * h * channels * np.dtype(dtype).itemsize
         # get_image_data() is empty for damaged frames; the raw buffer holds what arrived
         data = buf.get_image_data() if status is FrameStatus.OK else buf.get_data()

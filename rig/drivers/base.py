@@ -76,7 +76,22 @@ PIXEL_FORMATS: dict[str, tuple[type, int]] = {
     "BayerBG8": (np.uint8, 1),
     "BayerRG16": (np.uint16, 1),
     "RGB8": (np.uint8, 3),
+    "YUV422_8": (np.uint8, 2),
 }
+"""``YUV422_8`` (GenICam PFNC; V4L2's ``YUYV``, Windows' ``YUY2``): packed 4:2:2 as the bytes
+arrive, ``Y0 Cb Y1 Cr`` for each pair of pixels, held as (H, W, 2): ``[..., 0]`` the luma of
+every pixel, ``[..., 1]`` Cb on even columns and Cr on odd ones (one chroma sample a pair,
+sited between its two pixels), BT.601 limited range. Kept as recorded so that the keyer can
+rebuild the chroma from the full-resolution luma (docs/session-format.md, "Pixel formats");
+:func:`rig.formats.session.codecs.to_rgb` converts it."""
+
+
+def frame_shape(pixel_format: str, image_size: tuple[int, int]) -> tuple[int, ...]:
+    """Array shape of a frame: (H, W) for one channel, else (H, W, channels) for
+    ``image_size`` (W, H)."""
+    channels = PIXEL_FORMATS[pixel_format][1]
+    w, h = image_size
+    return (h, w) if channels == 1 else (h, w, channels)
 
 
 @dataclass
@@ -88,7 +103,8 @@ class Frame:
     """
 
     image: np.ndarray
-    """(H, W) or (H, W, 3) uint8 / uint16 pixels, as the pixel format says."""
+    """(H, W), (H, W, 3) or (H, W, 2) uint8 / uint16 pixels, as the pixel format says
+    (:func:`frame_shape`)."""
     camera: str
     """Name of the camera (the rig's camera name)."""
     device_frame_id: int
@@ -108,11 +124,11 @@ class Frame:
     def __post_init__(self) -> None:
         img = self.image
         if not isinstance(img, np.ndarray) or img.dtype not in (np.uint8, np.uint16) or not (
-                img.ndim == 2 or (img.ndim == 3 and img.shape[2] == 3)):
+                img.ndim == 2 or (img.ndim == 3 and img.shape[2] in (2, 3))):
             desc = (f"{img.dtype} array of shape {img.shape}" if isinstance(img, np.ndarray)
                     else type(img).__name__)
-            raise ShapeError(f"camera {self.camera!r}: frame image must be a (H, W) or (H, W, 3) "
-                             f"uint8/uint16 array, got {desc}")
+            raise ShapeError(f"camera {self.camera!r}: frame image must be a (H, W), (H, W, 3) "
+                             f"or (H, W, 2) uint8/uint16 array, got {desc}")
 
 
 TriggerSource = Literal["line", "software", "free-run"]

@@ -18,8 +18,10 @@ How the protocol maps (details in docs/drivers.md):
   a free-running camera among the trigger pulses.
 * ``status``: V4L2_BUF_FLAG_ERROR -> INCOMPLETE, fewer bytes than the format's image size ->
   SIZE_MISMATCH, else OK.
-* Pixel formats: GREY, Y16, RGGB/GRBG/GBRG/BA81, RG16, RGB3 map to Mono8, Mono16, Bayer*8,
-  BayerRG16, RGB8; YUYV and MJPG (typical webcams) are converted to RGB8 with OpenCV.
+* Pixel formats: GREY, Y16, RGGB/GRBG/GBRG/BA81, RG16, RGB3, YUYV map to Mono8, Mono16, Bayer*8,
+  BayerRG16, RGB8, YUV422_8 (a webcam's raw 4:2:2, kept as it arrives: the keyer rebuilds its
+  chroma from the full-resolution luma); MJPG (a webcam's compressed mode) is converted to
+  RGB8 with OpenCV.
 * Triggers: V4L2 has none. ``free-run`` sets the frame interval (S_PARM); ``line`` is accepted
   only with ``externally_triggered=True`` (the camera was wired to the trigger box and set to
   external-trigger mode with its vendor tool); ``software`` is refused.
@@ -46,6 +48,7 @@ from rig.drivers.base import (
     DeviceNotFound,
     Frame,
     FrameStatus,
+    frame_shape,
 )
 from rig.drivers.streaming import StreamingCamera, int_tuple
 from rig.errors import ConfigError
@@ -56,9 +59,9 @@ INSTALL_HINT = ("linuxpy is not installed: run `pip install linuxpy` (the option
 #: Suite pixel format -> V4L2 fourcc delivered as is.
 FOURCC: dict[str, str] = {"Mono8": "GREY", "Mono16": "Y16 ", "BayerRG8": "RGGB",
                           "BayerGR8": "GRBG", "BayerGB8": "GBRG", "BayerBG8": "BA81",
-                          "BayerRG16": "RG16", "RGB8": "RGB3"}
+                          "BayerRG16": "RG16", "RGB8": "RGB3", "YUV422_8": "YUYV"}
 DIRECT = {v: k for k, v in FOURCC.items()}
-CONVERTED = ("YUYV", "MJPG")
+CONVERTED = ("MJPG",)
 """Fourccs converted to RGB8 on the host."""
 
 DISCONNECT_ERRNOS = (errno.ENODEV, errno.ENXIO, errno.EIO)
@@ -80,7 +83,8 @@ class V4L2Options:
     """(width, height) to request; ``None`` keeps the device's."""
     fourcc: str | None = None
     """V4L2 format to request when ``CameraSettings.pixel_format`` is ``None`` (e.g. ``YUYV``
-    or ``MJPG`` for webcams, converted to RGB8); ``None`` keeps the device's."""
+    for webcams, delivered as ``YUV422_8``, or ``MJPG``, converted to RGB8); ``None`` keeps
+    the device's."""
     n_buffers: int = 8
     """MMAP buffers: frames the driver can hold before it drops (at 50 fps, 8 = 0.16 s)."""
     externally_triggered: bool = False
@@ -349,20 +353,13 @@ class V4L2Camera(StreamingCamera):
             if bgr is None or bgr.shape[:2] != (h, w):
                 return np.zeros((h, w, 3), np.uint8), FrameStatus.SIZE_MISMATCH
             return np.ascontiguousarray(bgr[:, :, ::-1]), status
-        if code == "YUYV":
-            import cv2
-
-            if len(data) < 2 * w * h:
-                return np.zeros((h, w, 3), np.uint8), FrameStatus.SIZE_MISMATCH
-            packed = self._rows(data, 2 * w, np.uint8).reshape(h, w, 2)
-            return cv2.cvtColor(packed, cv2.COLOR_YUV2RGB_YUYV), status
         fmt = DIRECT.get(code)
         if fmt is None:
             raise DeviceError(self._name, f"format {code!r} is not supported; configure one of "
                                           f"{', '.join(repr(c) for c in (*DIRECT, *CONVERTED))}")
         dtype, channels = PIXEL_FORMATS[fmt]
         row_bytes = w * channels * np.dtype(dtype).itemsize
-        shape = (h, w) if channels == 1 else (h, w, 3)
+        shape = frame_shape(fmt, (w, h))
         if len(data) < (h - 1) * max(self._bytes_per_line, row_bytes) + row_bytes:
             return np.zeros(shape, dtype), FrameStatus.SIZE_MISMATCH
         return self._rows(data, row_bytes, dtype).reshape(shape), status

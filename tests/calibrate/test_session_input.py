@@ -184,6 +184,12 @@ def test_bayer_grey_conversions():
     assert np.all(np.abs(white_balanced_mosaic(raw16) / 256.0 - scene) <= bound)
     # colour sessions: RGB frames through COLOR_RGB2GRAY
     assert np.array_equal(to_gray(rgb, "RGB8"), cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY))
+    # packed 4:2:2 sessions: the luma bytes, expanded from 16-235 to 0-255 (grey chroma: the
+    # same as the RGB conversion's green)
+    yuv = np.stack([rng.integers(16, 236, (64, 48)), np.full((64, 48), 128)], -1).astype(np.uint8)
+    grey = to_gray(yuv, "YUV422_8").astype(int)
+    assert grey.shape == (64, 48)
+    assert np.abs(grey - cv2.cvtColor(yuv, cv2.COLOR_YUV2RGB_YUYV)[..., 1]).max() <= 1
 
 
 def test_a_bad_bayer_mode_and_a_missing_camera_fail_cleanly(capture512, mono_session):

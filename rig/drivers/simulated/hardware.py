@@ -50,6 +50,7 @@ from rig.drivers.base import (
     Frame,
     FrameStatus,
     OpenCloseContext,
+    frame_shape,
     wrap_frame_id,
 )
 from rig.drivers.simulated.faults import Fate, FaultPlan, SimFrameRecord, TriggerFaults
@@ -499,9 +500,8 @@ class SimulatedCamera(OpenCloseContext):
     def _make_frame(self, item: _Pending, out: np.ndarray | None = None) -> Frame:
         rec = item.record
         slot = None
-        dtype, channels = PIXEL_FORMATS[self.pixel_format]
-        w, h = self.image_size
-        want = (h, w) if channels == 1 else (h, w, 3)
+        dtype = PIXEL_FORMATS[self.pixel_format][0]
+        want = frame_shape(self.pixel_format, self.image_size)
         if out is not None and (out.shape != want or out.dtype != dtype):
             out = None  # not a buffer for this format: the frame gets its own image
         if out is not None and self.render is None:
@@ -529,6 +529,7 @@ class SimulatedCamera(OpenCloseContext):
                 image = image.copy()
             else:
                 self._pool_dirty[slot] = True  # restored from the background on reuse
+            h = want[0]
             top = h // 4 + int(item.faults.incomplete_row_fraction * (h - h // 4))
             image[top:min(h, top + max(1, h // 8))] = 0  # the packets of these rows never came
         # host_timestamp_ns: exposure start in the host clock, as DepthAI's timesync gives it

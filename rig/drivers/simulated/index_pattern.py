@@ -29,7 +29,7 @@ def _code_cell(image_size: tuple[int, int]) -> int:
 @functools.lru_cache(maxsize=64)
 def pattern_background(image_size: tuple[int, int], pixel_format: str,
                        camera_index: int) -> np.ndarray:
-    """The read-only per-camera gradient under the code band ((H, W) or (H, W, 3))."""
+    """The read-only per-camera gradient under the code band ((H, W), (H, W, 3) or (H, W, 2))."""
     dtype, channels = PIXEL_FORMATS[pixel_format]
     w, h = image_size
     ramp = (np.arange(w, dtype=np.uint32)[None, :] + 2 * np.arange(h, dtype=np.uint32)[:, None]
@@ -37,13 +37,16 @@ def pattern_background(image_size: tuple[int, int], pixel_format: str,
     img = (ramp * (257 if dtype == np.uint16 else 1)).astype(dtype)
     if channels == 3:
         img = np.stack([img, img[:, ::-1], img[::-1, :]], axis=-1)
+    elif channels == 2:  # packed 4:2:2: the gradient as luma, grey chroma (128)
+        img = np.stack([img, np.full_like(img, 128)], axis=-1)
     img.setflags(write=False)
     return img
 
 
 def render_test_pattern(trigger_index: int, image_size: tuple[int, int],
                         pixel_format: str = "Mono8", camera_index: int = 0) -> np.ndarray:
-    """A (H, W) or (H, W, 3) image whose top band encodes ``trigger_index`` in 32 bit cells.
+    """A (H, W), (H, W, 3) or (H, W, 2) image whose top band encodes ``trigger_index`` in 32
+    bit cells.
 
     Bit ``j`` (least significant first) is the ``cell x cell`` square at column ``j * cell`` of
     the top rows: full scale for 1, zero for 0. The rest is a per-camera gradient.
@@ -58,7 +61,7 @@ def render_test_pattern(trigger_index: int, image_size: tuple[int, int],
 
 def write_test_code(image: np.ndarray, trigger_index: int) -> None:
     """Write the code band of :func:`render_test_pattern` for ``trigger_index`` into
-    ``image`` ((H, W) or (H, W, 3)) in place; the rest of the image is left as it is."""
+    ``image`` ((H, W), (H, W, 3) or (H, W, 2)) in place; the rest of the image is left as it is."""
     h, w = image.shape[:2]
     cell = _code_cell((w, h))
     bits = (int(trigger_index) >> _BIT_SHIFTS) & 1  # (32,) least significant first
@@ -71,7 +74,8 @@ _BIT_SHIFTS = np.arange(CODE_BITS)
 
 
 def decode_test_pattern(image: np.ndarray) -> int:
-    """The trigger index :func:`render_test_pattern` wrote into ``image`` ((H, W) or (H, W, 3))."""
+    """The trigger index :func:`render_test_pattern` wrote into ``image`` (any of its
+    shapes)."""
     h, w = image.shape[:2]
     cell = _code_cell((w, h))
     half = np.iinfo(image.dtype).max / 2.0

@@ -12,7 +12,8 @@ open_session``):
 
 - :mod:`~rig.formats.session.layout`: format names, the frame, index and chunk records, status,
   flag and codec codes, ``camera.json`` (:class:`CameraInfo`);
-- :mod:`~rig.formats.session.codecs`: payload encoding and decoding, demosaicing;
+- :mod:`~rig.formats.session.codecs`: payload encoding and decoding, colour conversion
+  (demosaicing, packed 4:2:2);
 - :mod:`~rig.formats.session.parts`: the host parts (manifest, copies, pulse log), written and
   checked;
 - :mod:`~rig.formats.session.stream`: what every writer of a camera's stream shares (the folder,
@@ -29,6 +30,10 @@ from rig.formats.session.codecs import (
     demosaic,
     encode,
     is_bayer,
+    is_yuv422,
+    to_rgb,
+    yuv422_luma,
+    yuv422_to_rgb,
 )
 from rig.formats.session.layout import (
     CAMERA_FORMAT,
@@ -102,8 +107,8 @@ __all__ = [
     "PULSE_RECORD", "PulseLogWriter", "SESSION_FORMAT", "STATUS_CODES", "STATUS_NAMES", "Session",
     "SessionWriter", "bayer_merge", "bayer_split", "check_name", "check_part_manifest",
     "chunk_files", "chunk_name", "codec_for", "create_part", "decode", "demosaic", "encode",
-    "index_rows_valid", "is_bayer", "merged_camera_order", "never_started", "open_session",
+    "index_rows_valid", "is_bayer", "is_yuv422", "merged_camera_order", "never_started", "open_session",
     "pack_chunk_header", "part_dir", "parts_without_manifest", "read_index", "read_json",
     "read_parts", "read_pulses", "sha256_file", "software_version", "unpack_chunk_header",
-    "utc_now", "write_part_manifest"
+    "to_rgb", "utc_now", "write_part_manifest", "yuv422_luma", "yuv422_to_rgb"
 ]

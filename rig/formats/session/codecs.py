@@ -1,5 +1,6 @@
 """Frame payload codecs of a session (docs/session-format.md): none, zstd, zstd on the four Bayer
-planes; and the demosaicing of Bayer frames (GenICam pattern names to OpenCV's)."""
+planes; and the colour conversion of frames recorded as they arrive: the demosaicing of Bayer
+frames (GenICam pattern names to OpenCV's) and the conversion of packed 4:2:2 (``YUV422_8``)."""
 
 from __future__ import annotations
 
@@ -105,6 +106,45 @@ def bayer_conversion(pixel_format: str, to: str = "RGB") -> int | None:
 
     name = _CV_BAYER.get(pixel_format[:7])
     return None if name is None else int(getattr(cv2, f"COLOR_{name}2{to}"))
+
+
+def is_yuv422(pixel_format: str) -> bool:
+    return pixel_format == "YUV422_8"
+
+
+def _check_yuv422(image: np.ndarray) -> None:
+    if image.ndim != 3 or image.shape[2] != 2 or image.dtype != np.uint8 or image.shape[1] % 2:
+        raise ShapeError(f"expected an (H, W, 2) uint8 YUV422_8 frame of even width, got "
+                         f"{image.shape} {image.dtype}")
+
+
+def yuv422_to_rgb(image: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 RGB of an (H, W, 2) ``YUV422_8`` frame (BT.601 limited range, each
+    chroma sample repeated over its pair of pixels: OpenCV's ``COLOR_YUV2RGB_YUYV``)."""
+    import cv2
+
+    _check_yuv422(image)
+    return cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_YUV2RGB_YUYV)
+
+
+def yuv422_luma(image: np.ndarray) -> np.ndarray:
+    """(H, W) float32 luma of an (H, W, 2) ``YUV422_8`` frame in full-range 8-bit code values
+    (limited range 16-235 expanded to 0-255, not rounded): the ``Y`` that
+    :func:`yuv422_to_rgb` converts from, as :func:`rig.formats.frames.luma_codes` gives it
+    for a decoded video frame."""
+    _check_yuv422(image)
+    return (image[..., 0].astype(np.float32) - np.float32(16.0)) * np.float32(255.0 / 219.0)
+
+
+def to_rgb(image: np.ndarray, pixel_format: str) -> np.ndarray:
+    """A frame as recorded in ``pixel_format`` as RGB: Bayer demosaiced (:func:`demosaic`),
+    ``YUV422_8`` converted (:func:`yuv422_to_rgb`); other formats unchanged ((H, W) grey,
+    (H, W, 3) RGB)."""
+    if is_bayer(pixel_format):
+        return demosaic(image, pixel_format)
+    if is_yuv422(pixel_format):
+        return yuv422_to_rgb(image)
+    return image
 
 
 def demosaic(image: np.ndarray, pixel_format: str, to: str = "RGB") -> np.ndarray:

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from rig.drivers.base import PIXEL_FORMATS
+from rig.drivers.base import PIXEL_FORMATS, frame_shape
 from rig.errors import ConfigError, FileFormatError
 
 SESSION_FORMAT = "studio-session/1"
@@ -253,8 +253,7 @@ class CameraInfo:
 
     @property
     def frame_shape(self) -> tuple[int, ...]:
-        w, h = self.image_size
-        return (h, w) if self.channels == 1 else (h, w, self.channels)
+        return frame_shape(self.pixel_format, self.image_size)
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)

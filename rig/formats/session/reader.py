@@ -16,7 +16,7 @@ from typing import Any, Self
 import numpy as np
 
 from rig.errors import ConfigError, FileFormatError
-from rig.formats.session.codecs import decode, demosaic, is_bayer
+from rig.formats.session.codecs import decode, to_rgb
 from rig.formats.session.layout import (
     FRAME_HEADER_SIZE,
     HOST_OVERFLOW,
@@ -62,7 +62,6 @@ class _Stream:
     trigger_indices: np.ndarray
 
 
-_demosaic = demosaic  # Session.read's keyword argument shadows the name
 
 
 class Session:
@@ -233,8 +232,10 @@ class Session:
         return payload
 
     def read(self, camera: str, trigger_index: int, *, demosaic: bool = False) -> np.ndarray:
-        """The image of ``camera`` at ``trigger_index``: (H, W) or (H, W, 3), as recorded
-        (a Bayer mosaic stays (H, W) unless ``demosaic``, which gives (H, W, 3) RGB)."""
+        """The image of ``camera`` at ``trigger_index`` as recorded: (H, W), (H, W, 3), or
+        (H, W, 2) for ``YUV422_8`` (:data:`rig.drivers.base.PIXEL_FORMATS`). With
+        ``demosaic`` a Bayer mosaic is demosaiced and packed 4:2:2 converted, to (H, W, 3) RGB
+        (:func:`rig.formats.session.codecs.to_rgb`)."""
         rec = self.record(camera, trigger_index)
         try:
             img = decode(self.read_payload(camera, rec), rec)
@@ -243,9 +244,7 @@ class Session:
                                   f"frame {trigger_index} does not decode: {err}",
                                   camera=camera) from err
         fmt = self._stream(camera).info.pixel_format
-        if demosaic and is_bayer(fmt):
-            return _demosaic(img, fmt)
-        return img
+        return to_rgb(img, fmt) if demosaic else img
 
     def iter_frames(self, camera: str) -> Iterator[tuple[int, np.ndarray]]:
         for ti in self._stream(camera).trigger_indices:

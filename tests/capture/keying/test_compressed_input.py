@@ -17,6 +17,7 @@ from capture.keying.codec import chroma_repeated, code_noise, is_lossy, restore_
 from capture.keying.sensor import tone_to_linear_lut
 from rig.cli.main import main
 from rig.formats.frames import VideoSource, chroma_factors, luma_codes
+from rig.formats.session import CameraInfo, SessionWriter, open_session
 from tests.capture.keying.conftest import CAMERAS, iou, read_mask, read_rgb
 from tests.capture.keying.test_matte import MIN_IOU
 
@@ -512,3 +513,77 @@ def test_chroma_siting_of_real_footage() -> None:
         rgb, luma, factors = video.read_rgb_luma(cam, 0)
         video.close()
         assert chroma_siting(rgb, luma, factors) == "centre", cam
+
+
+def yuyv_session(root: Path, frames: dict[str, list[np.ndarray]]) -> Path:
+    """A recorder session whose cameras record packed 4:2:2 (``YUV422_8``), as the suite's
+    V4L2 driver stores a webcam's YUYV: each RGB frame converted by FFmpeg's swscale (the
+    encoder side, independent of the suite's decoder)."""
+    h, w = next(iter(frames.values()))[0].shape[:2]
+    infos = [CameraInfo(cam, (w, h), "YUV422_8") for cam in frames]
+    with SessionWriter(root, infos, host="h", compress="zstd", frame_rate_hz=50.0) as out:
+        for cam, images in frames.items():
+            for ti, rgb in enumerate(images):
+                packed = av.VideoFrame.from_ndarray(rgb, format="rgb24").reformat(
+                    format="yuyv422")
+                plane = packed.planes[0]
+                data = np.frombuffer(plane, np.uint8).reshape(h, plane.line_size)[:, :2 * w]
+                out.write(cam, ti, np.ascontiguousarray(data).reshape(h, w, 2),
+                          device_frame_id=ti + 1, device_timestamp_ns=20_000_000 * ti,
+                          host_ns=20_000_000 * ti)
+    return root
+
+
+def test_yuyv_session_keyed_with_its_chroma_rebuilt(small_session, keyed, tmp_path, capsys
+                                                     ) -> None:
+    """A take recorded from YUYV webcams (``YUV422_8`` session cameras) and its plates recorded
+    the same way (``--background PLATE_SESSION``): the chroma is rebuilt from the luma as for
+    a packed 4:2:2 video. Measured: 0.977 mean IoU against the PNGs' 0.980; the same frames
+    converted to RGB with the chroma repeated over each pair (what the suite stored before it
+    kept YUYV as it arrives) 0.968."""
+    take = yuyv_session(tmp_path / "take", {
+        cam: [read_rgb(small_session / cam / f"{i:06d}.png") for i in range(N_FRAMES)]
+        for cam in CAMERAS})
+    plates = yuyv_session(tmp_path / "plates", {
+        cam: [read_rgb(p) for p in sorted((small_session / "background" / cam).glob("*.png"))]
+        for cam in CAMERAS})
+    out = tmp_path / "out"
+    assert main(["key", str(take), "--background", str(plates), "-o", str(out),
+                 "--workers", "2"]) == 0
+    report = json.loads((out / "key.json").read_text())
+    assert report["keyed"] == len(CAMERAS) * N_FRAMES and report["corrupt"] == []
+    assert {b["chroma_siting"] for b in report["backgrounds"]} == {"centre"}
+    assert all(b["coding_error"] == 0.0 for b in report["backgrounds"])
+    # the same frames as RGB images, converted with the chroma repeated over pixel pairs
+    converted = tmp_path / "converted"
+    with open_session(take) as s, open_session(plates) as p:
+        for cam in CAMERAS:
+            (converted / cam).mkdir(parents=True)
+            (converted / "background" / cam).mkdir(parents=True)
+            for ti in range(N_FRAMES):
+                cv2.imwrite(str(converted / cam / f"{ti:06d}.png"),
+                            s.read(cam, ti, demosaic=True)[..., ::-1])
+            for ti in p.trigger_indices(cam):
+                cv2.imwrite(str(converted / "background" / cam / f"{int(ti):06d}.png"),
+                            p.read(cam, int(ti), demosaic=True)[..., ::-1])
+    out_rgb = tmp_path / "out_rgb"
+    assert main(["key", str(converted), "-o", str(out_rgb), "--workers", "2"]) == 0
+    images = mean_iou(keyed, small_session)
+    a, as_rgb = mean_iou(out, small_session), mean_iou(out_rgb, small_session)
+    print(f"PNGs {images:.4f}, YUYV session {a:.4f}, converted to RGB {as_rgb:.4f}")
+    assert a >= MIN_IOU and a >= images - 0.01 and a > as_rgb + 0.004, (images, a, as_rgb)
+    # a siting set by hand is used (and kept in the background model); a session without
+    # subsampled chroma has none to set
+    out_left = tmp_path / "out_left"
+    assert main(["key", str(take), "--background", str(plates), "-o", str(out_left),
+                 "--chroma-siting", "left", "--cameras", "cam00"]) == 0
+    left = json.loads((out_left / "key.json").read_text())
+    assert [b["chroma_siting"] for b in left["backgrounds"]] == ["left"]
+    rgb8 = tmp_path / "rgb8"
+    with SessionWriter(rgb8, ["cam00"], host="h") as w:
+        w.write("cam00", 0, read_rgb(small_session / "cam00" / "000000.png"),
+                device_frame_id=1, device_timestamp_ns=0, host_ns=0)
+    capsys.readouterr()
+    assert main(["key", str(rgb8), "-o", str(tmp_path / "o"), "--chroma-siting", "left"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "no camera of the session" in err and "YUV422_8" in err and "\n" not in err

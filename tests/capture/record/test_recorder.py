@@ -15,8 +15,10 @@ import pytest
 
 from capture.record.chunkwriter import ChunkStreamWriter
 from capture.record.recorder import RecordConfig, Recorder
+from capture.session.export import export_images
 from capture.session.verify import verify_session
 from rig.drivers.simulated.hardware import Fate, FaultPlan, decode_test_pattern, render_test_pattern
+from rig.formats.images import read_rgb
 from rig.formats.session import open_session
 from tests.capture.simstudio import RATE_HZ, delivered, fates, sim_studio
 
@@ -125,6 +127,33 @@ def test_auto_reconnect_32_bit_wrapping_ids_and_zstd_bayer(tmp_path):
     assert cam1["acquisition"]["reconnects"] == 1 and cam1["missing_by_cause"]["disconnect"] > 0
     assert [a["method"] for a in cam1["anchors"]] == ["consensus", "continuity"]
     assert cam1["writer"]["compression_ratio"] > 1.0
+
+
+def test_packed_422_is_recorded_as_it_arrives(tmp_path):
+    """A webcam's YUYV (``YUV422_8``) is stored byte for byte, (H, W, 2); reading it with
+    ``demosaic`` converts it to RGB."""
+    n = 20
+    with sim_studio(2, {}, pixel_format="YUV422_8", image_size=(64, 48)) as hw:
+        _, res = record(hw, tmp_path, n, compress="zstd")
+        assert res.state == "complete", res.reason
+        with open_session(tmp_path / "session") as s:
+            check_against_truth(s, hw, n)
+            info = s.camera_info("cam01")
+            assert (info.pixel_format, info.codec) == ("YUV422_8", "zstd")
+            ti = int(s.trigger_indices("cam01")[5])
+            want = render_test_pattern(ti, (64, 48), "YUV422_8", camera_index=1)
+            assert want.shape == (48, 64, 2)
+            np.testing.assert_array_equal(s.read("cam01", ti), want)
+            rgb = s.read("cam01", ti, demosaic=True)
+            assert rgb.shape == (48, 64, 3)
+            grey = want[20:, :, 0].astype(float)  # below the code band: chroma 128, grey
+            np.testing.assert_allclose(rgb[20:, :, 1], np.clip((grey - 16) * 255 / 219, 0, 255),
+                                       atol=1.0)
+            # exported as RGB images, with or without --raw (which keeps Bayer mosaics)
+            export_images(s, tmp_path / "png", cameras=["cam01"], raw=True)
+            png = read_rgb(tmp_path / "png" / "cam01" / f"{ti:06d}.png")
+            np.testing.assert_array_equal(png, rgb)
+    assert verify_session(tmp_path / "session").ok
 
 
 class SlowStream(ChunkStreamWriter):

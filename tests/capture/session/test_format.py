@@ -19,6 +19,9 @@ from rig.formats.session import (
     codec_for,
     demosaic,
     open_session,
+    to_rgb,
+    yuv422_luma,
+    yuv422_to_rgb,
 )
 
 SIZE = (40, 30)  # (width, height)
@@ -30,14 +33,16 @@ def random_image(rng, fmt: str) -> np.ndarray:
         return rng.integers(0, 2**16, (h, w), dtype=np.uint16)
     if fmt == "RGB8":
         return rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+    if fmt == "YUV422_8":
+        return rng.integers(0, 256, (h, w, 2), dtype=np.uint8)
     return rng.integers(0, 256, (h, w), dtype=np.uint8)
 
 
 @pytest.mark.parametrize("compress", ["none", "zstd"])
 def test_round_trip_is_bytes_identical(tmp_path, compress):
     rng = np.random.default_rng(0)
-    fmts = ["Mono8", "Mono16", "RGB8", "BayerRG8", "BayerGB8", "BayerRG16"]
-    cams = [f"c{i}" if not f.startswith("Bayer") else CameraInfo(f"c{i}", SIZE, f)
+    fmts = ["Mono8", "Mono16", "RGB8", "BayerRG8", "BayerGB8", "BayerRG16", "YUV422_8"]
+    cams = [f"c{i}" if not f.startswith(("Bayer", "YUV")) else CameraInfo(f"c{i}", SIZE, f)
             for i, f in enumerate(fmts)]
     written = {}
     with SessionWriter(tmp_path / "s", cams, host="h", compress=compress, take="t1",
@@ -60,6 +65,9 @@ def test_round_trip_is_bytes_identical(tmp_path, compress):
             assert (rec.device_frame_id, rec.device_timestamp_ns, rec.host_ns) == (
                 1000 + ti, 7 * ti + 3, 11 * ti)
             assert rec.status == ("incomplete" if ti == 5 else "ok")
+        yuv = written[("c6", 0)]
+        assert s.camera_info("c6").pixel_format == "YUV422_8"
+        np.testing.assert_array_equal(s.read("c6", 0, demosaic=True), yuv422_to_rgb(yuv))
         codecs = {c: s.camera_info(c).codec for c in s.cameras}
         assert s.manifest["take"] == "t1" and s.manifest["subject"] == "anna"
         assert s.manifest["parts"]["h"]["software"]["name"] == "studio-suite"
@@ -213,3 +221,30 @@ def test_calibration_and_studio_config_are_copied(tmp_path):
         assert (s.path / "parts" / "h" / part["studio_config"]["file"]).is_file()
     with pytest.raises(FileFormatError, match="calibration file not found"):
         SessionWriter(tmp_path / "t", ["cam00"], host="h", calibration=tmp_path / "none.yaml")
+
+
+def test_yuv422_converts_by_bt601_limited_range_with_each_pair_sharing_its_chroma():
+    """Packed 4:2:2 (``YUV422_8``: Y0 Cb Y1 Cr) against the BT.601 equations written out
+    (limited range: Y 16-235, chroma 16-240 about 128)."""
+    rng = np.random.default_rng(3)
+    h, w = 6, 8
+    y = rng.integers(16, 236, (h, w)).astype(np.uint8)
+    cb = rng.integers(16, 241, (h, w // 2)).astype(np.uint8)
+    cr = rng.integers(16, 241, (h, w // 2)).astype(np.uint8)
+    packed = np.empty((h, w, 2), np.uint8)
+    packed[..., 0] = y
+    packed[:, 0::2, 1], packed[:, 1::2, 1] = cb, cr
+    yl = (y.astype(float) - 16.0) * 255.0 / 219.0
+    u = np.repeat(cb.astype(float) - 128.0, 2, axis=1) * 255.0 / 224.0
+    v = np.repeat(cr.astype(float) - 128.0, 2, axis=1) * 255.0 / 224.0
+    kr, kb = 0.299, 0.114
+    want = np.stack([yl + 2 * (1 - kr) * v,
+                     yl - 2 * (1 - kb) * kb / (1 - kr - kb) * u
+                     - 2 * (1 - kr) * kr / (1 - kr - kb) * v,
+                     yl + 2 * (1 - kb) * u], axis=-1)
+    got = yuv422_to_rgb(packed).astype(float)
+    assert np.abs(got - np.clip(want, 0, 255)).max() <= 1.0
+    np.testing.assert_allclose(yuv422_luma(packed), yl, atol=1e-4)
+    np.testing.assert_array_equal(to_rgb(packed, "YUV422_8"), yuv422_to_rgb(packed))
+    with pytest.raises(ShapeError, match="even width"):
+        yuv422_to_rgb(packed[:, :7])

@@ -174,10 +174,9 @@ def test_settings_reach_the_driver_controls(fake):
     (CameraSettings(pixel_format="RGB8"), {}, "RGB3"),
     (CameraSettings(pixel_format="BayerRG8"), {}, "RGGB"),
     (CameraSettings(), {"fourcc": "YUYV"}, "YUYV"),
-], ids=["Y16", "RGB3", "RGGB", "YUYV"])
+    (CameraSettings(pixel_format="YUV422_8"), {}, "YUYV"),
+], ids=["Y16", "RGB3", "RGGB", "YUYV", "YUV422_8"])
 def test_pixel_formats(fake, settings, options, check):
-    import cv2
-
     settings.trigger_source, settings.frame_rate_hz = "free-run", 200.0
     cam, _ = _camera(fake, **options)
     with cam:
@@ -186,9 +185,9 @@ def test_pixel_formats(fake, settings, options, check):
         cam.start()
         (frame,) = _read(cam, 1)
     want = pattern(frame.device_frame_id, 96, 64, check)
-    if check == "YUYV":  # delivered as RGB8, converted by OpenCV
-        assert cam.pixel_format == "RGB8"
-        want = cv2.cvtColor(want.reshape(64, 96, 2), cv2.COLOR_YUV2RGB_YUYV)
+    if check == "YUYV":  # delivered as it arrives: packed 4:2:2, (H, W, 2)
+        assert cam.pixel_format == "YUV422_8"
+        want = want.reshape(64, 96, 2)
     assert frame.image.dtype == want.dtype and frame.image.shape == want.shape
     np.testing.assert_array_equal(frame.image, want)
 
