@@ -42,10 +42,18 @@ def build_app() -> typer.Typer:
                   file=sys.stderr)
             continue
         if isinstance(sub, typer.Typer):
-            app.add_typer(sub, name=ep.name)
+            app.add_typer(sub, name=ep.name, short_help=short_help(sub.info.help))
         else:
-            app.command(name=ep.name)(sub)
+            app.command(name=ep.name, short_help=short_help(sub.__doc__))(sub)
     return app
+
+
+def short_help(text: object) -> str | None:
+    """The first paragraph of a command's help as one line, for ``studio --help``'s list
+    (the docstring's own line breaks would otherwise break that list's lines mid-sentence)."""
+    if not isinstance(text, str) or not text.strip():
+        return None
+    return " ".join(text.strip().split("\n\n")[0].split())
 
 
 def main(argv: list[str] | None = None) -> int:

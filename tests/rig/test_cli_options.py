@@ -102,3 +102,18 @@ def test_every_frames_command_rejects_a_bad_range_in_one_line(command, tmp_path,
     code = main([command, *inputs, "-o", str(tmp_path / "out"), "--device", "cpu",
                  "--frames", "a:b"])
     one_line_error(capsys, code, "--frames")
+
+
+def test_the_command_list_gives_each_command_one_paragraph(capsys):
+    """``studio --help`` lists every command with the first paragraph of its help as one
+    line of text (the docstring's own line breaks collapsed), wrapped by the terminal only."""
+    from rig.cli.main import build_app, short_help
+
+    assert short_help("Build the set: per camera\n    and frame.\n\n    More.") == (
+        "Build the set: per camera and frame.")
+    assert short_help(None) is None and short_help("  ") is None
+    app = build_app()
+    commands = [c for c in app.registered_commands] + [g for g in app.registered_groups]
+    assert len(commands) >= 10
+    for c in commands:
+        assert c.short_help and "\n" not in c.short_help, c.name
