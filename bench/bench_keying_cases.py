@@ -32,11 +32,15 @@ default (the chroma rebuilt from the luma, the coding error in the noise model:
 background. With ``--jpeg QUALITY [...]`` the frames and plates are written as JPEG files
 (OpenCV's libjpeg, 4:2:0) and keyed as ``studio key`` reads them (FFmpeg's decode, the chroma
 rebuilt), with ``--codec-noise off``, and, for comparison, as libjpeg decodes them (its
-interpolated chroma) with the same coding error.
+interpolated chroma) with the same coding error. With ``--drift R G B`` the frames (not the
+plates) are scaled by those gains in linear light, a white balance and exposure that changed
+between the plates and the take (a webcam's automatic modes), and keyed against the original
+plates with the screen re-measured in every frame (``KeyConfig.balance``, as ``studio key``
+does) and without.
 
     .venv/bin/python -m bench.bench_keying_cases [--take DIR] [--out bench/results] [--quick]
-        [--seed 0] [--no-motion-blur] [--video 18 23] [--jpeg 90] [--markdown]
-        [--before OTHER.json]
+        [--seed 0] [--no-motion-blur] [--video 18 23] [--jpeg 90] [--drift 1.15 1 0.85]
+        [--markdown] [--before OTHER.json]
 
 Writes ``OUT/keying_cases.json`` (``--quick``: ``keying_cases_quick.json``; ``--no-motion-blur``:
 ``..._noblur.json``, the take rendered with one sub-frame) and prints a table.
@@ -379,6 +383,45 @@ def encode_jpeg(take: Path, out: Path, quality: int, decode: bool = False) -> No
                     (out / sub / f"{f.stem}.jpg").write_bytes(buf.tobytes())
 
 
+def drift_take(take: Path, out: Path, gains: tuple[float, float, float]) -> None:
+    """The take's frames scaled by ``gains`` (R, G, B) in linear light (sRGB, the simulator's
+    tone curve; rounded back to 8 bits), its plates as they are."""
+    import shutil
+
+    from capture.keying.sensor import linear_to_tone, tone_to_linear_lut
+    from rig.formats.frames import ImageFolderSource
+
+    lut = tone_to_linear_lut("srgb", 2.2, 8)
+    for cam in ImageFolderSource(take).cameras:
+        (out / cam).mkdir(parents=True, exist_ok=True)
+        shutil.copytree(take / "background" / cam, out / "background" / cam)
+        for f in sorted((take / cam).glob("*.png")):
+            rgb = _read(f, cv2.IMREAD_COLOR)[..., ::-1]
+            lin = lut[rgb] * np.asarray(gains, np.float32)
+            cv2.imwrite(str(out / cam / f.name),
+                        linear_to_tone(np.clip(lin, 0, 1), "srgb", 2.2)[..., ::-1])
+
+
+def _drift_modes(take: Path, keyed_root: Path, gains: tuple[float, float, float],
+                 shutter: float | None) -> dict:
+    """``--drift``'s rows (module doc): mode -> the same record as the image modes'."""
+    import shutil
+
+    from capture.keying.matte import KeyConfig
+
+    frames = keyed_root / "drift"
+    if frames.exists():
+        shutil.rmtree(frames)
+    drift_take(take, frames, gains)
+    name = "drift " + " ".join(f"{g:g}" for g in gains)
+    out: dict = {}
+    for label, balance in (("plates+motion", True), ("plates+motion, no balance", False)):
+        mode = f"{name}: {label}"
+        out[mode] = _key_and_score(frames, keyed_root / _folder(mode), take, None,
+                                   shutter=shutter, key_config=KeyConfig(balance=balance))
+    return out
+
+
 def _folder(mode: str) -> str:
     """The folder a mode's masks are keyed into (its label without spaces and punctuation)."""
     return mode.replace(" ", "_").replace(":", "").replace(",", "")
@@ -458,7 +501,8 @@ def _jpeg_modes(take: Path, keyed_root: Path, qualities: list[int], shutter: flo
 
 def run(take: Path, quick: bool = False, seed: int = 0, keyed_root: Path | None = None,
         motion_blur: bool = True, video_crfs: list[int] | None = None,
-        jpeg_qualities: list[int] | None = None) -> dict:
+        jpeg_qualities: list[int] | None = None,
+        drift: tuple[float, float, float] | None = None) -> dict:
 
     ensure_take(take, quick, seed, motion_blur)
     keyed_root = keyed_root or take.parent / f"{take.name}_keyed"
@@ -483,6 +527,9 @@ def run(take: Path, quick: bool = False, seed: int = 0, keyed_root: Path | None 
     if jpeg_qualities:
         res["modes"].update(_jpeg_modes(take, keyed_root, jpeg_qualities,
                                         shutter if motion_blur else None))
+    if drift:
+        res["modes"].update(_drift_modes(take, keyed_root, drift,
+                                         shutter if motion_blur else None))
     return res
 
 
@@ -552,6 +599,9 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--jpeg", type=int, nargs="*", default=None, metavar="QUALITY",
                     help="also key the take written as JPEG files (OpenCV, 4:2:0) at these "
                          "qualities")
+    ap.add_argument("--drift", type=float, nargs=3, default=None, metavar=("R", "G", "B"),
+                    help="also key the take's frames scaled by these gains in linear light "
+                         "against the original plates (white balance / exposure drift)")
     ap.add_argument("--markdown", action="store_true", help="also print the doc's table")
     ap.add_argument("--before", type=Path, default=None,
                     help="a keying_cases.json of another keyer on the same take: its rows "
@@ -560,7 +610,8 @@ def main(argv: list[str] | None = None) -> dict:
     suffix = ("_quick" if args.quick else "") + ("_noblur" if args.no_motion_blur else "")
     take = args.take or args.out / f"keying_cases_take{suffix}"
     res = run(take, quick=args.quick, seed=args.seed, motion_blur=not args.no_motion_blur,
-              video_crfs=args.video, jpeg_qualities=args.jpeg)
+              video_crfs=args.video, jpeg_qualities=args.jpeg,
+              drift=tuple(args.drift) if args.drift else None)
     out = args.out / f"keying_cases{suffix}.json"
     atomic_write_text(out, json.dumps(res, indent=1) + "\n")
     print_table(res)
@@ -578,7 +629,8 @@ def main(argv: list[str] | None = None) -> dict:
 
 def bench(out_dir: Path | str = Path("bench/results"), quick: bool = False) -> dict:
     """``make bench``'s entry (bench/run_all.py): the take rendered and keyed into ``out_dir``."""
-    return main(["--out", str(out_dir), "--video", "18", "--jpeg", "90"]
+    return main(["--out", str(out_dir), "--video", "18", "--jpeg", "90",
+                 "--drift", "1.38", "1.2", "1.02"]
                 + (["--quick"] if quick else []))
 
 

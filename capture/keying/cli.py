@@ -638,6 +638,7 @@ def key_job(spec: SourceSpec, camera: str, frames: list[str], opts: KeyJobOption
     pattern = src.raw_pattern(camera)
     first = _FirstPass(src, camera, model, opts, pattern)
     done, corrupt = 0, []
+    gains: list[list[float] | None] = []
     for f in frames:
         own = first.get(f)
         if own is None:
@@ -674,8 +675,10 @@ def key_job(spec: SourceSpec, camera: str, frames: list[str], opts: KeyJobOption
         if f == opts.preview_frame(camera) and not preview_png.is_file():
             atomic_write_image(preview_png, preview_image(image, result.mask, opts.key,
                                                           pattern))
+        gains.append(None if result.screen_gain is None
+                     else [float(v) for v in result.screen_gain])
         done += 1
-    return {"camera": camera, "keyed": done, "corrupt": corrupt}
+    return {"camera": camera, "keyed": done, "corrupt": corrupt, "gains": gains}
 
 
 # --------------------------------------------------------------------------------- the run
@@ -731,6 +734,35 @@ class KeySummary:
     """Frames whose outputs existed already (resume)."""
     corrupt: list[dict[str, str]] = field(default_factory=list)
     backgrounds: list[dict[str, Any]] = field(default_factory=list)
+    screen: dict[str, dict[str, Any]] = field(default_factory=dict)
+    """Per camera, of the frames keyed in this run, how the screen differed from the camera's
+    background model (:func:`capture.keying.matte.screen_gains`, ``KeyConfig.balance``):
+    ``frames`` keyed against a rescaled model, ``median_gain`` (R, G, B), ``max_change``
+    (the largest ``|gain - 1|`` of any channel and frame)."""
+
+
+def screen_summary(gains: list[list[float] | None]) -> dict[str, Any]:
+    """:attr:`KeySummary.screen` of one camera from its frames' gains (None: not rescaled)."""
+    g = np.array([x for x in gains if x is not None], np.float64).reshape(-1, 3)
+    return {"frames": int(len(g)),
+            "median_gain": [round(float(v), 4) for v in np.median(g, axis=0)] if len(g)
+            else [1.0, 1.0, 1.0],
+            "max_change": round(float(np.abs(g - 1.0).max()), 4) if len(g) else 0.0}
+
+
+SCREEN_CHANGE_REPORTED = 0.05
+"""A screen that differs from its model by more than this (5 %) is reported by ``studio
+key``: the plates and the take were not shot with the same white balance or exposure."""
+
+
+def screen_message(camera: str, s: dict[str, Any]) -> str:
+    """The line ``studio key`` prints for a camera whose screen differed from its model."""
+    r, g, b = s["median_gain"]
+    return (f"camera {camera}: the screen differs from its background model by up to "
+            f"{100 * s['max_change']:.1f} % (median gain R {r:.3f}, G {g:.3f}, B {b:.3f} in "
+            f"{s['frames']} frames): white balance or exposure changed between the plates "
+            f"and the take; each frame was keyed against the model rescaled to its own "
+            f"screen")
 
 
 def _pool(workers: int) -> ProcessPoolExecutor:
@@ -874,12 +906,17 @@ def run_key(source: str | Path, out: str | Path, *, workers: int = 1, soft: bool
                 near = {f: neighbours[cam][f] for f in part} if cam in neighbours else None
                 jobs.append((cam_spec, cam, part, opts, motions[cam], near))
 
+        frame_gains: dict[str, list[list[float] | None]] = {}
+
         def done(job, r):
             bar.advance(t_key, len(job[2]))
             summary.keyed += r["keyed"]
             summary.corrupt.extend(r["corrupt"])
+            frame_gains.setdefault(r["camera"], []).extend(r["gains"])
 
         _run_jobs(key_job, jobs, workers, done)
+        summary.screen = {cam: screen_summary(frame_gains[cam]) for cam in names
+                          if cam in frame_gains}
     # a resumed run may have listed the same corrupt frame while estimating and keying
     seen, unique = set(), []
     for c in summary.corrupt:
@@ -984,6 +1021,9 @@ def key(
     for b in summary.backgrounds:
         if b["source"] == "estimated" and b.get("unseen_px", 0) > 0:
             console.print(unseen_message(b), highlight=False, markup=False)
+    for cam, s in summary.screen.items():
+        if s["max_change"] > SCREEN_CHANGE_REPORTED:
+            console.print(screen_message(cam, s), highlight=False, markup=False)
     if summary.corrupt:
         console.print(f"[bold]{len(summary.corrupt)} corrupt images skipped:[/bold]")
         for c in summary.corrupt:

@@ -183,6 +183,17 @@ class KeyConfig:
     smear_normal_sigma_px: float = 2.0
     """Smoothing of the coarse key's signed distance whose gradient gives the inward normal
     along which a smeared pixel's ``F`` is searched."""
+    balance: bool = True
+    """Re-measure the screen's colour in every frame (:func:`screen_gains`): the background
+    model scaled per channel by the ratio of the frame's screen to it, so that a white
+    balance or exposure that changed between the plate and the take (a webcam's automatic
+    modes, a light warming up) is not keyed as foreground."""
+    balance_window: float = 0.03
+    """Half-width (natural log of the ratio, about 3 %) of the cluster of screen pixels
+    :func:`screen_gains` averages."""
+    balance_min_frac: float = 0.1
+    """:func:`screen_gains` needs at least this fraction of the frame in the screen's cluster
+    (else the frame keeps the model's colour)."""
 
     def __post_init__(self) -> None:
         if self.tone not in ("srgb", "gamma", "linear"):
@@ -212,6 +223,9 @@ class KeyResult:
     """The rows and columns keyed at full resolution (alpha is 0 outside); None: empty."""
     cfa: str | None = None
     """The colour filter array the matte weighted channels by (None: all measured)."""
+    screen_gain: np.ndarray | None = None
+    """(3,) per-channel scale of the background model to this frame's screen
+    (:func:`screen_gains`); None: keyed against the model as it is."""
 
 
 
@@ -663,17 +677,96 @@ def clean_mask(alpha: np.ndarray, d: np.ndarray, config: KeyConfig,
     return mask
 
 
-def locate_subject(rgb: np.ndarray, background: BackgroundModel, config: KeyConfig
-                   ) -> tuple[slice, slice] | None:
-    """The box (rows, columns) of ``rgb`` (H, W, 3) worth keying at full resolution: where a
-    downscaled frame (sensor noise averaged away) differs in chroma from the background, grown
-    by the matte's context. None when nothing differs."""
+def _block_means(rgb: np.ndarray, f: int, config: KeyConfig) -> np.ndarray:
+    """(H // f, W // f, 3) linear RGB of ``rgb`` (H, W, 3) averaged over whole f x f blocks
+    (what torch's avg_pool2d computes; the mean rounded to the input's codes)."""
     h, w = rgb.shape[:2]
-    f = lowres_factor(h, w)
-    # block means over whole f x f blocks (what torch's avg_pool2d computes)
     small = cv2.resize(rgb[:h // f * f, :w // f * f], (w // f, h // f),
                        interpolation=cv2.INTER_AREA) if f > 1 else rgb
-    lin, bg = linearize(small, config), background.lowres(f)
+    return linearize(small, config)
+
+
+_LOG_SPAN = 0.7
+"""Ratios of frame to model beyond exp(+-0.7) (a factor of 2) are not looked for."""
+_LOG_BIN = 0.01
+
+
+def _log_mode(x: np.ndarray, y: np.ndarray | None = None) -> tuple[float, ...]:
+    """The mode of 1-D ``x`` (or of the points ``(x, y)``) by a histogram of
+    :data:`_LOG_BIN` bins over +-:data:`_LOG_SPAN`, smoothed over 3 bins."""
+    n = int(round(2 * _LOG_SPAN / _LOG_BIN))
+    rng = (-_LOG_SPAN, _LOG_SPAN)
+    if y is None:
+        hist = np.histogram(x, bins=n, range=rng)[0].astype(np.float32)
+        i = int(np.argmax(np.convolve(hist, np.ones(3, np.float32), mode="same")))
+        return (rng[0] + (i + 0.5) * _LOG_BIN,)
+    hist2 = np.histogram2d(x, y, bins=n, range=(rng, rng))[0].astype(np.float32)
+    i2, j2 = np.unravel_index(int(np.argmax(cv2.blur(hist2, (3, 3)))), hist2.shape)
+    return rng[0] + (int(i2) + 0.5) * _LOG_BIN, rng[0] + (int(j2) + 0.5) * _LOG_BIN
+
+
+BALANCE_PX = 96
+""":func:`screen_gains` looks at the frame in blocks, about this many across (sensor noise
+averaged away: the screen's red and blue are a few codes)."""
+
+
+def screen_gains(lin: np.ndarray, bg: np.ndarray, noise: tuple[float, float],
+                 config: KeyConfig, block_px: int = 1) -> np.ndarray | None:
+    """(3,) float32 per-channel scale ``g`` that brings the background model ``bg`` to the
+    screen of the frame ``lin`` (both (h, w, 3) linear, means over blocks of ``block_px`` x
+    ``block_px`` pixels: :func:`balance_blocks`; ``noise`` the model's ``(gain, floor)`` of
+    one pixel), or None: no clear screen (fewer than ``balance_min_frac`` of the blocks in
+    its cluster), or ``g`` within 0.2 % of 1.
+
+    Every screen block's ratio to its model is the same up to noise, whatever the screen's
+    unevenness (the model holds it), so the frame's screen is the densest cluster of the
+    blocks' log ratios: its chroma (red and blue against green, which a shadow leaves
+    unchanged) is the mode of a 2-D histogram, its level the mode of the green ratio among
+    those blocks (the unshadowed screen outnumbers shadows). The cluster's reach is
+    ``balance_window`` or three noise sigmas of the channel, whichever is wider; ``g`` is the
+    least-squares scale over the blocks within it. The subject's blocks scatter and do not
+    move the mode while the screen is the largest uniform region of the frame."""
+    valid = np.all(bg > np.float32(1e-3), axis=-1) & np.all(lin > np.float32(1e-4), axis=-1)
+    if valid.sum() < config.balance_min_frac * valid.size:
+        return None
+    p, b = lin[valid].astype(np.float64), bg[valid].astype(np.float64)  # (n, 3)
+    lr = np.log(p / b)
+    sigma = np.sqrt(noise[0] * b + noise[1] ** 2) / (b * block_px)  # of the log ratio, (n, 3)
+    reach = np.maximum(config.balance_window, 3.0 * np.median(sigma, axis=0))  # (3,)
+    c1, c2 = lr[:, 0] - lr[:, 1], lr[:, 2] - lr[:, 1]
+    r1, r2 = float(np.hypot(reach[0], reach[1])), float(np.hypot(reach[2], reach[1]))
+    m1, m2 = _log_mode(c1, c2)
+    near = (np.abs(c1 - m1) < r1) & (np.abs(c2 - m2) < r2)
+    if near.sum() < config.balance_min_frac * valid.size:
+        return None
+    (lg,) = _log_mode(lr[near, 1])
+    near &= np.abs(lr[:, 1] - lg) < reach[1]
+    if near.sum() < config.balance_min_frac * valid.size:
+        return None
+    g = (np.sum(p[near] * b[near], axis=0) / np.sum(b[near] * b[near], axis=0)).astype(np.float32)
+    return None if np.all(np.abs(g - 1.0) < 0.002) else g
+
+
+def balance_blocks(rgb: np.ndarray, background: BackgroundModel, config: KeyConfig
+                   ) -> tuple[np.ndarray, np.ndarray, int]:
+    """(the frame's linear block means (h, w, 3), the background model's (h, w, 3), the
+    block size f) for :func:`screen_gains`: blocks of ``f = min(H, W) // BALANCE_PX``
+    pixels (at least 1) of ``rgb`` (H, W, 3)."""
+    f = max(1, min(rgb.shape[:2]) // BALANCE_PX)
+    return _block_means(rgb, f, config), background.lowres(f), f
+
+
+def locate_subject(rgb: np.ndarray, background: BackgroundModel, config: KeyConfig,
+                   gain: np.ndarray | None = None) -> tuple[slice, slice] | None:
+    """The box (rows, columns) of ``rgb`` (H, W, 3) worth keying at full resolution: where a
+    downscaled frame (sensor noise averaged away) differs in chroma from the background
+    (scaled by ``gain`` (3,), :func:`screen_gains`), grown by the matte's context. None when
+    nothing differs."""
+    h, w = rgb.shape[:2]
+    f = lowres_factor(h, w)
+    lin, bg = _block_means(rgb, f, config), background.lowres(f)
+    if gain is not None:
+        bg = bg * gain
     d = chroma_distance(lin, bg, config.eps)
     if config.plate_test:  # block means: the noise variance over f * f pixels
         noise = (background.noise[0] / f ** 2, background.noise[1] / f)
@@ -713,13 +806,19 @@ def key_frame(image: np.ndarray, background: BackgroundModel, config: KeyConfig 
     cfa = resolve_cfa(rgb, cfg, raw, background.cfa)
     alpha = np.zeros((h, w), np.float32)
     mask = np.zeros((h, w), bool)
+    gain = None
+    if cfg.balance:  # the screen as this frame sees it (white balance, exposure)
+        lin_b, bg_b, f = balance_blocks(rgb, background, cfg)
+        gain = screen_gains(lin_b, bg_b, background.noise, cfg, f)
     # the subject covers a small part of the frame: key its box only
-    box = locate_subject(rgb, background, cfg)
+    box = locate_subject(rgb, background, cfg, gain)
     if box is None:
-        return KeyResult(alpha=alpha, mask=mask, box=None, cfa=cfa)
+        return KeyResult(alpha=alpha, mask=mask, box=None, cfa=cfa, screen_gain=gain)
     ys, xs = box
     lin = linearize(rgb[ys, xs], cfg)
     bg = background.linear[ys, xs]
+    if gain is not None:
+        bg = bg * gain
     d = chroma_distance(lin, bg, cfg.eps)
     if cfg.plate_test:
         d = plate_corrected_distance(d, lin, bg, background.noise, cfg,
@@ -731,7 +830,7 @@ def key_frame(image: np.ndarray, background: BackgroundModel, config: KeyConfig 
     alpha[ys, xs] = solve_matte(lin, bg, d, weights, background.noise, cfg,
                                 None if smear is None else smear[ys, xs])
     mask[ys, xs] = clean_mask(alpha[ys, xs], d, cfg, image_area=h * w)
-    return KeyResult(alpha=alpha, mask=mask, box=box, cfa=cfa)
+    return KeyResult(alpha=alpha, mask=mask, box=box, cfa=cfa, screen_gain=gain)
 
 
 # --------------------------------------------------------------------------- spill removal
@@ -757,7 +856,9 @@ def foreground_rgba(image: np.ndarray, result: KeyResult, background: Background
     premultiplied; the colour is 0 where alpha is 0)."""
     cfg = config or KeyConfig()
     lin = linearize(as_rgb(image, cfg)[0], cfg)
-    fg = suppress_spill(lin, background.linear)
+    bg = background.linear if result.screen_gain is None else background.linear * \
+        result.screen_gain
+    fg = suppress_spill(lin, bg)
     rgb = linear_to_tone(fg, cfg.tone, cfg.gamma)
     rgb[~(result.alpha > 0)] = 0
     a = np.round(np.clip(result.alpha, 0, 1) * 255).astype(np.uint8)
@@ -766,4 +867,4 @@ def foreground_rgba(image: np.ndarray, result: KeyResult, background: Background
 
 __all__ = ["KeyConfig", "KeyResult", "chroma_distance", "clean_mask", "foreground_rgba",
            "key_frame", "locate_subject", "mask_box", "plate_corrected_distance",
-           "plate_distance", "solve_matte", "suppress_spill"]
+           "plate_distance", "screen_gains", "solve_matte", "suppress_spill"]

@@ -25,12 +25,14 @@ import torch.nn.functional as F
 from capture.keying.background import BackgroundModel
 from capture.keying.matte import (
     AGGREGATE_KERNEL,
+    BALANCE_PX,
     CROSS_KERNEL,
     PLATE_NEFF,
     KeyConfig,
     clean_mask,
     context_margin,
     lowres_factor,
+    screen_gains,
     unmix_coverage,
 )
 from capture.keying.sensor import channel_weights, tone_to_linear_lut
@@ -238,6 +240,7 @@ class TorchKeyer:
         def as_t(a: np.ndarray) -> torch.Tensor:
             return torch.as_tensor(np.array(a), device=self.device, dtype=dtype)
 
+        self.models = models
         self.bg = as_t(np.stack([m.linear.transpose(2, 0, 1) for m in models]))
         self.bg_low = F.avg_pool2d(self.bg, self.factor) if self.factor > 1 else self.bg
         self.noise = as_t(np.array([m.noise for m in models], np.float64))
@@ -252,7 +255,31 @@ class TorchKeyer:
         """(B, H, W, 3) uint8 RGB -> (B, 3, H, W) linear."""
         return self.lut[frames.long()].permute(0, 3, 1, 2)
 
-    def _boxes(self, frames: torch.Tensor) -> tuple[torch.Tensor, list]:
+    def gains(self, frames: torch.Tensor) -> torch.Tensor | None:
+        """(B, 3, 1, 1) per frame the scale of its background model to the frame's screen
+        (:func:`capture.keying.matte.screen_gains`, on the CPU from the frames' block means;
+        1 where it finds none), or None: ``config.balance`` off or no frame needs one."""
+        if not self.config.balance:
+            return None
+        b, h, w, _ = frames.shape
+        f = max(1, min(h, w) // BALANCE_PX)
+        small = frames.permute(0, 3, 1, 2).to(self.dtype)
+        if f > 1:
+            small = torch.round(F.avg_pool2d(small[..., :h // f * f, :w // f * f], f))
+        lin = self.linearize(small.clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1))
+        lin_np = lin.permute(0, 2, 3, 1).float().cpu().numpy()
+        out = np.ones((b, 3), np.float32)
+        for i in range(b):
+            m = self.models[i if len(self.models) > 1 else 0]
+            g = screen_gains(lin_np[i], m.lowres(f), m.noise, self.config, f)
+            if g is not None:
+                out[i] = g
+        if np.all(out == 1.0):
+            return None
+        return torch.as_tensor(out, device=self.device, dtype=self.dtype)[:, :, None, None]
+
+    def _boxes(self, frames: torch.Tensor, gains: torch.Tensor | None = None
+               ) -> tuple[torch.Tensor, list]:
         """Per frame the box of :func:`capture.keying.matte.locate_subject`, as a (B, H, W)
         mask and as slices."""
         b, h, w, _ = frames.shape
@@ -263,11 +290,12 @@ class TorchKeyer:
         else:
             small = frames
         lin = self.linearize(small)
-        d = chroma_distance(lin, self.bg_low, self.config.eps)
+        bg_low = self.bg_low if gains is None else self.bg_low * gains
+        d = chroma_distance(lin, bg_low, self.config.eps)
         if self.config.plate_test:  # block means: the noise variance over f * f pixels
             noise = self.noise / torch.as_tensor([f * f, f], device=self.device,
                                                  dtype=self.noise.dtype)
-            d = plate_corrected_distance(d, lin, self.bg_low, noise, self.config, self.plates)
+            d = plate_corrected_distance(d, lin, bg_low, noise, self.config, self.plates)
         hit = d > self.config.chroma_key
         rows, cols = hit.any(dim=2).cpu().numpy(), hit.any(dim=1).cpu().numpy()
         margin = context_margin(self.config) + f
@@ -298,13 +326,14 @@ class TorchKeyer:
         n = self.bg.shape[0]
         if n not in (1, frames.shape[0]):
             raise ShapeError(f"{n} background models for a batch of {frames.shape[0]} frames")
-        inside, boxes = self._boxes(frames)
+        gains = self.gains(frames)
+        bg = self.bg if gains is None else self.bg * gains
+        inside, boxes = self._boxes(frames, gains)
         lin = self.linearize(frames)
-        d = chroma_distance(lin, self.bg, self.config.eps)
+        d = chroma_distance(lin, bg, self.config.eps)
         if self.config.plate_test:
-            d = plate_corrected_distance(d, lin, self.bg, self.noise, self.config,
-                                         self.plates)
-        alpha = solve_matte(lin, self.bg, d, self.weights, self.noise, self.config)
+            d = plate_corrected_distance(d, lin, bg, self.noise, self.config, self.plates)
+        alpha = solve_matte(lin, bg, d, self.weights, self.noise, self.config)
         alpha = torch.where(inside, alpha, torch.zeros_like(alpha))
         return TorchKeyResult(alpha=alpha, chroma=d, boxes=boxes)
 

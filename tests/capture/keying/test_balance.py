@@ -1,0 +1,137 @@
+"""The screen re-measured in every frame (``KeyConfig.balance``, capture.keying.matte
+.screen_gains): a take whose white balance or exposure changed after the plates were shot keys
+as if it had not, against the simulator's truth; the gains found against the ones applied."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from capture.keying.background import background_from_plates
+from capture.keying.cli import run_key
+from capture.keying.matte import KeyConfig, key_frame, screen_gains
+from rig.cli.main import main
+from tests.capture.keying.conftest import CAMERAS, iou, read_mask, read_rgb
+
+N_FRAMES = 6
+#: a webcam's automatic white balance and exposure after the subject walked in
+DRIFT = (1.15 * 1.2, 1.2, 0.85 * 1.2)
+
+
+def srgb_to_linear(x: np.ndarray) -> np.ndarray:
+    """IEC 61966-2-1, written out (independent of capture.keying.sensor)."""
+    x = x / 255.0
+    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
+
+
+def linear_to_srgb(x: np.ndarray) -> np.ndarray:
+    x = np.clip(x, 0.0, 1.0)
+    return 255.0 * np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055)
+
+
+def drifted(rgb: np.ndarray, gains=DRIFT) -> np.ndarray:
+    return np.rint(linear_to_srgb(srgb_to_linear(rgb.astype(np.float64)) * gains)).astype(
+        np.uint8)
+
+
+def test_screen_gains_against_the_applied_ones() -> None:
+    """An uneven screen (the model holds it) with 40 % of the frame covered by a subject of
+    every colour, in noise: the gains come back within 0.5 %; none for an unchanged frame or
+    one the subject fills."""
+    rng = np.random.default_rng(7)
+    h, w = 96, 128
+    ramp = np.linspace(0.5, 1.0, w)[None, :, None] * np.linspace(0.8, 1.0, h)[:, None, None]
+    bg = (ramp * np.array([0.02, 0.30, 0.05])).astype(np.float32)
+    subject = rng.uniform(0.0, 0.8, (h, w, 3))
+    covered = np.zeros((h, w), bool)
+    covered[10:80, 20:75] = True  # 40 % of the frame
+    noise = (1e-4, 3e-4)
+    cfg = KeyConfig()
+
+    def frame(gains, cover):
+        lin = bg * np.asarray(gains, np.float64)
+        lin = np.where(cover[..., None], subject, lin)
+        sd = np.sqrt(noise[0] * np.abs(lin) + noise[1] ** 2)
+        return (lin + rng.normal(0, 1, lin.shape) * sd).astype(np.float32)
+
+    for gains in ((1.2, 1.0, 0.85), (0.9, 0.9, 0.9), (1.0, 1.3, 1.1)):
+        g = screen_gains(frame(gains, covered), bg, noise, cfg)
+        assert g is not None
+        np.testing.assert_allclose(g, gains, rtol=0.005)
+    assert screen_gains(frame((1, 1, 1), covered), bg, noise, cfg) is None
+    full = np.ones((h, w), bool)
+    full[:4, :4] = False  # the subject fills the frame: no screen to measure
+    assert screen_gains(frame((1.2, 1.0, 0.85), full), bg, noise, cfg) is None
+
+
+def test_a_drifted_take_keys_like_the_original(small_session, keyed, tmp_path, capsys
+                                               ) -> None:
+    """The test session's frames with their white balance and exposure changed (red +15 %,
+    blue -15 %, 20 % brighter, in linear light) against the original plates. Measured: mean
+    IoU 0.9807 rebalanced against 0.9804 for the original frames; without the balance 0.144
+    (the whole screen leaves the plate's colour line and is keyed as foreground)."""
+    take = tmp_path / "take"
+    for cam in CAMERAS:
+        (take / cam).mkdir(parents=True)
+        (take / "background" / cam).mkdir(parents=True)
+        for i in range(N_FRAMES):
+            rgb = read_rgb(small_session / cam / f"{i:06d}.png")
+            cv2.imwrite(str(take / cam / f"{i:06d}.png"), drifted(rgb)[..., ::-1])
+        for p in sorted((small_session / "background" / cam).glob("*.png")):
+            cv2.imwrite(str(take / "background" / cam / p.name), read_rgb(p)[..., ::-1])
+
+    def mean_iou(out: Path) -> float:
+        return float(np.mean([iou(read_mask(out / cam / f"{i:06d}.png"),
+                                  read_mask(small_session / "ground_truth" / "masks" / cam
+                                            / f"{i:06d}.png"))
+                              for cam in CAMERAS for i in range(N_FRAMES)]))
+
+    out = tmp_path / "out"
+    assert main(["key", str(take), "-o", str(out), "--workers", "2"]) == 0
+    printed = capsys.readouterr().out
+    original, balanced = mean_iou(keyed), mean_iou(out)
+    report = json.loads((out / "key.json").read_text())
+    for cam in CAMERAS:
+        s = report["screen"][cam]
+        assert s["frames"] == N_FRAMES
+        np.testing.assert_allclose(s["median_gain"], DRIFT, rtol=0.01)
+        assert f"camera {cam}: the screen differs from its background model" in printed
+    off = tmp_path / "off"
+    run_key(take, off, workers=2, progress=False, key_config=KeyConfig(balance=False))
+    unbalanced = mean_iou(off)
+    print(f"original {original:.4f}, drifted and rebalanced {balanced:.4f}, "
+          f"without the balance {unbalanced:.4f}")
+    assert balanced >= original - 0.002 and unbalanced < 0.8, (original, balanced, unbalanced)
+
+
+def test_an_unchanged_take_is_keyed_as_before(small_session) -> None:
+    """Where the screen matches its model the balance finds nothing to change: the same
+    matte, bit for bit, as with it off."""
+    model = background_from_plates("cam01", [read_rgb(small_session / "background" / "cam01"
+                                                      / "000000.png")])
+    rgb = read_rgb(small_session / "cam01" / "000002.png")
+    on, off = key_frame(rgb, model), key_frame(rgb, model, KeyConfig(balance=False))
+    assert on.screen_gain is None
+    np.testing.assert_array_equal(on.alpha, off.alpha)
+
+
+@pytest.mark.parametrize("device", ["cpu"])
+def test_torch_keyer_balances_as_numpy(small_session, device) -> None:
+    torch = pytest.importorskip("torch")
+    from capture.keying.torch_key import TorchKeyer
+
+    model = background_from_plates("cam00", [read_rgb(small_session / "background" / "cam00"
+                                                      / "000000.png")])
+    frames = np.stack([drifted(read_rgb(small_session / "cam00" / f"{i:06d}.png"))
+                       for i in (1, 4)])
+    keyer = TorchKeyer(model, device=device)
+    result = keyer.key(torch.as_tensor(frames))
+    masks = keyer.masks(result)
+    for b in range(2):
+        ref = key_frame(frames[b], model)
+        assert ref.screen_gain is not None
+        assert (masks[b] != ref.mask).mean() <= 1e-3 and ref.mask.sum() > 1000
