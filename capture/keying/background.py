@@ -23,7 +23,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from capture.keying.matte import KeyConfig, chroma_distance, dilate, gaussian
+from capture.keying.matte import (
+    BALANCE_PX,
+    KeyConfig,
+    chroma_distance,
+    dilate,
+    gaussian,
+    screen_gains,
+)
 from capture.keying.sensor import cfa_channel_map, prepare_frame
 from rig.errors import ConfigError, FileFormatError, ShapeError
 from rig.fileio import atomic_path
@@ -89,6 +96,12 @@ class BackgroundConfig:
     """Estimation: pixels this close to a non-screen pixel are not used (edges, demosaicing)."""
     min_green_excess: float = 0.3
     """Estimation: (G - max(R, B)) / G above which a pixel seeds the smooth chroma model."""
+    plate_outlier_sigma: float = 5.0
+    """Three or more plates: a plate's pixel further than this many noise sigmas (per channel,
+    root mean square over the three) from the plates' median is not the empty studio
+    (:func:`robust_plate_mean`)."""
+    plate_outlier_grow_px: int = 2
+    """... and neither are its neighbours this close (the blurred edge of what was there)."""
 
 
 # ------------------------------------------------------------------------------ noise model
@@ -144,6 +157,50 @@ def _linear_frames(camera: str, frames: Iterable[np.ndarray], key: KeyConfig,
 
 
 # ---------------------------------------------------------------------------- from plates
+def _block_means(lin: np.ndarray, f: int) -> np.ndarray:
+    h, w = lin.shape[:2]
+    if f <= 1:
+        return lin
+    return cv2.resize(lin[:h // f * f, :w // f * f], (w // f, h // f),
+                      interpolation=cv2.INTER_AREA)
+
+
+def robust_plate_mean(lins: Sequence[np.ndarray], cfa: str | None, key: KeyConfig,
+                      cfg: BackgroundConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(the mean (H, W, 3) of three or more linear plates (H, W, 3) without what is not the
+    empty studio in them, the plate most like the others, for the noise fit).
+
+    Each plate is first brought to the per-pixel median's white balance and exposure
+    (:func:`capture.keying.matte.screen_gains`: a plate video's automatic modes still
+    settling); then a plate's pixel more than ``plate_outlier_sigma`` noise sigmas (over the
+    three channels) from the median, grown by ``plate_outlier_grow_px``, is left out of the
+    mean there: someone walking out of the volume in the first frames of a plate video, a
+    door, a flicker. Where every plate is left out the median stands."""
+    stack = np.stack([np.asarray(x, np.float32) for x in lins])  # (n, H, W, 3)
+    med = np.median(stack, axis=0)
+    k = int(np.argmin([np.mean(np.abs(x - med)) for x in stack]))
+    noise = fit_noise(stack[k], gaussian(med, cfg.smooth_sigma_px), cfa)
+    h, w = med.shape[:2]
+    f = max(1, min(h, w) // BALANCE_PX)
+    med_blocks = _block_means(med, f)
+    for i in range(len(stack)):
+        g = screen_gains(_block_means(stack[i], f), med_blocks, noise, key, f)
+        if g is not None:
+            stack[i] /= g
+    med = np.median(stack, axis=0)
+    var = noise[0] * np.maximum(gaussian(med, cfg.smooth_sigma_px), 0.0) + noise[1] ** 2
+    kernel = np.ones((2 * cfg.plate_outlier_grow_px + 1,) * 2, np.uint8)
+    keep = np.empty(stack.shape[:3], bool)
+    for i in range(len(stack)):
+        z2 = np.sum((stack[i] - med) ** 2 / var, axis=-1)
+        bad = (z2 > 3.0 * cfg.plate_outlier_sigma ** 2).astype(np.uint8)
+        keep[i] = cv2.dilate(bad, kernel) == 0
+    count = keep.sum(axis=0)
+    total = np.einsum("nhw,nhwc->hwc", keep.astype(np.float32), stack)
+    mean = np.where(count[..., None] > 0, total / np.maximum(count, 1)[..., None], med)
+    return mean.astype(np.float32), stack[k]
+
+
 def background_from_plates(camera: str, plates: Sequence[np.ndarray], key: KeyConfig | None = None,
                            config: BackgroundConfig | None = None,
                            raw_pattern: str | None = None) -> BackgroundModel:
@@ -154,9 +211,13 @@ def background_from_plates(camera: str, plates: Sequence[np.ndarray], key: KeyCo
     if not plates:
         raise ConfigError(f"camera {camera!r}: no background plates")
     lins, cfa = _linear_frames(camera, plates, key, raw_pattern, "background plates")
-    mean = np.asarray(np.mean(lins, axis=0, dtype=np.float32)) if len(lins) > 1 else lins[0]
+    if len(lins) >= 3:
+        mean, typical = robust_plate_mean(lins, cfa, key, cfg)
+    else:
+        mean = np.asarray(np.mean(lins, axis=0, dtype=np.float32)) if len(lins) > 1 else lins[0]
+        typical = lins[0]
     smooth = gaussian(mean, cfg.smooth_sigma_px)
-    noise = fit_noise(lins[0], smooth, cfa)
+    noise = fit_noise(typical, smooth, cfa)
     return BackgroundModel(camera=camera, linear=smooth.astype(np.float32), noise=noise,
                            source="plates", n_frames=len(lins), cfa=cfa)
 

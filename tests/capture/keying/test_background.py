@@ -7,11 +7,13 @@ import numpy as np
 import pytest
 
 from capture.keying.background import (
+    BackgroundConfig,
     BackgroundModel,
     background_from_plates,
     estimate_background,
     fit_noise,
     load_background,
+    robust_plate_mean,
     save_background,
 )
 from capture.keying.matte import KeyConfig, chroma_distance, key_frame
@@ -65,6 +67,70 @@ def test_noise_model_fit() -> None:
     g, f = fit_noise(noisy.astype(np.float32), clean.astype(np.float32), None)
     assert abs(g / gain - 1) < 0.15
     assert f < 3 * floor
+
+
+def test_plates_with_someone_in_them() -> None:
+    """Five noisy plates of an uneven screen, the third 8 % brighter (a plate video's
+    exposure settling) and with a person-sized patch of something else in it, the fourth with
+    a flicker-dark band: the mean leaves out the patch and the band (within 3 px of them) and
+    equals the clean plates' mean elsewhere, to the noise of the means."""
+    rng = np.random.default_rng(5)
+    h, w = 160, 192
+    yy, xx = np.mgrid[0:h, 0:w] / float(w)
+    clean = np.stack([0.02 + 0.01 * xx, 0.25 + 0.1 * xx * yy, 0.05 + 0.02 * yy], -1)
+    gain, floor = 1e-4, 3e-4
+
+    def plate() -> np.ndarray:
+        return (clean + rng.normal(size=clean.shape) * np.sqrt(gain * clean + floor ** 2)
+                ).astype(np.float32)
+
+    plates = [plate() for _ in range(5)]
+    plates[2] = plates[2] * np.float32(1.08)
+    plates[2][40:120, 60:100] = (0.3, 0.2, 0.15)  # someone walking out
+    plates[3][10:14, :] *= np.float32(0.7)          # a dark band
+    mean, typical = robust_plate_mean(plates, None, KeyConfig(), BackgroundConfig())
+    assert typical is not None and typical.shape == clean.shape
+    sd = np.sqrt(gain * clean + floor ** 2)
+    err = (mean - clean) / sd
+    # inside the patch 4 plates remain (sd / 2), elsewhere 5 with the brighter one rescaled
+    assert np.abs(err[40:120, 60:100]).max() < 3.0
+    assert np.abs(err[10:14]).max() < 3.0
+    assert np.sqrt(np.mean(err[130:, :] ** 2)) < 0.6  # the mean of 5: sd / sqrt(5) = 0.45
+    naive = np.mean(plates, axis=0)
+    assert np.abs((naive - clean) / sd)[40:120, 60:100].max(axis=-1).min() > 5  # plain mean
+
+
+def test_plate_video_with_the_subject_in_its_first_frame(small_session, keyed, tmp_path
+                                                         ) -> None:
+    """Plates of four empty-studio frames and one with the subject in it (the take's first
+    frame): keyed as with the clean plate alone. Measured on the 384 px hard-case take
+    (plates + motion key): 0.9800 mean IoU with one or two such frames among six plates, the
+    plain mean of the plates 0.909 and 0.891; here (the test session) within 0.002 of the
+    clean plate's 0.980."""
+    import shutil
+
+    from rig.cli.main import main
+    from tests.capture.keying.conftest import CAMERAS
+
+    take = tmp_path / "take"
+    for cam in CAMERAS:
+        shutil.copytree(small_session / cam, take / cam)
+        (take / "background" / cam).mkdir(parents=True)
+        for i in range(4):
+            shutil.copy(small_session / "background" / cam / "000000.png",
+                        take / "background" / cam / f"{i:06d}.png")
+        shutil.copy(small_session / cam / "000000.png", take / "background" / cam / "000004.png")
+    out = tmp_path / "out"
+    assert main(["key", str(take), "-o", str(out), "--workers", "2"]) == 0
+
+    def mean_iou(folder):
+        return float(np.mean([iou(read_mask(folder / cam / f"{i:06d}.png"),
+                                  read_mask(small_session / "ground_truth" / "masks" / cam
+                                            / f"{i:06d}.png"))
+                              for cam in CAMERAS for i in range(6)]))
+
+    clean, robust = mean_iou(keyed), mean_iou(out)
+    assert robust >= clean - 0.002, (clean, robust)
 
 
 def test_storage_round_trip(tmp_path) -> None:
