@@ -284,6 +284,10 @@ class Recorder:
                     raise ConfigError(f"camera {cam.name!r}: pixel format {cam.pixel_format!r} "
                                       f"is not one the recorder handles "
                                       f"({', '.join(PIXEL_FORMATS)})")
+                if cam.pixel_format == "YUV422_8" and cam.image_size[0] % 2:
+                    raise ConfigError(f"camera {cam.name!r}: YUV422_8 needs an even image "
+                                      f"width (one chroma pair every two pixels), got "
+                                      f"{cam.image_size[0]}")
         except BaseException:
             for cam in opened:
                 with contextlib.suppress(DeviceError):

@@ -18,6 +18,7 @@ from capture.record.recorder import RecordConfig, Recorder
 from capture.session.export import export_images
 from capture.session.verify import verify_session
 from rig.drivers.simulated.hardware import Fate, FaultPlan, decode_test_pattern, render_test_pattern
+from rig.errors import ConfigError
 from rig.formats.images import read_rgb
 from rig.formats.session import open_session
 from tests.capture.simstudio import RATE_HZ, delivered, fates, sim_studio
@@ -154,6 +155,9 @@ def test_packed_422_is_recorded_as_it_arrives(tmp_path):
             png = read_rgb(tmp_path / "png" / "cam01" / f"{ti:06d}.png")
             np.testing.assert_array_equal(png, rgb)
     assert verify_session(tmp_path / "session").ok
+    with sim_studio(1, {}, pixel_format="YUV422_8", image_size=(63, 48)) as hw:
+        with pytest.raises(ConfigError, match="cam00.*YUV422_8 needs an even image width"):
+            record(hw, tmp_path / "odd", 5)
 
 
 class SlowStream(ChunkStreamWriter):
