@@ -197,6 +197,14 @@ class SessionSource:
             return _rebuilt(rgb, luma, (2, 1), self.chroma_siting(camera) or "centre")
         return self.session.read(camera, int(frame))
 
+    def lossy(self, camera: str) -> bool:
+        """Whether the camera delivered its frames compressed (``CameraInfo.delivered_codec``,
+        a webcam's MJPG decoded by the driver): their coding error (``--codec-noise``)."""
+        from capture.keying.codec import is_lossy
+
+        codec = self.session.camera_info(camera).delivered_codec
+        return codec is not None and is_lossy(codec)
+
     def chroma_siting(self, camera: str) -> str | None:
         """Where a packed 4:2:2 camera's chroma samples sit (``--chroma-siting``, or told from
         its first frame: :func:`capture.keying.codec.chroma_siting`; V4L2 defines YUYV's

@@ -303,7 +303,9 @@ class Recorder:
             host=self.host, serial=cam.serial,
             driver=self.drivers.get(cam.name, type(cam).__name__),
             frame_id_bits=cam.frame_id_bits, frame_id_skips_zero=cam.frame_id_skips_zero,
-            settings={k: v for k, v in asdict(s).items() if v is not None})
+            settings={k: v for k, v in asdict(s).items() if v is not None},
+            # a driver that decodes compressed frames says how they came (V4L2's MJPG)
+            delivered_codec=getattr(cam, "delivered_codec", None))
 
     def _ring_slots(self, info: CameraInfo) -> int:
         frame_bytes = math.prod(info.frame_shape) * info.dtype.itemsize

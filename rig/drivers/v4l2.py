@@ -159,6 +159,12 @@ class V4L2Camera(StreamingCamera):
         return self._fourcc
 
     @property
+    def delivered_codec(self) -> str | None:
+        """``mjpeg`` when the device sends MJPG (decoded here to RGB8: the JPEG's coding error
+        is in the pixels, ``CameraInfo.delivered_codec``), else None."""
+        return "mjpeg" if self._fourcc == "MJPG" else None
+
+    @property
     def is_connected(self) -> bool:
         return self._dev is not None and self._connected
 

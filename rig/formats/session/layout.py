@@ -242,6 +242,10 @@ class CameraInfo:
     frame_id_skips_zero: bool | None = None
     settings: dict[str, Any] = field(default_factory=dict)
     """Camera settings applied for the recording (exposure_us, gain_db, trigger ...)."""
+    delivered_codec: str | None = None
+    """The compression the camera delivered its frames in before the driver decoded them
+    (FFmpeg's decoder name: ``mjpeg`` for a V4L2 webcam's MJPG mode); None: uncompressed. Its
+    coding error is in the stored pixels (the keyer adds it to its noise model)."""
 
     @property
     def dtype(self) -> np.dtype:
@@ -271,7 +275,8 @@ class CameraInfo:
                        serial=d.get("serial"), driver=d.get("driver"),
                        frame_id_bits=d.get("frame_id_bits"),
                        frame_id_skips_zero=d.get("frame_id_skips_zero"),
-                       settings=dict(d.get("settings") or {}))
+                       settings=dict(d.get("settings") or {}),
+                       delivered_codec=d.get("delivered_codec"))
         except (KeyError, TypeError, IndexError, ValueError) as err:
             raise FileFormatError(path, f"malformed camera description ({err!r})") from err
         if info.pixel_format not in PIXEL_FORMATS or info.codec not in CODECS:

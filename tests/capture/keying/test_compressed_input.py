@@ -587,3 +587,45 @@ def test_yuyv_session_keyed_with_its_chroma_rebuilt(small_session, keyed, tmp_pa
     assert main(["key", str(rgb8), "-o", str(tmp_path / "o"), "--chroma-siting", "left"]) == 2
     err = capsys.readouterr().err.strip()
     assert "no camera of the session" in err and "YUV422_8" in err and "\n" not in err
+
+
+def test_mjpg_webcam_session_gets_the_coding_error(small_session, tmp_path) -> None:
+    """A session of webcams in MJPG mode: the V4L2 driver decodes each JPEG to RGB8 (libjpeg,
+    via OpenCV) and records ``delivered_codec: mjpeg``, so the keyer adds the JPEG's coding
+    error to its noise model as for JPEG files. Frames and plates at quality 90; measured:
+    0.9647 mean IoU, 0.9154 with ``--codec-noise off`` (what the keyer gave such sessions
+    before; the PNGs 0.980)."""
+    def decoded(rgb: np.ndarray) -> np.ndarray:
+        ok, buf = cv2.imencode(".jpg", rgb[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 90])
+        assert ok
+        return cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1].copy()
+
+    def session(root: Path, frames: dict[str, list[np.ndarray]]) -> Path:
+        h, w = next(iter(frames.values()))[0].shape[:2]
+        infos = [CameraInfo(cam, (w, h), "RGB8", delivered_codec="mjpeg") for cam in frames]
+        with SessionWriter(root, infos, host="h") as out:
+            for cam, images in frames.items():
+                for ti, rgb in enumerate(images):
+                    out.write(cam, ti, decoded(rgb), device_frame_id=ti + 1,
+                              device_timestamp_ns=ti, host_ns=ti)
+        return root
+
+    take = session(tmp_path / "take", {
+        cam: [read_rgb(small_session / cam / f"{i:06d}.png") for i in range(N_FRAMES)]
+        for cam in CAMERAS})
+    plates = session(tmp_path / "plates", {
+        cam: [read_rgb(p) for p in sorted((small_session / "background" / cam).glob("*.png"))]
+        for cam in CAMERAS})
+    with open_session(take) as s:
+        assert s.camera_info("cam00").delivered_codec == "mjpeg"
+    ious = {}
+    for noise in ("auto", "off"):
+        out = tmp_path / f"out_{noise}"
+        assert main(["key", str(take), "--background", str(plates), "-o", str(out),
+                     "--workers", "2", "--codec-noise", noise]) == 0
+        report = json.loads((out / "key.json").read_text())
+        assert {b["coding_error"] for b in report["backgrounds"]} == (
+            {3.0} if noise == "auto" else {0.0})
+        ious[noise] = mean_iou(out, small_session)
+    print(ious)
+    assert ious["auto"] >= MIN_IOU and ious["auto"] > ious["off"] + 0.01, ious

@@ -175,7 +175,8 @@ def fourcc(code: str) -> int:
 FORMATS: dict[str, tuple[str, int]] = {
     "GREY": ("8-bit Greyscale", 1), "Y16 ": ("16-bit Greyscale", 2),
     "RGGB": ("8-bit Bayer RGRG/GBGB", 1), "RGB3": ("24-bit RGB 8-8-8", 3),
-    "YUYV": ("YUYV 4:2:2", 2)}
+    "YUYV": ("YUYV 4:2:2", 2), "MJPG": ("Motion-JPEG", 3)}
+"""(MJPG: 3 bytes a pixel bounds ``sizeimage``; a frame is as long as its JPEG.)"""
 
 
 @functools.lru_cache(maxsize=16)
@@ -187,7 +188,7 @@ def _base(width: int, height: int, code: str) -> np.ndarray:
         return (ramp % 256).astype(np.uint8)
     if code == "Y16 ":
         return (ramp * 257 % 65536).astype(np.uint16)
-    if code == "RGB3":
+    if code in ("RGB3", "MJPG"):
         return np.stack([ramp % 256, (ramp + 85) % 256, (ramp + 170) % 256], -1).astype(np.uint8)
     return ramp
 
@@ -196,7 +197,8 @@ def pattern(sequence: int, width: int, height: int, code: str) -> np.ndarray:
     """The bytes-per-line-packed image the fake sends as frame ``sequence``, as a numpy array:
     (H, W) uint8 ``(x + 2 y + seq) % 256`` for GREY / RGGB, (H, W) uint16 ``257 (x + 2 y +
     seq) % 65536`` for Y16, (H, W, 3) uint8 for RGB3 (three shifted ramps) and (H, 2 W) uint8
-    (Y U Y V bytes) for YUYV."""
+    (Y U Y V bytes) for YUYV; for MJPG the JPEG (OpenCV, quality 95) of RGB3's image, as a
+    1-D uint8 array."""
     base = _base(width, height, code)
     if code in ("GREY", "RGGB", "RGB3"):
         return base + np.uint8(sequence % 256)  # uint8 arithmetic wraps mod 256
@@ -208,6 +210,14 @@ def pattern(sequence: int, width: int, height: int, code: str) -> np.ndarray:
         yuyv[:, 1::4] = 128 + (sequence % 32)                          # U
         yuyv[:, 3::4] = 128 - (sequence % 32)                          # V
         return yuyv
+    if code == "MJPG":
+        import cv2
+
+        rgb = base + np.uint8(sequence % 256)
+        ok, jpeg = cv2.imencode(".jpg", np.ascontiguousarray(rgb[..., ::-1]),
+                                [cv2.IMWRITE_JPEG_QUALITY, 95])
+        assert ok
+        return jpeg.reshape(-1)
     raise ValueError(code)
 
 

@@ -192,6 +192,27 @@ def test_pixel_formats(fake, settings, options, check):
     np.testing.assert_array_equal(frame.image, want)
 
 
+def test_mjpg_is_decoded_and_says_so(fake):
+    """A webcam's MJPG: decoded to RGB8 (OpenCV), the camera telling the recorder its frames
+    came compressed (``delivered_codec``, recorded in camera.json for the keyer's coding
+    error)."""
+    import cv2
+
+    cam, _ = _camera(fake, fourcc="MJPG")
+    with cam:
+        cam.configure(CameraSettings(trigger_source="free-run", frame_rate_hz=200.0))
+        assert (cam.fourcc, cam.pixel_format, cam.delivered_codec) == ("MJPG", "RGB8", "mjpeg")
+        cam.start()
+        (frame,) = _read(cam, 1)
+    jpeg = pattern(frame.device_frame_id, 96, 64, "MJPG")
+    want = cv2.imdecode(jpeg, cv2.IMREAD_COLOR)[..., ::-1]
+    np.testing.assert_array_equal(frame.image, want)
+    cam2, _ = _camera(fake, name="cam01", fourcc="YUYV")
+    with cam2:
+        cam2.configure(CameraSettings(trigger_source="free-run", frame_rate_hz=200.0))
+        assert cam2.delivered_codec is None
+
+
 def test_refusals_name_the_fix(fake):
     cam, _ = _camera(fake)
     with cam:
