@@ -515,23 +515,46 @@ def test_chroma_siting_of_real_footage() -> None:
         assert chroma_siting(rgb, luma, factors) == "centre", cam
 
 
-def yuyv_session(root: Path, frames: dict[str, list[np.ndarray]]) -> Path:
-    """A recorder session whose cameras record packed 4:2:2 (``YUV422_8``), as the suite's
-    V4L2 driver stores a webcam's YUYV: each RGB frame converted by FFmpeg's swscale (the
-    encoder side, independent of the suite's decoder)."""
-    h, w = next(iter(frames.values()))[0].shape[:2]
-    infos = [CameraInfo(cam, (w, h), "YUV422_8") for cam in frames]
-    with SessionWriter(root, infos, host="h", compress="zstd", frame_rate_hz=50.0) as out:
-        for cam, images in frames.items():
-            for ti, rgb in enumerate(images):
-                packed = av.VideoFrame.from_ndarray(rgb, format="rgb24").reformat(
-                    format="yuyv422")
-                plane = packed.planes[0]
-                data = np.frombuffer(plane, np.uint8).reshape(h, plane.line_size)[:, :2 * w]
-                out.write(cam, ti, np.ascontiguousarray(data).reshape(h, w, 2),
-                          device_frame_id=ti + 1, device_timestamp_ns=20_000_000 * ti,
-                          host_ns=20_000_000 * ti)
-    return root
+def as_yuyv(rgb: np.ndarray) -> np.ndarray:
+    """(H, W, 2) packed 4:2:2 (``YUV422_8``) of an RGB frame, as a webcam sends YUYV: converted
+    by FFmpeg's swscale (the encoder side, independent of the suite's decoder)."""
+    h, w = rgb.shape[:2]
+    plane = av.VideoFrame.from_ndarray(rgb, format="rgb24").reformat(format="yuyv422").planes[0]
+    data = np.frombuffer(plane, np.uint8).reshape(h, plane.line_size)[:, :2 * w]
+    return np.ascontiguousarray(data).reshape(h, w, 2)
+
+
+def as_mjpg(rgb: np.ndarray) -> np.ndarray:
+    """An RGB frame through a webcam's MJPG mode and the V4L2 driver's decode: JPEG at quality
+    90, decoded by libjpeg (OpenCV)."""
+    ok, buf = cv2.imencode(".jpg", rgb[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 90])
+    assert ok
+    return cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1].copy()
+
+
+def recorded_sessions(small_session: Path, root: Path, pixel_format: str, convert,
+                      delivered_codec: str | None = None) -> tuple[Path, Path]:
+    """The test session's frames and its plates as two recorder sessions (``root/take``,
+    ``root/plates``) whose cameras record ``pixel_format``, each RGB frame passed through
+    ``convert`` as the camera and its driver would."""
+    out = []
+    for name, files in (
+            ("take", {cam: [small_session / cam / f"{i:06d}.png" for i in range(N_FRAMES)]
+                      for cam in CAMERAS}),
+            ("plates", {cam: sorted((small_session / "background" / cam).glob("*.png"))
+                        for cam in CAMERAS})):
+        h, w = read_rgb(files[CAMERAS[0]][0]).shape[:2]
+        infos = [CameraInfo(cam, (w, h), pixel_format, delivered_codec=delivered_codec)
+                 for cam in files]
+        with SessionWriter(root / name, infos, host="h", compress="zstd",
+                           frame_rate_hz=50.0) as session:
+            for cam, paths in files.items():
+                for ti, path in enumerate(paths):
+                    session.write(cam, ti, convert(read_rgb(path)), device_frame_id=ti + 1,
+                                  device_timestamp_ns=20_000_000 * ti,
+                                  host_ns=20_000_000 * ti)
+        out.append(root / name)
+    return out[0], out[1]
 
 
 def test_yuyv_session_keyed_with_its_chroma_rebuilt(small_session, keyed, tmp_path, capsys
@@ -541,12 +564,7 @@ def test_yuyv_session_keyed_with_its_chroma_rebuilt(small_session, keyed, tmp_pa
     a packed 4:2:2 video. Measured: 0.977 mean IoU against the PNGs' 0.980; the same frames
     converted to RGB with the chroma repeated over each pair (what the suite stored before it
     kept YUYV as it arrives) 0.968."""
-    take = yuyv_session(tmp_path / "take", {
-        cam: [read_rgb(small_session / cam / f"{i:06d}.png") for i in range(N_FRAMES)]
-        for cam in CAMERAS})
-    plates = yuyv_session(tmp_path / "plates", {
-        cam: [read_rgb(p) for p in sorted((small_session / "background" / cam).glob("*.png"))]
-        for cam in CAMERAS})
+    take, plates = recorded_sessions(small_session, tmp_path, "YUV422_8", as_yuyv)
     out = tmp_path / "out"
     assert main(["key", str(take), "--background", str(plates), "-o", str(out),
                  "--workers", "2"]) == 0
@@ -595,27 +613,7 @@ def test_mjpg_webcam_session_gets_the_coding_error(small_session, tmp_path) -> N
     error to its noise model as for JPEG files. Frames and plates at quality 90; measured:
     0.9647 mean IoU, 0.9154 with ``--codec-noise off`` (what the keyer gave such sessions
     before; the PNGs 0.980)."""
-    def decoded(rgb: np.ndarray) -> np.ndarray:
-        ok, buf = cv2.imencode(".jpg", rgb[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 90])
-        assert ok
-        return cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1].copy()
-
-    def session(root: Path, frames: dict[str, list[np.ndarray]]) -> Path:
-        h, w = next(iter(frames.values()))[0].shape[:2]
-        infos = [CameraInfo(cam, (w, h), "RGB8", delivered_codec="mjpeg") for cam in frames]
-        with SessionWriter(root, infos, host="h") as out:
-            for cam, images in frames.items():
-                for ti, rgb in enumerate(images):
-                    out.write(cam, ti, decoded(rgb), device_frame_id=ti + 1,
-                              device_timestamp_ns=ti, host_ns=ti)
-        return root
-
-    take = session(tmp_path / "take", {
-        cam: [read_rgb(small_session / cam / f"{i:06d}.png") for i in range(N_FRAMES)]
-        for cam in CAMERAS})
-    plates = session(tmp_path / "plates", {
-        cam: [read_rgb(p) for p in sorted((small_session / "background" / cam).glob("*.png"))]
-        for cam in CAMERAS})
+    take, plates = recorded_sessions(small_session, tmp_path, "RGB8", as_mjpg, "mjpeg")
     with open_session(take) as s:
         assert s.camera_info("cam00").delivered_codec == "mjpeg"
     ious = {}
