@@ -705,6 +705,12 @@ def _log_mode(x: np.ndarray, y: np.ndarray | None = None) -> tuple[float, ...]:
     return rng[0] + (int(i2) + 0.5) * _LOG_BIN, rng[0] + (int(j2) + 0.5) * _LOG_BIN
 
 
+SCREEN_LOG_REACH = 0.25
+""":func:`screen_gains`: blocks within this log ratio of the screen's tint (about 28 %) are the
+screen, whatever their light; a subject's colour is further from the screen's."""
+CLEAR_FRAC = 0.5
+""":func:`screen_gains`: the densest cluster must hold at least this share of the screen's
+blocks (and of those, one level this share) to stand for a change of the whole screen."""
 BALANCE_PX = 96
 """:func:`screen_gains` looks at the frame in blocks, about this many across (sensor noise
 averaged away: the screen's red and blue are a few codes)."""
@@ -725,7 +731,12 @@ def screen_gains(lin: np.ndarray, bg: np.ndarray, noise: tuple[float, float],
     those blocks (the unshadowed screen outnumbers shadows). The cluster's reach is
     ``balance_window`` or three noise sigmas of the channel, whichever is wider; ``g`` is the
     least-squares scale over the blocks within it. The subject's blocks scatter and do not
-    move the mode while the screen is the largest uniform region of the frame."""
+    move the mode while the screen is the largest uniform region of the frame. A change that
+    is not one scale for the whole screen is left alone: fewer than :data:`CLEAR_FRAC` of the
+    screen's blocks (within :data:`SCREEN_LOG_REACH` of its tint, or three times the cluster's
+    reach) in the tint's cluster gives
+    None; fewer of those at one level gives the tint's scale only (green 1: a light dimmed on
+    one side is a brightness the local shadow factor follows)."""
     valid = np.all(bg > np.float32(1e-3), axis=-1) & np.all(lin > np.float32(1e-4), axis=-1)
     if valid.sum() < config.balance_min_frac * valid.size:
         return None
@@ -737,13 +748,20 @@ def screen_gains(lin: np.ndarray, bg: np.ndarray, noise: tuple[float, float],
     r1, r2 = float(np.hypot(reach[0], reach[1])), float(np.hypot(reach[2], reach[1]))
     m1, m2 = _log_mode(c1, c2)
     near = (np.abs(c1 - m1) < r1) & (np.abs(c2 - m2) < r2)
-    if near.sum() < config.balance_min_frac * valid.size:
-        return None
+    # the screen's blocks, however tinted (a subject's colour is far from the screen's)
+    wide1, wide2 = max(SCREEN_LOG_REACH, 3.0 * r1), max(SCREEN_LOG_REACH, 3.0 * r2)
+    screen = (np.abs(c1 - m1) < wide1) & (np.abs(c2 - m2) < wide2)
+    if near.sum() < max(config.balance_min_frac * valid.size, CLEAR_FRAC * screen.sum()):
+        return None  # no single tint: the light changed differently across the screen
     (lg,) = _log_mode(lr[near, 1])
-    near &= np.abs(lr[:, 1] - lg) < reach[1]
-    if near.sum() < config.balance_min_frac * valid.size:
-        return None
-    g = (np.sum(p[near] * b[near], axis=0) / np.sum(b[near] * b[near], axis=0)).astype(np.float32)
+    level = near & (np.abs(lr[:, 1] - lg) < reach[1])
+    if level.sum() >= CLEAR_FRAC * near.sum():
+        sel = level
+        g = np.sum(p[sel] * b[sel], axis=0) / np.sum(b[sel] * b[sel], axis=0)
+    else:  # no single level (a light dimmed on one side): the tint only, the local shadow
+        # factor follows the brightness
+        g = np.exp(np.array([np.median(c1[near]), 0.0, np.median(c2[near])]))
+    g = g.astype(np.float32)
     return None if np.all(np.abs(g - 1.0) < 0.002) else g
 
 

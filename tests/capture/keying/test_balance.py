@@ -52,7 +52,7 @@ def test_screen_gains_against_the_applied_ones() -> None:
     noise = (1e-4, 3e-4)
     cfg = KeyConfig()
 
-    def frame(gains, cover):
+    def frame(gains, cover, noise=noise):
         lin = bg * np.asarray(gains, np.float64)
         lin = np.where(cover[..., None], subject, lin)
         sd = np.sqrt(noise[0] * np.abs(lin) + noise[1] ** 2)
@@ -66,6 +66,16 @@ def test_screen_gains_against_the_applied_ones() -> None:
     full = np.ones((h, w), bool)
     full[:4, :4] = False  # the subject fills the frame: no screen to measure
     assert screen_gains(frame((1.2, 1.0, 0.85), full), bg, noise, cfg) is None
+    # not one change for the whole screen: a light dimmed on one side (+-20 % across the
+    # frame) is no level, only the tint is taken; a tint that changes across it is no tint
+    ramp = np.linspace(0.8, 1.2, w)[None, :, None]
+    g = screen_gains(frame((1.1, 1.0, 0.9), covered) * ramp.astype(np.float32), bg, noise, cfg)
+    assert g is not None and g[1] == 1.0
+    np.testing.assert_allclose(g[[0, 2]], (1.1, 0.9), rtol=0.01)
+    tint = np.stack([np.linspace(0.7, 1.3, w), np.ones(w), np.linspace(1.3, 0.7, w)], -1)
+    low = (1e-5, 1e-4)  # blocks of 4 x 4 pixels, as the keyer gives it at 384 px
+    assert screen_gains(frame((1, 1, 1), covered, low) * tint[None].astype(np.float32), bg,
+                        low, cfg) is None
 
 
 def test_a_drifted_take_keys_like_the_original(small_session, keyed, tmp_path, capsys
