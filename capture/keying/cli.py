@@ -522,13 +522,14 @@ def background_job(spec: SourceSpec, camera: str, opts: KeyJobOptions) -> dict[s
         _check_plate_size(src, camera, model, opts, None)
         model = replace(model, chroma_siting=_siting_of(src, camera))
         save_background(model, path)
+        model = load_background(path)  # as the key jobs (and a resumed run) read it
     w, h = model.image_size
     return {"camera": camera, "source": model.source, "frames": model.n_frames,
             "coverage": round(model.coverage, 4),
             "unseen_px": int(round((1.0 - model.coverage) * w * h)), "cfa": model.cfa,
             "noise": [float(model.noise[0]), float(model.noise[1])],
             "coding_error": model.coding_error, "chroma_siting": model.chroma_siting,
-            "corrupt": corrupt}
+            "screen": _screen_of(src, camera, model, opts), "corrupt": corrupt}
 
 
 def _siting_of(src, camera: str) -> str | None:
@@ -646,7 +647,6 @@ def key_job(spec: SourceSpec, camera: str, frames: list[str], opts: KeyJobOption
     pattern = src.raw_pattern(camera)
     first = _FirstPass(src, camera, model, opts, pattern)
     done, corrupt = 0, []
-    gains: list[list[float] | None] = []
     for f in frames:
         own = first.get(f)
         if own is None:
@@ -683,10 +683,8 @@ def key_job(spec: SourceSpec, camera: str, frames: list[str], opts: KeyJobOption
         if f == opts.preview_frame(camera) and not preview_png.is_file():
             atomic_write_image(preview_png, preview_image(image, result.mask, opts.key,
                                                           pattern))
-        gains.append(None if result.screen_gain is None
-                     else [float(v) for v in result.screen_gain])
         done += 1
-    return {"camera": camera, "keyed": done, "corrupt": corrupt, "gains": gains}
+    return {"camera": camera, "keyed": done, "corrupt": corrupt}
 
 
 # --------------------------------------------------------------------------------- the run
@@ -742,20 +740,44 @@ class KeySummary:
     """Frames whose outputs existed already (resume)."""
     corrupt: list[dict[str, str]] = field(default_factory=list)
     backgrounds: list[dict[str, Any]] = field(default_factory=list)
-    screen: dict[str, dict[str, Any]] = field(default_factory=dict)
-    """Per camera, of the frames keyed in this run, how the screen differed from the camera's
-    background model (:func:`capture.keying.matte.screen_gains`, ``KeyConfig.balance``):
-    ``frames`` keyed against a rescaled model, ``median_gain`` (R, G, B), ``max_change``
-    (the largest ``|gain - 1|`` of any channel and frame)."""
 
 
-def screen_summary(gains: list[list[float] | None]) -> dict[str, Any]:
-    """:attr:`KeySummary.screen` of one camera from its frames' gains (None: not rescaled)."""
-    g = np.array([x for x in gains if x is not None], np.float64).reshape(-1, 3)
-    return {"frames": int(len(g)),
+SCREEN_SAMPLES = 8
+"""Frames of each camera, evenly spread over the take, on which ``studio key`` reports how the
+screen differs from the background model (``key.json``'s ``backgrounds[].screen``); every
+frame is keyed against its own measurement."""
+
+
+def screen_summary(gains: list[np.ndarray | None]) -> dict[str, Any]:
+    """``backgrounds[].screen`` of one camera from sampled frames' gains
+    (:func:`capture.keying.matte.frame_gain`; None: the frame needs none): ``sampled``,
+    ``rescaled`` (of those, the frames keyed against a rescaled model), ``median_gain``
+    (R, G, B over all sampled frames, 1 for those not rescaled), ``max_change`` (the largest
+    ``|gain - 1|`` of any channel and frame)."""
+    g = np.array([np.ones(3) if x is None else x for x in gains], np.float64).reshape(-1, 3)
+    return {"sampled": int(len(g)), "rescaled": int(sum(x is not None for x in gains)),
             "median_gain": [round(float(v), 4) for v in np.median(g, axis=0)] if len(g)
             else [1.0, 1.0, 1.0],
             "max_change": round(float(np.abs(g - 1.0).max()), 4) if len(g) else 0.0}
+
+
+def _screen_of(src, camera: str, model, opts: KeyJobOptions) -> dict[str, Any]:
+    """:func:`screen_summary` of :data:`SCREEN_SAMPLES` frames of the camera (unreadable ones
+    left out: they are listed as corrupt when keyed)."""
+    from capture.keying.matte import frame_gain
+    from capture.keying.sensor import as_rgb
+
+    frames = src.frames(camera)
+    pick = ([frames[int(i)] for i in np.unique(np.linspace(0, len(frames) - 1, SCREEN_SAMPLES)
+                                               .round().astype(int))] if frames else [])
+    gains = []
+    for f in pick:
+        try:
+            rgb, _ = as_rgb(src.read(camera, f), opts.key, src.raw_pattern(camera))
+        except StudioError:
+            continue
+        gains.append(frame_gain(rgb, model, opts.key))
+    return screen_summary(gains)
 
 
 SCREEN_CHANGE_REPORTED = 0.05
@@ -767,9 +789,9 @@ def screen_message(camera: str, s: dict[str, Any]) -> str:
     """The line ``studio key`` prints for a camera whose screen differed from its model."""
     r, g, b = s["median_gain"]
     return (f"camera {camera}: the screen differs from its background model by up to "
-            f"{100 * s['max_change']:.1f} % (median gain R {r:.3f}, G {g:.3f}, B {b:.3f} in "
-            f"{s['frames']} frames): white balance or exposure changed between the plates "
-            f"and the take; each frame was keyed against the model rescaled to its own "
+            f"{100 * s['max_change']:.1f} % (median gain R {r:.3f}, G {g:.3f}, B {b:.3f} over "
+            f"{s['sampled']} sampled frames): white balance or exposure changed between the "
+            f"plates and the take; each frame is keyed against the model rescaled to its own "
             f"screen")
 
 
@@ -914,17 +936,12 @@ def run_key(source: str | Path, out: str | Path, *, workers: int = 1, soft: bool
                 near = {f: neighbours[cam][f] for f in part} if cam in neighbours else None
                 jobs.append((cam_spec, cam, part, opts, motions[cam], near))
 
-        frame_gains: dict[str, list[list[float] | None]] = {}
-
         def done(job, r):
             bar.advance(t_key, len(job[2]))
             summary.keyed += r["keyed"]
             summary.corrupt.extend(r["corrupt"])
-            frame_gains.setdefault(r["camera"], []).extend(r["gains"])
 
         _run_jobs(key_job, jobs, workers, done)
-        summary.screen = {cam: screen_summary(frame_gains[cam]) for cam in names
-                          if cam in frame_gains}
     # a resumed run may have listed the same corrupt frame while estimating and keying
     seen, unique = set(), []
     for c in summary.corrupt:
@@ -1029,9 +1046,10 @@ def key(
     for b in summary.backgrounds:
         if b["source"] == "estimated" and b.get("unseen_px", 0) > 0:
             console.print(unseen_message(b), highlight=False, markup=False)
-    for cam, s in summary.screen.items():
-        if s["max_change"] > SCREEN_CHANGE_REPORTED:
-            console.print(screen_message(cam, s), highlight=False, markup=False)
+    for b in summary.backgrounds:
+        if b["screen"]["max_change"] > SCREEN_CHANGE_REPORTED:
+            console.print(screen_message(b["camera"], b["screen"]), highlight=False,
+                          markup=False)
     if summary.corrupt:
         console.print(f"[bold]{len(summary.corrupt)} corrupt images skipped:[/bold]")
         for c in summary.corrupt:

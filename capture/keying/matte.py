@@ -774,6 +774,16 @@ def balance_blocks(rgb: np.ndarray, background: BackgroundModel, config: KeyConf
     return _block_means(rgb, f, config), background.lowres(f), f
 
 
+def frame_gain(rgb: np.ndarray, background: BackgroundModel, config: KeyConfig
+               ) -> np.ndarray | None:
+    """(3,) the scale of ``background`` to the screen of ``rgb`` (H, W, 3) RGB
+    (:func:`balance_blocks`, :func:`screen_gains`), or None (none, or ``config.balance`` off)."""
+    if not config.balance:
+        return None
+    lin_b, bg_b, f = balance_blocks(rgb, background, config)
+    return screen_gains(lin_b, bg_b, background.noise, config, f)
+
+
 def locate_subject(rgb: np.ndarray, background: BackgroundModel, config: KeyConfig,
                    gain: np.ndarray | None = None) -> tuple[slice, slice] | None:
     """The box (rows, columns) of ``rgb`` (H, W, 3) worth keying at full resolution: where a
@@ -824,10 +834,7 @@ def key_frame(image: np.ndarray, background: BackgroundModel, config: KeyConfig 
     cfa = resolve_cfa(rgb, cfg, raw, background.cfa)
     alpha = np.zeros((h, w), np.float32)
     mask = np.zeros((h, w), bool)
-    gain = None
-    if cfg.balance:  # the screen as this frame sees it (white balance, exposure)
-        lin_b, bg_b, f = balance_blocks(rgb, background, cfg)
-        gain = screen_gains(lin_b, bg_b, background.noise, cfg, f)
+    gain = frame_gain(rgb, background, cfg)  # the screen as this frame sees it
     # the subject covers a small part of the frame: key its box only
     box = locate_subject(rgb, background, cfg, gain)
     if box is None:
@@ -884,5 +891,5 @@ def foreground_rgba(image: np.ndarray, result: KeyResult, background: Background
 
 
 __all__ = ["KeyConfig", "KeyResult", "chroma_distance", "clean_mask", "foreground_rgba",
-           "key_frame", "locate_subject", "mask_box", "plate_corrected_distance",
+           "frame_gain", "key_frame", "locate_subject", "mask_box", "plate_corrected_distance",
            "plate_distance", "screen_gains", "solve_matte", "suppress_spill"]

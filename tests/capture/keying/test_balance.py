@@ -105,11 +105,11 @@ def test_a_drifted_take_keys_like_the_original(small_session, keyed, tmp_path, c
     printed = capsys.readouterr().out
     original, balanced = mean_iou(keyed), mean_iou(out)
     report = json.loads((out / "key.json").read_text())
-    for cam in CAMERAS:
-        s = report["screen"][cam]
-        assert s["frames"] == N_FRAMES
+    for b in report["backgrounds"]:
+        s = b["screen"]
+        assert s["sampled"] == s["rescaled"] == N_FRAMES
         np.testing.assert_allclose(s["median_gain"], DRIFT, rtol=0.01)
-        assert f"camera {cam}: the screen differs from its background model" in printed
+        assert f"camera {b['camera']}: the screen differs from its background model" in printed
     off = tmp_path / "off"
     run_key(take, off, workers=2, progress=False, key_config=KeyConfig(balance=False))
     unbalanced = mean_iou(off)
