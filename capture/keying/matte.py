@@ -722,7 +722,7 @@ def screen_gains(lin: np.ndarray, bg: np.ndarray, noise: tuple[float, float],
     screen of the frame ``lin`` (both (h, w, 3) linear, means over blocks of ``block_px`` x
     ``block_px`` pixels: :func:`balance_blocks`; ``noise`` the model's ``(gain, floor)`` of
     one pixel), or None: no clear screen (fewer than ``balance_min_frac`` of the blocks in
-    its cluster), or ``g`` within 0.2 % of 1.
+    its cluster), no one change of the whole screen (below), or ``g`` within 0.2 % of 1.
 
     Every screen block's ratio to its model is the same up to noise, whatever the screen's
     unevenness (the model holds it), so the frame's screen is the densest cluster of the
@@ -731,12 +731,13 @@ def screen_gains(lin: np.ndarray, bg: np.ndarray, noise: tuple[float, float],
     those blocks (the unshadowed screen outnumbers shadows). The cluster's reach is
     ``balance_window`` or three noise sigmas of the channel, whichever is wider; ``g`` is the
     least-squares scale over the blocks within it. The subject's blocks scatter and do not
-    move the mode while the screen is the largest uniform region of the frame. A change that
-    is not one scale for the whole screen is left alone: fewer than :data:`CLEAR_FRAC` of the
-    screen's blocks (within :data:`SCREEN_LOG_REACH` of its tint, or three times the cluster's
-    reach) in the tint's cluster gives
-    None; fewer of those at one level gives the tint's scale only (green 1: a light dimmed on
-    one side is a brightness the local shadow factor follows)."""
+    move the mode while the screen is the largest uniform region of the frame.
+
+    A change that is not one scale for the whole screen is left alone: fewer than
+    :data:`CLEAR_FRAC` of the screen's blocks (those within :data:`SCREEN_LOG_REACH` of its
+    tint, or three times the cluster's reach) in the tint's cluster gives None; fewer of
+    those at one level gives the tint's scale only (green 1: a light dimmed on one side is a
+    brightness the local shadow factor follows)."""
     valid = np.all(bg > np.float32(1e-3), axis=-1) & np.all(lin > np.float32(1e-4), axis=-1)
     if valid.sum() < config.balance_min_frac * valid.size:
         return None
