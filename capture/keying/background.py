@@ -309,9 +309,35 @@ def estimate_background(camera: str, frames: Iterable[np.ndarray], key: KeyConfi
     if not lins:
         raise ConfigError(f"camera {camera!r}: no frames to estimate a background from")
     stack = np.stack(lins)  # (F, H, W, 3)
+    smooth, screen, seen = _screen_median(stack, key, cfg)
+    # the noise model from the first frame's screen pixels
+    noise = _fit_noise_masked(lins[0], screen[0], cfa, cfg.smooth_sigma_px)
+    if key.balance:  # frames of another white balance or exposure: each brought to the model's
+        h, w = smooth.shape[:2]
+        f = max(1, min(h, w) // BALANCE_PX)
+        ref = _block_means(smooth, f)
+        gains = [screen_gains(_block_means(x, f), ref, noise, key, f) for x in stack]
+        if any(g is not None for g in gains):
+            for i, g in enumerate(gains):
+                if g is not None:
+                    stack[i] /= g
+            smooth, screen, seen = _screen_median(stack, key, cfg)
+            # the first frame as it was (the keyer rescales the model, not the frame), on the
+            # screen the rebalanced frames agree on
+            noise = _fit_noise_masked(lins[0], screen[0], cfa, cfg.smooth_sigma_px)
+    return BackgroundModel(camera=camera, linear=smooth.astype(np.float32), noise=noise,
+                           source="estimated", n_frames=len(lins),
+                           coverage=float(seen.mean()), cfa=cfa)
+
+
+def _screen_median(stack: np.ndarray, key: KeyConfig, cfg: BackgroundConfig
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(the smoothed screen (H, W, 3), per frame where it saw the screen (F, H, W), where any
+    frame did (H, W)) of linear frames ``stack`` (F, H, W, 3): :func:`estimate_background`'s
+    per-pixel median over the frames whose pixel is screen, the unseen filled in."""
     model = smooth_screen_chroma(np.median(stack, axis=0), cfg.min_green_excess)
     screen = np.zeros(stack.shape[:3], bool)
-    for i, lin in enumerate(lins):
+    for i, lin in enumerate(stack):
         d = chroma_distance(lin, model, key.eps)
         screen[i] = ~dilate(d > cfg.screen_chroma, cfg.guard_px)
     # per-pixel median over the frames that saw the screen (NaN elsewhere)
@@ -324,13 +350,7 @@ def estimate_background(camera: str, frames: Iterable[np.ndarray], key: KeyConfi
             med = np.nanmedian(masked, axis=0).astype(np.float32)
     seen = np.asarray(screen.any(axis=0))  # (H, W)
     med = np.where(seen[..., None], med, 0.0).astype(np.float32)
-    filled = fill_unseen(med, seen)
-    smooth = gaussian(filled, cfg.smooth_sigma_px)
-    # the noise model from the first frame's screen pixels
-    noise = _fit_noise_masked(lins[0], screen[0], cfa, cfg.smooth_sigma_px)
-    return BackgroundModel(camera=camera, linear=smooth.astype(np.float32), noise=noise,
-                           source="estimated", n_frames=len(lins),
-                           coverage=float(seen.mean()), cfa=cfa)
+    return gaussian(fill_unseen(med, seen), cfg.smooth_sigma_px), screen, seen
 
 
 def _fit_noise_masked(lin: np.ndarray, screen: np.ndarray, cfa: str | None, sigma: float

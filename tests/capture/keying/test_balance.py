@@ -145,3 +145,38 @@ def test_torch_keyer_balances_as_numpy(small_session, device) -> None:
         ref = key_frame(frames[b], model)
         assert ref.screen_gain is not None
         assert (masks[b] != ref.mask).mean() <= 1e-3 and ref.mask.sum() > 1000
+
+
+def test_a_take_whose_white_balance_changed_halfway_estimates_one_screen() -> None:
+    """No plates: a background estimated from nine frames of a take whose last four are
+    drifted (red +15 %, blue -15 %, 20 % brighter) while the subject walks from right to
+    left. Each frame is brought to the first estimate's screen before the per-pixel median,
+    so the model is one screen, not a patchwork: its ratio to the true screen varies by 1.1,
+    0.5 and 0.7 % (R, G, B; 1st to 99th percentile: the dark red's 8-bit steps), where the
+    median as it is holds the screen the subject left at the drifted level and the screen it
+    walked into at the other (37, 20 and 1.7 %)."""
+    from capture.keying.background import estimate_background
+    from capture.keying.sensor import linear_to_tone
+
+    rng = np.random.default_rng(11)
+    h, w = 96, 160
+    yy, xx = np.mgrid[0:h, 0:w] / float(w)
+    screen = np.stack([0.03 + 0.01 * xx, 0.30 + 0.1 * xx * yy, 0.06 + 0.02 * yy], -1)
+    frames = []
+    for k in range(9):
+        lin = screen * (np.asarray(DRIFT) if k >= 5 else 1.0)
+        lin = lin + rng.normal(size=lin.shape) * np.sqrt(1e-5 * lin + 1e-8)
+        x0 = (110, 60, 10)[k // 3]  # the subject: right, middle, left
+        lin[20:90, x0:x0 + 40] = (0.4, 0.25, 0.2)
+        frames.append(linear_to_tone(np.clip(lin, 0, 1)))
+    cfg = KeyConfig(cfa="none")
+
+    def spread(model) -> np.ndarray:
+        """(3,) the 99th over the 1st percentile of the model's ratio to the screen, less 1"""
+        ratio = (model.linear / screen)[5:-5, 5:-5].reshape(-1, 3)
+        return np.percentile(ratio, 99, axis=0) / np.percentile(ratio, 1, axis=0) - 1.0
+
+    balanced = spread(estimate_background("cam00", frames, cfg))
+    plain = spread(estimate_background("cam00", frames, KeyConfig(cfa="none", balance=False)))
+    print(balanced, plain)
+    assert np.all(balanced < 0.02) and np.all(plain[[0, 1]] > 0.1), (balanced, plain)
