@@ -20,8 +20,10 @@ How the protocol maps (details in docs/drivers.md):
   SIZE_MISMATCH, else OK.
 * Pixel formats: GREY, Y16, RGGB/GRBG/GBRG/BA81, RG16, RGB3, YUYV map to Mono8, Mono16, Bayer*8,
   BayerRG16, RGB8, YUV422_8 (a webcam's raw 4:2:2, kept as it arrives: the keyer rebuilds its
-  chroma from the full-resolution luma); MJPG (a webcam's compressed mode) is converted to
-  RGB8 with OpenCV.
+  chroma from the full-resolution luma); MJPG (a webcam's compressed mode) is decoded by
+  FFmpeg (PyAV) to YUV422_8 too, its luma and chroma samples as the JPEG holds them
+  (:func:`mjpeg_to_yuv422`), and the stream says it came as ``mjpeg``
+  (:attr:`V4L2Camera.delivered_codec`: the keyer models its coding error).
 * Triggers: V4L2 has none. ``free-run`` sets the frame interval (S_PARM); ``line`` is accepted
   only with ``externally_triggered=True`` (the camera was wired to the trigger box and set to
   external-trigger mode with its vendor tool); ``software`` is refused.
@@ -62,7 +64,7 @@ FOURCC: dict[str, str] = {"Mono8": "GREY", "Mono16": "Y16 ", "BayerRG8": "RGGB",
                           "BayerRG16": "RG16", "RGB8": "RGB3", "YUV422_8": "YUYV"}
 DIRECT = {v: k for k, v in FOURCC.items()}
 CONVERTED = ("MJPG",)
-"""Fourccs converted to RGB8 on the host."""
+"""Fourccs decoded on the host (to YUV422_8: :func:`mjpeg_to_yuv422`)."""
 
 DISCONNECT_ERRNOS = (errno.ENODEV, errno.ENXIO, errno.EIO)
 BUF_FLAG_ERROR = 0x40
@@ -83,8 +85,7 @@ class V4L2Options:
     """(width, height) to request; ``None`` keeps the device's."""
     fourcc: str | None = None
     """V4L2 format to request when ``CameraSettings.pixel_format`` is ``None`` (e.g. ``YUYV``
-    for webcams, delivered as ``YUV422_8``, or ``MJPG``, converted to RGB8); ``None`` keeps
-    the device's."""
+    or ``MJPG`` for webcams, both delivered as ``YUV422_8``); ``None`` keeps the device's."""
     n_buffers: int = 8
     """MMAP buffers: frames the driver can hold before it drops (at 50 fps, 8 = 0.16 s)."""
     externally_triggered: bool = False
@@ -99,6 +100,32 @@ class V4L2Options:
         if self.fourcc is not None and self.fourcc not in (*DIRECT, *CONVERTED):
             raise ConfigError(f"unsupported fourcc {self.fourcc!r}; supported: "
                               f"{', '.join(repr(f) for f in (*DIRECT, *CONVERTED))}")
+
+
+def mjpeg_to_yuv422(jpeg: bytes, decoder=None) -> np.ndarray | None:
+    """(H, W, 2) ``YUV422_8`` of one MJPG frame (a JPEG), or None when it does not decode.
+
+    FFmpeg's decoder (PyAV; ``decoder`` an ``av.CodecContext`` for ``mjpeg`` to reuse) gives
+    the JPEG's own planes; swscale packs them as YUYV in BT.601 limited range. A webcam's
+    JPEG is 4:2:2, whose chroma samples are then carried over one for one (4:2:0 has each
+    chroma row repeated, 4:4:4 its pairs filtered); unlike libjpeg's decode (OpenCV), which
+    interpolates the chroma, the keyer can rebuild the chroma from the luma
+    (docs/keying.md)."""
+    import av
+
+    dec = decoder if decoder is not None else av.CodecContext.create("mjpeg", "r")
+    try:
+        frames = dec.decode(av.Packet(jpeg))
+    except av.error.FFmpegError:
+        return None
+    if not frames:
+        return None
+    frame = frames[0]
+    packed = frame.reformat(format="yuyv422", dst_color_range=1)  # 1: MPEG (limited) range
+    plane = packed.planes[0]
+    h, w = packed.height, packed.width
+    rows = np.frombuffer(plane, np.uint8).reshape(h, plane.line_size)[:, :2 * w]
+    return np.ascontiguousarray(rows).reshape(h, w, 2)
 
 
 def _import_linuxpy(device: str):
@@ -140,6 +167,7 @@ class V4L2Camera(StreamingCamera):
         self._bytes_per_line = 0
         self._card = ""
         self._bus_info = ""
+        self._mjpeg: Any = None  # the MJPEG decoder (PyAV), made on first use
 
     # ------------------------------------------------------------------------- properties
     @property
@@ -151,7 +179,7 @@ class V4L2Camera(StreamingCamera):
 
     @property
     def pixel_format(self) -> str:
-        return DIRECT.get(self._fourcc, "RGB8" if self._fourcc in CONVERTED else self._fourcc)
+        return DIRECT.get(self._fourcc, "YUV422_8" if self._fourcc in CONVERTED else self._fourcc)
 
     @property
     def fourcc(self) -> str:
@@ -160,8 +188,8 @@ class V4L2Camera(StreamingCamera):
 
     @property
     def delivered_codec(self) -> str | None:
-        """``mjpeg`` when the device sends MJPG (decoded here to RGB8: the JPEG's coding error
-        is in the pixels, ``CameraInfo.delivered_codec``), else None."""
+        """``mjpeg`` when the device sends MJPG (decoded here: the JPEG's coding error is in
+        the pixels, ``CameraInfo.delivered_codec``), else None."""
         return "mjpeg" if self._fourcc == "MJPG" else None
 
     @property
@@ -353,12 +381,10 @@ class V4L2Camera(StreamingCamera):
         w, h = self._image_size
         code = self._fourcc
         if code == "MJPG":
-            import cv2
-
-            bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-            if bgr is None or bgr.shape[:2] != (h, w):
-                return np.zeros((h, w, 3), np.uint8), FrameStatus.SIZE_MISMATCH
-            return np.ascontiguousarray(bgr[:, :, ::-1]), status
+            packed = mjpeg_to_yuv422(bytes(data), self._mjpeg_decoder())
+            if packed is None or packed.shape[:2] != (h, w):
+                return np.zeros((h, w, 2), np.uint8), FrameStatus.SIZE_MISMATCH
+            return packed, status
         fmt = DIRECT.get(code)
         if fmt is None:
             raise DeviceError(self._name, f"format {code!r} is not supported; configure one of "
@@ -369,6 +395,14 @@ class V4L2Camera(StreamingCamera):
         if len(data) < (h - 1) * max(self._bytes_per_line, row_bytes) + row_bytes:
             return np.zeros(shape, dtype), FrameStatus.SIZE_MISMATCH
         return self._rows(data, row_bytes, dtype).reshape(shape), status
+
+    def _mjpeg_decoder(self):
+        """This camera's FFmpeg MJPEG decoder (PyAV), made on first use."""
+        if self._mjpeg is None:
+            import av
+
+            self._mjpeg = av.CodecContext.create("mjpeg", "r")
+        return self._mjpeg
 
     def _rows(self, data, row_bytes: int, dtype) -> np.ndarray:
         """(H, row_bytes / itemsize) pixels without the line padding (bytesperline)."""

@@ -524,12 +524,21 @@ def as_yuyv(rgb: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(data).reshape(h, w, 2)
 
 
-def as_mjpg(rgb: np.ndarray) -> np.ndarray:
-    """An RGB frame through a webcam's MJPG mode and the V4L2 driver's decode: JPEG at quality
-    90, decoded by libjpeg (OpenCV)."""
-    ok, buf = cv2.imencode(".jpg", rgb[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 90])
+def as_mjpg(rgb: np.ndarray, libjpeg: bool = False) -> np.ndarray:
+    """An RGB frame through a webcam's MJPG mode (JPEG at quality 90, 4:2:2, by OpenCV) and the
+    V4L2 driver's decode (:func:`rig.drivers.v4l2.mjpeg_to_yuv422`: ``YUV422_8``), or with
+    ``libjpeg`` as the driver decoded it before (OpenCV: RGB8, the chroma interpolated)."""
+    from rig.drivers.v4l2 import mjpeg_to_yuv422
+
+    ok, buf = cv2.imencode(".jpg", rgb[..., ::-1], [
+        cv2.IMWRITE_JPEG_QUALITY, 90,
+        cv2.IMWRITE_JPEG_SAMPLING_FACTOR, cv2.IMWRITE_JPEG_SAMPLING_FACTOR_422])
     assert ok
-    return cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1].copy()
+    if libjpeg:
+        return cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1].copy()
+    packed = mjpeg_to_yuv422(buf.tobytes())
+    assert packed is not None
+    return packed
 
 
 def recorded_sessions(small_session: Path, root: Path, pixel_format: str, convert,
@@ -608,12 +617,12 @@ def test_yuyv_session_keyed_with_its_chroma_rebuilt(small_session, keyed, tmp_pa
 
 
 def test_mjpg_webcam_session_gets_the_coding_error(small_session, tmp_path) -> None:
-    """A session of webcams in MJPG mode: the V4L2 driver decodes each JPEG to RGB8 (libjpeg,
-    via OpenCV) and records ``delivered_codec: mjpeg``, so the keyer adds the JPEG's coding
-    error to its noise model as for JPEG files. Frames and plates at quality 90; measured:
-    0.9647 mean IoU, 0.9154 with ``--codec-noise off`` (what the keyer gave such sessions
-    before; the PNGs 0.980)."""
-    take, plates = recorded_sessions(small_session, tmp_path, "RGB8", as_mjpg, "mjpeg")
+    """A session of webcams in MJPG mode: the V4L2 driver decodes each JPEG to ``YUV422_8``
+    and records ``delivered_codec: mjpeg``, so the keyer rebuilds the chroma from the luma
+    and adds the JPEG's coding error to its noise model, as for JPEG files. Frames and plates
+    at quality 90, 4:2:2; measured: 0.9776 mean IoU, 0.9500 with ``--codec-noise off``; as the
+    driver stored them before (libjpeg's RGB8, no coding error) 0.9397; the PNGs 0.980."""
+    take, plates = recorded_sessions(small_session, tmp_path, "YUV422_8", as_mjpg, "mjpeg")
     with open_session(take) as s:
         assert s.camera_info("cam00").delivered_codec == "mjpeg"
     ious = {}
@@ -625,5 +634,12 @@ def test_mjpg_webcam_session_gets_the_coding_error(small_session, tmp_path) -> N
         assert {b["coding_error"] for b in report["backgrounds"]} == (
             {3.0} if noise == "auto" else {0.0})
         ious[noise] = mean_iou(out, small_session)
+    before, before_plates = recorded_sessions(small_session, tmp_path / "before", "RGB8",
+                                              lambda rgb: as_mjpg(rgb, libjpeg=True))
+    out = tmp_path / "out_before"
+    assert main(["key", str(before), "--background", str(before_plates), "-o", str(out),
+                 "--workers", "2"]) == 0
+    ious["before"] = mean_iou(out, small_session)
     print(ious)
     assert ious["auto"] >= MIN_IOU and ious["auto"] > ious["off"] + 0.01, ious
+    assert ious["auto"] > ious["before"] + 0.02, ious

@@ -193,20 +193,29 @@ def test_pixel_formats(fake, settings, options, check):
 
 
 def test_mjpg_is_decoded_and_says_so(fake):
-    """A webcam's MJPG: decoded to RGB8 (OpenCV), the camera telling the recorder its frames
-    came compressed (``delivered_codec``, recorded in camera.json for the keyer's coding
-    error)."""
+    """A webcam's MJPG: decoded by FFmpeg to YUV422_8 (the JPEG's luma, limited range), the
+    camera telling the recorder its frames came compressed (``delivered_codec``, recorded in
+    camera.json for the keyer's coding error). Checked against libjpeg's decode (OpenCV): the
+    luma of its RGB by the JFIF equation within 2 codes, and a corrupt JPEG is a
+    size-mismatch frame."""
     import cv2
+
+    from rig.drivers.v4l2 import mjpeg_to_yuv422
 
     cam, _ = _camera(fake, fourcc="MJPG")
     with cam:
         cam.configure(CameraSettings(trigger_source="free-run", frame_rate_hz=200.0))
-        assert (cam.fourcc, cam.pixel_format, cam.delivered_codec) == ("MJPG", "RGB8", "mjpeg")
+        assert (cam.fourcc, cam.pixel_format, cam.delivered_codec) == (
+            "MJPG", "YUV422_8", "mjpeg")
         cam.start()
         (frame,) = _read(cam, 1)
+    assert frame.image.shape == (64, 96, 2) and frame.image.dtype == np.uint8
     jpeg = pattern(frame.device_frame_id, 96, 64, "MJPG")
-    want = cv2.imdecode(jpeg, cv2.IMREAD_COLOR)[..., ::-1]
-    np.testing.assert_array_equal(frame.image, want)
+    rgb = cv2.imdecode(jpeg, cv2.IMREAD_COLOR)[..., ::-1].astype(float)
+    y_full = rgb @ np.array([0.299, 0.587, 0.114])  # JFIF: full range
+    y_limited = 16.0 + y_full * 219.0 / 255.0
+    assert np.abs(frame.image[..., 0] - y_limited).max() <= 2.0
+    assert mjpeg_to_yuv422(b"\xff\xd8 not a jpeg") is None
     cam2, _ = _camera(fake, name="cam01", fourcc="YUYV")
     with cam2:
         cam2.configure(CameraSettings(trigger_source="free-run", frame_rate_hz=200.0))
