@@ -331,8 +331,9 @@ def _write_extras(out_dir: Path, subject, vertex_colors: np.ndarray, report: Bui
 # --------------------------------------------------------------------------------------- CLI
 def template(
     tpose: Annotated[Path, typer.Argument(help="T-pose photo set: <camera>/000000.png (a "
-                                          "`studio sim tpose` folder works).",
-                                          show_default=False)],
+                                          "`studio sim tpose` folder works), or the T-pose "
+                                          "recorded: a session folder or the cameras' videos "
+                                          "(see --frame).", show_default=False)],
     calibration: Annotated[Path, typer.Option("--calibration", help="calibration.yaml of the "
                                               "rig.", show_default=False)],
     out: Annotated[Path, typer.Option("-o", "--out", help="Subject folder to write.",
@@ -357,6 +358,11 @@ def template(
                                             "points.")] = False,
     force: Annotated[bool, typer.Option("--force", help="Replace an existing subject "
                                         "folder.")] = False,
+    frame: Annotated[int | None, typer.Option("--frame", help="The T-pose's frame: the "
+                                              "photos' <frame:06d>.png, a session's trigger "
+                                              "index or a video's frame (default: 0 for "
+                                              "photos, the first frame every camera has for "
+                                              "a recording).", show_default=False)] = None,
 ) -> None:
     """Build a rigged subject (template, skeleton, skinning, graph, rigidity) from T-pose photos.
 
@@ -374,9 +380,10 @@ def template(
     cfg = TemplateConfig(n_vertices=vertices, graph_nodes=graph_nodes, name=name,
                          use_colmap=not no_colmap)
     inputs = prepare_inputs(tpose, calibration, out, masks_dir=masks, keypoints=keypoints,
-                            overwrite=force, log=print)
-    report = build_template(tpose, calibration, out, masks_dir=inputs.masks_dir,
-                            keypoints=inputs.keypoints, labels=labels, config=cfg,
-                            overwrite=force, log=lambda m: console.print(f"[dim]{m}[/dim]"))
+                            overwrite=force, frame=frame, log=print)
+    report = build_template(inputs.photos_dir or tpose, calibration, out,
+                            masks_dir=inputs.masks_dir, keypoints=inputs.keypoints,
+                            labels=labels, config=cfg, overwrite=force, frame=inputs.frame,
+                            log=lambda m: console.print(f"[dim]{m}[/dim]"))
     print(f"wrote {report.subject_dir}: {report.n_vertices} vertices, {report.n_nodes} graph "
           f"nodes, {report.n_sparse_points} sparse points, in {report.total_s:.0f} s")

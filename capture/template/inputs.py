@@ -12,6 +12,10 @@ stages, never taken from the simulator's ``ground_truth/`` (that is for scoring 
 Both are written to ``<SUBJECT>_inputs/`` beside the subject folder (``masks/<camera>/000000.png``
 and ``keypoints.npz``, the files ``studio key`` and ``studio keypoints`` write), so a run can be
 inspected and repeated with ``--masks`` and ``--keypoints``.
+
+A T-pose recorded by the studio (a recorder session, or the cameras' videos) is first written
+out as a photo set of one frame (:func:`extract_photos`: ``photos/<camera>/<frame:06d>.png``,
+with the source's empty-studio plates as ``photos/background/<camera>/``).
 """
 
 from __future__ import annotations
@@ -28,7 +32,7 @@ from rig.errors import ConfigError, FileFormatError, StudioError
 
 @dataclass
 class TemplateInputs:
-    """The masks and keypoints a build uses, and where each came from."""
+    """The photos, masks and keypoints a build uses, and where each came from."""
 
     masks_dir: Path
     keypoints: Path
@@ -36,6 +40,58 @@ class TemplateInputs:
     """``given`` or what made them (``keyed (studio key)``)."""
     keypoints_source: str
     """``given`` or what made them (``detected (studio keypoints --detector mediapipe)``)."""
+    photos_dir: Path | None = None
+    """The photo set (the T-pose folder itself, or :func:`extract_photos`' folder)."""
+    frame: int = 0
+    """The frame of the T-pose."""
+
+
+def is_recorded(path: str | Path) -> bool:
+    """Whether a T-pose source is a recorder session or videos rather than a photo set."""
+    from rig.formats.frames import is_session, is_video
+
+    return is_session(path) or is_video(path)
+
+
+def extract_photos(source: str | Path, out: str | Path, frame: int | None = None
+                   ) -> tuple[Path, int]:
+    """One frame of a recorded T-pose (a session or videos) as a photo set in ``out``:
+    ``<camera>/<frame:06d>.png`` for every camera (RGB as :meth:`rig.formats.frames
+    .FrameSource.read_rgb` gives it) and the source's plates as ``background/<camera>/``
+    (:meth:`capture.keying.cli.SessionSource.plates`, ``VideoFolderSource.plates``).
+    ``frame``: a frame every camera has (None: the first such). Returns ``(out, frame)``."""
+    from capture.keying.cli import open_source, source_spec
+    from rig.fileio import atomic_write_image
+    from rig.formats.frames import open_frames
+
+    out = Path(out)
+    src = open_frames(source)
+    try:
+        common = sorted(set.intersection(*[{int(f) for f in src.frames() if src.has(c, int(f))}
+                                           for c in src.cameras])) if src.cameras else []
+        if frame is None:
+            if not common:
+                raise FileFormatError(Path(source), "no frame that every camera has")
+            frame = common[0]
+        elif frame not in common:
+            missing = [c for c in src.cameras if not src.has(c, int(frame))]
+            raise FileFormatError(Path(source), f"--frame {frame}: not recorded by camera "
+                                                f"{', '.join(missing) or '(none)'}"
+                                  if missing else f"--frame {frame}: no such frame")
+        for cam in src.cameras:
+            rgb = src.read_rgb(cam, int(frame))
+            atomic_write_image(out / cam / f"{int(frame):06d}.png",
+                               np.ascontiguousarray(rgb[..., ::-1]))
+    finally:
+        src.close()
+    keying = open_source(source_spec(Path(source)))
+    for cam in keying.cameras:
+        for i, plate in enumerate(keying.plates(cam)):
+            # RGB (8 bits, or 16 for a video's plate with its chroma rebuilt) as OpenCV's BGR
+            img = plate[..., ::-1] if plate.ndim == 3 else plate
+            atomic_write_image(out / "background" / cam / f"{i:06d}.png",
+                               np.ascontiguousarray(img))
+    return out, int(frame)
 
 
 def inputs_dir(subject_dir: str | Path) -> Path:
@@ -90,9 +146,11 @@ def detect_keypoints(tpose_dir: str | Path, calibration: str | Path, out: str | 
 
 def prepare_inputs(tpose_dir: str | Path, calibration: str | Path, subject_dir: str | Path, *,
                    masks_dir: str | Path | None = None, keypoints: str | Path | None = None,
-                   overwrite: bool = False, frame: int = 0, workers: int = 1,
+                   overwrite: bool = False, frame: int | None = None, workers: int = 1,
                    log: Callable[[str], None] | None = None) -> TemplateInputs:
-    """The given masks and keypoints, the missing ones made (module docstring).
+    """The photo set (a recorded T-pose written out as one), the given masks and keypoints,
+    the missing ones made (module docstring). ``frame``: the T-pose's frame (None: 0 for a
+    photo set, the first frame every camera has for a recording).
 
     Raises:
         ConfigError: ``subject_dir`` or the inputs folder exists and ``overwrite`` is false.
@@ -102,7 +160,8 @@ def prepare_inputs(tpose_dir: str | Path, calibration: str | Path, subject_dir: 
     if subject_dir.exists() and not overwrite:
         raise ConfigError(f"{subject_dir} already exists (use --force to replace it)")
     made = inputs_dir(subject_dir)
-    if masks_dir is None or keypoints is None:
+    recorded = is_recorded(tpose_dir)
+    if masks_dir is None or keypoints is None or recorded:
         if made.exists():
             if not overwrite:
                 raise ConfigError(f"{made} already exists (use --force to replace it, or pass "
@@ -111,6 +170,11 @@ def prepare_inputs(tpose_dir: str | Path, calibration: str | Path, subject_dir: 
             # keying resumes by skipping existing masks: those of an older set must go
             shutil.rmtree(made)
         made.mkdir(parents=True)
+    if recorded:
+        source = tpose_dir
+        tpose_dir, frame = extract_photos(source, made / "photos", frame)
+        say(f"{source} is a recording: its frame {frame} written as photos into {tpose_dir}")
+    frame = 0 if frame is None else int(frame)
     masks_source = keypoints_source = "given"
     if masks_dir is None:
         masks_dir = key_photos(tpose_dir, made / "masks", workers=workers)
@@ -124,4 +188,5 @@ def prepare_inputs(tpose_dir: str | Path, calibration: str | Path, subject_dir: 
         say(f"no --keypoints: detected them with MediaPipe into {keypoints} (as `studio "
             f"keypoints {tpose_dir} --calibration {calibration} --static --filter none -o "
             f"{keypoints}`)")
-    return TemplateInputs(Path(masks_dir), Path(keypoints), masks_source, keypoints_source)
+    return TemplateInputs(Path(masks_dir), Path(keypoints), masks_source, keypoints_source,
+                          photos_dir=tpose_dir, frame=frame)

@@ -74,3 +74,42 @@ def test_given_inputs_are_used_as_they_are(tpose_small, tmp_path):
                             masks_dir=gt / "masks", keypoints=gt / "landmarks2d.npz")
     assert (inputs.masks_source, inputs.keypoints_source) == ("given", "given")
     assert not inputs_dir(tmp_path / "S").exists()
+
+
+@needs_mediapipe
+def test_a_recorded_tpose_is_written_out_as_photos(made, tpose_small, tmp_path):
+    """The T-pose recorded by the studio (a recorder session of RGB cameras, its plates in
+    ``SESSION/background/``): its frame is written out as a photo set beside the subject,
+    with the plates, and keyed and detected from there, as ``studio template`` does; the
+    masks and keypoints are those of the photo set itself (the same pixels). A frame not
+    every camera recorded is refused, naming the cameras."""
+    from rig.formats.session import SessionWriter
+
+    made_inputs, cal, _, _ = made
+    cams = read_calibration(cal).names
+    session = tmp_path / "session"
+    with SessionWriter(session, list(cams), host="h") as w:
+        for cam in cams:
+            rgb = cv2.imread(str(tpose_small / cam / "000000.png"))[..., ::-1]
+            for ti in (7, 8):
+                if ti == 8 and cam == cams[0]:
+                    continue  # the first camera missed trigger 8
+                w.write(cam, ti, np.ascontiguousarray(rgb), device_frame_id=ti,
+                        device_timestamp_ns=ti, host_ns=ti)
+    shutil.copytree(tpose_small / "background", session / "background")
+    lines: list[str] = []
+    inputs = prepare_inputs(session, cal, tmp_path / "S", log=lines.append)
+    assert inputs.frame == 7 and inputs.photos_dir == inputs_dir(tmp_path / "S") / "photos"
+    assert any("is a recording" in m for m in lines)
+    for cam in cams:
+        photo = cv2.imread(str(inputs.photos_dir / cam / "000007.png"))
+        assert np.array_equal(photo, cv2.imread(str(tpose_small / cam / "000000.png")))
+        plates = sorted((inputs.photos_dir / "background" / cam).glob("*.png"))
+        assert len(plates) == len(list((tpose_small / "background" / cam).glob("*.png")))
+        mask = cv2.imread(str(inputs.masks_dir / cam / "000007.png"), cv2.IMREAD_GRAYSCALE)
+        want = cv2.imread(str(made_inputs.masks_dir / cam / "000000.png"), cv2.IMREAD_GRAYSCALE)
+        assert np.array_equal(mask, want), cam
+    np.testing.assert_allclose(read_keypoints(inputs.keypoints, frame=7).uv,
+                               read_keypoints(made_inputs.keypoints).uv, atol=1e-3)
+    with pytest.raises(Exception, match=f"--frame 8: not recorded by camera {cams[0]}"):
+        prepare_inputs(session, cal, tmp_path / "S2", frame=8)
