@@ -172,7 +172,11 @@ def prepare_inputs(tpose_dir: str | Path, calibration: str | Path, subject_dir: 
         made.mkdir(parents=True)
     if recorded:
         source = tpose_dir
-        tpose_dir, frame = extract_photos(source, made / "photos", frame)
+        try:
+            tpose_dir, frame = extract_photos(source, made / "photos", frame)
+        except StudioError:
+            shutil.rmtree(made)  # made above: nothing half-written stays behind
+            raise
         say(f"{source} is a recording: its frame {frame} written as photos into {tpose_dir}")
     frame = 0 if frame is None else int(frame)
     masks_source = keypoints_source = "given"

@@ -113,3 +113,25 @@ def test_a_recorded_tpose_is_written_out_as_photos(made, tpose_small, tmp_path):
                                read_keypoints(made_inputs.keypoints).uv, atol=1e-3)
     with pytest.raises(Exception, match=f"--frame 8: not recorded by camera {cams[0]}"):
         prepare_inputs(session, cal, tmp_path / "S2", frame=8)
+
+
+def test_a_recorded_tpose_frame_no_camera_has_is_one_line(tpose_small, tmp_path, capsys):
+    """``studio template SESSION --frame N`` for a frame the session does not hold: one line
+    naming the frame, exit code 2, nothing written."""
+    from rig.cli.main import main
+    from rig.formats.session import SessionWriter
+    from tests.one_line import one_line_error
+
+    gt = tpose_small / "ground_truth"
+    cams = read_calibration(gt / "calibration.yaml").names
+    session = tmp_path / "session"
+    with SessionWriter(session, list(cams), host="h") as w:
+        for cam in cams:
+            rgb = cv2.imread(str(tpose_small / cam / "000000.png"))[..., ::-1]
+            w.write(cam, 3, np.ascontiguousarray(rgb), device_frame_id=3,
+                    device_timestamp_ns=3, host_ns=3)
+    code = main(["template", str(session), "--calibration", str(gt / "calibration.yaml"),
+                 "-o", str(tmp_path / "S"), "--frame", "99", "--masks", str(gt / "masks"),
+                 "--keypoints", str(gt / "landmarks2d.npz")])
+    one_line_error(capsys, code, "--frame 99", str(session))
+    assert not (tmp_path / "S").exists() and not (tmp_path / "S_inputs").exists()
