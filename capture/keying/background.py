@@ -24,12 +24,12 @@ import cv2
 import numpy as np
 
 from capture.keying.matte import (
-    BALANCE_PX,
     KeyConfig,
+    area_mean,
     chroma_distance,
     dilate,
     gaussian,
-    screen_gains,
+    linear_gain,
 )
 from capture.keying.sensor import cfa_channel_map, prepare_frame
 from rig.errors import ConfigError, FileFormatError, ShapeError
@@ -70,10 +70,7 @@ class BackgroundModel:
         if factor <= 1:
             return self.linear
         if factor not in self._lowres:
-            h, w = self.linear.shape[:2]
-            self._lowres[factor] = cv2.resize(
-                self.linear[:h // factor * factor, :w // factor * factor],
-                (w // factor, h // factor), interpolation=cv2.INTER_AREA)
+            self._lowres[factor] = area_mean(self.linear, factor)
         return self._lowres[factor]
 
     @property
@@ -157,14 +154,6 @@ def _linear_frames(camera: str, frames: Iterable[np.ndarray], key: KeyConfig,
 
 
 # ---------------------------------------------------------------------------- from plates
-def _block_means(lin: np.ndarray, f: int) -> np.ndarray:
-    h, w = lin.shape[:2]
-    if f <= 1:
-        return lin
-    return cv2.resize(lin[:h // f * f, :w // f * f], (w // f, h // f),
-                      interpolation=cv2.INTER_AREA)
-
-
 def robust_plate_mean(lins: Sequence[np.ndarray], cfa: str | None, key: KeyConfig,
                       cfg: BackgroundConfig) -> tuple[np.ndarray, np.ndarray]:
     """(the mean (H, W, 3) of three or more linear plates (H, W, 3) without what is not the
@@ -180,11 +169,8 @@ def robust_plate_mean(lins: Sequence[np.ndarray], cfa: str | None, key: KeyConfi
     med = np.median(stack, axis=0)
     k = int(np.argmin([np.mean(np.abs(x - med)) for x in stack]))
     noise = fit_noise(stack[k], gaussian(med, cfg.smooth_sigma_px), cfa)
-    h, w = med.shape[:2]
-    f = max(1, min(h, w) // BALANCE_PX)
-    med_blocks = _block_means(med, f)
     for i in range(len(stack)):
-        g = screen_gains(_block_means(stack[i], f), med_blocks, noise, key, f)
+        g = linear_gain(stack[i], med, noise, key)
         if g is not None:
             stack[i] /= g
     med = np.median(stack, axis=0)
@@ -312,19 +298,16 @@ def estimate_background(camera: str, frames: Iterable[np.ndarray], key: KeyConfi
     smooth, screen, seen = _screen_median(stack, key, cfg)
     # the noise model from the first frame's screen pixels
     noise = _fit_noise_masked(lins[0], screen[0], cfa, cfg.smooth_sigma_px)
-    if key.balance:  # frames of another white balance or exposure: each brought to the model's
-        h, w = smooth.shape[:2]
-        f = max(1, min(h, w) // BALANCE_PX)
-        ref = _block_means(smooth, f)
-        gains = [screen_gains(_block_means(x, f), ref, noise, key, f) for x in stack]
-        if any(g is not None for g in gains):
-            for i, g in enumerate(gains):
-                if g is not None:
-                    stack[i] /= g
-            smooth, screen, seen = _screen_median(stack, key, cfg)
-            # the first frame as it was (the keyer rescales the model, not the frame), on the
-            # screen the rebalanced frames agree on
-            noise = _fit_noise_masked(lins[0], screen[0], cfa, cfg.smooth_sigma_px)
+    # frames of another white balance or exposure: each brought to the first estimate's screen
+    gains = [linear_gain(x, smooth, noise, key) for x in stack]
+    if any(g is not None for g in gains):
+        for i, g in enumerate(gains):
+            if g is not None:
+                stack[i] /= g
+        smooth, screen, seen = _screen_median(stack, key, cfg)
+        # the first frame as it was (the keyer rescales the model, not the frame), on the
+        # screen the rebalanced frames agree on
+        noise = _fit_noise_masked(lins[0], screen[0], cfa, cfg.smooth_sigma_px)
     return BackgroundModel(camera=camera, linear=smooth.astype(np.float32), noise=noise,
                            source="estimated", n_frames=len(lins),
                            coverage=float(seen.mean()), cfa=cfa)

@@ -500,12 +500,8 @@ def background_job(spec: SourceSpec, camera: str, opts: KeyJobOptions) -> dict[s
         if plates:
             model = background_from_plates(camera, plates, opts.key, raw_pattern=pattern)
         else:
-            frames = src.frames(camera)
-            n = BackgroundConfig().max_frames
-            pick = [frames[int(i)] for i in np.unique(np.linspace(0, len(frames) - 1, n)
-                                                       .round().astype(int))] if frames else []
             images = []
-            for f in pick:
+            for f in spread(src.frames(camera), BackgroundConfig().max_frames):
                 try:
                     images.append(src.read(camera, f))
                 except StudioError as err:
@@ -742,6 +738,14 @@ class KeySummary:
     backgrounds: list[dict[str, Any]] = field(default_factory=list)
 
 
+def spread(frames: list[str], n: int) -> list[str]:
+    """At most ``n`` of ``frames``, evenly spread from the first to the last."""
+    if not frames:
+        return []
+    return [frames[int(i)] for i in np.unique(np.linspace(0, len(frames) - 1, n)
+                                              .round().astype(int))]
+
+
 SCREEN_SAMPLES = 8
 """Frames of each camera, evenly spread over the take, on which ``studio key`` reports how the
 screen differs from the background model (``key.json``'s ``backgrounds[].screen``); every
@@ -767,11 +771,8 @@ def _screen_of(src, camera: str, model, opts: KeyJobOptions) -> dict[str, Any]:
     from capture.keying.matte import frame_gain
     from capture.keying.sensor import as_rgb
 
-    frames = src.frames(camera)
-    pick = ([frames[int(i)] for i in np.unique(np.linspace(0, len(frames) - 1, SCREEN_SAMPLES)
-                                               .round().astype(int))] if frames else [])
     gains = []
-    for f in pick:
+    for f in spread(src.frames(camera), SCREEN_SAMPLES):
         try:
             rgb, _ = as_rgb(src.read(camera, f), opts.key, src.raw_pattern(camera))
         except StudioError:

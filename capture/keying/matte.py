@@ -677,13 +677,20 @@ def clean_mask(alpha: np.ndarray, d: np.ndarray, config: KeyConfig,
     return mask
 
 
+def area_mean(image: np.ndarray, f: int) -> np.ndarray:
+    """(H // f, W // f, ...) ``image`` (H, W[, C]) averaged over whole f x f blocks (what
+    torch's avg_pool2d computes; integer input rounded to its codes); itself for f <= 1."""
+    if f <= 1:
+        return image
+    h, w = image.shape[:2]
+    return cv2.resize(image[:h // f * f, :w // f * f], (w // f, h // f),
+                      interpolation=cv2.INTER_AREA)
+
+
 def _block_means(rgb: np.ndarray, f: int, config: KeyConfig) -> np.ndarray:
-    """(H // f, W // f, 3) linear RGB of ``rgb`` (H, W, 3) averaged over whole f x f blocks
-    (what torch's avg_pool2d computes; the mean rounded to the input's codes)."""
-    h, w = rgb.shape[:2]
-    small = cv2.resize(rgb[:h // f * f, :w // f * f], (w // f, h // f),
-                       interpolation=cv2.INTER_AREA) if f > 1 else rgb
-    return linearize(small, config)
+    """(H // f, W // f, 3) linear RGB of ``rgb`` (H, W, 3) codes averaged over f x f blocks
+    (:func:`area_mean`)."""
+    return linearize(area_mean(rgb, f), config)
 
 
 _LOG_SPAN = 0.7
@@ -773,6 +780,18 @@ def balance_blocks(rgb: np.ndarray, background: BackgroundModel, config: KeyConf
     pixels (at least 1) of ``rgb`` (H, W, 3)."""
     f = max(1, min(rgb.shape[:2]) // BALANCE_PX)
     return _block_means(rgb, f, config), background.lowres(f), f
+
+
+def linear_gain(lin: np.ndarray, ref: np.ndarray, noise: tuple[float, float],
+                config: KeyConfig) -> np.ndarray | None:
+    """(3,) the scale of the linear image ``ref`` (H, W, 3) to the screen of the linear image
+    ``lin`` (H, W, 3) (:func:`screen_gains` on blocks of ``min(H, W) // BALANCE_PX``; ``noise``
+    of one pixel), or None (none, or ``config.balance`` off): how plates and the frames of an
+    estimated background are brought to one screen (capture.keying.background)."""
+    if not config.balance:
+        return None
+    f = max(1, min(lin.shape[:2]) // BALANCE_PX)
+    return screen_gains(area_mean(lin, f), area_mean(ref, f), noise, config, f)
 
 
 def frame_gain(rgb: np.ndarray, background: BackgroundModel, config: KeyConfig
@@ -891,6 +910,6 @@ def foreground_rgba(image: np.ndarray, result: KeyResult, background: Background
     return np.concatenate([rgb, a[..., None]], axis=-1)
 
 
-__all__ = ["KeyConfig", "KeyResult", "chroma_distance", "clean_mask", "foreground_rgba",
-           "frame_gain", "key_frame", "locate_subject", "mask_box", "plate_corrected_distance",
+__all__ = ["KeyConfig", "KeyResult", "area_mean", "chroma_distance", "clean_mask",
+           "foreground_rgba", "frame_gain", "key_frame", "linear_gain", "locate_subject", "mask_box", "plate_corrected_distance",
            "plate_distance", "screen_gains", "solve_matte", "suppress_spill"]
