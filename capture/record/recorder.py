@@ -65,6 +65,7 @@ from rig.formats.session import (
     check_name,
     codec_for,
     create_part,
+    is_yuv422,
     part_dir,
     utc_now,
     write_part_manifest,
@@ -284,7 +285,7 @@ class Recorder:
                     raise ConfigError(f"camera {cam.name!r}: pixel format {cam.pixel_format!r} "
                                       f"is not one the recorder handles "
                                       f"({', '.join(PIXEL_FORMATS)})")
-                if cam.pixel_format == "YUV422_8" and cam.image_size[0] % 2:
+                if is_yuv422(cam.pixel_format) and cam.image_size[0] % 2:
                     raise ConfigError(f"camera {cam.name!r}: YUV422_8 needs an even image "
                                       f"width (one chroma pair every two pixels), got "
                                       f"{cam.image_size[0]}")

@@ -13,7 +13,7 @@ import numpy as np
 
 from rig.errors import ConfigError
 from rig.fileio import atomic_write_image
-from rig.formats.session import Session
+from rig.formats.session import Session, is_yuv422
 
 
 def parse_frame_range(text: str | None) -> tuple[int | None, int | None]:
@@ -67,7 +67,7 @@ def export_images(session: Session, out: str | Path, *, cameras: Sequence[str] |
         fmt = session.camera_info(cam).pixel_format
         for ti in tis:
             # --raw keeps a Bayer mosaic; packed 4:2:2 has no image file of its own: RGB
-            img = session.read(cam, int(ti), demosaic=not raw or fmt == "YUV422_8")
+            img = session.read(cam, int(ti), demosaic=not raw or is_yuv422(fmt))
             _write_png(out / cam / f"{int(ti):06d}.png", img)
         counts[cam] = int(tis.size)
         if on_progress is not None:

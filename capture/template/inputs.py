@@ -73,11 +73,10 @@ def extract_photos(source: str | Path, out: str | Path, frame: int | None = None
             if not common:
                 raise FileFormatError(Path(source), "no frame that every camera has")
             frame = common[0]
-        elif frame not in common:
+        elif frame not in common:  # so at least one camera lacks it
             missing = [c for c in src.cameras if not src.has(c, int(frame))]
             raise FileFormatError(Path(source), f"--frame {frame}: not recorded by camera "
-                                                f"{', '.join(missing) or '(none)'}"
-                                  if missing else f"--frame {frame}: no such frame")
+                                                f"{', '.join(missing)}")
         for cam in src.cameras:
             rgb = src.read_rgb(cam, int(frame))
             atomic_write_image(out / cam / f"{int(frame):06d}.png",

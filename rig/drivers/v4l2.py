@@ -108,10 +108,9 @@ def mjpeg_to_yuv422(jpeg: bytes, decoder=None) -> np.ndarray | None:
     FFmpeg's decoder (PyAV; ``decoder`` an ``av.CodecContext`` for ``mjpeg`` to reuse) gives
     the JPEG's own planes; swscale packs them as YUYV in BT.601 limited range. A webcam's
     JPEG is 4:2:2, whose chroma samples are then carried over one for one (swscale
-    interpolates a 4:2:0 JPEG's chroma rows and filters a 4:4:4 one's pairs); unlike
-    libjpeg's decode (OpenCV), which
-    interpolates the chroma, the keyer can rebuild the chroma from the luma
-    (docs/keying.md)."""
+    interpolates a 4:2:0 JPEG's chroma rows and filters a 4:4:4 one's pairs). Unlike
+    libjpeg's decode (OpenCV), which interpolates the chroma, this keeps the luma the keyer
+    rebuilds the chroma from (docs/keying.md)."""
     import av
 
     dec = decoder if decoder is not None else av.CodecContext.create("mjpeg", "r")
