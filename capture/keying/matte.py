@@ -829,7 +829,8 @@ def lowres_factor(h: int, w: int) -> int:
 
 
 def key_frame(image: np.ndarray, background: BackgroundModel, config: KeyConfig | None = None,
-              *, raw_pattern: str | None = None, smear: np.ndarray | None = None) -> KeyResult:
+              *, raw_pattern: str | None = None, smear: np.ndarray | None = None,
+              screen_gain: np.ndarray | None | Literal["measure"] = "measure") -> KeyResult:
     """Key one frame of a camera against its background model.
 
     Args:
@@ -841,6 +842,9 @@ def key_frame(image: np.ndarray, background: BackgroundModel, config: KeyConfig 
         smear: (H, W) width of the motion smear across the edge near each pixel, in pixels
             (:func:`solve_matte`; :func:`capture.keying.motion.key_moving` measures it), or
             None: the frame keyed on its own.
+        screen_gain: the background model's scale to this frame's screen (3,) or None, as
+            this frame's own key found it (:attr:`KeyResult.screen_gain`: the motion key keys
+            a frame twice), or ``"measure"`` (:func:`frame_gain`).
     Returns:
         :class:`KeyResult` with alpha (H, W) float32, mask (H, W) bool.
     """
@@ -854,7 +858,8 @@ def key_frame(image: np.ndarray, background: BackgroundModel, config: KeyConfig 
     cfa = resolve_cfa(rgb, cfg, raw, background.cfa)
     alpha = np.zeros((h, w), np.float32)
     mask = np.zeros((h, w), bool)
-    gain = frame_gain(rgb, background, cfg)  # the screen as this frame sees it
+    # the screen as this frame sees it
+    gain = frame_gain(rgb, background, cfg) if isinstance(screen_gain, str) else screen_gain
     # the subject covers a small part of the frame: key its box only
     box = locate_subject(rgb, background, cfg, gain)
     if box is None:

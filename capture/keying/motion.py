@@ -170,7 +170,8 @@ def key_moving(image: np.ndarray, background: BackgroundModel, own: KeyResult,
                     following.alpha if following is not None else None, motion)
     if w is None:
         return own
-    return key_frame(image, background, config, raw_pattern=raw_pattern, smear=w)
+    return key_frame(image, background, config, raw_pattern=raw_pattern, smear=w,
+                     screen_gain=own.screen_gain)
 
 
 __all__ = ["MotionConfig", "key_moving", "matte_flow", "outward_normal", "smear_width"]
