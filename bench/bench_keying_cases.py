@@ -36,11 +36,14 @@ interpolated chroma) with the same coding error. With ``--drift R G B`` the fram
 plates) are scaled by those gains in linear light, a white balance and exposure that changed
 between the plates and the take (a webcam's automatic modes), and keyed against the original
 plates with the screen re-measured in every frame (``KeyConfig.balance``, as ``studio key``
-does) and without.
+does) and without. With ``--tint A`` the frames' red is scaled by ``1 + A x`` and their blue
+by ``1 - A x`` in linear light, ``x`` from -1 at the frame's left edge to +1 at its right: a
+light changed differently across the set, which the balance fits as a tint field
+(:func:`capture.keying.matte.screen_gains`); keyed the same two ways.
 
     .venv/bin/python -m bench.bench_keying_cases [--take DIR] [--out bench/results] [--quick]
         [--seed 0] [--no-motion-blur] [--video 18 23] [--jpeg 90] [--drift 1.15 1 0.85]
-        [--markdown] [--before OTHER.json]
+        [--tint 0.15] [--markdown] [--before OTHER.json]
 
 Writes ``OUT/keying_cases.json`` (``--quick``: ``keying_cases_quick.json``; ``--no-motion-blur``:
 ``..._noblur.json``, the take rendered with one sub-frame) and prints a table.
@@ -383,9 +386,11 @@ def encode_jpeg(take: Path, out: Path, quality: int, decode: bool = False) -> No
                     (out / sub / f"{f.stem}.jpg").write_bytes(buf.tobytes())
 
 
-def drift_take(take: Path, out: Path, gains: tuple[float, float, float]) -> None:
+def drift_take(take: Path, out: Path, gains: tuple[float, float, float],
+               tint: float = 0.0) -> None:
     """The take's frames scaled by ``gains`` (R, G, B) in linear light (sRGB, the simulator's
-    tone curve; rounded back to 8 bits), its plates as they are."""
+    tone curve; rounded back to 8 bits), red also by ``1 + tint x`` and blue by
+    ``1 - tint x`` (``x`` -1 at the left edge, +1 at the right), its plates as they are."""
     import shutil
 
     from capture.keying.sensor import linear_to_tone, tone_to_linear_lut
@@ -398,22 +403,27 @@ def drift_take(take: Path, out: Path, gains: tuple[float, float, float]) -> None
         for f in sorted((take / cam).glob("*.png")):
             rgb = _read(f, cv2.IMREAD_COLOR)[..., ::-1]
             lin = lut[rgb] * np.asarray(gains, np.float32)
+            if tint:
+                x = np.linspace(-1.0, 1.0, lin.shape[1], dtype=np.float32)[None, :]
+                lin[..., 0] *= 1 + tint * x
+                lin[..., 2] *= 1 - tint * x
             cv2.imwrite(str(out / cam / f.name),
                         linear_to_tone(np.clip(lin, 0, 1), "srgb", 2.2)[..., ::-1])
 
 
 def _drift_modes(take: Path, keyed_root: Path, gains: tuple[float, float, float],
-                 shutter: float | None) -> dict:
-    """``--drift``'s rows (module doc): mode -> the same record as the image modes'."""
+                 shutter: float | None, tint: float = 0.0) -> dict:
+    """``--drift``'s and ``--tint``'s rows (module doc): mode -> the same record as the image
+    modes'."""
     import shutil
 
     from capture.keying.matte import KeyConfig
 
-    frames = keyed_root / "drift"
+    frames = keyed_root / ("tint" if tint else "drift")
     if frames.exists():
         shutil.rmtree(frames)
-    drift_take(take, frames, gains)
-    name = "drift " + " ".join(f"{g:g}" for g in gains)
+    drift_take(take, frames, gains, tint)
+    name = f"tint +-{tint:g}" if tint else "drift " + " ".join(f"{g:g}" for g in gains)
     out: dict = {}
     for label, balance in (("plates+motion", True), ("plates+motion, no balance", False)):
         mode = f"{name}: {label}"
@@ -502,7 +512,7 @@ def _jpeg_modes(take: Path, keyed_root: Path, qualities: list[int], shutter: flo
 def run(take: Path, quick: bool = False, seed: int = 0, keyed_root: Path | None = None,
         motion_blur: bool = True, video_crfs: list[int] | None = None,
         jpeg_qualities: list[int] | None = None,
-        drift: tuple[float, float, float] | None = None) -> dict:
+        drift: tuple[float, float, float] | None = None, tint: float | None = None) -> dict:
 
     ensure_take(take, quick, seed, motion_blur)
     keyed_root = keyed_root or take.parent / f"{take.name}_keyed"
@@ -530,6 +540,9 @@ def run(take: Path, quick: bool = False, seed: int = 0, keyed_root: Path | None 
     if drift:
         res["modes"].update(_drift_modes(take, keyed_root, drift,
                                          shutter if motion_blur else None))
+    if tint:
+        res["modes"].update(_drift_modes(take, keyed_root, (1.0, 1.0, 1.0),
+                                         shutter if motion_blur else None, tint))
     return res
 
 
@@ -602,6 +615,10 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--drift", type=float, nargs=3, default=None, metavar=("R", "G", "B"),
                     help="also key the take's frames scaled by these gains in linear light "
                          "against the original plates (white balance / exposure drift)")
+    ap.add_argument("--tint", type=float, default=None, metavar="A",
+                    help="also key the take's frames with red scaled by 1 + A x and blue by "
+                         "1 - A x across the frame (x from -1 to 1) against the original "
+                         "plates (a light changed differently across the set)")
     ap.add_argument("--markdown", action="store_true", help="also print the doc's table")
     ap.add_argument("--before", type=Path, default=None,
                     help="a keying_cases.json of another keyer on the same take: its rows "
@@ -611,7 +628,7 @@ def main(argv: list[str] | None = None) -> dict:
     take = args.take or args.out / f"keying_cases_take{suffix}"
     res = run(take, quick=args.quick, seed=args.seed, motion_blur=not args.no_motion_blur,
               video_crfs=args.video, jpeg_qualities=args.jpeg,
-              drift=tuple(args.drift) if args.drift else None)
+              drift=tuple(args.drift) if args.drift else None, tint=args.tint)
     out = args.out / f"keying_cases{suffix}.json"
     atomic_write_text(out, json.dumps(res, indent=1) + "\n")
     print_table(res)
@@ -630,7 +647,7 @@ def main(argv: list[str] | None = None) -> dict:
 def bench(out_dir: Path | str = Path("bench/results"), quick: bool = False) -> dict:
     """``make bench``'s entry (bench/run_all.py): the take rendered and keyed into ``out_dir``."""
     return main(["--out", str(out_dir), "--video", "18", "--jpeg", "90",
-                 "--drift", "1.38", "1.2", "1.02"]
+                 "--drift", "1.38", "1.2", "1.02", "--tint", "0.15"]
                 + (["--quick"] if quick else []))
 
 

@@ -754,15 +754,20 @@ frame is keyed against its own measurement."""
 
 def screen_summary(gains: list[np.ndarray | None]) -> dict[str, Any]:
     """``backgrounds[].screen`` of one camera from sampled frames' gains
-    (:func:`capture.keying.matte.frame_gain`; None: the frame needs none): ``sampled``,
-    ``rescaled`` (of those, the frames keyed against a rescaled model), ``median_gain``
-    (R, G, B over all sampled frames, 1 for those not rescaled), ``max_change`` (the largest
-    ``|gain - 1|`` of any channel and frame)."""
-    g = np.array([np.ones(3) if x is None else x for x in gains], np.float64).reshape(-1, 3)
-    return {"sampled": int(len(g)), "rescaled": int(sum(x is not None for x in gains)),
-            "median_gain": [round(float(v), 4) for v in np.median(g, axis=0)] if len(g)
+    (:func:`capture.keying.matte.frame_gain`: (3,), a field (hb, wb, 3), or None: the frame
+    needs none): ``sampled``, ``rescaled`` (of those, the frames keyed against a rescaled
+    model), ``across`` (of those, the frames whose tint changed across the screen: a field),
+    ``median_gain`` (R, G, B over all sampled frames and a field's blocks, 1 for frames not
+    rescaled), ``max_change`` (the largest ``|gain - 1|`` of any channel, frame and block)."""
+    per = [np.ones((1, 3)) if x is None else np.asarray(x, np.float64).reshape(-1, 3)
+           for x in gains]
+    med = np.array([np.median(x, axis=0) for x in per]).reshape(-1, 3)
+    return {"sampled": int(len(gains)), "rescaled": int(sum(x is not None for x in gains)),
+            "across": int(sum(x is not None and x.ndim == 3 for x in gains)),
+            "median_gain": [round(float(v), 4) for v in np.median(med, axis=0)] if per
             else [1.0, 1.0, 1.0],
-            "max_change": round(float(np.abs(g - 1.0).max()), 4) if len(g) else 0.0}
+            "max_change": round(max(float(np.abs(x - 1.0).max()) for x in per), 4) if per
+            else 0.0}
 
 
 def _screen_of(src, camera: str, model, opts: KeyJobOptions) -> dict[str, Any]:
@@ -789,11 +794,14 @@ key``: the plates and the take were not shot with the same white balance or expo
 def screen_message(camera: str, s: dict[str, Any]) -> str:
     """The line ``studio key`` prints for a camera whose screen differed from its model."""
     r, g, b = s["median_gain"]
+    k = s.get("across", 0)
+    across = (f", the tint changing across the screen in {k} of them (a light changed "
+              f"differently across the set)") if k else ""
     return (f"camera {camera}: the screen differs from its background model by up to "
             f"{100 * s['max_change']:.1f} % (median gain R {r:.3f}, G {g:.3f}, B {b:.3f} over "
             f"{s['sampled']} sampled frames): white balance or exposure changed between the "
-            f"plates and the take; each frame is keyed against the model rescaled to its own "
-            f"screen")
+            f"plates and the take{across}; each frame is keyed against the model rescaled to "
+            f"its own screen")
 
 
 def _pool(workers: int) -> ProcessPoolExecutor:

@@ -224,8 +224,9 @@ class KeyResult:
     cfa: str | None = None
     """The colour filter array the matte weighted channels by (None: all measured)."""
     screen_gain: np.ndarray | None = None
-    """(3,) per-channel scale of the background model to this frame's screen
-    (:func:`screen_gains`); None: keyed against the model as it is."""
+    """Per-channel scale of the background model to this frame's screen, (3,) or a field
+    (hb, wb, 3) over the frame (:func:`screen_gains`, :func:`gain_image`); None: keyed
+    against the model as it is."""
 
 
 
@@ -724,12 +725,15 @@ averaged away: the screen's red and blue are a few codes)."""
 
 
 def screen_gains(lin: np.ndarray, bg: np.ndarray, noise: tuple[float, float],
-                 config: KeyConfig, block_px: int = 1) -> np.ndarray | None:
-    """(3,) float32 per-channel scale ``g`` that brings the background model ``bg`` to the
+                 config: KeyConfig, block_px: int = 1, field: bool = True
+                 ) -> np.ndarray | None:
+    """float32 per-channel scale ``g`` that brings the background model ``bg`` to the
     screen of the frame ``lin`` (both (h, w, 3) linear, means over blocks of ``block_px`` x
     ``block_px`` pixels: :func:`balance_blocks`; ``noise`` the model's ``(gain, floor)`` of
-    one pixel), or None: no clear screen (fewer than ``balance_min_frac`` of the blocks in
-    its cluster), no one change of the whole screen (below), or ``g`` within 0.2 % of 1.
+    one pixel): (3,) for one change of the whole screen, (h, w, 3) per block for a tint that
+    changes across it (below; :func:`gain_image` applies either), or None: no clear screen
+    (fewer than ``balance_min_frac`` of the blocks in its cluster), no change this function
+    can tell from the subject (below), or ``g`` within 0.2 % of 1.
 
     Every screen block's ratio to its model is the same up to noise, whatever the screen's
     unevenness (the model holds it), so the frame's screen is the densest cluster of the
@@ -740,11 +744,16 @@ def screen_gains(lin: np.ndarray, bg: np.ndarray, noise: tuple[float, float],
     least-squares scale over the blocks within it. The subject's blocks scatter and do not
     move the mode while the screen is the largest uniform region of the frame.
 
-    A change that is not one scale for the whole screen is left alone: fewer than
-    :data:`CLEAR_FRAC` of the screen's blocks (those within :data:`SCREEN_LOG_REACH` of its
-    tint, or three times the cluster's reach) in the tint's cluster gives None; fewer of
-    those at one level gives the tint's scale only (green 1: a light dimmed on one side is a
-    brightness the local shadow factor follows)."""
+    A tint that changes across the screen (a light changed differently across the set,
+    colour shading) leaves screen blocks (those within :data:`SCREEN_LOG_REACH` of its
+    tint, or three times the cluster's reach) out of the tint's cluster. Beyond
+    :data:`TINT_FIELD_GAIN` of them a smooth field is fitted (:func:`_tint_field`) and taken
+    when it holds that share of the blocks more within the cluster's reach, and at least
+    :data:`CLEAR_FRAC` of the blocks around it (not a patchwork of tints, which the subject's
+    colours could hide in; ``field`` False: never). Neither a field nor :data:`CLEAR_FRAC`
+    of the screen's blocks in the tint's cluster gives None. Fewer of the tint's blocks
+    than that share at one level gives the tint only (green 1: a light dimmed on one side is
+    a brightness the local shadow factor follows)."""
     valid = np.all(bg > np.float32(1e-3), axis=-1) & np.all(lin > np.float32(1e-4), axis=-1)
     if valid.sum() < config.balance_min_frac * valid.size:
         return None
@@ -759,11 +768,27 @@ def screen_gains(lin: np.ndarray, bg: np.ndarray, noise: tuple[float, float],
     # the screen's blocks, however tinted (a subject's colour is far from the screen's)
     wide1, wide2 = max(SCREEN_LOG_REACH, 3.0 * r1), max(SCREEN_LOG_REACH, 3.0 * r2)
     screen = (np.abs(c1 - m1) < wide1) & (np.abs(c2 - m2) < wide2)
-    if near.sum() < max(config.balance_min_frac * valid.size, CLEAR_FRAC * screen.sum()):
-        return None  # no single tint: the light changed differently across the screen
+    tint_field = None
+    extra = TINT_FIELD_GAIN * screen.sum()
+    if field and near.sum() < screen.sum() - extra:  # one tint leaves screen out: a field?
+        fit = _tint_field(np.argwhere(valid), valid.shape, c1, c2, screen, (r1, r2),
+                          (wide1, wide2))
+        if (fit is not None and fit[1].sum() >= near.sum() + extra
+                and fit[1].sum() >= max(config.balance_min_frac * valid.size,
+                                        CLEAR_FRAC * fit[2].sum())):
+            tint_field, near = fit[0], fit[1]
+    if tint_field is None and near.sum() < max(config.balance_min_frac * valid.size,
+                                          CLEAR_FRAC * screen.sum()):
+        return None  # neither one tint nor a smooth field of them
     (lg,) = _log_mode(lr[near, 1])
     level = near & (np.abs(lr[:, 1] - lg) < reach[1])
-    if level.sum() >= CLEAR_FRAC * near.sum():
+    one_level = level.sum() >= CLEAR_FRAC * near.sum()
+    if tint_field is not None:  # R and B follow the tint field, G the one level (or none)
+        sel = level
+        gg = float(np.sum(p[sel, 1] * b[sel, 1]) / np.sum(b[sel, 1] ** 2)) if one_level else 1.0
+        g = (gg * np.exp(tint_field)).astype(np.float32)
+        return None if np.all(np.abs(g - 1.0) < 0.002) else g
+    if one_level:
         sel = level
         g = np.sum(p[sel] * b[sel], axis=0) / np.sum(b[sel] * b[sel], axis=0)
     else:  # no single level (a light dimmed on one side): the tint only, the local shadow
@@ -771,6 +796,73 @@ def screen_gains(lin: np.ndarray, bg: np.ndarray, noise: tuple[float, float],
         g = np.exp(np.array([np.median(c1[near]), 0.0, np.median(c2[near])]))
     g = g.astype(np.float32)
     return None if np.all(np.abs(g - 1.0) < 0.002) else g
+
+
+TINT_FIELD_GAIN = 0.05
+""":func:`screen_gains` fits a tint field when one tint leaves more than this share of the
+screen's blocks out of its cluster, and takes it when the field holds that share more."""
+TINT_FIELD_ROUNDS = 5
+""":func:`_tint_field`: rounds of fit and re-selection; the reach around the field halves
+from :data:`SCREEN_LOG_REACH` each round down to the screen cluster's own."""
+
+
+def _tint_field(ij: np.ndarray, shape: tuple[int, int], c1: np.ndarray, c2: np.ndarray,
+                screen: np.ndarray, near_reach: tuple[float, float],
+                wide_reach: tuple[float, float]
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """(the log gain field (h, w, 3) of the tint: ``(log R/G, 0, log B/G)`` of the frame's
+    screen against the model, the blocks (n,) within ``near_reach`` of it, those within
+    ``wide_reach``), or None (too few screen blocks to fit).
+
+    A light that changed differently across the set (one lamp warmer, daylight from one side)
+    tints the screen smoothly across the frame: each of ``c1`` and ``c2`` (n,) (the blocks'
+    log red and blue against green, at block rows and columns ``ij`` (n, 2) of a grid of
+    ``shape``) is fitted with a quadratic in the block's place, by least squares over the
+    screen's blocks (``screen`` (n,): within the wide reach of the tint's mode), then again
+    over those within a reach of the fit that halves every round (:data:`TINT_FIELD_ROUNDS`);
+    a subject's colour lies further from the screen's and drops out. The field is held to
+    the range of the blocks it was fitted on where the subject hid the screen (no
+    extrapolation)."""
+    h, w = shape
+    y = (ij[:, 0] + 0.5) / h * 2.0 - 1.0
+    x = (ij[:, 1] + 0.5) / w * 2.0 - 1.0
+    design = np.stack([np.ones_like(x), x, y, x * x, x * y, y * y], axis=1)  # (n, 6)
+    sel = screen
+    t1 = t2 = np.zeros_like(c1)
+    k1 = k2 = np.zeros(6)
+    for rnd in range(TINT_FIELD_ROUNDS):
+        if sel.sum() < 4 * design.shape[1]:
+            return None
+        k1 = np.linalg.lstsq(design[sel], c1[sel], rcond=None)[0]
+        k2 = np.linalg.lstsq(design[sel], c2[sel], rcond=None)[0]
+        t1, t2 = design @ k1, design @ k2
+        shrink = 0.5 ** (rnd + 1)
+        q1 = max(near_reach[0], wide_reach[0] * shrink)
+        q2 = max(near_reach[1], wide_reach[1] * shrink)
+        sel = (np.abs(c1 - t1) < q1) & (np.abs(c2 - t2) < q2)
+    near = (np.abs(c1 - t1) < near_reach[0]) & (np.abs(c2 - t2) < near_reach[1])
+    around = (np.abs(c1 - t1) < wide_reach[0]) & (np.abs(c2 - t2) < wide_reach[1])
+    if not near.any():
+        return None
+    gy, gx = np.mgrid[0:h, 0:w]
+    gy = (gy.ravel() + 0.5) / h * 2.0 - 1.0
+    gx = (gx.ravel() + 0.5) / w * 2.0 - 1.0
+    grid = np.stack([np.ones_like(gx), gx, gy, gx * gx, gx * gy, gy * gy], axis=1)
+    f1 = np.clip(grid @ k1, t1[near].min(), t1[near].max()).reshape(h, w)
+    f2 = np.clip(grid @ k2, t2[near].min(), t2[near].max()).reshape(h, w)
+    return np.stack([f1, np.zeros_like(f1), f2], axis=-1), near, around
+
+
+def gain_image(gain: np.ndarray | None, shape: tuple[int, int]) -> np.ndarray:
+    """The screen's gain (:func:`screen_gains`) as a factor of a background image of
+    ``shape`` (h, w) covering the whole frame: ``gain`` itself when it is one scale (3,), the
+    field (hb, wb, 3) resized to (h, w, 3) (bilinear: it is smooth), ones (3,) for None."""
+    if gain is None:
+        return np.ones(3, np.float32)
+    if gain.ndim == 1:
+        return gain
+    h, w = shape
+    return cv2.resize(gain, (w, h), interpolation=cv2.INTER_LINEAR)
 
 
 def balance_blocks(rgb: np.ndarray, background: BackgroundModel, config: KeyConfig
@@ -787,11 +879,13 @@ def linear_gain(lin: np.ndarray, ref: np.ndarray, noise: tuple[float, float],
     """(3,) the scale of the linear image ``ref`` (H, W, 3) to the screen of the linear image
     ``lin`` (H, W, 3) (:func:`screen_gains` on blocks of ``min(H, W) // BALANCE_PX``; ``noise``
     of one pixel), or None (none, or ``config.balance`` off): how plates and the frames of an
-    estimated background are brought to one screen (capture.keying.background)."""
+    estimated background are brought to one screen (capture.keying.background). One scale,
+    never a tint field: ``ref`` there is a first median, whose screen can be a patchwork of
+    the frames' (a field would follow it)."""
     if not config.balance:
         return None
     f = max(1, min(lin.shape[:2]) // BALANCE_PX)
-    return screen_gains(area_mean(lin, f), area_mean(ref, f), noise, config, f)
+    return screen_gains(area_mean(lin, f), area_mean(ref, f), noise, config, f, field=False)
 
 
 def frame_gain(rgb: np.ndarray, background: BackgroundModel, config: KeyConfig
@@ -808,13 +902,13 @@ def locate_subject(rgb: np.ndarray, background: BackgroundModel, config: KeyConf
                    gain: np.ndarray | None = None) -> tuple[slice, slice] | None:
     """The box (rows, columns) of ``rgb`` (H, W, 3) worth keying at full resolution: where a
     downscaled frame (sensor noise averaged away) differs in chroma from the background
-    (scaled by ``gain`` (3,), :func:`screen_gains`), grown by the matte's context. None when
+    (scaled by ``gain``: :func:`screen_gains`, :func:`gain_image`), grown by the matte's context. None when
     nothing differs."""
     h, w = rgb.shape[:2]
     f = lowres_factor(h, w)
     lin, bg = _block_means(rgb, f, config), background.lowres(f)
     if gain is not None:
-        bg = bg * gain
+        bg = bg * gain_image(gain, bg.shape[:2])
     d = chroma_distance(lin, bg, config.eps)
     if config.plate_test:  # block means: the noise variance over f * f pixels
         noise = (background.noise[0] / f ** 2, background.noise[1] / f)
@@ -842,7 +936,8 @@ def key_frame(image: np.ndarray, background: BackgroundModel, config: KeyConfig 
         smear: (H, W) width of the motion smear across the edge near each pixel, in pixels
             (:func:`solve_matte`; :func:`capture.keying.motion.key_moving` measures it), or
             None: the frame keyed on its own.
-        screen_gain: the background model's scale to this frame's screen (3,) or None, as
+        screen_gain: the background model's scale to this frame's screen ((3,), a field
+            (hb, wb, 3): :func:`screen_gains`) or None, as
             this frame's own key found it (:attr:`KeyResult.screen_gain`: the motion key keys
             a frame twice), or ``"measure"`` (:func:`frame_gain`).
     Returns:
@@ -868,7 +963,7 @@ def key_frame(image: np.ndarray, background: BackgroundModel, config: KeyConfig 
     lin = linearize(rgb[ys, xs], cfg)
     bg = background.linear[ys, xs]
     if gain is not None:
-        bg = bg * gain
+        bg = bg * (gain if gain.ndim == 1 else gain_image(gain, (h, w))[ys, xs])
     d = chroma_distance(lin, bg, cfg.eps)
     if cfg.plate_test:
         d = plate_corrected_distance(d, lin, bg, background.noise, cfg,
@@ -906,8 +1001,7 @@ def foreground_rgba(image: np.ndarray, result: KeyResult, background: Background
     premultiplied; the colour is 0 where alpha is 0)."""
     cfg = config or KeyConfig()
     lin = linearize(as_rgb(image, cfg)[0], cfg)
-    bg = background.linear if result.screen_gain is None else background.linear * \
-        result.screen_gain
+    bg = background.linear * gain_image(result.screen_gain, background.linear.shape[:2])
     fg = suppress_spill(lin, bg)
     rgb = linear_to_tone(fg, cfg.tone, cfg.gamma)
     rgb[~(result.alpha > 0)] = 0
@@ -916,5 +1010,5 @@ def foreground_rgba(image: np.ndarray, result: KeyResult, background: Background
 
 
 __all__ = ["KeyConfig", "KeyResult", "area_mean", "chroma_distance", "clean_mask",
-           "foreground_rgba", "frame_gain", "key_frame", "linear_gain", "locate_subject", "mask_box", "plate_corrected_distance",
+           "foreground_rgba", "frame_gain", "gain_image", "key_frame", "linear_gain", "locate_subject", "mask_box", "plate_corrected_distance",
            "plate_distance", "screen_gains", "solve_matte", "suppress_spill"]

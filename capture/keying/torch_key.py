@@ -198,6 +198,15 @@ def solve_matte(lin: torch.Tensor, bg: torch.Tensor, d: torch.Tensor, weights: t
     return torch.where(fg_core, torch.ones_like(alpha), alpha)
 
 
+def _fit(gains: torch.Tensor, bg: torch.Tensor) -> torch.Tensor:
+    """``gains`` (B, 3, 1, 1) as they are, or a field (B, 3, hb, wb) resized to ``bg``'s
+    (.., 3, H, W) size (bilinear, as :func:`capture.keying.matte.gain_image`)."""
+    if gains.shape[-2:] == (1, 1):
+        return gains
+    return F.interpolate(gains, size=tuple(bg.shape[-2:]), mode="bilinear",
+                         align_corners=False)
+
+
 @dataclass
 class TorchKeyResult:
     """A keyed batch."""
@@ -258,7 +267,9 @@ class TorchKeyer:
     def gains(self, frames: torch.Tensor) -> torch.Tensor | None:
         """(B, 3, 1, 1) per frame the scale of its background model to the frame's screen
         (:func:`capture.keying.matte.screen_gains`, on the CPU from the frames' block means;
-        1 where it finds none), or None: ``config.balance`` off or no frame needs one."""
+        1 where it finds none), (B, 3, hb, wb) when a frame's tint changes across its screen
+        (the field at block resolution), or None: ``config.balance`` off or no frame needs
+        one."""
         if not self.config.balance:
             return None
         b, h, w, _ = frames.shape
@@ -268,15 +279,18 @@ class TorchKeyer:
             small = torch.round(F.avg_pool2d(small[..., :h // f * f, :w // f * f], f))
         lin = self.linearize(small.clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1))
         lin_np = lin.permute(0, 2, 3, 1).float().cpu().numpy()
-        out = np.ones((b, 3), np.float32)
+        found = []
         for i in range(b):
             m = self.models[i if len(self.models) > 1 else 0]
-            g = screen_gains(lin_np[i], m.lowres(f), m.noise, self.config, f)
+            found.append(screen_gains(lin_np[i], m.lowres(f), m.noise, self.config, f))
+        if all(g is None for g in found):
+            return None
+        hb, wb = (1, 1) if all(g is None or g.ndim == 1 for g in found) else lin_np.shape[1:3]
+        out = np.ones((b, hb, wb, 3), np.float32)
+        for i, g in enumerate(found):
             if g is not None:
                 out[i] = g
-        if np.all(out == 1.0):
-            return None
-        return torch.as_tensor(out, device=self.device, dtype=self.dtype)[:, :, None, None]
+        return torch.as_tensor(out, device=self.device, dtype=self.dtype).permute(0, 3, 1, 2)
 
     def _boxes(self, frames: torch.Tensor, gains: torch.Tensor | None = None
                ) -> tuple[torch.Tensor, list]:
@@ -290,7 +304,7 @@ class TorchKeyer:
         else:
             small = frames
         lin = self.linearize(small)
-        bg_low = self.bg_low if gains is None else self.bg_low * gains
+        bg_low = self.bg_low if gains is None else self.bg_low * _fit(gains, self.bg_low)
         d = chroma_distance(lin, bg_low, self.config.eps)
         if self.config.plate_test:  # block means: the noise variance over f * f pixels
             noise = self.noise / torch.as_tensor([f * f, f], device=self.device,
@@ -327,7 +341,7 @@ class TorchKeyer:
         if n not in (1, frames.shape[0]):
             raise ShapeError(f"{n} background models for a batch of {frames.shape[0]} frames")
         gains = self.gains(frames)
-        bg = self.bg if gains is None else self.bg * gains
+        bg = self.bg if gains is None else self.bg * _fit(gains, self.bg)
         inside, boxes = self._boxes(frames, gains)
         lin = self.linearize(frames)
         d = chroma_distance(lin, bg, self.config.eps)
