@@ -39,11 +39,14 @@ plates with the screen re-measured in every frame (``KeyConfig.balance``, as ``s
 does) and without. With ``--tint A`` the frames' red is scaled by ``1 + A x`` and their blue
 by ``1 - A x`` in linear light, ``x`` from -1 at the frame's left edge to +1 at its right: a
 light changed differently across the set, which the balance fits as a tint field
-(:func:`capture.keying.matte.screen_gains`); keyed the same two ways.
+(:func:`capture.keying.matte.screen_gains`); keyed the same two ways. With ``--marks N``
+the take is rendered again (beside it, ``..._marksN``) with N tracking crosses of grey tape
+on the screen (:attr:`rig.sim.studio_scene.StudioSceneConfig.tape_marks`), in its plates
+and frames alike, and keyed with its plates and estimated, with the motion key.
 
     .venv/bin/python -m bench.bench_keying_cases [--take DIR] [--out bench/results] [--quick]
         [--seed 0] [--no-motion-blur] [--video 18 23] [--jpeg 90] [--drift 1.15 1 0.85]
-        [--tint 0.15] [--markdown] [--before OTHER.json]
+        [--tint 0.15] [--marks 16] [--markdown] [--before OTHER.json]
 
 Writes ``OUT/keying_cases.json`` (``--quick``: ``keying_cases_quick.json``; ``--no-motion-blur``:
 ``..._noblur.json``, the take rendered with one sub-frame) and prints a table.
@@ -77,24 +80,26 @@ half the frame interval), which keys every frame again with its motion smear mea
 its neighbours. The take without motion blur runs the first two only."""
 
 
-def take_config(quick: bool, motion_blur: bool = True):
+def take_config(quick: bool, motion_blur: bool = True, tape_marks: int = 0):
     """The take's config: the full or the quick one; ``motion_blur`` False renders one
-    sub-frame per frame (the same take without motion blur)."""
+    sub-frame per frame (the same take without motion blur); ``tape_marks`` tracking crosses
+    on the screen."""
     from rig.sim.keying_cases import KeyingCasesConfig
 
     if quick:
         cfg = KeyingCasesConfig(n_cameras=2, n_frames=2, image_size=(384, 384),
                                 blur_subframes=4, n_vertices=3000, texture_size_px=512,
-                                context_frames=1)
+                                context_frames=1, tape_marks=tape_marks)
     else:
-        cfg = KeyingCasesConfig(context_frames=1)
+        cfg = KeyingCasesConfig(context_frames=1, tape_marks=tape_marks)
     return cfg if motion_blur else replace(cfg, blur_subframes=1)
 
 
-def ensure_take(take: Path, quick: bool, seed: int, motion_blur: bool = True) -> Path:
+def ensure_take(take: Path, quick: bool, seed: int, motion_blur: bool = True,
+                tape_marks: int = 0) -> Path:
     """The hard-case take at ``take``, rendered unless one of the same config and seed is
     there."""
-    cfg = take_config(quick, motion_blur)
+    cfg = take_config(quick, motion_blur, tape_marks)
     info = take / "ground_truth" / "cases.json"
     if info.is_file():
         have = json.loads(info.read_text())
@@ -512,7 +517,8 @@ def _jpeg_modes(take: Path, keyed_root: Path, qualities: list[int], shutter: flo
 def run(take: Path, quick: bool = False, seed: int = 0, keyed_root: Path | None = None,
         motion_blur: bool = True, video_crfs: list[int] | None = None,
         jpeg_qualities: list[int] | None = None,
-        drift: tuple[float, float, float] | None = None, tint: float | None = None) -> dict:
+        drift: tuple[float, float, float] | None = None, tint: float | None = None,
+        marks: int = 0) -> dict:
 
     ensure_take(take, quick, seed, motion_blur)
     keyed_root = keyed_root or take.parent / f"{take.name}_keyed"
@@ -543,7 +549,24 @@ def run(take: Path, quick: bool = False, seed: int = 0, keyed_root: Path | None 
     if tint:
         res["modes"].update(_drift_modes(take, keyed_root, (1.0, 1.0, 1.0),
                                          shutter if motion_blur else None, tint))
+    if marks:
+        res["modes"].update(_marks_modes(take, keyed_root, quick, seed, motion_blur, marks))
     return res
+
+
+def _marks_modes(take: Path, keyed_root: Path, quick: bool, seed: int, motion_blur: bool,
+                 marks: int) -> dict:
+    """``--marks``'s rows (module doc): the take rendered again with tracking crosses on its
+    screen (beside ``take``), keyed with its plates and estimated, with the motion key."""
+    marked = ensure_take(take.with_name(f"{take.name}_marks{marks}"), quick, seed,
+                         motion_blur, marks)
+    shutter = take_config(quick, motion_blur).shutter_fraction if motion_blur else None
+    out: dict = {}
+    for label, estimate in (("plates+motion", False), ("estimated+motion", True)):
+        mode = f"tape marks {marks}: {label}"
+        out[mode] = _key_and_score(marked, keyed_root / _folder(mode), marked, None,
+                                   estimate=estimate, shutter=shutter)
+    return out
 
 
 def print_table(res: dict) -> None:
@@ -619,6 +642,9 @@ def main(argv: list[str] | None = None) -> dict:
                     help="also key the take's frames with red scaled by 1 + A x and blue by "
                          "1 - A x across the frame (x from -1 to 1) against the original "
                          "plates (a light changed differently across the set)")
+    ap.add_argument("--marks", type=int, default=0, metavar="N",
+                    help="also render the take with N tracking crosses of tape on the screen "
+                         "(plates and frames alike) and key it")
     ap.add_argument("--markdown", action="store_true", help="also print the doc's table")
     ap.add_argument("--before", type=Path, default=None,
                     help="a keying_cases.json of another keyer on the same take: its rows "
@@ -628,7 +654,8 @@ def main(argv: list[str] | None = None) -> dict:
     take = args.take or args.out / f"keying_cases_take{suffix}"
     res = run(take, quick=args.quick, seed=args.seed, motion_blur=not args.no_motion_blur,
               video_crfs=args.video, jpeg_qualities=args.jpeg,
-              drift=tuple(args.drift) if args.drift else None, tint=args.tint)
+              drift=tuple(args.drift) if args.drift else None, tint=args.tint,
+              marks=args.marks)
     out = args.out / f"keying_cases{suffix}.json"
     atomic_write_text(out, json.dumps(res, indent=1) + "\n")
     print_table(res)

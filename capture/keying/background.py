@@ -99,6 +99,12 @@ class BackgroundConfig:
     (:func:`robust_plate_mean`)."""
     plate_outlier_grow_px: int = 2
     """... and neither are its neighbours this close (the blurred edge of what was there)."""
+    detail_sigma: float = 5.0
+    """Plates: where their mean leaves its smoothed self by more than this many noise sigmas
+    (root mean square over the channels) the screen has detail the model keeps unsmoothed
+    (:func:`keep_detail`)."""
+    detail_grow_px: int = 2
+    """... and so do its neighbours this close (the blurred edge of the detail)."""
 
 
 # ------------------------------------------------------------------------------ noise model
@@ -204,8 +210,29 @@ def background_from_plates(camera: str, plates: Sequence[np.ndarray], key: KeyCo
         typical = lins[0]
     smooth = gaussian(mean, cfg.smooth_sigma_px)
     noise = fit_noise(typical, smooth, cfa)
-    return BackgroundModel(camera=camera, linear=smooth.astype(np.float32), noise=noise,
+    model = keep_detail(mean, smooth, noise, len(lins), cfg)
+    return BackgroundModel(camera=camera, linear=model, noise=noise,
                            source="plates", n_frames=len(lins), cfa=cfa)
+
+
+def keep_detail(mean: np.ndarray, smooth: np.ndarray, noise: tuple[float, float], n: int,
+                cfg: BackgroundConfig) -> np.ndarray:
+    """(H, W, 3) float32 the plates' model: their ``mean`` (H, W, 3) of ``n`` plates smoothed
+    (``smooth``, its sensor noise averaged away) where the screen is smooth, and the mean
+    itself where it holds what the smoothing would blur (tracking marks, tape, seams,
+    creases, a light stand's edge): where it leaves the smoothed mean by more than
+    ``detail_sigma`` noise sigmas (root mean square over the channels; ``noise`` of one plate,
+    divided by ``n``), grown by ``detail_grow_px`` and feathered over a pixel. Else such a
+    mark, sharp in every frame, is keyed as foreground against its blurred self."""
+    var = (noise[0] * np.maximum(smooth, 0.0) + noise[1] ** 2) / max(n, 1)
+    z2 = np.sum((mean - smooth) ** 2 / var, axis=-1)
+    detail = (z2 > 3.0 * cfg.detail_sigma ** 2).astype(np.uint8)
+    if not detail.any():
+        return smooth.astype(np.float32)
+    size = 2 * cfg.detail_grow_px + 1
+    grown = cv2.dilate(detail, np.ones((size, size), np.uint8)).astype(np.float32)
+    w = np.clip(gaussian(grown, 1.0) * 2.0, 0.0, 1.0)[..., None]
+    return (smooth + w * (mean - smooth)).astype(np.float32)
 
 
 # ------------------------------------------------------------------------------ estimated

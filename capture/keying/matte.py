@@ -292,13 +292,16 @@ photosites of the sparsest channel it reads): divides the noise variance."""
 def plate_distance(lin: np.ndarray, bg: np.ndarray, noise: tuple[float, float],
                    rel_error: float, mean: np.ndarray | None = None
                    ) -> tuple[np.ndarray, np.ndarray]:
-    """(D (H, W), s (H, W)) float32 of the 3x3 mean of ``lin`` (H, W, 3) against the background
-    ``bg`` (H, W, 3): ``s = (p . b) / (b . b)`` the brightness along the background's colour
+    """(D (H, W), s (H, W)) float32 of the 3x3 mean ``p`` of ``lin`` (H, W, 3) against the 3x3
+    mean ``b`` of the background ``bg`` (H, W, 3; the same mean, so that a mark on the screen
+    the model holds sharp is compared with itself): ``s = (p . b) / (b . b)`` the brightness
+    along the background's colour
     (a shadow's factor) and ``D`` the distance of ``p`` from that line, ``|p - s b|``, in noise
     sigmas (variance ``(gain p + floor^2) / PLATE_NEFF + (rel_error s b)^2`` per channel).
     Unlike the chroma distance no intensity is added to tame dark pixels: the noise model says
     how far a dark pixel may stray. ``mean``: that 3x3 mean where the caller has it."""
     p = mean if mean is not None else cv2.blur(lin, (3, 3), borderType=cv2.BORDER_REFLECT_101)
+    bg = cv2.blur(bg, (3, 3), borderType=cv2.BORDER_REFLECT_101)
     s = _rows_dot(p, bg) / (_rows_dot(bg, bg) + np.float32(1e-12))
     sb = s[..., None] * bg
     r = p - sb

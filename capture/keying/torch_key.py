@@ -116,6 +116,7 @@ def plate_corrected_distance(d: torch.Tensor, lin: torch.Tensor, bg: torch.Tenso
     gain = noise[:, 0].view(-1, 1, 1, 1)
     floor2 = (noise[:, 1] ** 2).view(-1, 1, 1, 1)
     p = F.avg_pool2d(F.pad(lin, (1, 1, 1, 1), mode="reflect"), 3, stride=1)
+    bg = F.avg_pool2d(F.pad(bg, (1, 1, 1, 1), mode="reflect"), 3, stride=1)
     s = (p * bg).sum(dim=1) / ((bg * bg).sum(dim=1) + 1e-12)
     sb = s[:, None] * bg
     r = p - sb

@@ -18,6 +18,8 @@ footage holds, each with an exact ground truth:
 - **Motion**: a fast dance sampled at ``fps`` with a shutter of ``shutter_fraction`` of the
   frame interval, ``blur_subframes`` renders averaged (the sub-frame poses move linearly from
   the previous frame's towards the next, centred on the frame's own).
+- **Tracking marks** (``tape_marks``, none by default): crosses of grey tape on the screen,
+  in the plates and the frames alike.
 - **Optics and sensor**: ``supersample`` x ``supersample`` area sampling of every pixel (colour
   *and* coverage), a slight lens blur, vignetting, the RGGB Bayer sensor with Poisson-Gaussian
   noise and its bilinear demosaic (the round trip a host sees).
@@ -108,6 +110,9 @@ class KeyingCasesConfig:
     skirt_srgb: tuple = GREEN_SKIRT
     """The skirt's base and two plaid line colours."""
     shoes_srgb: tuple = BLACK_SHOES
+    tape_marks: int = 0
+    """Tracking crosses of grey tape on the screen, in the plates and the frames alike
+    (:attr:`rig.sim.studio_scene.StudioSceneConfig.tape_marks`; 0: a clean screen)."""
     context_frames: int = 0
     """Frames also rendered on each side of every scored frame, consecutive as a camera
     records them (for a key that reads the neighbouring frames). They get their truth too,
@@ -125,8 +130,9 @@ class KeyingCasesConfig:
             raise ConfigError(f"contact_strength must be in [0, 1], got {self.contact_strength}")
 
 
-def keying_cases_scene(shadow_softness_m: float) -> StudioSceneConfig:
-    """The studio of the hard cases (see the module docstring)."""
+def keying_cases_scene(shadow_softness_m: float, tape_marks: int = 0) -> StudioSceneConfig:
+    """The studio of the hard cases (see the module docstring), with ``tape_marks`` tracking
+    crosses on its screen."""
     lights = (
         StudioLight((0.5, 0.3, 4.4), (0.0, 0.0, 0.8), irradiance=1.1, spot_exponent=3.0,
                     casts_shadow=True),
@@ -138,7 +144,8 @@ def keying_cases_scene(shadow_softness_m: float) -> StudioSceneConfig:
     )
     return StudioSceneConfig(lights=lights, ambient=0.06, unevenness=0.3, lighting_seed=5,
                              vignetting=0.35, spill_bounce=0.6, spill_rim=0.4,
-                             shadow_softness_m=shadow_softness_m, lens_blur_sigma_px=0.5)
+                             shadow_softness_m=shadow_softness_m, lens_blur_sigma_px=0.5,
+                             tape_marks=tape_marks)
 
 
 # ------------------------------------------------------------------------------ the subject
@@ -394,8 +401,8 @@ def write_keying_cases(out_dir: str | Path, config: KeyingCasesConfig | None = N
                 for sub in (name, f"background/{name}", f"ground_truth/masks/{name}",
                             f"ground_truth/coverage/{name}", f"ground_truth/classes/{name}"):
                     (tmp / sub).mkdir(parents=True, exist_ok=True)
-                scenes = [keying_cases_scene(cfg.hard_shadow_m),
-                          keying_cases_scene(cfg.soft_shadow_m)]
+                scenes = [keying_cases_scene(cfg.hard_shadow_m, cfg.tape_marks),
+                          keying_cases_scene(cfg.soft_shadow_m, cfg.tape_marks)]
                 plate = render_empty_studio(renderer, cam, scenes[0],
                                             _noise_rng(seed, 8, 0, ci))
                 cv2.imwrite(str(tmp / "background" / name / "000000.png"),

@@ -113,6 +113,15 @@ class StudioSceneConfig:
     """Peak relative low-frequency variation of the screen's paint and light."""
     lighting_seed: int = 0
     """Seed of the unevenness pattern: fixed per studio, not per frame."""
+    tape_marks: int = 0
+    """Tracking crosses of grey tape on the screen (at most :data:`MAX_TAPE`), half on the
+    wall, half on the floor, at places drawn from ``lighting_seed`` (0: a clean screen)."""
+    tape_srgb: tuple[float, float, float] = (0.42, 0.44, 0.42)
+    """Reflectance of the tape, sRGB-encoded (a grey gaffer tape)."""
+    tape_arm_m: float = 0.08
+    """Half the length of each arm of a cross."""
+    tape_width_m: float = 0.025
+    """Width of the tape."""
     shadow_map_px: int = 512
     """Shadow-map resolution."""
     shadow_softness_m: float = 0.03
@@ -160,6 +169,8 @@ class StudioSceneConfig:
             raise ConfigError(f"adc_bits must be in 1..16, got {self.adc_bits}")
         if self.sensor not in ("bayer_rggb", "rgb") or self.tone not in ("srgb", "gamma", "linear"):
             raise ConfigError(f"unknown sensor {self.sensor!r} or tone {self.tone!r}")
+        if not 0 <= self.tape_marks <= MAX_TAPE:
+            raise ConfigError(f"tape_marks must be in 0..{MAX_TAPE}, got {self.tape_marks}")
 
 
 @dataclass
@@ -219,6 +230,29 @@ def _unevenness_waves(config: StudioSceneConfig) -> np.ndarray:
     direction /= np.linalg.norm(direction, axis=-1, keepdims=True)
     k = direction * (2 * np.pi * rng.uniform(0.12, 0.45, size=(4, 1)))  # 2-8 m wavelengths
     return np.concatenate([k, rng.uniform(0, 2 * np.pi, size=(4, 1))], axis=-1)
+
+
+MAX_TAPE = 16
+"""Most tracking crosses the studio shader draws."""
+
+
+def _tape_arrays(config: StudioSceneConfig) -> dict[str, np.ndarray]:
+    """The tracking crosses: centres, the directions of their two arms (:data:`MAX_TAPE`, 3)
+    each, on the wall (1.0-2.6 m up, arms vertical and horizontal) and the floor (1.0-3.0 m
+    from the centre, turned at random), from ``lighting_seed``."""
+    rng = np.random.default_rng([config.lighting_seed, 71])
+    c, a, b = (np.zeros((MAX_TAPE, 3)) for _ in range(3))
+    R = config.wall_radius_m
+    for i in range(config.tape_marks):
+        phi = rng.uniform(0, 2 * np.pi)
+        if i % 2 == 0:  # the wall
+            c[i] = (R * np.cos(phi), R * np.sin(phi), rng.uniform(1.0, 2.6))
+            a[i], b[i] = (0.0, 0.0, 1.0), (-np.sin(phi), np.cos(phi), 0.0)
+        else:  # the floor
+            r, psi = rng.uniform(1.0, 3.0), rng.uniform(0, np.pi / 2)
+            c[i] = (r * np.cos(phi), r * np.sin(phi), 0.0)
+            a[i], b[i] = (np.cos(psi), np.sin(psi), 0.0), (-np.sin(psi), np.cos(psi), 0.0)
+    return {"c": c, "a": a, "b": b}
 
 
 def _light_arrays(config: StudioSceneConfig) -> dict[str, np.ndarray]:
@@ -283,6 +317,13 @@ uniform float u_spill_rim;
 uniform float u_spill_exp;
 uniform vec4 u_waves[4];
 uniform float u_unevenness;
+#define MAX_TAPE 16
+uniform int u_n_tape;
+uniform vec3 u_tape_c[MAX_TAPE];
+uniform vec3 u_tape_a[MAX_TAPE];
+uniform vec3 u_tape_b[MAX_TAPE];
+uniform vec3 u_tape_rgb;                     // linear reflectance
+uniform vec2 u_tape_size;                    // half arm length, half width (metres)
 """
 
 # Smooth terms per vertex (diffuse light, unevenness, bounce), shadows and the view-dependent
@@ -345,7 +386,22 @@ float lit_fraction(sampler2D map, vec4 c, vec2 near_far) {
     return clamp(texture(map, s).r * exp(ESM_K * (1.0 - d)), 0.0, 1.0);
 }
 
+// 1 on a tracking cross of tape (the tangent plane at its centre: the wall's curvature over
+// an arm is under a millimetre), else 0
+float on_tape(vec3 p) {
+    for (int i = 0; i < u_n_tape; ++i) {
+        vec3 d = p - u_tape_c[i];
+        if (abs(dot(d, cross(u_tape_a[i], u_tape_b[i]))) > 0.05) continue;
+        float u = abs(dot(d, u_tape_a[i]));
+        float v = abs(dot(d, u_tape_b[i]));
+        if ((u < u_tape_size.x && v < u_tape_size.y) || (v < u_tape_size.x && u < u_tape_size.y))
+            return 1.0;
+    }
+    return 0.0;
+}
+
 vec3 shade(vec3 albedo, vec3 p, vec3 view, int material) {
+    if (material == 1 && u_n_tape > 0) albedo = mix(albedo, u_tape_rgb, on_tape(p));
     vec3 irr = v_irr;
     if (max(v_irr_sh0.r, max(v_irr_sh0.g, v_irr_sh0.b)) > 0.0)
         irr += v_irr_sh0 * lit_fraction(u_shadow0, v_sc0, u_shadow_range.xy);
@@ -382,6 +438,12 @@ def _shading(renderer: Renderer, config: StudioSceneConfig, subject: Mesh | None
         "u_spill_rim": config.spill_rim, "u_spill_exp": config.spill_rim_exponent,
         "u_waves": _unevenness_waves(config), "u_unevenness": config.unevenness,
     }
+    tape = _tape_arrays(config)
+    uniforms.update({
+        "u_n_tape": int(config.tape_marks), "u_tape_c": tape["c"], "u_tape_a": tape["a"],
+        "u_tape_b": tape["b"], "u_tape_rgb": tuple(float(v) for v in
+                                                    srgb_to_linear(np.asarray(config.tape_srgb))),
+        "u_tape_size": (config.tape_arm_m, config.tape_width_m / 2)})
     textures = {}
     ranges, bias = np.ones(4), np.zeros(2)
     if subject is not None:

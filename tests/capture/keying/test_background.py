@@ -133,6 +133,56 @@ def test_plate_video_with_the_subject_in_its_first_frame(small_session, keyed, t
     assert robust >= clean - 0.002, (clean, robust)
 
 
+def test_marks_on_the_screen_stay_in_the_model() -> None:
+    """Tracking crosses taped on the screen (2 px lines, a grey of 5-6 % linear), the same in
+    the plate and the frame, a subject in front: the model keeps the marks where the plate's
+    smoothing would blur them (:func:`capture.keying.background.keep_detail`), so not one
+    mark pixel is keyed as foreground and the subject's mask is the constructed one. Against
+    the smoothed plate alone (``detail_sigma`` out of reach) the marks are foreground. On a
+    plate without marks the model is the smoothed plate, bit for bit."""
+    import cv2
+
+    from capture.keying.background import keep_detail
+    from capture.keying.matte import gaussian
+    from capture.keying.sensor import linear_to_tone
+
+    rng = np.random.default_rng(5)
+    h, w = 120, 160
+    ramp = np.linspace(0.8, 1.0, w)[None, :, None]
+    screen = (ramp * np.array([0.03, 0.30, 0.06])).repeat(h, axis=0).astype(np.float32)
+    marks = np.zeros((h, w), np.uint8)
+    for y, x in rng.integers(12, (h - 12, w - 12), (14, 2)):
+        cv2.line(marks, (int(x) - 6, int(y)), (int(x) + 6, int(y)), 255, 2)
+        cv2.line(marks, (int(x), int(y) - 6), (int(x), int(y) + 6), 255, 2)
+    marks[30:90, 60:100] = 0  # none behind the subject
+    cover = marks[..., None] / np.float32(255.0)
+    marked = screen * (1 - cover) + cover * np.array([0.05, 0.06, 0.05], np.float32)
+    subject = np.zeros((h, w), bool)
+    subject[30:90, 60:100] = True
+    noise = (1e-4, 3e-4)
+
+    def shot(lin: np.ndarray) -> np.ndarray:
+        sd = np.sqrt(noise[0] * lin + noise[1] ** 2)
+        return linear_to_tone(np.clip(lin + rng.normal(size=lin.shape) * sd, 0, 1))
+
+    frame_lin = np.where(subject[..., None], np.float32([0.4, 0.25, 0.2]), marked)
+    plate, frame = shot(marked), shot(frame_lin)
+    key = KeyConfig(cfa="none")
+    away = (marks > 0) & ~cv2.dilate(subject.astype(np.uint8), np.ones((7, 7), np.uint8)
+                                     ).astype(bool)
+    kept = key_frame(frame, background_from_plates("cam00", [plate], key), key)
+    blurred = key_frame(frame, background_from_plates(
+        "cam00", [plate], key, BackgroundConfig(detail_sigma=1e6)), key)
+    assert kept.mask[away].sum() == 0 and iou(kept.mask, subject) > 0.97, \
+        (kept.mask[away].sum(), iou(kept.mask, subject))
+    assert blurred.mask[away].sum() > 200, blurred.mask[away].sum()
+    # nothing to keep on a plain plate
+    plain = linearize(shot(screen), key)
+    smooth = gaussian(plain, BackgroundConfig().smooth_sigma_px)
+    np.testing.assert_array_equal(keep_detail(plain, smooth, noise, 1, BackgroundConfig()),
+                                  smooth)
+
+
 def test_storage_round_trip(tmp_path) -> None:
     rng = np.random.default_rng(0)
     model = BackgroundModel("cam07", rng.uniform(0.01, 0.5, (20, 30, 3)).astype(np.float32),

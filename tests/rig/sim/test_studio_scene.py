@@ -189,6 +189,57 @@ def test_motion_blur_keeps_the_midpoint_ground_truth(studio, renderer1):
                             previous_vertices=prev[:10])
 
 
+def test_tape_marks_on_the_screen(renderer1):
+    """Tracking crosses (``tape_marks``) change the screen's reflectance to the tape's where
+    they lie, in every camera that sees them, and nowhere else: next to each cross's centre
+    the noise-free radiance is the clean studio's times the tape's over the paint's
+    reflectance (the same light), and half an arm beyond its arms' ends the clean studio's;
+    no pixel changes away from the crosses, and none is brighter or darker than the tape
+    and the paint allow (edge pixels mix the two)."""
+    from rig.render.mesh import srgb_to_linear
+    from rig.sim.studio_scene import _tape_arrays
+
+    # crosses wider than the test's 256 px resolve into pixels of tape alone
+    cfg = StudioSceneConfig(noise=False, tape_marks=8, tape_arm_m=0.3, tape_width_m=0.15)
+    tape = _tape_arrays(cfg)
+    ratio = srgb_to_linear(np.asarray(cfg.tape_srgb)) / srgb_to_linear(
+        np.asarray(cfg.screen_srgb))
+    seen = 0
+    for k in range(8):
+        cam = rig_camera(k)
+        marked = render_empty_studio(renderer1, cam, cfg, np.random.default_rng(0)).linear_rgb
+        clean = render_empty_studio(renderer1, cam, StudioSceneConfig(noise=False),
+                                    np.random.default_rng(0)).linear_rgb
+        changed = np.any(np.abs(marked - clean) > 1e-6, axis=-1)
+        near = np.zeros(changed.shape, bool)
+        for i in range(cfg.tape_marks):
+            c, a, b = tape["c"][i], tape["a"][i], tape["b"][i]
+            u, v = project(c, cam)
+            corner = project(c + 1.5 * cfg.tape_arm_m * (a + b), cam)
+            if not (np.isfinite(u) and np.all(np.isfinite(corner))):
+                continue  # behind the camera
+            reach = int(np.ceil(np.linalg.norm(corner - (u, v)))) + 2
+            if -reach < u < SIZE + reach and -reach < v < SIZE + reach:
+                near[max(0, int(v) - reach):max(0, int(v) + reach + 1),
+                     max(0, int(u) - reach):max(0, int(u) + reach + 1)] = True
+            half = [np.linalg.norm(project(c + sgn * cfg.tape_width_m / 2 * e, cam) - (u, v))
+                    for e in (a, b) for sgn in (-1, 1)]
+            if not (8 <= u < SIZE - 8 and 8 <= v < SIZE - 8) or min(half) < 2.5:
+                continue  # the tape's width does not resolve into pixels of tape alone
+            seen += 1
+            y, x = int(round(v)), int(round(u))
+            window = (marked[y - 1:y + 2, x - 1:x + 2] / clean[y - 1:y + 2, x - 1:x + 2])
+            best = np.abs(window / ratio - 1).max(axis=-1).min()  # a pixel of tape alone
+            assert best < 0.01, (k, i, best)
+            cu, cv = np.rint(corner).astype(int)
+            if 0 <= cu < SIZE and 0 <= cv < SIZE:
+                np.testing.assert_allclose(marked[cv, cu], clean[cv, cu], rtol=1e-5)
+        assert not (changed & ~near).any()
+        r = (marked / clean)[changed]
+        assert np.all((r >= np.minimum(1, ratio) - 1e-3) & (r <= np.maximum(1, ratio) + 1e-3))
+    assert seen >= 3, seen
+
+
 def test_studio_config_rejects_bad_values():
     with pytest.raises(ConfigError):
         StudioSceneConfig(motion_blur_subframes=0)
@@ -196,3 +247,5 @@ def test_studio_config_rejects_bad_values():
         StudioSceneConfig(adc_bits=20)
     with pytest.raises(ConfigError):
         StudioSceneConfig(sensor="foveon")  # type: ignore[arg-type]
+    with pytest.raises(ConfigError):
+        StudioSceneConfig(tape_marks=17)
