@@ -674,7 +674,7 @@ def main(argv: list[str] | None = None) -> dict:
 def bench(out_dir: Path | str = Path("bench/results"), quick: bool = False) -> dict:
     """``make bench``'s entry (bench/run_all.py): the take rendered and keyed into ``out_dir``."""
     return main(["--out", str(out_dir), "--video", "18", "--jpeg", "90",
-                 "--drift", "1.38", "1.2", "1.02", "--tint", "0.15"]
+                 "--drift", "1.38", "1.2", "1.02", "--tint", "0.15", "--marks", "16"]
                 + (["--quick"] if quick else []))
 
 
