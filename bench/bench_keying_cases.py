@@ -42,7 +42,9 @@ light changed differently across the set, which the balance fits as a tint field
 (:func:`capture.keying.matte.screen_gains`); keyed the same two ways. With ``--marks N``
 the take is rendered again (beside it, ``..._marksN``) with N tracking crosses of grey tape
 on the screen (:attr:`rig.sim.studio_scene.StudioSceneConfig.tape_marks`), in its plates
-and frames alike, and keyed with its plates and estimated, with the motion key.
+and frames alike, and keyed with its plates and estimated, with the motion key, and with the take
+``MOVED_PLATES_PX`` (1.5, 0.5) px off its plates (:func:`shift_plates`, a bumped camera),
+which ``studio key`` finds and moves the plates by (``key.json``'s ``shift_px``).
 
     .venv/bin/python -m bench.bench_keying_cases [--take DIR] [--out bench/results] [--quick]
         [--seed 0] [--no-motion-blur] [--video 18 23] [--jpeg 90] [--drift 1.15 1 0.85]
@@ -566,7 +568,44 @@ def _marks_modes(take: Path, keyed_root: Path, quick: bool, seed: int, motion_bl
         mode = f"tape marks {marks}: {label}"
         out[mode] = _key_and_score(marked, keyed_root / _folder(mode), marked, None,
                                    estimate=estimate, shutter=shutter)
+    moved = keyed_root / "marks_moved"
+    shift_plates(marked, moved, MOVED_PLATES_PX)
+    mode = (f"tape marks {marks}, the take {MOVED_PLATES_PX[0]:g} {MOVED_PLATES_PX[1]:g} px off "
+            f"its plates: plates+motion")
+    out[mode] = _key_and_score(moved, keyed_root / _folder(mode), marked, None, shutter=shutter)
+    out[mode]["shift_px"] = [b["shift_px"] for b in json.loads(
+        (keyed_root / _folder(mode) / "key.json").read_text())["backgrounds"]]
     return out
+
+
+MOVED_PLATES_PX = (1.5, 0.5)
+"""``--marks``: how far the take is moved against its plates in the last row (a bumped
+camera)."""
+
+
+def shift_plates(take: Path, out: Path, shift: tuple[float, float]) -> None:
+    """``take``'s frames as they are and its plates with the scene moved by ``shift`` (dx, dy)
+    px on the sensor: each plate moved (bilinear), sampled through the sensor's RGGB mosaic
+    again and demosaiced (the colour filter stays with the sensor), so that the take is
+    ``shift`` off its plates as after a bumped camera."""
+    import shutil
+
+    from capture.keying.sensor import demosaic
+    from rig.formats.frames import ImageFolderSource
+    from rig.sim.studio_scene import bayer_mosaic
+
+    if out.exists():
+        shutil.rmtree(out)
+    warp = np.array([[1, 0, shift[0]], [0, 1, shift[1]]], np.float32)
+    for cam in ImageFolderSource(take).cameras:
+        shutil.copytree(take / cam, out / cam)
+        (out / "background" / cam).mkdir(parents=True)
+        for f in sorted((take / "background" / cam).glob("*.png")):
+            rgb = _read(f, cv2.IMREAD_COLOR)[..., ::-1]
+            moved = cv2.warpAffine(rgb, warp, rgb.shape[1::-1], flags=cv2.INTER_LINEAR,
+                                   borderMode=cv2.BORDER_REPLICATE)
+            cv2.imwrite(str(out / "background" / cam / f.name),
+                        demosaic(bayer_mosaic(moved), "RGGB")[..., ::-1])
 
 
 def print_table(res: dict) -> None:

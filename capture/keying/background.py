@@ -17,7 +17,7 @@ moving subject's frames rarely sees them.
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -63,6 +63,9 @@ class BackgroundModel:
     chroma_siting: str | None = None
     """Where the chroma samples of the video the model was built from sit (``studio key
     --chroma-siting``; :func:`capture.keying.codec.chroma_siting`); None for other input."""
+    shift_px: tuple[float, float] = (0.0, 0.0)
+    """How far the plates were moved to match the take (``studio key``'s registration,
+    :func:`register_plates`; (0, 0): not moved)."""
     _lowres: dict = field(default_factory=dict, repr=False, compare=False)
 
     def lowres(self, factor: int) -> np.ndarray:
@@ -374,6 +377,114 @@ def _fit_noise_masked(lin: np.ndarray, screen: np.ndarray, cfa: str | None, sigm
 
 
 # ------------------------------------------------------------------------------- storage
+REGISTER_HIGHPASS_PX = 6.0
+""":func:`register_plates` looks at structure finer than this (the screen's marks, tape and
+seams move with the scene; a lens's vignetting stays with the sensor)."""
+REGISTER_MAX_SE_PX = 0.05
+""":func:`register_plates` gives a shift only where the screen's structure pins it down to
+this standard error (px) in both directions."""
+REGISTER_MIN_PX = 0.25
+""":func:`register_plates` gives no shift below this (px)."""
+REGISTER_MIN_DETAIL_PX = 50
+""":func:`register_plates` needs this many pixels of detail in the plates' model."""
+REGISTER_REACH_PX = 6
+""":func:`register_plates` looks for shifts up to about this far (px)."""
+
+
+def register_plates(model: BackgroundModel, frames: Sequence[np.ndarray], key: KeyConfig,
+                    raw_pattern: str | None = None, levels: int = 3, rounds: int = 6
+                    ) -> tuple[float, float] | None:
+    """The shift ``(dx, dy)`` (px) of the take's image against the plates' model (a camera
+    bumped, or its mount settled, after the plates were shot: the scene moved on the sensor),
+    such that the frames ``frames`` ((H, W, 3) RGB or (H, W) Bayer, spread over the take) show
+    the screen at ``model(x + dx, y + dy)``; None where the plates hold too little detail to
+    tell one (a smooth screen, where a small shift hardly matters: fewer than
+    :data:`REGISTER_MIN_DETAIL_PX` pixels that :func:`keep_detail` kept) or the shift is below
+    :data:`REGISTER_MIN_PX`.
+
+    Lucas-Kanade for one translation shared by all frames, coarse to fine over ``levels``
+    halvings, within :data:`REGISTER_REACH_PX` of the plates' detail (marks, tape, seams:
+    what moves with the scene; not the vignetting, which stays with the sensor, nor the
+    edges of the subject's shadows), on the log of green high-passed at
+    :data:`REGISTER_HIGHPASS_PX`, each frame with its own offset (exposure); Tukey weights at 4.685 robust sigmas of the
+    residual leave the subject, its shadows and spill out. The shift is taken when its
+    standard error (from the weighted normal equations, the residual's variance inflated by
+    the smoothing's correlation) is below :data:`REGISTER_MAX_SE_PX` in both directions."""
+    lins, _ = _linear_frames(model.camera, frames, key, raw_pattern, "frames")
+    cfg = BackgroundConfig()
+    # where the plates hold detail (keep_detail kept it), grown by the shifts looked for
+    smooth = gaussian(model.linear, cfg.smooth_sigma_px)
+    var = model.noise[0] * np.maximum(smooth, 0.0) + model.noise[1] ** 2
+    detail = np.sum((model.linear - smooth) ** 2 / var, axis=-1) > 3.0 * cfg.detail_sigma ** 2
+    if not lins or detail.sum() < REGISTER_MIN_DETAIL_PX:
+        return None
+    grow = 2 * REGISTER_REACH_PX + 1
+    support0 = cv2.dilate(detail.astype(np.uint8), np.ones((grow, grow), np.uint8)) > 0
+
+    def structure(lin: np.ndarray) -> np.ndarray:
+        g = np.log(np.maximum(lin[..., 1], 1e-4)).astype(np.float32)
+        g = gaussian(g, 1.0)
+        return (g - gaussian(g, REGISTER_HIGHPASS_PX)).astype(np.float32)
+
+    ref0 = structure(model.linear)
+    takes0 = [structure(x) for x in lins]
+    d = np.zeros(2)
+    cov = None
+    for level in reversed(range(levels)):
+        f = 2 ** level
+        ref = area_mean(ref0, f) if f > 1 else ref0
+        takes = [area_mean(t, f) if f > 1 else t for t in takes0]
+        h, w = ref.shape
+        border = np.zeros((h, w), bool)
+        m = max(2, int(np.ceil(8 / f)))
+        border[m:h - m, m:w - m] = True
+        border &= (area_mean(support0.astype(np.float32), f) > 0) if f > 1 else support0
+        for _ in range(rounds):
+            warp = np.array([[1, 0, d[0] / f], [0, 1, d[1] / f]], np.float32)
+            moved = cv2.warpAffine(ref, warp, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                   borderMode=cv2.BORDER_REFLECT_101)
+            gx = cv2.Sobel(moved, cv2.CV_32F, 1, 0, ksize=3, scale=1 / 8)
+            gy = cv2.Sobel(moved, cv2.CV_32F, 0, 1, ksize=3, scale=1 / 8)
+            A = np.zeros((2, 2))
+            b = np.zeros(2)
+            r2w, wsum = 0.0, 0.0
+            for t in takes:
+                r = t - moved
+                r = r - np.median(r[border])
+                scale = 1.4826 * np.median(np.abs(r[border])) + 1e-9
+                u = r / (4.685 * scale)
+                wt = np.where(border & (np.abs(u) < 1), (1 - u * u) ** 2, 0.0).astype(np.float32)
+                A += [[np.sum(wt * gx * gx), np.sum(wt * gx * gy)],
+                      [np.sum(wt * gx * gy), np.sum(wt * gy * gy)]]
+                b += [np.sum(wt * gx * r), np.sum(wt * gy * r)]
+                r2w += float(np.sum(wt * r * r))
+                wsum += float(np.sum(wt))
+            if np.linalg.det(A) <= 1e-12 * max(np.trace(A), 1e-30) ** 2:
+                return None
+            step = np.linalg.solve(A, b) * f
+            d = d + step
+            # residual variance per pixel, times the pixels its smoothing correlates
+            cov = np.linalg.inv(A) * (r2w / max(wsum, 1.0)) * (2 * np.pi) * f * f
+            if np.abs(step).max() < 0.01:
+                break
+    if cov is None or np.sqrt(np.diag(cov)).max() > REGISTER_MAX_SE_PX \
+            or np.hypot(*d) < REGISTER_MIN_PX:
+        return None
+    return float(d[0]), float(d[1])
+
+
+def shifted_model(model: BackgroundModel, shift: tuple[float, float]) -> BackgroundModel:
+    """``model`` with its screen moved by ``shift`` (dx, dy) px (:func:`register_plates`):
+    ``linear`` at x is the old one at ``x + shift`` (bilinear; the border repeated)."""
+    h, w = model.linear.shape[:2]
+    warp = np.array([[1, 0, shift[0]], [0, 1, shift[1]]], np.float32)
+    moved = cv2.warpAffine(model.linear, warp, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                           borderMode=cv2.BORDER_REPLICATE)
+    return replace(model, linear=moved.astype(np.float32), shift_px=(float(shift[0]),
+                                                                      float(shift[1])),
+                   _lowres={})
+
+
 def save_background(model: BackgroundModel, path: str | Path) -> None:
     """Write ``model`` to an ``.npz`` file atomically (linear colour as float16)."""
     path = Path(path)
@@ -384,7 +495,8 @@ def save_background(model: BackgroundModel, path: str | Path) -> None:
                      source=np.array(model.source), n_frames=np.int64(model.n_frames),
                      coverage=np.float64(model.coverage), cfa=np.array(model.cfa or ""),
                      coding_error=np.float64(model.coding_error),
-                     chroma_siting=np.array(model.chroma_siting or ""))
+                     chroma_siting=np.array(model.chroma_siting or ""),
+                     shift_px=np.asarray(model.shift_px, np.float64))
 
 
 def load_background(path: str | Path) -> BackgroundModel:
@@ -396,7 +508,8 @@ def load_background(path: str | Path) -> BackgroundModel:
                         "noise": ArraySpec((2,), kind="f", finite=True), "source": text,
                         "n_frames": ArraySpec((), kind="iu"),
                         "coverage": ArraySpec((), kind="f", finite=True), "cfa": text},
-                 {"coding_error": ArraySpec((), kind="f", finite=True), "chroma_siting": text},
+                 {"coding_error": ArraySpec((), kind="f", finite=True), "chroma_siting": text,
+                  "shift_px": ArraySpec((2,), kind="f", finite=True)},
                  expected="a keying background model written by `studio key`")
     if str(z["format"]) != "studio-key-background/1":
         raise FileFormatError(path, "not a keying background model", field="format")
@@ -405,8 +518,11 @@ def load_background(path: str | Path) -> BackgroundModel:
                            source=str(z["source"]), n_frames=int(z["n_frames"]),
                            coverage=float(z["coverage"]), cfa=str(z["cfa"]) or None,
                            coding_error=float(z.get("coding_error", 0.0)),
-                           chroma_siting=str(z.get("chroma_siting", "")) or None)
+                           chroma_siting=str(z.get("chroma_siting", "")) or None,
+                           shift_px=(tuple(float(v) for v in z["shift_px"])  # type: ignore[arg-type]
+                                     if "shift_px" in z else (0.0, 0.0)))
 
 
 __all__ = ["BackgroundConfig", "BackgroundModel", "background_from_plates",
-           "estimate_background", "fit_noise", "load_background", "save_background"]
+           "estimate_background", "fit_noise", "load_background", "register_plates",
+           "save_background", "shifted_model"]

@@ -499,6 +499,7 @@ def background_job(spec: SourceSpec, camera: str, opts: KeyJobOptions) -> dict[s
         pattern = src.raw_pattern(camera)
         if plates:
             model = background_from_plates(camera, plates, opts.key, raw_pattern=pattern)
+            model = _registered(model, src, camera, opts, pattern)
         else:
             images = []
             for f in spread(src.frames(camera), BackgroundConfig().max_frames):
@@ -525,7 +526,36 @@ def background_job(spec: SourceSpec, camera: str, opts: KeyJobOptions) -> dict[s
             "unseen_px": int(round((1.0 - model.coverage) * w * h)), "cfa": model.cfa,
             "noise": [float(model.noise[0]), float(model.noise[1])],
             "coding_error": model.coding_error, "chroma_siting": model.chroma_siting,
+            "shift_px": [round(v, 3) for v in model.shift_px],
             "screen": _screen_of(src, camera, model, opts), "corrupt": corrupt}
+
+
+def _registered(model, src, camera: str, opts: KeyJobOptions, pattern: str | None):
+    """The plates' ``model`` moved to the take's screen where :data:`SCREEN_SAMPLES` frames
+    spread over the take show it shifted (:func:`capture.keying.background.register_plates`:
+    the camera moved after the plates were shot), else as it is. Unreadable frames are left
+    out here (the key lists them)."""
+    from capture.keying.background import register_plates, shifted_model
+
+    frames = []
+    for f in spread(src.frames(camera), SCREEN_SAMPLES):
+        try:
+            frames.append(src.read(camera, f))
+        except StudioError:
+            continue
+    shift = register_plates(model, frames, opts.key, pattern) if frames else None
+    return model if shift is None else shifted_model(model, shift)
+
+
+SHIFT_REPORTED_PX = 0.5
+"""Plates moved by more than this (px) to match the take are reported by ``studio key``."""
+
+
+def shift_message(camera: str, shift: list[float]) -> str:
+    """The line ``studio key`` prints for a camera whose plates were moved to the take."""
+    return (f"camera {camera}: the take is shifted by ({shift[0]:+.2f}, {shift[1]:+.2f}) px "
+            f"against its plates (the camera moved after they were shot); the plates' model "
+            f"is moved to match (key.json backgrounds[].shift_px)")
 
 
 def _siting_of(src, camera: str) -> str | None:
@@ -1056,6 +1086,9 @@ def key(
         if b["source"] == "estimated" and b.get("unseen_px", 0) > 0:
             console.print(unseen_message(b), highlight=False, markup=False)
     for b in summary.backgrounds:
+        if float(np.hypot(*b.get("shift_px", (0.0, 0.0)))) > SHIFT_REPORTED_PX:
+            console.print(shift_message(b["camera"], b["shift_px"]), highlight=False,
+                          markup=False)
         if b["screen"]["max_change"] > SCREEN_CHANGE_REPORTED:
             console.print(screen_message(b["camera"], b["screen"]), highlight=False,
                           markup=False)

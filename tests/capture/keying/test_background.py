@@ -3,6 +3,8 @@ storage."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -181,6 +183,92 @@ def test_marks_on_the_screen_stay_in_the_model() -> None:
     smooth = gaussian(plain, BackgroundConfig().smooth_sigma_px)
     np.testing.assert_array_equal(keep_detail(plain, smooth, noise, 1, BackgroundConfig()),
                                   smooth)
+
+
+def test_plates_registered_to_a_shifted_take(tmp_path, capsys) -> None:
+    """The camera moved after the plates were shot: the take's screen, tracking crosses and
+    all, is the plates' shifted by (1.3, -0.6) px (rendered exactly, area-sampled at 4 x 4,
+    through a lens blur of 0.7 px), with a subject in front and a vignetting that stays with
+    the sensor. The shift comes back
+    within 0.15 px, and the moved model keys the marks as background where the unmoved one
+    keys their edges as foreground (641 pixels away from the subject); unshifted, or on a
+    screen without marks (nothing to pin a shift to), none is given. (Without the lens blur
+    the area-sampled edges of the shifted marks are not what interpolating the plate gives:
+    about 220 pixels stay foreground even at the true shift.)"""
+    import cv2
+
+    from capture.keying.background import register_plates, shifted_model
+    from capture.keying.sensor import linear_to_tone
+
+    rng = np.random.default_rng(9)
+    h, w, ss = 120, 160, 4
+    crosses = rng.uniform((12, 12), (h - 12, w - 12), (16, 2))
+
+    def screen(shift: tuple[float, float], marks: bool = True) -> np.ndarray:
+        """(h, w, 3) linear: the screen moved by ``shift`` (its content at x + shift seen at
+        x, as the plates' model shifted), area-sampled."""
+        yy, xx = np.mgrid[0:h * ss, 0:w * ss] / ss + (0.5 / ss - 0.5)
+        xs, ys = xx + shift[0], yy + shift[1]
+        base = (0.8 + 0.2 * xs / w)[..., None] * np.array([0.03, 0.30, 0.06])
+        on = np.zeros(xs.shape, bool)
+        if marks:
+            for cy, cx in crosses:
+                dx, dy = np.abs(xs - cx), np.abs(ys - cy)
+                on |= ((dx < 6) & (dy < 1.2)) | ((dy < 6) & (dx < 1.2))
+        img = np.where(on[..., None], np.array([0.05, 0.06, 0.05]), base)
+        img = img.reshape(h, ss, w, ss, 3).mean(axis=(1, 3))
+        img = cv2.GaussianBlur(img, (0, 0), 0.7)  # the lens (the sim's takes: 0.5 px)
+        vig = 1 - 0.3 * (((np.mgrid[0:h, 0:w][1] - w / 2) / w) ** 2
+                         + ((np.mgrid[0:h, 0:w][0] - h / 2) / h) ** 2)[..., None]
+        return (img * vig).astype(np.float32)
+
+    subject = np.zeros((h, w), bool)
+    subject[35:95, 60:100] = True
+    noise = (1e-4, 3e-4)
+
+    def shot(lin: np.ndarray, with_subject: bool) -> np.ndarray:
+        if with_subject:
+            lin = np.where(subject[..., None], np.float32([0.4, 0.25, 0.2]), lin)
+        sd = np.sqrt(noise[0] * lin + noise[1] ** 2)
+        return linear_to_tone(np.clip(lin + rng.normal(size=lin.shape) * sd, 0, 1))
+
+    key = KeyConfig(cfa="none")
+    true = (1.3, -0.6)
+    for marks in (True, False):
+        model = background_from_plates("cam00", [shot(screen((0, 0), marks), False)], key)
+        frames = [shot(screen(true, marks), True) for _ in range(3)]
+        found = register_plates(model, frames, key)
+        if not marks:
+            assert found is None, found
+            continue
+        assert found is not None and np.hypot(found[0] - true[0], found[1] - true[1]) < 0.15, found
+        assert register_plates(model, [shot(screen((0, 0)), True) for _ in range(3)],
+                               key) is None
+        moved = shifted_model(model, found)
+        assert moved.shift_px == found
+        away = ~cv2.dilate(subject.astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
+        before = key_frame(frames[0], model, key).mask & away
+        after = key_frame(frames[0], moved, key).mask & away
+        assert after.sum() == 0 and before.sum() > 20, (before.sum(), after.sum())
+        # `studio key` moves the plates, reports it and keys the take against them
+        take = tmp_path / "take"
+        (take / "cam00").mkdir(parents=True)
+        (take / "background" / "cam00").mkdir(parents=True)
+        cv2.imwrite(str(take / "background" / "cam00" / "000000.png"),
+                    shot(screen((0, 0)), False)[..., ::-1])
+        for i, fr in enumerate(frames):
+            cv2.imwrite(str(take / "cam00" / f"{i:06d}.png"), fr[..., ::-1])
+        from rig.cli.main import main
+
+        assert main(["key", str(take), "-o", str(tmp_path / "out"), "--cfa", "none"]) == 0
+        printed = " ".join(capsys.readouterr().out.split())
+        report = json.loads((tmp_path / "out" / "key.json").read_text())
+        shift = report["backgrounds"][0]["shift_px"]
+        assert np.hypot(shift[0] - true[0], shift[1] - true[1]) < 0.15, shift
+        assert "camera cam00: the take is shifted by (+1." in printed, printed
+        for i in range(len(frames)):
+            mask = read_mask(tmp_path / "out" / "cam00" / f"{i:06d}.png")
+            assert not (mask & away).any() and iou(mask, subject) > 0.95
 
 
 def test_storage_round_trip(tmp_path) -> None:
