@@ -47,17 +47,24 @@ def tinted(rgb: np.ndarray) -> np.ndarray:
         np.uint8)
 
 
-def test_screen_gains_against_the_applied_ones() -> None:
-    """An uneven screen (the model holds it) with 40 % of the frame covered by a subject of
-    every colour, in noise: the gains come back within 0.5 %; none for an unchanged frame or
-    one the subject fills."""
-    rng = np.random.default_rng(7)
+def uneven_screen(rng: np.random.Generator):
+    """(h, w, the screen (h, w, 3) linear, brighter to the right and down, a subject of every
+    colour (h, w, 3), where it covers the frame (h, w) bool: 40 %)."""
     h, w = 96, 128
     ramp = np.linspace(0.5, 1.0, w)[None, :, None] * np.linspace(0.8, 1.0, h)[:, None, None]
     bg = (ramp * np.array([0.02, 0.30, 0.05])).astype(np.float32)
     subject = rng.uniform(0.0, 0.8, (h, w, 3))
     covered = np.zeros((h, w), bool)
     covered[10:80, 20:75] = True  # 40 % of the frame
+    return h, w, bg, subject, covered
+
+
+def test_screen_gains_against_the_applied_ones() -> None:
+    """An uneven screen (the model holds it) with 40 % of the frame covered by a subject of
+    every colour, in noise: the gains come back within 0.5 %; none for an unchanged frame or
+    one the subject fills."""
+    rng = np.random.default_rng(7)
+    h, w, bg, subject, covered = uneven_screen(rng)
     noise = (1e-4, 3e-4)
     cfg = KeyConfig()
 
@@ -91,12 +98,7 @@ def test_a_tint_that_changes_across_the_screen_is_a_field() -> None:
     the centre to the corners, vignetting's colour shading) within 4 %; a patchwork of tints
     (no smooth field) is left alone."""
     rng = np.random.default_rng(3)
-    h, w = 96, 128
-    ramp = np.linspace(0.5, 1.0, w)[None, :, None] * np.linspace(0.8, 1.0, h)[:, None, None]
-    bg = (ramp * np.array([0.02, 0.30, 0.05])).astype(np.float32)
-    subject = rng.uniform(0.0, 0.8, (h, w, 3))
-    covered = np.zeros((h, w), bool)
-    covered[10:80, 20:75] = True
+    h, w, bg, subject, covered = uneven_screen(rng)
     low = (1e-5, 1e-4)  # blocks of 4 x 4 pixels, as the keyer gives it at 384 px
     cfg = KeyConfig()
 
