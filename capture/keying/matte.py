@@ -827,9 +827,7 @@ def _tint_field(ij: np.ndarray, shape: tuple[int, int], c1: np.ndarray, c2: np.n
     the range of the blocks it was fitted on where the subject hid the screen (no
     extrapolation)."""
     h, w = shape
-    y = (ij[:, 0] + 0.5) / h * 2.0 - 1.0
-    x = (ij[:, 1] + 0.5) / w * 2.0 - 1.0
-    design = np.stack([np.ones_like(x), x, y, x * x, x * y, y * y], axis=1)  # (n, 6)
+    design = _quadratic_terms(ij, shape)  # (n, 6)
     sel = screen
     t1 = t2 = np.zeros_like(c1)
     k1 = k2 = np.zeros(6)
@@ -847,13 +845,18 @@ def _tint_field(ij: np.ndarray, shape: tuple[int, int], c1: np.ndarray, c2: np.n
     around = (np.abs(c1 - t1) < wide_reach[0]) & (np.abs(c2 - t2) < wide_reach[1])
     if not near.any():
         return None
-    gy, gx = np.mgrid[0:h, 0:w]
-    gy = (gy.ravel() + 0.5) / h * 2.0 - 1.0
-    gx = (gx.ravel() + 0.5) / w * 2.0 - 1.0
-    grid = np.stack([np.ones_like(gx), gx, gy, gx * gx, gx * gy, gy * gy], axis=1)
+    grid = _quadratic_terms(np.argwhere(np.ones(shape, bool)), shape)  # every block
     f1 = np.clip(grid @ k1, t1[near].min(), t1[near].max()).reshape(h, w)
     f2 = np.clip(grid @ k2, t2[near].min(), t2[near].max()).reshape(h, w)
     return np.stack([f1, np.zeros_like(f1), f2], axis=-1), near, around
+
+
+def _quadratic_terms(ij: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """(n, 6) ``1, x, y, x^2, x y, y^2`` of the blocks at rows and columns ``ij`` (n, 2) of a
+    grid of ``shape`` (h, w), ``x`` and ``y`` of the block centres from -1 to 1 across it."""
+    y = (ij[:, 0] + 0.5) / shape[0] * 2.0 - 1.0
+    x = (ij[:, 1] + 0.5) / shape[1] * 2.0 - 1.0
+    return np.stack([np.ones_like(x), x, y, x * x, x * y, y * y], axis=1)
 
 
 def gain_image(gain: np.ndarray | None, shape: tuple[int, int]) -> np.ndarray:
