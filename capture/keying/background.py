@@ -218,6 +218,15 @@ def background_from_plates(camera: str, plates: Sequence[np.ndarray], key: KeyCo
                            source="plates", n_frames=len(lins), cfa=cfa)
 
 
+def detail_mask(mean: np.ndarray, smooth: np.ndarray, noise: tuple[float, float], n: int,
+                cfg: BackgroundConfig) -> np.ndarray:
+    """(H, W) bool where ``mean`` (H, W, 3; of ``n`` plates, ``noise`` of one) leaves its
+    smoothed self ``smooth`` by more than ``cfg.detail_sigma`` noise sigmas (root mean square
+    over the channels): the screen's own detail (:func:`keep_detail`, :func:`register_plates`)."""
+    var = (noise[0] * np.maximum(smooth, 0.0) + noise[1] ** 2) / max(n, 1)
+    return np.sum((mean - smooth) ** 2 / var, axis=-1) > 3.0 * cfg.detail_sigma ** 2
+
+
 def keep_detail(mean: np.ndarray, smooth: np.ndarray, noise: tuple[float, float], n: int,
                 cfg: BackgroundConfig) -> np.ndarray:
     """(H, W, 3) float32 the plates' model: their ``mean`` (H, W, 3) of ``n`` plates smoothed
@@ -227,9 +236,7 @@ def keep_detail(mean: np.ndarray, smooth: np.ndarray, noise: tuple[float, float]
     ``detail_sigma`` noise sigmas (root mean square over the channels; ``noise`` of one plate,
     divided by ``n``), grown by ``detail_grow_px`` and feathered over a pixel. Else such a
     mark, sharp in every frame, is keyed as foreground against its blurred self."""
-    var = (noise[0] * np.maximum(smooth, 0.0) + noise[1] ** 2) / max(n, 1)
-    z2 = np.sum((mean - smooth) ** 2 / var, axis=-1)
-    detail = (z2 > 3.0 * cfg.detail_sigma ** 2).astype(np.uint8)
+    detail = detail_mask(mean, smooth, noise, n, cfg).astype(np.uint8)
     if not detail.any():
         return smooth.astype(np.float32)
     size = 2 * cfg.detail_grow_px + 1
@@ -413,9 +420,8 @@ def register_plates(model: BackgroundModel, frames: Sequence[np.ndarray], key: K
     lins, _ = _linear_frames(model.camera, frames, key, raw_pattern, "frames")
     cfg = BackgroundConfig()
     # where the plates hold detail (keep_detail kept it), grown by the shifts looked for
-    smooth = gaussian(model.linear, cfg.smooth_sigma_px)
-    var = model.noise[0] * np.maximum(smooth, 0.0) + model.noise[1] ** 2
-    detail = np.sum((model.linear - smooth) ** 2 / var, axis=-1) > 3.0 * cfg.detail_sigma ** 2
+    detail = detail_mask(model.linear, gaussian(model.linear, cfg.smooth_sigma_px), model.noise,
+                         1, cfg)
     if not lins or detail.sum() < REGISTER_MIN_DETAIL_PX:
         return None
     grow = 2 * REGISTER_REACH_PX + 1
