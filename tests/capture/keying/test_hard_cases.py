@@ -21,7 +21,7 @@ from bench.bench_keying_cases import (
     unmix_alpha,
 )
 from capture.keying.background import background_from_plates, estimate_background
-from capture.keying.matte import key_frame
+from capture.keying.matte import KeyConfig, key_frame
 from rig.sim.keying_cases import DARK, SHADOW, write_keying_cases
 from tests.capture.keying.conftest import boundary_error_px, iou
 
@@ -158,3 +158,48 @@ def test_edge_facing_of_a_disc() -> None:
     assert clear.sum() > 100
     assert np.all(facing[clear] == want[clear])
     assert facing[18, 48] == FACINGS.index("up") and facing[78, 48] == FACINGS.index("down")
+
+
+def test_tracking_marks_and_a_moved_camera(take, tmp_path) -> None:
+    """The same take rendered with 16 crosses of grey tape on its screen (plates and frames
+    alike; each camera sees 4-5 of them at 384 px): keyed with its plates it keys as the clean
+    take does (mean IoU within 0.002; measured 0.9790 against 0.9789, frame by frame without
+    the motion key), where the smoothed plate alone (``detail_sigma`` out of reach) keys the
+    marks as foreground (0.9693). With the take moved (1.5, 0.5) px off its plates (a
+    bumped camera; the plates sampled through the RGGB mosaic again) each camera's shift is
+    found within 0.1 px or refused (too few marks to pin it), and found in one at least."""
+    from dataclasses import replace
+
+    from bench.bench_keying_cases import MOVED_PLATES_PX, shift_plates
+    from capture.keying.background import BackgroundConfig, register_plates
+
+    marked = write_keying_cases(tmp_path / "marked", replace(take_config(quick=True),
+                                                             tape_marks=16), seed=0)
+    moved = tmp_path / "moved"
+    shift_plates(marked, moved, MOVED_PLATES_PX)
+    info = json.loads((marked / "ground_truth" / "cases.json").read_text())
+
+    def mean_iou(src, config=None) -> float:
+        ious = []
+        for cam in info["cameras"]:
+            model = background_from_plates(
+                cam, [_rgb(src / "background" / cam / "000000.png")], config=config)
+            for f in info["frames"]:
+                res = key_frame(_rgb(src / cam / f"{f:06d}.png"), model)
+                truth = _read(src / "ground_truth" / "masks" / cam / f"{f:06d}.png", 0) > 127
+                ious.append(iou(res.mask, truth))
+        return float(np.mean(ious))
+
+    clean, kept = mean_iou(take), mean_iou(marked)
+    blurred = mean_iou(marked, BackgroundConfig(detail_sigma=1e6))
+    print(f"clean {clean:.4f}, marked {kept:.4f}, the smoothed plate {blurred:.4f}")
+    assert kept >= clean - 0.002 and blurred < kept - 0.003, (clean, kept, blurred)
+    found = []
+    for cam in info["cameras"]:
+        model = background_from_plates(cam, [_rgb(moved / "background" / cam / "000000.png")])
+        frames = [_rgb(moved / cam / f"{f:06d}.png") for f in info["frames"]]
+        shift = register_plates(model, frames, KeyConfig())
+        if shift is not None:
+            assert np.hypot(shift[0] - MOVED_PLATES_PX[0], shift[1] - MOVED_PLATES_PX[1]) < 0.1
+            found.append(shift)
+    assert found, "no camera's shift found"
