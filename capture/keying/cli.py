@@ -499,7 +499,6 @@ def background_job(spec: SourceSpec, camera: str, opts: KeyJobOptions) -> dict[s
         pattern = src.raw_pattern(camera)
         if plates:
             model = background_from_plates(camera, plates, opts.key, raw_pattern=pattern)
-            model = _registered(model, src, camera, opts, pattern)
         else:
             images = []
             for f in spread(src.frames(camera), BackgroundConfig().max_frames):
@@ -517,6 +516,8 @@ def background_job(spec: SourceSpec, camera: str, opts: KeyJobOptions) -> dict[s
                                           float(np.hypot(model.noise[1], floor))),
                             coding_error=sigma)
         _check_plate_size(src, camera, model, opts, None)
+        if plates:
+            model = _registered(model, src, camera, opts, pattern)
         model = replace(model, chroma_siting=_siting_of(src, camera))
         save_background(model, path)
         model = load_background(path)  # as the key jobs (and a resumed run) read it
@@ -533,16 +534,19 @@ def background_job(spec: SourceSpec, camera: str, opts: KeyJobOptions) -> dict[s
 def _registered(model, src, camera: str, opts: KeyJobOptions, pattern: str | None):
     """The plates' ``model`` moved to the take's screen where :data:`SCREEN_SAMPLES` frames
     spread over the take show it shifted (:func:`capture.keying.background.register_plates`:
-    the camera moved after the plates were shot), else as it is. Unreadable frames are left
-    out here (the key lists them)."""
+    the camera moved after the plates were shot), else as it is. Unreadable frames and frames
+    of another size are left out here (the key lists them)."""
     from capture.keying.background import register_plates, shifted_model
 
+    w, h = model.image_size
     frames = []
     for f in spread(src.frames(camera), SCREEN_SAMPLES):
         try:
-            frames.append(src.read(camera, f))
+            image = src.read(camera, f)
         except StudioError:
             continue
+        if image.shape[:2] == (h, w):  # one of another size is listed when keyed
+            frames.append(image)
     shift = register_plates(model, frames, opts.key, pattern) if frames else None
     return model if shift is None else shifted_model(model, shift)
 
