@@ -532,21 +532,12 @@ def background_job(spec: SourceSpec, camera: str, opts: KeyJobOptions) -> dict[s
 
 
 def _registered(model, src, camera: str, opts: KeyJobOptions, pattern: str | None):
-    """The plates' ``model`` moved to the take's screen where :data:`SCREEN_SAMPLES` frames
-    spread over the take show it shifted (:func:`capture.keying.background.register_plates`:
-    the camera moved after the plates were shot), else as it is. Unreadable frames and frames
-    of another size are left out here (the key lists them)."""
+    """The plates' ``model`` moved to the take's screen where the camera's
+    :func:`sampled_frames` show it shifted (:func:`capture.keying.background.register_plates`:
+    the camera moved after the plates were shot), else as it is."""
     from capture.keying.background import register_plates, shifted_model
 
-    w, h = model.image_size
-    frames = []
-    for f in spread(src.frames(camera), SCREEN_SAMPLES):
-        try:
-            image = src.read(camera, f)
-        except StudioError:
-            continue
-        if image.shape[:2] == (h, w):  # one of another size is listed when keyed
-            frames.append(image)
+    frames = sampled_frames(src, camera, model)
     shift = register_plates(model, frames, opts.key, pattern) if frames else None
     return model if shift is None else shifted_model(model, shift)
 
@@ -804,16 +795,31 @@ def screen_summary(gains: list[np.ndarray | None]) -> dict[str, Any]:
             else 0.0}
 
 
+def sampled_frames(src, camera: str, model) -> list[np.ndarray]:
+    """:data:`SCREEN_SAMPLES` frames of the camera spread over the take, as read, without the
+    unreadable ones and those of another size than ``model`` (both are listed as corrupt when
+    keyed)."""
+    w, h = model.image_size
+    frames = []
+    for f in spread(src.frames(camera), SCREEN_SAMPLES):
+        try:
+            image = src.read(camera, f)
+        except StudioError:
+            continue
+        if image.shape[:2] == (h, w):
+            frames.append(image)
+    return frames
+
+
 def _screen_of(src, camera: str, model, opts: KeyJobOptions) -> dict[str, Any]:
-    """:func:`screen_summary` of :data:`SCREEN_SAMPLES` frames of the camera (unreadable ones
-    left out: they are listed as corrupt when keyed)."""
+    """:func:`screen_summary` of the camera's :func:`sampled_frames`."""
     from capture.keying.matte import frame_gain
     from capture.keying.sensor import as_rgb
 
     gains = []
-    for f in spread(src.frames(camera), SCREEN_SAMPLES):
+    for image in sampled_frames(src, camera, model):
         try:
-            rgb, _ = as_rgb(src.read(camera, f), opts.key, src.raw_pattern(camera))
+            rgb, _ = as_rgb(image, opts.key, src.raw_pattern(camera))
         except StudioError:
             continue
         gains.append(frame_gain(rgb, model, opts.key))

@@ -71,14 +71,16 @@ def test_corrupt_image_listed_and_skipped(capture, tmp_path, capsys) -> None:
     data = (take / "cam01" / "000002.png").read_bytes()
     (take / "cam01" / "000002.png").write_bytes(data[: len(data) // 3])  # truncated
     (take / "cam02" / "000004.png").write_bytes(b"not an image")
+    small = cv2.imread(str(take / "cam00" / "000005.png"))
+    cv2.imwrite(str(take / "cam00" / "000005.png"), small[::2, ::2])  # another size
     out = tmp_path / "out"
     assert main(["key", str(take), "-o", str(out), "--workers", "1"]) == 1
     printed = capsys.readouterr().out
-    assert "2 corrupt images skipped" in printed and "cam01/000002.png" in printed
+    assert "3 corrupt images skipped" in printed and "cam01/000002.png" in printed
     report = json.loads((out / "key.json").read_text())
     assert sorted((c["camera"], c["frame"]) for c in report["corrupt"]) == [
-        ("cam01", "000002.png"), ("cam02", "000004.png")]
-    assert report["keyed"] == 16
+        ("cam00", "000005.png"), ("cam01", "000002.png"), ("cam02", "000004.png")]
+    assert report["keyed"] == 15
     assert not (out / "cam01" / "000002.png").exists()
     assert (out / "cam01" / "000003.png").is_file()
 
