@@ -506,6 +506,8 @@ def background_job(spec: SourceSpec, camera: str, opts: KeyJobOptions) -> dict[s
                     images.append(src.read(camera, f))
                 except StudioError as err:
                     corrupt.append({"camera": camera, "frame": f, "error": str(err)})
+            # of the first readable frame's size (one of another size is listed when keyed)
+            images = [x for x in images if x.shape[:2] == images[0].shape[:2]]
             model = estimate_background(camera, images, opts.key, raw_pattern=pattern)
         sigma = codec_sigma(src, camera, opts)
         if sigma > 0:

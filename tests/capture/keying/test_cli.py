@@ -81,6 +81,11 @@ def test_corrupt_image_listed_and_skipped(capture, tmp_path, capsys) -> None:
     assert sorted((c["camera"], c["frame"]) for c in report["corrupt"]) == [
         ("cam00", "000005.png"), ("cam01", "000002.png"), ("cam02", "000004.png")]
     assert report["keyed"] == 15
+    # the same without plates: the background estimated from the readable frames of the size
+    estimated = tmp_path / "estimated"
+    assert main(["key", str(take), "-o", str(estimated), "--workers", "1", "--estimate"]) == 1
+    assert "3 corrupt images skipped" in capsys.readouterr().out
+    assert json.loads((estimated / "key.json").read_text())["keyed"] == 15
     assert not (out / "cam01" / "000002.png").exists()
     assert (out / "cam01" / "000003.png").is_file()
 
