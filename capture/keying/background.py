@@ -413,8 +413,8 @@ def register_plates(model: BackgroundModel, frames: Sequence[np.ndarray], key: K
     halvings, within :data:`REGISTER_REACH_PX` of the plates' detail (marks, tape, seams:
     what moves with the scene; not the vignetting, which stays with the sensor, nor the
     edges of the subject's shadows), on the log of green high-passed at
-    :data:`REGISTER_HIGHPASS_PX`, each frame with its own offset (exposure); Tukey weights at 4.685 robust sigmas of the
-    residual leave the subject, its shadows and spill out. The shift is taken when its
+    :data:`REGISTER_HIGHPASS_PX`, each frame with its own offset (exposure); Tukey weights
+    at 4.685 robust sigmas of the residual leave the subject, its shadows and spill out. The shift is taken when its
     standard error (from the weighted normal equations, the residual's variance inflated by
     the smoothing's correlation) is below :data:`REGISTER_MAX_SE_PX` in both directions."""
     lins, _ = _linear_frames(model.camera, frames, key, raw_pattern, "frames")
@@ -519,14 +519,14 @@ def load_background(path: str | Path) -> BackgroundModel:
                  expected="a keying background model written by `studio key`")
     if str(z["format"]) != "studio-key-background/1":
         raise FileFormatError(path, "not a keying background model", field="format")
+    shift = z.get("shift_px", (0.0, 0.0))
     return BackgroundModel(camera=str(z["camera"]), linear=z["linear"].astype(np.float32),
                            noise=(float(z["noise"][0]), float(z["noise"][1])),
                            source=str(z["source"]), n_frames=int(z["n_frames"]),
                            coverage=float(z["coverage"]), cfa=str(z["cfa"]) or None,
                            coding_error=float(z.get("coding_error", 0.0)),
                            chroma_siting=str(z.get("chroma_siting", "")) or None,
-                           shift_px=(tuple(float(v) for v in z["shift_px"])  # type: ignore[arg-type]
-                                     if "shift_px" in z else (0.0, 0.0)))
+                           shift_px=(float(shift[0]), float(shift[1])))
 
 
 __all__ = ["BackgroundConfig", "BackgroundModel", "background_from_plates",

@@ -481,6 +481,7 @@ def background_job(spec: SourceSpec, camera: str, opts: KeyJobOptions) -> dict[s
         model = load_background(path)
         src = open_source(spec)
         _check_plate_size(src, camera, model, opts, path)
+        sampled = sampled_frames(src, camera, model)
         sigma = codec_sigma(src, camera, opts)
         if abs(model.coding_error - sigma) > 1e-9:
             raise ConfigError(f"camera {camera!r}: {path} (from an earlier run) includes a "
@@ -518,8 +519,9 @@ def background_job(spec: SourceSpec, camera: str, opts: KeyJobOptions) -> dict[s
                                           float(np.hypot(model.noise[1], floor))),
                             coding_error=sigma)
         _check_plate_size(src, camera, model, opts, None)
+        sampled = sampled_frames(src, camera, model)
         if plates:
-            model = _registered(model, src, camera, opts, pattern)
+            model = _registered(model, sampled, opts, pattern)
         model = replace(model, chroma_siting=_siting_of(src, camera))
         save_background(model, path)
         model = load_background(path)  # as the key jobs (and a resumed run) read it
@@ -530,17 +532,17 @@ def background_job(spec: SourceSpec, camera: str, opts: KeyJobOptions) -> dict[s
             "noise": [float(model.noise[0]), float(model.noise[1])],
             "coding_error": model.coding_error, "chroma_siting": model.chroma_siting,
             "shift_px": [round(v, 3) for v in model.shift_px],
-            "screen": _screen_of(src, camera, model, opts), "corrupt": corrupt}
+            "screen": _screen_of(src, camera, model, opts, sampled), "corrupt": corrupt}
 
 
-def _registered(model, src, camera: str, opts: KeyJobOptions, pattern: str | None):
+def _registered(model, sampled: list[np.ndarray], opts: KeyJobOptions, pattern: str | None):
     """The plates' ``model`` moved to the take's screen where the camera's
-    :func:`sampled_frames` show it shifted (:func:`capture.keying.background.register_plates`:
-    the camera moved after the plates were shot), else as it is."""
+    :func:`sampled_frames` ``sampled`` show it shifted
+    (:func:`capture.keying.background.register_plates`: the camera moved after the plates
+    were shot), else as it is."""
     from capture.keying.background import register_plates, shifted_model
 
-    frames = sampled_frames(src, camera, model)
-    shift = register_plates(model, frames, opts.key, pattern) if frames else None
+    shift = register_plates(model, sampled, opts.key, pattern) if sampled else None
     return model if shift is None else shifted_model(model, shift)
 
 
@@ -813,13 +815,14 @@ def sampled_frames(src, camera: str, model) -> list[np.ndarray]:
     return frames
 
 
-def _screen_of(src, camera: str, model, opts: KeyJobOptions) -> dict[str, Any]:
-    """:func:`screen_summary` of the camera's :func:`sampled_frames`."""
+def _screen_of(src, camera: str, model, opts: KeyJobOptions, sampled: list[np.ndarray]
+               ) -> dict[str, Any]:
+    """:func:`screen_summary` of the camera's :func:`sampled_frames` ``sampled``."""
     from capture.keying.matte import frame_gain
     from capture.keying.sensor import as_rgb
 
     gains = []
-    for image in sampled_frames(src, camera, model):
+    for image in sampled:
         try:
             rgb, _ = as_rgb(image, opts.key, src.raw_pattern(camera))
         except StudioError:
